@@ -1,0 +1,65 @@
+"""XLA flags that vicjax applies before JAX starts its backends.
+
+MJX on the CPU is only usable with XLA:CPU's fusion emitters off: with them on, a
+7-link kinematic chain steps ~300x slower and compiles ~2x slower (measured with
+JAX 0.10.2 on a 2-core x86-64 CPU, see ``../shared/reference/sim-facts.md``).
+The flag is CPU-only, so it is harmless on GPU backends.
+
+The flag is merged into the user's ``XLA_FLAGS`` (a flag the user set explicitly
+wins). Set ``VICJAX_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` untouched.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+CPU_FLAGS: dict[str, str] = {"--xla_cpu_use_fusion_emitters": "false"}
+
+
+def merged_xla_flags(current: str | None, extra: dict[str, str] = CPU_FLAGS) -> str:
+    """Return ``current`` XLA_FLAGS with each flag of ``extra`` added unless already set.
+
+    >>> merged_xla_flags("--foo=1")
+    '--foo=1 --xla_cpu_use_fusion_emitters=false'
+    >>> merged_xla_flags("--xla_cpu_use_fusion_emitters=true")
+    '--xla_cpu_use_fusion_emitters=true'
+    """
+    parts = (current or "").split()
+    present = {p.split("=", 1)[0] for p in parts}
+    for name, value in extra.items():
+        if name not in present:
+            parts.append(f"{name}={value}")
+    return " ".join(parts)
+
+
+def _backends_started() -> bool:
+    """True when jax is imported and has already initialised a backend."""
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(getattr(xla_bridge, "_backends", {}))
+    except Exception:  # pragma: no cover - private API moved
+        return False
+
+
+def apply() -> None:
+    """Merge vicjax's CPU flags into ``os.environ['XLA_FLAGS']`` (idempotent)."""
+    if os.environ.get("VICJAX_KEEP_XLA_FLAGS", "") not in ("", "0"):
+        return
+    new = merged_xla_flags(os.environ.get("XLA_FLAGS"))
+    if new == os.environ.get("XLA_FLAGS", ""):
+        return
+    if _backends_started():
+        warnings.warn(
+            "vicjax was imported after JAX had started its backends, so "
+            "XLA_FLAGS=--xla_cpu_use_fusion_emitters=false could not take effect; "
+            "MJX will be very slow on the CPU. Import vicjax before running any JAX "
+            "computation, or export XLA_FLAGS yourself.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    os.environ["XLA_FLAGS"] = new
