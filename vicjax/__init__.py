@@ -17,6 +17,7 @@ from vicjax.types import (  # noqa: E402
     LinearGaussianDynamics,
     LinearGaussianPolicy,
     QuadraticCost,
+    Samples,
     TrajectoryDistribution,
 )
 
@@ -26,6 +27,7 @@ __all__ = [
     "LinearGaussianDynamics",
     "LinearGaussianPolicy",
     "QuadraticCost",
+    "Samples",
     "TrajectoryDistribution",
     "enable_compilation_cache",
 ]

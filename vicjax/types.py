@@ -74,7 +74,25 @@ class TrajectoryDistribution(NamedTuple):
     sigma: jax.Array
 
 
+class Samples(NamedTuple):
+    """A batch of rollouts, as every environment (MJX task or test system) returns it.
+
+    Attributes:
+      x: ``[N, T, dX]`` states as the local controller sees them (plain or F/T-augmented).
+      u: ``[N, T, dU]`` actions actually applied (noise included).
+      ft: ``[N, T, 6]`` low-pass-filtered force/torque readings (sensor noise included);
+        zeros for systems without a sensor.
+      success: ``[N]`` bool, task success at the end of each rollout.
+    """
+
+    x: jax.Array
+    u: jax.Array
+    ft: jax.Array
+    success: jax.Array
+
+
 __all__ = [
+    "Samples",
     "LinearGaussianDynamics",
     "LinearGaussianPolicy",
     "QuadraticCost",
