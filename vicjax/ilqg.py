@@ -1,0 +1,1004 @@
+"""The C-step of guided policy search: KL-constrained, maximum-entropy LQG ("iLQG").
+
+Problem (``gps-algorithm.md``, C-step): given time-varying linear-Gaussian dynamics
+``x_{t+1} ~ N(Fm_t y_t + fv_t, W_t)`` with ``y_t = [x_t; u_t]``, a quadratic cost
+``l_t(y) = 1/2 y' Cm_t y + y' cv_t`` and a reference linear-Gaussian controller
+``p_ref(u|x) = N(K_r x + k_r, S_r)``, find the linear-Gaussian controller ``p`` that solves
+
+    min_p  E_p[sum_t l_t] - omega H(p)   subject to   sum_t KL(p_t || p_ref,t) <= eps.
+
+For a fixed Lagrange multiplier ``eta`` the Lagrangian is an ordinary maximum-entropy
+LQG problem with the augmented cost
+
+    fCm = (Cm + eta PKLm) / (eta + omega),   fcv = (cv + eta PKLv) / (eta + omega),
+
+where ``-log p_ref(u|x) = 1/2 y' PKLm y + y' PKLv + const`` (:func:`kl_cost_terms`). Its
+solution is one Riccati sweep, :func:`backward_pass`. :func:`forward_pass` propagates
+the Gaussian state-action marginals, :func:`kl_divergence` and :func:`expected_cost`
+evaluate them, and :func:`update` searches ``eta`` so the KL constraint holds (the dual
+problem), all inside one ``jax.jit`` program. :func:`update_bisection` is the reference
+implementation's sequential log-space bisection, kept for comparison.
+
+Shapes: ``T`` steps, ``dX`` state, ``dU`` action, ``dY = dX + dU``. Every function is
+pure, works under ``jax.jit`` and ``jax.vmap`` (a leading batch axis on every leaf: many
+independent problems at once), in float32 and float64 (the dtype of the inputs).
+
+Public functions validate their arguments when called with concrete arrays (shapes,
+and finiteness); under ``jit``/``vmap`` only shapes are checked (at trace time, free).
+
+References:
+  S. Levine, P. Abbeel, "Learning Neural Network Policies with Guided Policy Search
+  under Unknown Dynamics", NIPS 2014.
+  W. Montgomery, S. Levine, "Guided Policy Search as Approximate Mirror Descent",
+  NIPS 2016.
+  J. Luo et al., "Reinforcement Learning on Variable Impedance Controller for
+  High-Precision Robotic Assembly", ICRA 2019, section "Iterative
+  Linear-Quadratic-Gaussian Controller".
+
+Example:
+  >>> import jax, jax.numpy as jnp
+  >>> from vicjax import ilqg
+  >>> from vicjax.types import LinearGaussianDynamics, QuadraticCost
+  >>> T, dX, dU = 5, 2, 1
+  >>> Fm = jnp.tile(jnp.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.1]]), (T, 1, 1))
+  >>> dyn = LinearGaussianDynamics(Fm, jnp.zeros((T, dX)), jnp.tile(0.01 * jnp.eye(dX), (T, 1, 1)),
+  ...                              jnp.ones(dX), 0.1 * jnp.eye(dX))
+  >>> cost = QuadraticCost(jnp.tile(jnp.eye(dX + dU), (T, 1, 1)), jnp.zeros((T, dX + dU)))
+  >>> ref = ilqg.make_policy(jnp.zeros((T, dU, dX)), jnp.zeros((T, dU)), jnp.tile(jnp.eye(dU), (T, 1, 1)))
+  >>> policy, eta, kl = jax.jit(ilqg.update)(dyn, cost, ref, 0.5, 1.0)
+  >>> bool(abs(kl - 0.5) <= 0.05)
+  True
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.scipy.linalg import cho_solve
+
+from vicjax._checks import check_finite, check_shape
+from vicjax.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, TrajectoryDistribution
+
+__all__ = [
+    "UpdateInfo",
+    "augment_cost",
+    "backward_pass",
+    "default_backward_method",
+    "default_num_candidates",
+    "expected_cost",
+    "forward_pass",
+    "kl_cost_terms",
+    "kl_divergence",
+    "make_policy",
+    "new_mult",
+    "update",
+    "update_bisection",
+    "update_step_mult",
+    "update_with_info",
+]
+
+_HI = lax.Precision.HIGHEST  # no TF32 shortcuts on GPUs: float32 results must match the reference
+
+
+def _mm(a, b):
+    return jnp.matmul(a, b, precision=_HI)
+
+
+def _sym(a):
+    return 0.5 * (a + jnp.swapaxes(a, -1, -2))
+
+
+# --------------------------------------------------------------------------------------
+# Argument validation (API boundary, outside jit).
+# --------------------------------------------------------------------------------------
+
+
+def _check_type(name, x, cls):
+    if not isinstance(x, cls):
+        raise TypeError(f"{name}: expected a vicjax.types.{cls.__name__}, got {type(x).__name__}")
+
+
+def _check_policy(name, policy, dims):
+    _check_type(name, policy, LinearGaussianPolicy)
+    check_shape(f"{name}.K", policy.K, ("T", "dU", "dX"), dims)
+    check_shape(f"{name}.k", policy.k, ("T", "dU"), dims)
+    for field in ("cov", "chol", "inv_cov"):
+        check_shape(f"{name}.{field}", getattr(policy, field), ("T", "dU", "dU"), dims)
+    for field in policy._fields:
+        check_finite(f"{name}.{field}", getattr(policy, field))
+    return dims
+
+
+def _check_finite_slice(name, x):
+    """``check_finite`` on ``x[:-1]`` (concrete inputs only; no op is traced otherwise)."""
+    if not isinstance(x, jax.core.Tracer):
+        check_finite(name + "[:-1]", np.asarray(x)[:-1])
+
+
+def _check_dynamics(name, dynamics, dims):
+    _check_type(name, dynamics, LinearGaussianDynamics)
+    check_shape(f"{name}.Fm", dynamics.Fm, ("T", "dX", None), dims)
+    dY = np.shape(dynamics.Fm)[-1]
+    if "dU" in dims and dY != dims["dX"] + dims["dU"]:
+        raise ValueError(
+            f"{name}.Fm: expected shape [T, dX, dX + dU] = [{dims['T']}, {dims['dX']}, "
+            f"{dims['dX'] + dims['dU']}], got {list(np.shape(dynamics.Fm))}"
+        )
+    dims.setdefault("dU", dY - dims["dX"])
+    dims.setdefault("dY", dY)
+    check_shape(f"{name}.fv", dynamics.fv, ("T", "dX"), dims)
+    check_shape(f"{name}.cov", dynamics.cov, ("T", "dX", "dX"), dims)
+    check_shape(f"{name}.x0_mean", dynamics.x0_mean, ("dX",), dims)
+    check_shape(f"{name}.x0_cov", dynamics.x0_cov, ("dX", "dX"), dims)
+    # The last step's transition is unused (the horizon ends there): it may hold anything.
+    _check_finite_slice(f"{name}.Fm", dynamics.Fm)
+    _check_finite_slice(f"{name}.fv", dynamics.fv)
+    _check_finite_slice(f"{name}.cov", dynamics.cov)
+    check_finite(f"{name}.x0_mean", dynamics.x0_mean)
+    check_finite(f"{name}.x0_cov", dynamics.x0_cov)
+    return dims
+
+
+def _check_cost(name, cost, dims):
+    _check_type(name, cost, QuadraticCost)
+    if "dX" in dims and "dU" in dims:
+        dims.setdefault("dY", dims["dX"] + dims["dU"])
+    check_shape(f"{name}.Cm", cost.Cm, ("T", "dY", "dY"), dims)
+    check_shape(f"{name}.cv", cost.cv, ("T", "dY"), dims)
+    check_finite(f"{name}.Cm", cost.Cm)
+    check_finite(f"{name}.cv", cost.cv)
+    return dims
+
+
+def _check_traj(name, traj, dims):
+    _check_type(name, traj, TrajectoryDistribution)
+    if "dX" in dims and "dU" in dims:
+        dims.setdefault("dY", dims["dX"] + dims["dU"])
+    check_shape(f"{name}.mu", traj.mu, ("T", "dY"), dims)
+    check_shape(f"{name}.sigma", traj.sigma, ("T", "dY", "dY"), dims)
+    check_finite(f"{name}.mu", traj.mu)
+    check_finite(f"{name}.sigma", traj.sigma)
+    return dims
+
+
+def _check_scalar(name, x, positive=False, nonnegative=False):
+    check_shape(name, x, ())
+    check_finite(name, x)
+    if isinstance(x, jax.core.Tracer):
+        return
+    v = float(np.asarray(x))
+    if positive and not v > 0:
+        raise ValueError(f"{name}: must be > 0, got {v}")
+    if nonnegative and not v >= 0:
+        raise ValueError(f"{name}: must be >= 0, got {v}")
+
+
+def _check_problem(dynamics, cost, ref_policy):
+    dims: dict[str, int] = {}
+    _check_policy("ref_policy", ref_policy, dims)
+    _check_dynamics("dynamics", dynamics, dims)
+    _check_cost("cost", cost, dims)
+    return dims
+
+
+def _dtype(*xs):
+    dt = jnp.result_type(*xs)
+    return dt if jnp.issubdtype(dt, jnp.floating) else jnp.result_type(float)
+
+
+# --------------------------------------------------------------------------------------
+# Building blocks.
+# --------------------------------------------------------------------------------------
+
+
+def make_policy(K: jax.Array, k: jax.Array, cov: jax.Array) -> LinearGaussianPolicy:
+    """A :class:`LinearGaussianPolicy` with its Cholesky factor and precision filled in.
+
+    Args:
+      K: ``[T, dU, dX]`` gains.
+      k: ``[T, dU]`` offsets.
+      cov: ``[T, dU, dU]`` positive-definite action covariances (symmetrised here).
+
+    Returns:
+      ``LinearGaussianPolicy(K, k, cov, chol=cholesky(cov) (lower), inv_cov=cov^-1)``.
+    """
+    dims: dict[str, int] = {}
+    check_shape("K", K, ("T", "dU", "dX"), dims)
+    check_shape("k", k, ("T", "dU"), dims)
+    check_shape("cov", cov, ("T", "dU", "dU"), dims)
+    for name, x in (("K", K), ("k", k), ("cov", cov)):
+        check_finite(name, x)
+    cov = _sym(jnp.asarray(cov))
+    chol = jnp.linalg.cholesky(cov)
+    eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
+    inv_cov = _sym(cho_solve((chol, True), eye))
+    return LinearGaussianPolicy(jnp.asarray(K), jnp.asarray(k), cov, chol, inv_cov)
+
+
+def kl_cost_terms(ref_policy: LinearGaussianPolicy) -> tuple[jax.Array, jax.Array]:
+    """The quadratic form of ``-log p_ref(u|x)`` over ``y = [x; u]`` (constant dropped).
+
+    ``PKLm = [[K' P K, -K' P], [-P K, P]]``, ``PKLv = [K' P k; -P k]`` with ``P`` the
+    reference precision ``ref_policy.inv_cov``.
+
+    Args:
+      ref_policy: reference controller, leaves ``[T, ...]``.
+
+    Returns:
+      ``(PKLm [T, dY, dY], PKLv [T, dY])``.
+    """
+    K, k, P = ref_policy.K, ref_policy.k, ref_policy.inv_cov
+    PK = _mm(P, K)  # [T, dU, dX]
+    KtPK = _mm(jnp.swapaxes(K, -1, -2), PK)
+    top = jnp.concatenate([KtPK, -jnp.swapaxes(PK, -1, -2)], axis=-1)
+    bot = jnp.concatenate([-PK, P], axis=-1)
+    PKLm = jnp.concatenate([top, bot], axis=-2)
+    Pk = jnp.einsum("...ij,...j->...i", P, k, precision=_HI)
+    PKLv = jnp.concatenate([jnp.einsum("...ji,...j->...i", K, Pk, precision=_HI), -Pk], axis=-1)
+    return PKLm, PKLv
+
+
+def augment_cost(cost: QuadraticCost, ref_policy: LinearGaussianPolicy, eta, omega=0.0) -> QuadraticCost:
+    """The C-step's augmented cost ``((Cm + eta PKLm) / (eta + omega), (cv + eta PKLv) / (eta + omega))``.
+
+    When ``eta + omega == 0`` (no KL and no entropy weight) the divisor is taken as 1:
+    the cost is then ``cost`` itself, whose maximum-entropy solution has the plain LQR
+    mean controller and covariance ``Quu^-1`` (the divisor only scales the covariance).
+
+    Args:
+      cost: ``QuadraticCost`` with ``Cm [T, dY, dY]``, ``cv [T, dY]``.
+      ref_policy: reference controller, leaves ``[T, ...]``.
+      eta: scalar KL multiplier ``>= 0``.
+      omega: scalar entropy weight ``>= 0``.
+
+    Returns:
+      ``QuadraticCost(fCm [T, dY, dY], fcv [T, dY])``.
+    """
+    dt = _dtype(cost.Cm)
+    eta = jnp.asarray(eta, dt)
+    omega = jnp.asarray(omega, dt)
+    PKLm, PKLv = kl_cost_terms(ref_policy)
+    denom = eta + omega
+    denom = jnp.where(denom > 0, denom, jnp.ones_like(denom))
+    return QuadraticCost((cost.Cm + eta * PKLm) / denom, (cost.cv + eta * PKLv) / denom)
+
+
+# --------------------------------------------------------------------------------------
+# Backward pass: the reference sequential Riccati sweep and a fused variant.
+# --------------------------------------------------------------------------------------
+
+
+def _step_solve_library(Quu, Qux, Qu):
+    """Per-step solve with library Cholesky / triangular solves (the reference path)."""
+    dU = Quu.shape[-1]
+    eye = jnp.eye(dU, dtype=Quu.dtype)
+    L = jnp.linalg.cholesky(Quu)
+    ok = jnp.all(jnp.isfinite(L)) & jnp.all(jnp.diagonal(L) > 0)
+    L = jnp.where(ok, L, eye)  # keep everything finite; ok=False reports the failure
+    cov = cho_solve((L, True), eye)
+    K = -cho_solve((L, True), Qux)
+    k = -cho_solve((L, True), Qu)
+    chol = jnp.linalg.cholesky(cov)
+    ok_c = jnp.all(jnp.isfinite(chol))
+    chol = jnp.where(ok_c, chol, eye)
+    return K, k, cov, chol, ok & ok_c
+
+
+def _chol_unrolled(A, n):
+    """Lower Cholesky of ``A [..., n, n]`` as unrolled element-wise jnp (XLA fuses it).
+
+    Returns ``(rows, inv_diag, ok)`` where ``rows[i][j]`` (``j <= i``) are the factor's
+    entries ``[...]``, ``inv_diag[i] = 1 / L_ii`` and ``ok`` says every pivot was > 0
+    (non-positive pivots are replaced by 1 so all values stay finite).
+    """
+    L = [[None] * n for _ in range(n)]
+    inv_d = [None] * n
+    ok = None
+    for j in range(n):
+        s = A[..., j, j]
+        for m in range(j):
+            s = s - L[j][m] * L[j][m]
+        ok_j = s > 0
+        ok = ok_j if ok is None else ok & ok_j
+        d = jnp.sqrt(jnp.where(ok_j, s, jnp.ones_like(s)))
+        L[j][j] = d
+        inv_d[j] = 1.0 / d
+        for i in range(j + 1, n):
+            s = A[..., i, j]
+            for m in range(j):
+                s = s - L[i][m] * L[j][m]
+            L[i][j] = s * inv_d[j]
+    return L, inv_d, ok
+
+
+def _stack_lower(L, n, like):
+    zero = jnp.zeros_like(like)
+    return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
+
+
+def _step_solve_fused(Quu, Qux, Qu):
+    """Per-step solve for small ``dU`` in fused element-wise form (no solver library calls)."""
+    n = Quu.shape[-1]
+    L, inv_d, ok = _chol_unrolled(Quu, n)
+    # Right-hand sides [I | Qux | Qu]: one forward + one back substitution gives
+    # Quu^-1, Quu^-1 Qux and Quu^-1 Qu at once.
+    eye = jnp.eye(n, dtype=Quu.dtype)
+    B = jnp.concatenate([eye, Qux, Qu[..., None]], axis=-1)  # [n, n + dX + 1]
+    z = [None] * n
+    for i in range(n):
+        s = B[..., i, :]
+        for j in range(i):
+            s = s - L[i][j] * z[j]
+        z[i] = s * inv_d[i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = z[i]
+        for j in range(i + 1, n):
+            s = s - L[j][i] * x[j]
+        x[i] = s * inv_d[i]
+    X = jnp.stack(x, axis=-2)
+    cov = X[..., :n]
+    K = -X[..., n:-1]
+    k = -X[..., -1]
+    C, _, ok_c = _chol_unrolled(cov, n)
+    chol = _stack_lower(C, n, cov[..., 0, 0])
+    return K, k, cov, chol, ok & ok_c
+
+
+_STEP_SOLVERS = {"scan": _step_solve_library, "fused": _step_solve_fused}
+_MAX_FUSED_DU = 7
+
+
+def default_backward_method(dU: int, backend: str | None = None) -> tuple[str, int]:
+    """The backward-pass variant :func:`backward_pass` uses for ``method="auto"``.
+
+    ``"fused"`` (unrolled Cholesky / substitutions, element-wise jnp) for ``dU <= 7``,
+    ``"scan"`` (library Cholesky per step) otherwise; the scan unroll factor by backend.
+    Chosen from the measurements in ``benchmarks/README.md``.
+
+    Args:
+      dU: action size.
+      backend: ``jax.default_backend()`` when ``None``.
+
+    Returns:
+      ``(method, unroll)``.
+    """
+    backend = jax.default_backend() if backend is None else backend
+    if dU > _MAX_FUSED_DU:
+        return "scan", 1
+    return "fused", (1 if backend == "cpu" else 1)
+
+
+def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
+    """Unvalidated backward pass; see :func:`backward_pass`."""
+    dX = dynamics.Fm.shape[-2]
+    dU = ref_policy.K.shape[-2]
+    if method == "auto":
+        method, auto_unroll = default_backward_method(dU)
+        unroll = auto_unroll if unroll is None else unroll
+    unroll = 1 if unroll is None else unroll
+    if method == "fused" and dU > _MAX_FUSED_DU:
+        method = "scan"
+    solve = _STEP_SOLVERS[method]
+    fcost = augment_cost(cost, ref_policy, eta, omega)
+    dt = fcost.Cm.dtype
+    # The horizon ends after step T-1: its transition never enters (V_T = 0).
+    Fm = dynamics.Fm.astype(dt).at[-1].set(0.0)
+    fv = dynamics.fv.astype(dt).at[-1].set(0.0)
+
+    def step(carry, xs):
+        Vxx, Vx = carry
+        Cm_t, cv_t, Fm_t, fv_t = xs
+        Qtt = Cm_t + _mm(Fm_t.T, _mm(Vxx, Fm_t))
+        Qt = cv_t + _mm(Fm_t.T, Vx + _mm(Vxx, fv_t))
+        Qtt = _sym(Qtt)
+        Quu, Qux, Qu = Qtt[dX:, dX:], Qtt[dX:, :dX], Qt[dX:]
+        K, k, cov, chol, ok = solve(Quu, Qux, Qu)
+        Qxu = Qtt[:dX, dX:]
+        Vxx = _sym(Qtt[:dX, :dX] + _mm(Qxu, K))
+        Vx = Qt[:dX] + _mm(Qxu, k)
+        ok = ok & jnp.all(jnp.isfinite(Vxx)) & jnp.all(jnp.isfinite(Vx)) & jnp.all(jnp.isfinite(K))
+        # A failed step (Quu not PD, or overflow) gets the controller N(0, I) and restarts
+        # the recursion from V = 0, so every value stays finite; ok reports the failure.
+        eye = jnp.eye(dU, dtype=dt)
+        K, k = jnp.where(ok, K, 0.0), jnp.where(ok, k, 0.0)
+        cov, chol, inv_cov = (jnp.where(ok, a, eye) for a in (cov, chol, Quu))
+        Vxx, Vx = jnp.where(ok, Vxx, 0.0), jnp.where(ok, Vx, 0.0)
+        return (Vxx, Vx), (K, k, cov, chol, inv_cov, ok)
+
+    init = (jnp.zeros((dX, dX), dt), jnp.zeros((dX,), dt))
+    _, (K, k, cov, chol, inv_cov, ok) = lax.scan(
+        step, init, (fcost.Cm, fcost.cv, Fm, fv), reverse=True, unroll=unroll
+    )
+    return LinearGaussianPolicy(K, k, cov, chol, inv_cov), jnp.all(ok)
+
+
+@functools.partial(jax.jit, static_argnames=("method", "unroll"))
+def _backward_jit(dynamics, cost, ref_policy, eta, omega, method, unroll):
+    return _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
+
+
+def backward_pass(
+    dynamics: LinearGaussianDynamics,
+    cost: QuadraticCost,
+    ref_policy: LinearGaussianPolicy,
+    eta,
+    omega=0.0,
+    *,
+    method: str = "auto",
+    unroll: int | None = None,
+) -> tuple[LinearGaussianPolicy, jax.Array]:
+    """Maximum-entropy LQG on the KL-augmented cost: one backward Riccati sweep.
+
+    With ``fCm, fcv = augment_cost(cost, ref_policy, eta, omega)`` and ``V_T = 0``, for
+    ``t = T-1 .. 0``::
+
+        Qtt = sym(fCm_t + Fm_t' Vxx_{t+1} Fm_t),  Qt = fcv_t + Fm_t' (Vx_{t+1} + Vxx_{t+1} fv_t)
+        K_t = -Quu^-1 Qux,  k_t = -Quu^-1 Qu,  cov_t = Quu^-1,  inv_cov_t = Quu
+        Vxx_t = sym(Qxx + Qxu K_t),  Vx_t = Qx + Qxu k_t
+
+    (the dynamics covariance does not enter). ``chol_t`` is the lower Cholesky factor
+    of ``cov_t``.
+
+    Args:
+      dynamics: ``LinearGaussianDynamics`` (``Fm [T, dX, dY]``, ``fv [T, dX]``; the last
+        step's transition is unused).
+      cost: ``QuadraticCost`` (``Cm [T, dY, dY]``, ``cv [T, dY]``).
+      ref_policy: reference controller ``p_ref`` (leaves ``[T, dU, ...]``).
+      eta: scalar KL multiplier ``>= 0``.
+      omega: scalar entropy weight ``>= 0`` (0 in the reference).
+      method: ``"scan"`` (library Cholesky per step: the reference path), ``"fused"``
+        (unrolled element-wise Cholesky and substitutions, ``dU <= 7``; larger ``dU``
+        falls back to ``"scan"``) or ``"auto"`` (:func:`default_backward_method`).
+      unroll: ``lax.scan`` unroll factor (``None``: the method's default).
+
+    Returns:
+      ``(policy, ok)``: the controller (leaves ``[T, ...]``) and a boolean scalar, False
+      where some ``Quu`` (or its inverse) was not positive definite (or a value
+      overflowed). Never NaN: a failed step gets ``K = 0, k = 0, cov = chol = inv_cov =
+      I`` and the recursion restarts from ``V = 0`` before it; the result is then not
+      the solution: raise ``eta`` (:func:`update` does).
+
+    Raises:
+      ValueError / TypeError: naming the argument, for mismatched shapes or
+        non-finite values (concrete inputs).
+    """
+    _check_problem(dynamics, cost, ref_policy)
+    _check_scalar("eta", eta, nonnegative=True)
+    _check_scalar("omega", omega, nonnegative=True)
+    if method not in ("auto", "scan", "fused"):
+        raise ValueError(f"method: expected 'auto', 'scan' or 'fused', got {method!r}")
+    return _backward_jit(dynamics, cost, ref_policy, eta, omega, method, unroll)
+
+
+# --------------------------------------------------------------------------------------
+# Forward pass, KL, expected cost.
+# --------------------------------------------------------------------------------------
+
+
+def _forward(dynamics, policy):
+    dt = _dtype(dynamics.Fm, policy.K)
+    T, dU, dX = policy.K.shape
+    Fm = dynamics.Fm.astype(dt).at[-1].set(0.0)
+    fv = dynamics.fv.astype(dt).at[-1].set(0.0)
+    W = dynamics.cov.astype(dt).at[-1].set(0.0)
+
+    def step(carry, xs):
+        mx, Sx = carry
+        K, k, cov, Fm_t, fv_t, W_t = xs
+        KS = _mm(K, Sx)
+        sigma = jnp.concatenate(
+            [jnp.concatenate([Sx, KS.T], axis=1), jnp.concatenate([KS, _mm(KS, K.T) + cov], axis=1)], axis=0
+        )
+        mu = jnp.concatenate([mx, _mm(K, mx) + k])
+        Sx_next = _mm(_mm(Fm_t, sigma), Fm_t.T) + W_t
+        mx_next = _mm(Fm_t, mu) + fv_t
+        return (mx_next, Sx_next), (mu, sigma)
+
+    init = (dynamics.x0_mean.astype(dt), dynamics.x0_cov.astype(dt))
+    _, (mu, sigma) = lax.scan(step, init, (policy.K, policy.k, policy.cov, Fm, fv, W))
+    return TrajectoryDistribution(mu, sigma)
+
+
+def _kl(policy, ref_policy, traj):
+    dX = policy.K.shape[-1]
+    mx = traj.mu[:, :dX]
+    Sx = traj.sigma[:, :dX, :dX]
+    dK = ref_policy.K - policy.K  # [T, dU, dX]
+    dk = ref_policy.k - policy.k
+    P = ref_policy.inv_cov
+    dm = jnp.einsum("tij,tj->ti", dK, mx, precision=_HI) + dk  # mean-offset at the state mean
+    PdK = _mm(P, dK)
+    quad = jnp.einsum("ti,tij,tj->t", dm, P, dm, precision=_HI) + jnp.einsum(
+        "tij,tji->t", _mm(jnp.swapaxes(dK, -1, -2), PdK), Sx, precision=_HI
+    )
+    tr = jnp.einsum("tij,tji->t", P, policy.cov, precision=_HI)
+    logdet_ref = 2.0 * jnp.sum(jnp.log(jnp.diagonal(ref_policy.chol, axis1=-2, axis2=-1)), -1)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(policy.chol, axis1=-2, axis2=-1)), -1)
+    dU = policy.K.shape[-2]
+    kl = 0.5 * (tr - dU + quad + logdet_ref - logdet)
+    return jnp.maximum(kl, 0.0)
+
+
+def _expected_cost(cost, traj):
+    return jnp.sum(
+        0.5 * jnp.einsum("tij,tij->t", traj.sigma, cost.Cm, precision=_HI)
+        + 0.5 * jnp.einsum("ti,tij,tj->t", traj.mu, cost.Cm, traj.mu, precision=_HI)
+        + jnp.einsum("ti,ti->t", traj.mu, cost.cv, precision=_HI)
+    )
+
+
+_forward_jit = jax.jit(_forward)
+_kl_jit = jax.jit(_kl)
+_expected_cost_jit = jax.jit(_expected_cost)
+
+
+def forward_pass(dynamics: LinearGaussianDynamics, policy: LinearGaussianPolicy) -> TrajectoryDistribution:
+    """Gaussian state-action marginals of ``policy`` under ``dynamics``.
+
+    ``mu_0 = [x0_mean; K_0 x0_mean + k_0]``,
+    ``sigma_t = [[Sx, Sx K'], [K Sx, K Sx K' + cov_t]]``,
+    ``Sx_{t+1} = Fm_t sigma_t Fm_t' + W_t``, ``mu_{t+1,x} = Fm_t mu_t + fv_t``.
+
+    Args:
+      dynamics: ``LinearGaussianDynamics`` (``Fm [T, dX, dY]``, ``fv [T, dX]``,
+        ``cov [T, dX, dX]``, ``x0_mean [dX]``, ``x0_cov [dX, dX]``).
+      policy: ``LinearGaussianPolicy`` (``K [T, dU, dX]``, ``k [T, dU]``, ``cov [T, dU, dU]``).
+
+    Returns:
+      ``TrajectoryDistribution(mu [T, dY], sigma [T, dY, dY])``.
+    """
+    dims: dict[str, int] = {}
+    _check_policy("policy", policy, dims)
+    _check_dynamics("dynamics", dynamics, dims)
+    return _forward_jit(dynamics, policy)
+
+
+def kl_divergence(
+    policy: LinearGaussianPolicy, ref_policy: LinearGaussianPolicy, traj: TrajectoryDistribution
+) -> jax.Array:
+    """Per-step ``KL(policy_t || ref_policy_t)`` averaged over the state marginal of ``traj``.
+
+    Both controllers are linear-Gaussian in ``x``, so with ``dK = K_r - K``,
+    ``dk = k_r - k``, ``P_r`` the reference precision and ``x ~ N(mx_t, Sx_t)``::
+
+        KL_t = 1/2 [tr(P_r S) - dU + (dK mx + dk)' P_r (dK mx + dk) + tr(dK' P_r dK Sx)
+                    + logdet S_r - logdet S],
+
+    the same quantity the reference computes (``traj_distr_kl``) in a form without
+    cancellation; clamped at ``>= 0``.
+
+    Args:
+      policy: the new controller ``p`` (leaves ``[T, ...]``).
+      ref_policy: the reference controller.
+      traj: marginals of ``p`` (from :func:`forward_pass`); only the state block is used.
+
+    Returns:
+      ``[T]`` per-step KL divergences.
+    """
+    dims: dict[str, int] = {}
+    _check_policy("policy", policy, dims)
+    _check_policy("ref_policy", ref_policy, dims)
+    _check_traj("traj", traj, dims)
+    return _kl_jit(policy, ref_policy, traj)
+
+
+def expected_cost(cost: QuadraticCost, traj: TrajectoryDistribution) -> jax.Array:
+    """Laplace estimate ``sum_t [1/2 tr(sigma_t Cm_t) + 1/2 mu_t' Cm_t mu_t + mu_t' cv_t]``.
+
+    Args:
+      cost: ``QuadraticCost`` (``Cm [T, dY, dY]``, ``cv [T, dY]``).
+      traj: ``TrajectoryDistribution`` (``mu [T, dY]``, ``sigma [T, dY, dY]``).
+
+    Returns:
+      Scalar expected cost (the cost's constant term excluded).
+    """
+    dims: dict[str, int] = {}
+    _check_cost("cost", cost, dims)
+    _check_traj("traj", traj, dims)
+    return _expected_cost_jit(cost, traj)
+
+
+# --------------------------------------------------------------------------------------
+# The C-step: search eta so the KL constraint holds.
+# --------------------------------------------------------------------------------------
+
+
+class UpdateInfo(NamedTuple):
+    """Diagnostics of one C-step (leaves are scalars; batched under ``vmap``).
+
+    Attributes:
+      eta: the multiplier of the returned controller.
+      kl: its total KL divergence from the reference, ``sum_t KL_t``.
+      kl_step: the target ``eps``.
+      passes: backward + forward passes evaluated (all candidates, failed ones included).
+      rounds: sequential rounds (one batched evaluation of candidates each); the
+        latency of the search in units of one pass.
+      converged: ``|kl - kl_step| <= tol * kl_step``, or the constraint is inactive
+        (``kl < kl_step`` already at ``min_eta``).
+      ok: the returned controller is positive definite everywhere.
+    """
+
+    eta: jax.Array
+    kl: jax.Array
+    kl_step: jax.Array
+    passes: jax.Array
+    rounds: jax.Array
+    converged: jax.Array
+    ok: jax.Array
+
+
+def _evaluate(dynamics, cost, ref_policy, eta, omega, method, unroll):
+    policy, ok = _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
+    traj = _forward(dynamics, policy)
+    kl = jnp.sum(_kl(policy, ref_policy, traj))
+    kl = jnp.where(ok & jnp.isfinite(kl), kl, jnp.inf)
+    return policy, ok, kl
+
+
+def default_num_candidates(backend: str | None = None) -> int:
+    """Candidates per round for :func:`update` (``num_candidates=None``), by backend.
+
+    On a GPU a batch of candidates costs about as much as one (latency-bound), so many
+    are evaluated at once; on a CPU the work is linear in the batch, so few.
+    """
+    backend = jax.default_backend() if backend is None else backend
+    return 4 if backend == "cpu" else 32
+
+
+_GLOBAL_GRID_MIN = 8  # from this many candidates on, the first round spans [min_eta, max_eta]
+_WINDOW_TWO_SIDED = 0.08  # log-eta spacing of a round's extra candidates around the estimate
+_WINDOW_ONE_SIDED = 0.7  # ... while the bracket is still one-sided (an extrapolation)
+_WINDOW_FIRST = 2.3  # ... around eta_init in the first round (one decade)
+
+
+def _offsets(n, dt):
+    """``[1, -1, 2, -2, ...][:n]``: candidate offsets around an estimate, nearest first."""
+    o = np.array([((i // 2) + 1) * (1 if i % 2 == 0 else -1) for i in range(n)], dtype=np.float64)
+    return jnp.asarray(o, dt)
+
+
+def _search(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, M, max_rounds, method, unroll):
+    dt = _dtype(cost.Cm)
+    kl_step = jnp.asarray(kl_step, dt)
+    log_eps = jnp.log(kl_step)
+    lmin = jnp.log(jnp.asarray(min_eta, dt))
+    lmax = jnp.log(jnp.asarray(max_eta, dt))
+    l0 = jnp.clip(jnp.log(jnp.asarray(eta_init, dt)), lmin, lmax)
+    evaluate = jax.vmap(lambda e: _evaluate(dynamics, cost, ref_policy, e, omega, method, unroll))
+    inf = jnp.asarray(jnp.inf, dt)
+    offs = _offsets(M - 1, dt)
+    if M >= _GLOBAL_GRID_MIN:
+        first = jnp.concatenate([l0[None], jnp.linspace(lmin, lmax, M - 1, dtype=dt)])
+    else:
+        first = jnp.clip(l0 + jnp.concatenate([jnp.zeros((1,), dt), _WINDOW_FIRST * offs]), lmin, lmax)
+
+    template = jax.eval_shape(lambda: _backward(dynamics, cost, ref_policy, 1.0, omega, method, unroll)[0])
+    pol0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
+
+    class S(NamedTuple):
+        lo: jax.Array
+        g_lo: jax.Array  # log KL - log eps at lo (> 0); inf where unknown (bound / not PD)
+        hi: jax.Array
+        g_hi: jax.Array  # (< 0); -inf where unknown
+        side: jax.Array  # +1: last round moved only lo, -1: only hi, 0: both or neither
+        streak: jax.Array  # consecutive one-sided rounds (the extrapolation step doubles)
+        best: LinearGaussianPolicy
+        best_eta: jax.Array
+        best_kl: jax.Array
+        best_score: jax.Array
+        best_ok: jax.Array
+        rounds: jax.Array
+        done: jax.Array
+
+    def candidates(s):
+        lo_known = jnp.isfinite(s.g_lo)
+        hi_known = jnp.isfinite(s.g_hi)
+        two = lo_known & hi_known
+        w = s.hi - s.lo
+        # Two-sided: regula falsi in (log eta, log KL), nearly linear (KL ~ eta^-2 for
+        # large eta); the Illinois rule (halving the retained end's g) prevents stalling.
+        e_two = s.hi - s.g_hi * w / jnp.where(two, s.g_hi - s.g_lo, -1.0)
+        # One-sided: extrapolate with slope d log KL / d log eta = -2, the step doubling
+        # each further round the bracket stays one-sided.
+        growth = jnp.exp2(jnp.maximum(s.streak - 1, 0).astype(dt))
+        e_lo = s.lo + 0.5 * s.g_lo * growth
+        e_hi = s.hi + 0.5 * s.g_hi * growth
+        # Neither side known (every probe so far not PD): step up from the largest
+        # failed eta, one decade doubling per round.
+        e_none = s.lo + _WINDOW_FIRST * growth
+        e = jnp.where(two, e_two, jnp.where(lo_known, e_lo, jnp.where(hi_known, e_hi, e_none)))
+        spacing = jnp.where(two, jnp.minimum(_WINDOW_TWO_SIDED, w / (M + 1)), _WINDOW_ONE_SIDED)
+        le = jnp.concatenate([e[None], e + spacing * offs])
+        margin = 1e-3 * w
+        le = jnp.clip(le, s.lo + jnp.where(lo_known, margin, 0.0), s.hi - jnp.where(hi_known, margin, 0.0))
+        return jnp.where(s.rounds == 0, first, le)
+
+    def body(s):
+        le = candidates(s)
+        pols, oks, kls = evaluate(jnp.exp(le))
+        g = jnp.log(kls) - log_eps  # +inf where not PD
+        inactive = oks & (le <= lmin) & (g <= 0)  # constraint inactive: the unconstrained optimum
+        score = jnp.where(inactive, 0.0, jnp.where(oks, jnp.abs(kls / kl_step - 1.0), inf))
+        # Bracket: "too small" (KL above target, or not PD) raises lo, "too big" lowers hi.
+        small = g > 0
+        big = oks & (g < 0)
+        lo_c = jnp.max(jnp.where(small, le, -inf))
+        g_lo_c = jnp.where(small & (le == lo_c), g, -inf).max()  # inf: that point was not PD
+        take_lo = lo_c > s.lo
+        hi_c = jnp.min(jnp.where(big, le, inf))
+        g_hi_c = jnp.where(big & (le == hi_c), g, inf).min()
+        take_hi = hi_c < s.hi
+        lo = jnp.where(take_lo, lo_c, s.lo)
+        g_lo = jnp.where(take_lo, g_lo_c, s.g_lo)
+        hi = jnp.where(take_hi, hi_c, s.hi)
+        g_hi = jnp.where(take_hi, g_hi_c, s.g_hi)
+        side = jnp.where(take_lo & ~take_hi, 1, jnp.where(take_hi & ~take_lo, -1, 0)).astype(jnp.int32)
+        g_hi = jnp.where((side == 1) & (s.side == 1), 0.5 * g_hi, g_hi)  # Illinois
+        g_lo = jnp.where((side == -1) & (s.side == -1), 0.5 * g_lo, g_lo)
+        one_sided = ~(jnp.isfinite(g_lo) & jnp.isfinite(g_hi))
+        streak = jnp.where(one_sided, s.streak + 1, 0).astype(jnp.int32)
+        i = jnp.argmin(score)
+        better = score[i] < s.best_score
+        best = jax.tree.map(lambda b, p: jnp.where(better, p[i], b), s.best, pols)
+        best_eta = jnp.where(better, jnp.exp(le[i]), s.best_eta)
+        best_kl = jnp.where(better, kls[i], s.best_kl)
+        best_score = jnp.where(better, score[i], s.best_score)
+        best_ok = jnp.where(better, oks[i], s.best_ok)
+        rounds = s.rounds + 1
+        infeasible = (lo >= lmax) | (hi <= lo)  # not PD / KL too large even at max_eta
+        done = (best_score <= tol) | (rounds >= max_rounds) | infeasible
+        return S(lo, g_lo, hi, g_hi, side, streak, best, best_eta, best_kl, best_score, best_ok, rounds, done)
+
+    zi = jnp.zeros((), jnp.int32)
+    s0 = S(lmin, inf, lmax, -inf, zi, zi, pol0, jnp.exp(l0), inf, inf, jnp.zeros((), bool), zi, jnp.zeros((), bool))
+    s = lax.while_loop(lambda s: ~s.done, body, s0)
+    info = UpdateInfo(
+        eta=s.best_eta, kl=s.best_kl, kl_step=kl_step, passes=s.rounds * M, rounds=s.rounds,
+        converged=s.best_score <= tol, ok=s.best_ok,
+    )
+    return s.best, info
+
+
+@functools.partial(
+    jax.jit, static_argnames=("num_candidates", "max_rounds", "method", "unroll")
+)
+def _update_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
+                num_candidates, max_rounds, method, unroll):
+    return _search(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
+                   num_candidates, max_rounds, method, unroll)
+
+
+def _check_update_args(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol):
+    _check_problem(dynamics, cost, ref_policy)
+    _check_scalar("kl_step", kl_step, positive=True)
+    _check_scalar("eta_init", eta_init, positive=True)
+    _check_scalar("omega", omega, nonnegative=True)
+    _check_scalar("min_eta", min_eta, positive=True)
+    _check_scalar("max_eta", max_eta, positive=True)
+    _check_scalar("tol", tol, positive=True)
+    if not isinstance(min_eta, jax.core.Tracer) and not isinstance(max_eta, jax.core.Tracer):
+        if not float(min_eta) < float(max_eta):
+            raise ValueError(f"min_eta, max_eta: need min_eta < max_eta, got {float(min_eta)} >= {float(max_eta)}")
+
+
+def update_with_info(
+    dynamics: LinearGaussianDynamics,
+    cost: QuadraticCost,
+    ref_policy: LinearGaussianPolicy,
+    kl_step,
+    eta_init=1.0,
+    *,
+    omega=0.0,
+    min_eta=1e-8,
+    max_eta=1e16,
+    tol=0.1,
+    num_candidates: int | None = None,
+    max_rounds: int = 12,
+    method: str = "auto",
+    unroll: int | None = None,
+) -> tuple[LinearGaussianPolicy, UpdateInfo]:
+    """The C-step: the controller whose total KL from ``ref_policy`` is ``kl_step``.
+
+    Solves the dual of ``min E[cost] - omega H  s.t.  sum_t KL_t <= kl_step`` over
+    ``eta`` in ``[min_eta, max_eta]``: finds ``eta`` with ``|KL(eta) - kl_step| <=
+    tol * kl_step``, or returns ``min_eta``'s controller when the constraint is inactive
+    (``KL(min_eta) <= kl_step``). ``KL(eta)`` decreases monotonically, roughly as
+    ``eta^-2`` for large ``eta``. Each round evaluates ``num_candidates`` multipliers at
+    once (``vmap``): a safeguarded regula-falsi estimate in ``(log eta, log KL)`` (or,
+    before the bracket is two-sided, an extrapolation from the first probe
+    ``eta_init``) plus a uniform grid over the current log-bracket (the first round's
+    grid spans ``[min_eta, max_eta]``, endpoints included). Multipliers whose ``Quu`` is
+    not positive definite count as too small, so the search raises ``eta`` past them.
+    All inside one ``lax.while_loop``: no host synchronisation. The reference instead
+    runs up to 50 sequential bisection passes (:func:`update_bisection`).
+
+    Args:
+      dynamics, cost, ref_policy: the problem (see :func:`backward_pass`).
+      kl_step: target total KL ``eps > 0`` (``base_kl_step * step_mult * T`` in the reference).
+      eta_init: first probe (warm start: last iteration's ``eta``).
+      omega: entropy weight ``>= 0``.
+      min_eta, max_eta: the search bracket (reference: ``1e-8``, ``1e16``).
+      tol: relative KL tolerance (reference: 0.1).
+      num_candidates: multipliers per round (``None``: :func:`default_num_candidates`).
+      max_rounds: upper bound on sequential rounds.
+      method, unroll: backward-pass variant (see :func:`backward_pass`).
+
+    Returns:
+      ``(policy, info)``: the controller and an :class:`UpdateInfo`. If no multiplier
+      meets the tolerance within ``max_rounds`` the closest positive-definite one is
+      returned with ``info.converged = False``; ``info.ok = False`` means no
+      positive-definite controller was found up to ``max_eta``.
+    """
+    _check_update_args(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol)
+    M = default_num_candidates() if num_candidates is None else int(num_candidates)
+    if M < 1:
+        raise ValueError(f"num_candidates: must be >= 1, got {M}")
+    if method not in ("auto", "scan", "fused"):
+        raise ValueError(f"method: expected 'auto', 'scan' or 'fused', got {method!r}")
+    return _update_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
+                       M, int(max_rounds), method, unroll)
+
+
+def update(
+    dynamics: LinearGaussianDynamics,
+    cost: QuadraticCost,
+    ref_policy: LinearGaussianPolicy,
+    kl_step,
+    eta_init=1.0,
+    **kwargs,
+) -> tuple[LinearGaussianPolicy, jax.Array, jax.Array]:
+    """The C-step; :func:`update_with_info` without the diagnostics.
+
+    Returns:
+      ``(policy, eta, kl)``: the controller, its multiplier and total KL (scalars).
+    """
+    policy, info = update_with_info(dynamics, cost, ref_policy, kl_step, eta_init, **kwargs)
+    return policy, info.eta, info.kl
+
+
+# --------------------------------------------------------------------------------------
+# The reference's sequential bisection (for comparison).
+# --------------------------------------------------------------------------------------
+
+
+def _bisection(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll):
+    dt = _dtype(cost.Cm)
+    kl_step = jnp.asarray(kl_step, dt)
+
+    def pd_backward(eta):
+        # Reference: on a non-PD Quu restart with eta += delta, delta = 1e-4 doubling.
+        def cond(c):
+            _, ok, eta, _, _ = c
+            return (~ok) & (eta < 1e16)
+
+        def body(c):
+            _, _, eta, delta, n = c
+            eta = eta + delta
+            pol, ok = _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
+            return pol, ok, eta, 2.0 * delta, n + 1
+
+        pol, ok = _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
+        pol, ok, eta, _, n = lax.while_loop(cond, body, (pol, ok, eta, jnp.asarray(1e-4, dt), jnp.ones((), jnp.int32)))
+        return pol, ok, eta, n
+
+    def body(c):
+        _, _, _, eta, _, lo, hi, it, passes, _ = c
+        pol, ok, eta, n = pd_backward(eta)
+        traj = _forward(dynamics, pol)
+        kl = jnp.sum(_kl(pol, ref_policy, traj))
+        con = kl - kl_step
+        conv = jnp.abs(con) < tol * kl_step
+        too_big = con < 0  # eta too big
+        hi = jnp.where(too_big & ~conv, eta, hi)
+        lo = jnp.where(~too_big & ~conv, eta, lo)
+        geo = jnp.sqrt(lo * hi)
+        new_eta = jnp.where(too_big, jnp.maximum(geo, 0.1 * hi), jnp.minimum(geo, 10.0 * lo))
+        new_eta = jnp.where(conv, eta, new_eta)
+        return pol, ok, eta, new_eta, kl, lo, hi, it + 1, passes + n, conv | (~ok)
+
+    template = jax.eval_shape(lambda: _backward(dynamics, cost, ref_policy, 1.0, omega, method, unroll)[0])
+    pol0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
+    eta0 = jnp.asarray(eta_init, dt)
+    c0 = (pol0, jnp.zeros((), bool), eta0, eta0, jnp.asarray(jnp.inf, dt),
+          jnp.asarray(min_eta, dt), jnp.asarray(max_eta, dt), jnp.zeros((), jnp.int32),
+          jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    pol, ok, eta, _, kl, _, _, it, passes, conv = lax.while_loop(
+        lambda c: (~c[-1]) & (c[7] < max_iter), body, c0
+    )
+    conv = jnp.abs(kl - kl_step) < tol * kl_step
+    info = UpdateInfo(eta=eta, kl=kl, kl_step=kl_step, passes=passes, rounds=passes, converged=conv, ok=ok)
+    return pol, info
+
+
+@functools.partial(jax.jit, static_argnames=("max_iter", "method", "unroll"))
+def _bisection_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll):
+    return _bisection(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll)
+
+
+def update_bisection(
+    dynamics: LinearGaussianDynamics,
+    cost: QuadraticCost,
+    ref_policy: LinearGaussianPolicy,
+    kl_step,
+    eta_init=1.0,
+    *,
+    omega=0.0,
+    min_eta=1e-8,
+    max_eta=1e16,
+    tol=0.1,
+    max_iter: int = 50,
+    method: str = "scan",
+    unroll: int | None = None,
+) -> tuple[LinearGaussianPolicy, UpdateInfo]:
+    """The reference implementation's C-step, sequential: for comparison with :func:`update`.
+
+    Up to ``max_iter`` rounds of one backward + forward pass: stop when
+    ``|KL - eps| < tol eps``; else if KL is below target ``max_eta = eta`` and
+    ``eta = max(sqrt(min_eta max_eta), 0.1 max_eta)``, otherwise ``min_eta = eta`` and
+    ``eta = min(sqrt(min_eta max_eta), 10 min_eta)``. A non-PD ``Quu`` restarts the pass
+    with ``eta += delta`` (``delta = 1e-4``, doubling) up to ``eta = 1e16``.
+
+    Args:
+      As :func:`update_with_info`; ``max_iter`` is the reference's 50.
+
+    Returns:
+      ``(policy, info)``; ``info.passes`` counts backward passes (restarts included),
+      all sequential (``info.rounds == info.passes``).
+    """
+    _check_update_args(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol)
+    return _bisection_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
+                          int(max_iter), method, unroll)
+
+
+# --------------------------------------------------------------------------------------
+# Step-size adaptation.
+# --------------------------------------------------------------------------------------
+
+
+def new_mult(predicted_improvement, actual_improvement, min_mult=0.1, max_mult=5.0) -> jax.Array:
+    """The reference's step-size multiplier from a quadratic model of the improvement.
+
+    ``clip(pred / (2 max(1e-4, pred - act)), min_mult, max_mult)``, where ``pred`` and
+    ``act`` are the predicted and actual decreases of the expected cost (Laplace
+    estimates: previous cost minus predicted / actual new cost).
+
+    Args:
+      predicted_improvement: scalar (or array, element-wise).
+      actual_improvement: scalar (or array).
+      min_mult, max_mult: the clip (reference: 0.1, 5).
+
+    Returns:
+      The multiplier, same shape as the inputs.
+    """
+    pred = jnp.asarray(predicted_improvement)
+    act = jnp.asarray(actual_improvement)
+    m = pred / (2.0 * jnp.maximum(1e-4, pred - act))
+    return jnp.clip(m, min_mult, max_mult)
+
+
+def update_step_mult(
+    step_mult, predicted_improvement, actual_improvement, *, min_mult=0.1, max_mult=5.0,
+    min_step_mult=0.01, max_step_mult=10.0,
+) -> jax.Array:
+    """``clip(step_mult * new_mult(pred, act), min_step_mult, max_step_mult)``.
+
+    The C-step's target is then ``kl_step = base_kl_step * step_mult * T``.
+
+    Args:
+      step_mult: current multiplier (scalar or array).
+      predicted_improvement, actual_improvement: see :func:`new_mult`.
+      min_mult, max_mult: :func:`new_mult`'s clip.
+      min_step_mult, max_step_mult: the step multiplier's clip (reference 0.01, 10;
+        the MDGPS example uses 0.5, 3).
+
+    Returns:
+      The new step multiplier.
+    """
+    m = new_mult(predicted_improvement, actual_improvement, min_mult, max_mult)
+    return jnp.clip(jnp.asarray(step_mult) * m, min_step_mult, max_step_mult)
