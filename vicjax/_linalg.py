@@ -15,7 +15,7 @@ def symmetrise(a: jax.Array) -> jax.Array:
 
 
 def rel_jitter_scale(dim: int, dtype) -> float:
-    """Relative diagonal jitter ``4 * D * eps(dtype)`` used before every Cholesky.
+    """Relative diagonal jitter ``4 * D * eps(dtype)`` for a Cholesky that failed without.
 
     Adding ``delta * diag(S)`` to ``S`` turns its correlation matrix ``R`` into
     ``R + delta I``, so the condition number of ``R`` is at most ``~D / delta``, which keeps
@@ -54,24 +54,45 @@ def eig_floor(s: jax.Array, rel: float | None = None) -> jax.Array:
     return symmetrise(jnp.einsum("...ij,...j,...kj->...ik", v, lam, v))
 
 
+def _all_finite(c: jax.Array) -> jax.Array:
+    return jnp.all(jnp.isfinite(c), axis=(-2, -1))
+
+
+def _pick(ok: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    return jnp.where(ok[..., None, None], a, b)
+
+
 def robust_cholesky(s: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Lower Cholesky factor of a batch of symmetric PSD matrices, PD guaranteed.
 
-    ``s: [..., D, D]``. First tries ``cholesky(add_jitter(symmetrise(s)))``; if any factor
-    in the batch is non-finite (the matrix was not PD even after the jitter), the whole
-    batch is re-factored after an eigenvalue floor (``eig_floor``). The fallback runs
-    under ``lax.cond``, so it costs nothing when it is not needed (outside ``vmap``).
+    ``s: [..., D, D]``. A cascade, each level run only if some matrix of the batch
+    failed the previous one (``lax.cond``, free when not needed outside ``vmap``), and
+    each matrix keeps the first level that factored it:
+
+    1. ``cholesky(symmetrise(s) + tiny I)`` (``tiny = sqrt(finfo.tiny)``): exact when
+       the matrix is numerically PD;
+    2. with a relative diagonal jitter (``add_jitter``);
+    3. after an eigenvalue floor (``eig_floor``).
 
     Returns:
-      ``(chol [..., D, D], matrix [..., D, D])``: the factor and the (regularised)
-      matrix it factors, so that ``chol @ chol^T == matrix`` up to rounding.
+      ``(chol [..., D, D], matrix [..., D, D])``: the factor and the (possibly
+      regularised) matrix it factors, ``chol @ chol^T == matrix`` up to rounding.
     """
-    a = add_jitter(symmetrise(s))
-    chol = jnp.linalg.cholesky(a)
-    ok = jnp.all(jnp.isfinite(chol))
+    d = s.shape[-1]
+    tiny = float(jnp.finfo(s.dtype).tiny) ** 0.5
+    a0 = symmetrise(s) + tiny * jnp.eye(d, dtype=s.dtype)
+    c0 = jnp.linalg.cholesky(a0)
+    ok0 = _all_finite(c0)
 
-    def fallback(_):
-        b = add_jitter(eig_floor(jnp.where(jnp.isfinite(a), a, 0.0)))
-        return jnp.linalg.cholesky(b), b
+    def level3(a1):
+        a2 = add_jitter(eig_floor(jnp.where(jnp.isfinite(a1), a1, 0.0)))
+        return jnp.linalg.cholesky(a2), a2
 
-    return jax.lax.cond(ok, lambda _: (chol, a), fallback, None)
+    def level2(_):
+        a1 = add_jitter(a0)
+        c1 = jnp.linalg.cholesky(a1)
+        ok1 = _all_finite(c1)
+        c2, a2 = jax.lax.cond(jnp.all(ok1), lambda a: (c1, a1), level3, a1)
+        return _pick(ok0, c0, _pick(ok1, c1, c2)), _pick(ok0, a0, _pick(ok1, a1, a2))
+
+    return jax.lax.cond(jnp.all(ok0), lambda _: (c0, a0), level2, None)

@@ -46,9 +46,9 @@ Differences from the reference, all deliberate:
   - The buffer keeps the last ``M`` rollouts (the reference keeps ``max_samples - 1``).
   - The last step (no successor state) repeats step ``T - 2``'s fit instead of zeros,
     so every ``W_t`` is PD; the backward pass does not use it.
-  - A per-coordinate relative jitter ``4 (dX+dU+dX) eps diag(Sigma)`` is added before
-    each Cholesky (about 1e-13 relative in float64), and a factorisation that still
-    fails falls back to an eigenvalue floor: the fit never returns NaN from finite data.
+  - Should a step's Cholesky fail (float32, rank-deficient data), that step is
+    refactored with a per-coordinate relative jitter ``4 D eps diag(Sigma)``, then if
+    need be after an eigenvalue floor: the fit never returns NaN from finite data.
 """
 
 from __future__ import annotations

@@ -14,8 +14,9 @@ invalid (masked) rows can be fitted inside ``jit``:
   Gaussian log densities from Cholesky factors (triangular solves, no inverses).
 - M-step with point weights ``w_n``: ``N_k = sum_n w_n r_nk``, ``pi_k = N_k / sum N_k``,
   ``mu_k = sum w r y / N_k``, ``Sigma_k`` the weighted *centred* scatter ``/ N_k`` plus
-  ``cov_floor * I`` (the reference's 1e-6) and a relative jitter (see
-  ``vicjax._linalg.add_jitter``), symmetrised.
+  ``cov_floor * I`` (the reference's 1e-6), symmetrised; should a Cholesky factor still
+  fail (float32, rank-deficient cluster) a relative jitter, then an eigenvalue floor, is
+  applied (``vicjax._linalg.robust_cholesky``).
 - Reboot of empty clusters (the reference's rule): a used cluster whose weight falls
   below ``reboot_threshold / K_used`` is refitted to all points with equal weights (the
   data mean and covariance), so it cannot collapse onto a point.
@@ -58,7 +59,7 @@ import numpy as np
 from jax.scipy.linalg import solve_triangular
 
 from vicjax._checks import check_finite, check_shape
-from vicjax._linalg import add_jitter, robust_cholesky, symmetrise
+from vicjax._linalg import robust_cholesky, symmetrise
 
 
 class GMM(NamedTuple):
@@ -217,8 +218,7 @@ def _weighted_moments(y: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]
 
 def _finalise_covs(covs: jax.Array, cov_floor: float) -> tuple[jax.Array, jax.Array]:
     d = covs.shape[-1]
-    covs = add_jitter(symmetrise(covs) + cov_floor * jnp.eye(d, dtype=covs.dtype))
-    chols, covs = robust_cholesky(covs)
+    chols, covs = robust_cholesky(symmetrise(covs) + cov_floor * jnp.eye(d, dtype=covs.dtype))
     return covs, chols
 
 
@@ -230,14 +230,14 @@ def _init(y, w, key, num_clusters: int, num_active, cov_floor: float) -> GMM:
     z = y - mean
     logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
     keys = jax.random.split(key, k_all)
-    first = jax.random.categorical(keys[0], logw)
+    first = jax.random.categorical(keys[0], logw).astype(jnp.int32)
     centres = jnp.zeros((k_all,), jnp.int32).at[0].set(first)
     d2 = jnp.sum((z - z[first]) ** 2, axis=1)
     eps = float(jnp.finfo(y.dtype).eps)
 
     def body(i, carry):
         centres, d2 = carry
-        idx = jax.random.categorical(keys[i], logw + jnp.log(d2 + eps))
+        idx = jax.random.categorical(keys[i], logw + jnp.log(d2 + eps)).astype(jnp.int32)
         centres = centres.at[i].set(idx)
         d2 = jnp.minimum(d2, jnp.sum((z - z[idx]) ** 2, axis=1))
         return centres, d2
