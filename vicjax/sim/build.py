@@ -1,0 +1,326 @@
+"""Programmatic MJCF generation for the Sawyer-like arm and the gear-set scenes.
+
+The shipped files in ``mjcf/`` are written by this module (``python -m vicjax.sim.build``
+regenerates them; a test checks that the committed files match). Hand-writing a ring of
+boxes is error-prone, so the geometry lives here, as functions the other tasks reuse:
+
+- :func:`arm_xml` — the 7-DOF Sawyer-like arm (URDF joint offsets/rotations, masses,
+  limits, armature, damping, friction loss), the wrist F/T sensor body, the gripper and a
+  ``held`` body that carries the held part's collision geoms (rigidly welded: no joint).
+- :func:`ring_of_boxes` — a bore (hole) or an outer ring as ``n`` boxes around an axis.
+- :func:`octagon_peg` — a round peg: a capsule for the shank and two 45-degree-rotated
+  boxes forming a flat octagonal tip (no rounded end that would act as a chamfer).
+- :func:`scene_xml` — ``<mujoco>`` wrapper with the physics options and explicit
+  contact ``<pair>``s (every geom has ``contype = conaffinity = 0``; only listed pairs
+  collide, so the collision cost is exactly the listed pairs).
+
+All lengths are metres. The arm's base sits at the world origin; the work surface (the
+top of the table) is the plane ``z = TABLE_Z``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+# --------------------------------------------------------------------------------------
+# The arm. Offsets parent->child joint frame (m) and URDF rpy (rad) of the Rethink Sawyer.
+# --------------------------------------------------------------------------------------
+JOINT_NAMES = tuple(f"j{i}" for i in range(7))
+_PI = math.pi
+# (pos, rpy) of joint i's frame in its parent link's frame (URDF right_j0..right_j6).
+_JOINT_FRAMES = (
+    ((0.0, 0.0, 0.08), (0.0, 0.0, 0.0)),
+    ((0.081, 0.05, 0.237), (-_PI / 2, _PI / 2, 0.0)),
+    ((0.0, -0.14, 0.1425), (_PI / 2, 0.0, 0.0)),
+    ((0.0, -0.042, 0.26), (-_PI / 2, 0.0, 0.0)),
+    ((0.0, -0.125, -0.1265), (_PI / 2, 0.0, 0.0)),
+    ((0.0, 0.031, 0.275), (-_PI / 2, 0.0, 0.0)),
+    ((0.0, -0.11, 0.1053), (-_PI / 2, -0.17453, _PI)),  # the 10 degree wrist tilt
+)
+FLANGE_OFFSET = 0.0245  # flange (right_hand) beyond j6 along j6's axis
+JOINT_RANGE = (
+    (-3.0503, 3.0503),
+    (-3.8095, 2.2736),
+    (-3.0426, 3.0426),
+    (-3.0439, 3.0439),
+    (-2.9761, 2.9761),
+    (-2.9761, 2.9761),
+    (-4.7124, 4.7124),
+)
+TORQUE_LIMIT = (80.0, 80.0, 40.0, 40.0, 9.0, 9.0, 9.0)
+VELOCITY_LIMIT = (1.74, 1.328, 1.957, 1.957, 3.485, 3.485, 4.545)
+# Link masses (kg) of the Sawyer URDF (right_l0..right_l6); base 2.07 + head 1.58 are static.
+LINK_MASS = (5.3213, 4.505, 1.745, 2.5097, 1.1136, 1.5625, 0.3292)
+LINK_RADIUS = (0.065, 0.06, 0.05, 0.05, 0.045, 0.045, 0.035)
+ARMATURE = (1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
+DAMPING = 0.1
+FRICTIONLOSS = (0.3, 0.3, 0.2, 0.2, 0.1, 0.1, 0.1)
+
+# Tool stack below the flange, along the flange z axis (m, kg).
+FT_LENGTH, FT_MASS, FT_RADIUS = 0.03, 0.15, 0.04  # wrist F/T sensor body
+PALM_LENGTH, GRIPPER_MASS = 0.05, 0.6  # gripper palm
+FINGER_LENGTH = 0.05  # fingers below the palm
+
+TABLE_Z = 0.0  # the work surface
+
+
+def _quat(rpy) -> np.ndarray:
+    """URDF rpy (extrinsic x-y-z) -> MuJoCo quaternion (w, x, y, z)."""
+    x, y, z, w = Rotation.from_euler("xyz", rpy).as_quat()
+    return np.array([w, x, y, z])
+
+
+def _f(v) -> str:
+    return " ".join(f"{float(a):.9g}" for a in np.atleast_1d(v))
+
+
+@dataclass
+class HeldPart:
+    """The part held in the gripper.
+
+    Attributes:
+      geoms: MJCF ``<geom>`` lines placed in the ``held`` body (origin = the part's tip
+        centre, z axis pointing away from the gripper, i.e. down in the nominal pose).
+      grip_length: length of the part from its tip to the gripper's fingertip plane (m).
+      mass: the part's mass (kg), given to a massless-geom inertial.
+      sites: extra ``<site>`` lines in the ``held`` body.
+    """
+
+    geoms: list[str]
+    grip_length: float
+    mass: float
+    sites: list[str] = field(default_factory=list)
+
+
+def arm_xml(part: HeldPart) -> str:
+    """The arm's ``<body>`` tree (child of worldbody) holding ``part``.
+
+    Bodies: ``base``, ``l0``..``l6``, ``flange``, ``ft_sensor`` (site ``ft``, the F/T
+    sensor frame: origin on the flange face, z along the tool axis away from the arm),
+    ``gripper`` (site ``tcp``: the nominal tip of the held part, same orientation as
+    ``ft``), ``held`` (the part, welded to the gripper; the per-trial grasp offset moves
+    this body). Arm geoms are visual only (``contype = conaffinity = 0``, group 1).
+    """
+    lines = ['<body name="base" pos="0 0 0">',
+             '  <geom name="base_vis" type="cylinder" size="0.09 0.04" pos="0 0 0.04" group="1" '
+             'contype="0" conaffinity="0" mass="2.07" rgba=".5 .1 .1 1"/>']
+    depth = 1
+    for i in range(7):
+        pos, rpy = _JOINT_FRAMES[i]
+        nxt = _JOINT_FRAMES[i + 1][0] if i < 6 else (0.0, 0.0, FLANGE_OFFSET)
+        ind = "  " * depth
+        lines.append(f'{ind}<body name="l{i}" pos="{_f(pos)}" quat="{_f(_quat(rpy))}" gravcomp="1">')
+        lines.append(
+            f'{ind}  <joint name="{JOINT_NAMES[i]}" axis="0 0 1" range="{_f(JOINT_RANGE[i])}" '
+            f'armature="{ARMATURE[i]}" damping="{DAMPING}" frictionloss="{FRICTIONLOSS[i]}" '
+            f'actuatorfrcrange="{-TORQUE_LIMIT[i]} {TORQUE_LIMIT[i]}" actuatorgravcomp="true"/>'
+        )
+        lines.append(
+            f'{ind}  <geom name="l{i}_vis" type="capsule" fromto="0 0 0 {_f(nxt)}" size="{LINK_RADIUS[i]}" '
+            f'mass="{LINK_MASS[i]}" group="1" contype="0" conaffinity="0" rgba=".6 .1 .1 1"/>'
+        )
+        depth += 1
+    ind = "  " * depth
+    lines += [
+        f'{ind}<body name="flange" pos="0 0 {FLANGE_OFFSET}" quat="{_f(_quat((0, 0, _PI / 2)))}" gravcomp="1">',
+        f'{ind}  <body name="ft_sensor" pos="0 0 0" gravcomp="1">',
+        f'{ind}    <site name="ft" pos="0 0 0" size="0.01" group="3"/>',
+        f'{ind}    <geom name="ft_vis" type="cylinder" size="{FT_RADIUS} {FT_LENGTH / 2}" pos="0 0 {FT_LENGTH / 2}" '
+        f'mass="{FT_MASS}" group="1" contype="0" conaffinity="0" rgba=".2 .2 .2 1"/>',
+        f'{ind}    <body name="gripper" pos="0 0 {FT_LENGTH}" gravcomp="1">',
+        f'{ind}      <geom name="palm_vis" type="box" size="0.04 0.025 {PALM_LENGTH / 2}" pos="0 0 {PALM_LENGTH / 2}" '
+        f'mass="{GRIPPER_MASS * 0.8}" group="1" contype="0" conaffinity="0" rgba=".3 .3 .3 1"/>',
+        f'{ind}      <geom name="finger_l_vis" type="box" size="0.006 0.01 {FINGER_LENGTH / 2}" '
+        f'pos="0.02 0 {PALM_LENGTH + FINGER_LENGTH / 2}" mass="{GRIPPER_MASS * 0.1}" group="1" '
+        f'contype="0" conaffinity="0" rgba=".3 .3 .3 1"/>',
+        f'{ind}      <geom name="finger_r_vis" type="box" size="0.006 0.01 {FINGER_LENGTH / 2}" '
+        f'pos="-0.02 0 {PALM_LENGTH + FINGER_LENGTH / 2}" mass="{GRIPPER_MASS * 0.1}" group="1" '
+        f'contype="0" conaffinity="0" rgba=".3 .3 .3 1"/>',
+        f'{ind}      <site name="tcp" pos="0 0 {PALM_LENGTH + FINGER_LENGTH + part.grip_length}" size="0.004" group="3"/>',
+        f'{ind}      <body name="held" pos="0 0 {PALM_LENGTH + FINGER_LENGTH + part.grip_length}" gravcomp="1">',
+        f'{ind}        <inertial pos="0 0 {-part.grip_length / 2}" mass="{part.mass}" '
+        f'diaginertia="{_f([part.mass * part.grip_length**2 / 12] * 2 + [part.mass * 1e-5])}"/>',
+        f'{ind}        <site name="part_tip" pos="0 0 0" size="0.003" group="3"/>',
+    ]
+    lines += [f"{ind}        {g}" for g in part.geoms + part.sites]
+    lines += [f"{ind}      </body>", f"{ind}    </body>", f"{ind}  </body>", f"{ind}</body>"]
+    for d in range(depth - 1, -1, -1):
+        lines.append("  " * d + "</body>")
+    return "\n".join(lines)
+
+
+def octagon_peg(radius: float, length: float, tip_height: float | None = None, prefix: str = "peg", **attrs) -> list[str]:
+    """A round, chamfer-free peg of ``radius`` and ``length`` built from primitives.
+
+    The peg's tip centre is the body origin and the peg extends towards the gripper along
+    -z (the held body's z axis points away from the gripper). Geoms:
+    ``{prefix}_tip0``/``{prefix}_tip1``: two boxes rotated 45 degrees about the axis, an
+    octagonal prism of circumradius ``radius`` (flats at ``radius cos(22.5 deg)``) from
+    the tip up to ``tip_height`` (default ``radius``); ``{prefix}_shank``: a capsule of
+    ``radius`` whose lower hemisphere is buried in the octagon, so the outer profile has no
+    rounded (chamfer-like) end. Circumradius ``radius`` means the peg never exceeds its
+    nominal radius; the flat tip rests on a surface like a real chamfer-free peg.
+    """
+    h = radius if tip_height is None else tip_height
+    w = radius * math.cos(math.pi / 8)  # octagon apothem
+    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+    q45 = _f(_quat((0, 0, math.pi / 4)))
+    return [
+        f'<geom name="{prefix}_tip0" type="box" size="{w:.9g} {w:.9g} {h / 2:.9g}" '
+        f'pos="0 0 {-h / 2:.9g}" {extra}/>',
+        f'<geom name="{prefix}_tip1" type="box" size="{w:.9g} {w:.9g} {h / 2:.9g}" pos="0 0 {-h / 2:.9g}" '
+        f'quat="{q45}" {extra}/>',
+        f'<geom name="{prefix}_shank" type="capsule" fromto="0 0 {-radius:.9g} 0 0 {-length:.9g}" '
+        f'size="{radius:.9g}" {extra}/>',
+    ]
+
+
+def ring_of_boxes(prefix: str, apothem: float, thickness: float, z0: float, z1: float, n: int = 12,
+                  phase: float = 0.0, **attrs) -> list[str]:
+    """``n`` boxes around the z axis forming a regular ``n``-gon bore.
+
+    The inner faces are at distance ``apothem`` from the axis (the bore's inscribed
+    radius: a round peg of radius r has radial clearance ``apothem - r`` against every
+    face), each box is ``thickness`` thick radially and spans ``z0..z1``. Boxes are long
+    enough tangentially to overlap at the corners, so there is no gap in the wall.
+    """
+    half_t = thickness / 2
+    rc = apothem + half_t
+    half_len = (apothem + thickness) * math.tan(math.pi / n) + 1e-4
+    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+    out = []
+    for i in range(n):
+        a = phase + 2 * math.pi * i / n
+        out.append(
+            f'<geom name="{prefix}{i}" type="box" size="{half_t:.9g} {half_len:.9g} {(z1 - z0) / 2:.9g}" '
+            f'pos="{rc * math.cos(a):.9g} {rc * math.sin(a):.9g} {(z0 + z1) / 2:.9g}" '
+            f'quat="{_f(_quat((0, 0, a)))}" {extra}/>'
+        )
+    return out
+
+
+def scene_xml(model_name: str, part: HeldPart, world: list[str], pairs: list[tuple[str, str]], *,
+              timestep: float, contact: dict, extra_option: str = "") -> str:
+    """Wrap arm, work pieces and explicit contact pairs into a complete ``<mujoco>`` model."""
+    pair_lines = [
+        f'<pair geom1="{a}" geom2="{b}" condim="3" friction="{_f(contact["friction"])}" '
+        f'solref="{_f(contact["solref"])}" solimp="{_f(contact["solimp"])}"/>'
+        for a, b in pairs
+    ]
+    act = "\n".join(
+        f'    <motor name="m{i}" joint="j{i}" gear="1" ctrllimited="true" ctrlrange="{-t} {t}"/>'
+        for i, t in enumerate(TORQUE_LIMIT)
+    )
+    world_s = "\n".join("    " + w for w in world)
+    arm = "\n".join("    " + a for a in arm_xml(part).splitlines())
+    return f"""<!-- Generated by vicjax.sim.build ({model_name}); do not edit by hand: run
+     `python -m vicjax.sim.build` to regenerate. Dimensions: mjcf/README.md. -->
+<mujoco model="{model_name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{timestep}" integrator="implicitfast" solver="Newton" iterations="6"
+          ls_iterations="8" cone="pyramidal" {extra_option}>
+    <flag warmstart="enable"/>
+  </option>
+  <visual><global offwidth="640" offheight="480"/></visual>
+  <default><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <light pos="0.5 0 2" dir="0 0 -1"/>
+    <geom name="table_vis" type="box" size="0.5 0.5 0.01" pos="0.6 0 {TABLE_Z - 0.01}" group="1" rgba=".8 .8 .75 1"/>
+{world_s}
+{arm}
+  </worldbody>
+  <contact>
+{chr(10).join("    " + p for p in pair_lines)}
+  </contact>
+  <actuator>
+{act}
+  </actuator>
+  <sensor>
+    <force name="ft_force" site="ft"/>
+    <torque name="ft_torque" site="ft"/>
+  </sensor>
+</mujoco>
+"""
+
+
+# --------------------------------------------------------------------------------------
+# Task 1: peg in hole.
+# --------------------------------------------------------------------------------------
+PEG = dict(
+    radius=0.005,  # peg diameter 10 mm
+    clearance=0.0002,  # diametral clearance 0.2 mm -> bore apothem 5.1 mm
+    length=0.06,  # peg length from tip to fingertips
+    mass=0.03,
+    hole_depth=0.02,
+    boss_thickness=0.01,  # radial wall thickness of the bore ring
+    n_boxes=12,
+    plate_size=(0.08, 0.08, 0.005),  # half sizes of the base plate box
+    plate_pos=(0.55, 0.16, TABLE_Z + 0.005),  # nominal base plate centre (world)
+    timestep=0.002,
+    friction=(0.3, 0.3, 0.005),
+    solref=(0.004, 1.0),
+    solimp=(0.95, 0.99, 0.0005, 0.5, 2.0),
+)
+
+
+def peg_xml(p: dict = PEG) -> str:
+    """Task 1 ``peg``: a 10 mm round peg into a 12-box bore standing on a base plate.
+
+    Body ``plate`` (static, pose = the task parameter) holds the base plate box
+    ``plate_top`` (its top face is the hole's bottom) and the bore ring ``bore0..`` from
+    the plate top up by ``hole_depth``. Sites ``goal`` (the bore's entrance centre, z up
+    along the bore axis) and ``hole_bottom``.
+    """
+    r = p["radius"]
+    apothem = r + p["clearance"] / 2
+    hx, hy, hz = p["plate_size"]
+    depth = p["hole_depth"]
+    peg_col = dict(rgba=".8 .7 .2 1")
+    part = HeldPart(
+        geoms=octagon_peg(r, p["length"], **peg_col),
+        grip_length=p["length"],
+        mass=p["mass"],
+    )
+    world = [
+        f'<body name="plate" pos="{_f(p["plate_pos"])}">',
+        f'  <geom name="plate_top" type="box" size="{hx} {hy} {hz}" rgba=".4 .4 .5 1"/>',
+        *["  " + g for g in ring_of_boxes("bore", apothem, p["boss_thickness"], hz, hz + depth,
+                                          n=p["n_boxes"], rgba=".5 .5 .6 1")],
+        f'  <site name="goal" pos="0 0 {hz + depth}" size="0.003" group="3"/>',
+        f'  <site name="hole_bottom" pos="0 0 {hz}" size="0.003" group="3"/>',
+        "</body>",
+    ]
+    peg_geoms = ["peg_tip0", "peg_tip1", "peg_shank"]
+    work = ["plate_top"] + [f"bore{i}" for i in range(p["n_boxes"])]
+    pairs = [(a, b) for a in peg_geoms for b in work]
+    contact = dict(friction=p["friction"], solref=p["solref"], solimp=p["solimp"])
+    return scene_xml("vicjax_peg", part, world, pairs, timestep=p["timestep"], contact=contact)
+
+
+SCENES = {"peg": peg_xml}
+
+
+def mjcf_dir() -> Path:
+    """The repository's ``mjcf/`` folder (for regeneration from a checkout)."""
+    return Path(__file__).resolve().parents[2] / "mjcf"
+
+
+def write_all(folder: Path | None = None) -> list[Path]:
+    """Write every scene of :data:`SCENES` as ``<folder>/<name>.xml``; returns the paths."""
+    folder = mjcf_dir() if folder is None else Path(folder)
+    out = []
+    for name, fn in SCENES.items():
+        path = folder / f"{name}.xml"
+        path.write_text(fn())
+        out.append(path)
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover
+    for path in write_all():
+        print("wrote", path)
