@@ -651,7 +651,7 @@ def default_num_candidates(backend: str | None = None) -> int:
     return 4 if backend == "cpu" else 32
 
 
-_GLOBAL_GRID_MIN = 8  # from this many candidates on, the first round spans [min_eta, max_eta]
+_GLOBAL_GRID_MIN = 8  # from this many candidates on, the first round also spans [min_eta, max_eta]
 _WINDOW_TWO_SIDED = 0.08  # log-eta spacing of a round's extra candidates around the estimate
 _WINDOW_ONE_SIDED = 0.7  # ... while the bracket is still one-sided (an extrapolation)
 _WINDOW_FIRST = 2.3  # ... around eta_init in the first round (one decade)
@@ -674,7 +674,14 @@ def _search(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_e
     inf = jnp.asarray(jnp.inf, dt)
     offs = _offsets(M - 1, dt)
     if M >= _GLOBAL_GRID_MIN:
-        first = jnp.concatenate([l0[None], jnp.linspace(lmin, lmax, M - 1, dtype=dt)])
+        # Half the first round densely around the warm start (one round suffices when
+        # the root is within exp(+-0.1 M/4) of eta_init), half a global grid.
+        n_local = M // 2
+        n_global = M - n_local
+        local = l0 + _WINDOW_TWO_SIDED * 1.25 * _offsets(n_local - 1, dt)
+        first = jnp.clip(
+            jnp.concatenate([l0[None], local, jnp.linspace(lmin, lmax, n_global, dtype=dt)]), lmin, lmax
+        )
     else:
         first = jnp.clip(l0 + jnp.concatenate([jnp.zeros((1,), dt), _WINDOW_FIRST * offs]), lmin, lmax)
 
@@ -809,14 +816,22 @@ def update_with_info(
     ``eta`` in ``[min_eta, max_eta]``: finds ``eta`` with ``|KL(eta) - kl_step| <=
     tol * kl_step``, or returns ``min_eta``'s controller when the constraint is inactive
     (``KL(min_eta) <= kl_step``). ``KL(eta)`` decreases monotonically, roughly as
-    ``eta^-2`` for large ``eta``. Each round evaluates ``num_candidates`` multipliers at
-    once (``vmap``): a safeguarded regula-falsi estimate in ``(log eta, log KL)`` (or,
-    before the bracket is two-sided, an extrapolation from the first probe
-    ``eta_init``) plus a uniform grid over the current log-bracket (the first round's
-    grid spans ``[min_eta, max_eta]``, endpoints included). Multipliers whose ``Quu`` is
-    not positive definite count as too small, so the search raises ``eta`` past them.
-    All inside one ``lax.while_loop``: no host synchronisation. The reference instead
-    runs up to 50 sequential bisection passes (:func:`update_bisection`).
+    ``eta^-2`` for large ``eta``. Each round evaluates ``num_candidates = M``
+    multipliers at once (``vmap``), all inside one ``lax.while_loop`` (no host
+    synchronisation):
+
+    - round 0: ``eta_init`` (the warm start) and ``M - 1`` more: for ``M < 8`` one decade
+      apart around it; for ``M >= 8`` half densely around it (log spacing 0.1), half a
+      global log grid over ``[min_eta, max_eta]``;
+    - later rounds: an estimate of the root, and ``M - 1`` points around it (log spacing
+      0.08 once the root is bracketed, enough to land within 10% of the target). The
+      estimate is regula falsi in ``(log eta, log KL)``, where ``KL(eta)`` is nearly
+      linear, with the Illinois rule against stalling; while the bracket is one-sided,
+      an extrapolation with slope -2 whose step doubles each round.
+
+    Multipliers whose ``Quu`` is not positive definite count as too small, so the search
+    raises ``eta`` past them. The reference instead runs up to 50 sequential bisection
+    passes (:func:`update_bisection`).
 
     Args:
       dynamics, cost, ref_policy: the problem (see :func:`backward_pass`).

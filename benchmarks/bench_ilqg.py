@@ -1,0 +1,280 @@
+"""Benchmark of the iLQG C-step (vicjax.ilqg): backward pass and eta search.
+
+Prints markdown tables; ``--out FILE.json`` also writes every figure with the device
+name and versions. Runs on whatever ``jax.devices()[0]`` is.
+
+    python benchmarks/bench_ilqg.py            # full size (T=100, dX=32, dU=6 and 7)
+    python benchmarks/bench_ilqg.py --quick    # small and fast
+    python benchmarks/bench_ilqg.py --out ilqg.json
+
+Measured:
+1. Backward pass, one problem: the float64 NumPy reference loop (``tests/_ref_ilqg.py``,
+   the reference GPS code's loop) vs each JAX variant (``method`` scan/fused,
+   ``lax.scan`` unroll), float32 and float64.
+2. Batch scaling: ``jax.vmap`` over B independent problems, B = 1, 64, 1024 (GPU: 8192).
+3. The C-step: :func:`vicjax.ilqg.update` (batched candidates per round) vs the
+   reference's sequential bisection :func:`vicjax.ilqg.update_bisection`: passes,
+   sequential rounds and wall time, cold (eta_init = 1) and warm started.
+
+Timings: median over repeated calls after ``block_until_ready``, compilation excluded
+(reported separately, from ``jit(...).lower(...).compile()``). The functions are timed as
+users call them in a hot loop: under ``jax.jit`` (argument validation happens at trace
+time only).
+"""
+
+from __future__ import annotations
+
+import os
+
+# The NumPy baselines do small-matrix LAPACK calls; with XLA's CPU thread pool alive in
+# the same process, a multi-threaded OpenBLAS thrashes (measured ~200x slower on the
+# 2-core CPU). One BLAS thread is the fair baseline. Set before NumPy loads.
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import vicjax  # noqa: F401, E402  (XLA flags before jax starts)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import _ref_ilqg as R  # noqa: E402
+
+from vicjax import ilqg  # noqa: E402
+from vicjax.types import LinearGaussianDynamics, QuadraticCost  # noqa: E402
+
+
+def timed(f, *args, min_time=0.3, min_reps=3, max_reps=200):
+    """Median wall time (s) of ``f(*args)`` (blocked), after one warm-up call."""
+    jax.block_until_ready(f(*args))
+    times = []
+    start = time.perf_counter()
+    while len(times) < min_reps or (time.perf_counter() - start < min_time and len(times) < max_reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def compiled(fn, *args, static=()):
+    """``(compiled_fn, compile_seconds)``."""
+    t0 = time.perf_counter()
+    c = jax.jit(fn, static_argnames=static).lower(*args).compile()
+    return c, time.perf_counter() - t0
+
+
+def problem(T, dX, dU, seed=0):
+    return R.random_problem(np.random.default_rng(seed), T, dX, dU)
+
+
+def to_jax(p, dtype):
+    c = {k: jnp.asarray(np.asarray(v, dtype)) for k, v in p.items()}
+    dyn = LinearGaussianDynamics(c["Fm"], c["fv"], c["W"], c["x0_mean"], c["x0_cov"])
+    cost = QuadraticCost(c["Cm"], c["cv"])
+    ref = ilqg.make_policy(c["rK"], c["rk"], c["rcov"])
+    return dyn, cost, ref
+
+
+def batch_of(tree, B, key):
+    """B copies of one problem on the device, with distinct cost vectors and ref offsets."""
+    dyn, cost, ref = tree
+    k1, k2 = jax.random.split(key)
+    tile = lambda x: jnp.broadcast_to(x, (B,) + x.shape) + jnp.zeros((B,) + x.shape, x.dtype)  # noqa: E731
+    dyn_b = jax.tree.map(tile, dyn)
+    cost_b = jax.tree.map(tile, cost)
+    cost_b = cost_b._replace(cv=cost_b.cv + 0.1 * jax.random.normal(k1, cost_b.cv.shape, cost_b.cv.dtype))
+    ref_b = jax.tree.map(tile, ref)
+    ref_b = ref_b._replace(k=ref_b.k + 0.1 * jax.random.normal(k2, ref_b.k.shape, ref_b.k.dtype))
+    return dyn_b, cost_b, ref_b
+
+
+def numpy_lean_backward(Fm, fv, fCm, fcv, dX):
+    """A lean NumPy loop of the same recursion (one solve per step), a fairer baseline."""
+    T = Fm.shape[0]
+    dU = fCm.shape[-1] - dX
+    Vxx = np.zeros((dX, dX))
+    Vx = np.zeros(dX)
+    out = []
+    rhs_eye = np.eye(dU)
+    for t in range(T - 1, -1, -1):
+        F = Fm[t]
+        Qtt = fCm[t] + F.T @ Vxx @ F
+        Qt = fcv[t] + F.T @ (Vx + Vxx @ fv[t])
+        Qtt = 0.5 * (Qtt + Qtt.T)
+        Quu, Qux, Qu = Qtt[dX:, dX:], Qtt[dX:, :dX], Qt[dX:]
+        np.linalg.cholesky(Quu)  # PD check
+        X = np.linalg.solve(Quu, np.concatenate([rhs_eye, Qux, Qu[:, None]], axis=1))
+        cov, K, k = X[:, :dU], -X[:, dU:-1], -X[:, -1]
+        chol = np.linalg.cholesky(cov)
+        Vxx = Qtt[:dX, :dX] + Qtt[:dX, dX:] @ K
+        Vxx = 0.5 * (Vxx + Vxx.T)
+        Vx = Qt[:dX] + Qtt[:dX, dX:] @ k
+        out.append((K, k, cov, chol))
+    return out
+
+
+def numpy_backward_times(p, eta=1.0, reps=5):
+    """Median seconds of (the GPS-style reference loop, the lean loop)."""
+    rchol = np.stack([np.linalg.cholesky(S) for S in p["rcov"]])
+    args = (p["Fm"], p["fv"], p["Cm"], p["cv"], p["rK"], p["rk"], rchol, eta)
+    fCm, fcv = R.compute_costs(p["Cm"], p["cv"], p["rK"], p["rk"], rchol, eta)
+    dX = p["Fm"].shape[1]
+
+    def ref():
+        R.backward(*args)
+
+    def lean():  # the augmented cost is included, vectorised over T as in vicjax
+        P = np.linalg.inv(p["rcov"])
+        _ = P @ p["rK"], np.swapaxes(p["rK"], -1, -2) @ P @ p["rK"]
+        numpy_lean_backward(p["Fm"], p["fv"], fCm, fcv, dX)
+
+    out = []
+    for f in (ref, lean):
+        f()
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            f()
+            ts.append(time.perf_counter() - t0)
+        out.append(statistics.median(ts))
+    return out
+
+
+def variants(dtype, everything):
+    if everything:
+        return [("scan", 1), ("scan", 4), ("fused", 1), ("fused", 2), ("fused", 4), ("fused", 10)]
+    if dtype == np.float64:
+        return [("scan", 1), ("fused", 1)]
+    return [("scan", 1), ("fused", 1), ("fused", 2)]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (T=20, dX=8), a few seconds")
+    ap.add_argument("--out", type=Path, default=None, help="write all figures to this JSON file")
+    ap.add_argument("--all", action="store_true", help="also the slower variants (more unroll factors, M=8)")
+    ap.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default 1 64 1024, +8192 on GPU)")
+    args = ap.parse_args(argv)
+
+    dev = jax.devices()[0]
+    on_gpu = dev.platform == "gpu"
+    T, dX = (20, 8) if args.quick else (100, 32)
+    dUs = (6,) if args.quick else (6, 7)
+    if args.batches is not None:
+        batches = args.batches
+    elif args.quick:
+        batches = [1, 16]
+    else:
+        batches = [1, 64, 1024] + ([8192] if on_gpu else [])
+    min_time = 0.1 if args.quick else 0.3
+    res = {
+        "device": str(dev.device_kind),
+        "platform": dev.platform,
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "T": T,
+        "dX": dX,
+        "quick": args.quick,
+        "auto_method": {dU: ilqg.default_backward_method(dU) for dU in dUs},
+        "single": [],
+        "batch": [],
+        "cstep": [],
+    }
+    print(f"# iLQG benchmark: {dev.device_kind} ({dev.platform}), JAX {jax.__version__}, T={T}, dX={dX}\n")
+
+    # 1. single problem ------------------------------------------------------------
+    print("## Backward pass, one problem\n")
+    print("| dU | implementation | dtype | time (ms) | speed-up vs NumPy | compile (s) |")
+    print("|---|---|---|---|---|---|")
+    for dU in dUs:
+        p = problem(T, dX, dU)
+        t_np, t_lean = numpy_backward_times(p, reps=3 if args.quick else 5)
+        res["single"].append(dict(dU=dU, impl="numpy-reference", dtype="float64", time_s=t_np))
+        res["single"].append(dict(dU=dU, impl="numpy-lean", dtype="float64", time_s=t_lean))
+        print(f"| {dU} | NumPy reference loop (GPS-style, scipy) | float64 | {t_np * 1e3:.3f} | 1.0x | - |")
+        print(f"| {dU} | NumPy lean loop (one solve per step) | float64 | {t_lean * 1e3:.3f} | {t_np / t_lean:.1f}x | - |")
+        for dtype in (np.float32, np.float64):
+            with jax.enable_x64(dtype == np.float64):
+                tree = to_jax(p, dtype)
+                eta = jnp.asarray(1.0, dtype)
+                for method, unroll in variants(dtype, args.all):
+                    fn = lambda d, c, r, e, m=method, u=unroll: ilqg.backward_pass(d, c, r, e, method=m, unroll=u)  # noqa: E731
+                    f, t_c = compiled(fn, *tree, eta)
+                    t = timed(f, *tree, eta, min_time=min_time)
+                    name = f"jax {method} unroll={unroll}"
+                    res["single"].append(dict(dU=dU, impl=name, dtype=np.dtype(dtype).name, time_s=t, compile_s=t_c))
+                    print(f"| {dU} | {name} | {np.dtype(dtype).name} | {t * 1e3:.3f} | {t_np / t:.1f}x | {t_c:.2f} |")
+    print()
+
+    # 2. batch scaling (float32) -----------------------------------------------------
+    dU = dUs[0]
+    p = problem(T, dX, dU)
+    tree = to_jax(p, np.float32)
+    print(f"## Backward pass, batch of B problems (vmap), dU={dU}, float32\n")
+    print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
+    print("|---|---|---|---|---|")
+    batch_variants = [("scan", 1), ("fused", 1)] + ([("fused", 4)] if args.all else [])
+    for B in batches:
+        tb = batch_of(tree, B, jax.random.key(B))
+        eta = jnp.ones((B,), jnp.float32)
+        for method, unroll in batch_variants:
+            fn = jax.vmap(lambda d, c, r, e, m=method, u=unroll: ilqg.backward_pass(d, c, r, e, method=m, unroll=u))
+            f, t_c = compiled(fn, *tb, eta)
+            t = timed(f, *tb, eta, min_time=min_time, min_reps=2)
+            name = f"jax {method} unroll={unroll}"
+            res["batch"].append(dict(dU=dU, impl=name, B=B, time_s=t, compile_s=t_c))
+            print(f"| {name} | {B} | {t * 1e3:.3f} | {t / B * 1e6:.1f} | {t_c:.2f} |")
+        del tb
+    print()
+
+    # 3. C-step ---------------------------------------------------------------------
+    kl_step = 0.2 * T  # base_kl_step 0.2, step_mult 1 (the reference's default)
+    print(f"## C-step (eta search), dU={dU}, float32, kl_step = 0.2 T = {kl_step:g}, tolerance 10%\n")
+    print("| search | start | passes | sequential rounds | KL / target | time (ms) | compile (s) |")
+    print("|---|---|---|---|---|---|---|")
+    Ms = (1, 4, 8, 32) if args.all else (1, 4, 32)
+    searches = [("bisection (reference)", None)] + [(f"update M={m}", m) for m in Ms]
+    d, c, r = tree
+    kls = jnp.asarray(kl_step, jnp.float32)
+    eta_star = float(ilqg.update_bisection(d, c, r, kls, 1.0)[1].eta)
+    rows = []
+    for name, M in searches:
+        if M is None:
+            fn = lambda d, c, r, k, e: ilqg.update_bisection(d, c, r, k, e)  # noqa: E731
+        else:
+            fn = lambda d, c, r, k, e, M=M: ilqg.update_with_info(d, c, r, k, e, num_candidates=M)  # noqa: E731
+        f, t_c = compiled(fn, d, c, r, kls, jnp.asarray(1.0, jnp.float32))
+        for start, e0 in (("cold (eta_init=1)", 1.0), ("warm (eta_init=2 eta*)", 2.0 * eta_star)):
+            e0 = jnp.asarray(e0, jnp.float32)
+            _, info = f(d, c, r, kls, e0)
+            t = timed(f, d, c, r, kls, e0, min_time=min_time, min_reps=2)
+            row = dict(search=name, start=start, passes=int(info.passes), rounds=int(info.rounds),
+                       kl=float(info.kl), kl_step=kl_step, eta=float(info.eta), converged=bool(info.converged),
+                       time_s=t, compile_s=t_c)
+            rows.append(row)
+    rows.sort(key=lambda r: r["start"])
+    for row in rows:
+        res["cstep"].append(row)
+        print(f"| {row['search']} | {row['start']} | {row['passes']} | {row['rounds']} | {row['kl'] / kl_step:.3f} "
+              f"| {row['time_s'] * 1e3:.2f} | {row['compile_s']:.2f} |")
+    print()
+    print(f"auto backward method here: {res['auto_method']}; update's default candidates per round: "
+          f"{ilqg.default_num_candidates()}")
+    if args.out is not None:
+        args.out.write_text(json.dumps(res, indent=2))
+        print(f"wrote {args.out}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
