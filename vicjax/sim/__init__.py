@@ -2,8 +2,12 @@
 
 - :mod:`vicjax.sim.build` writes the MJCF models of ``mjcf/``.
 - :mod:`vicjax.sim.tasks` registers tasks and loads them (:func:`load_task`).
+- :mod:`vicjax.sim.gearset` builds and registers tasks 2-4 (``gear``, ``square``, ``mesh``).
 """
 
 from vicjax.sim.tasks import TASKS, Task, TaskSpec, load_task, mjcf_dir, mjcf_path, register_task
+
+# Tasks 2-4 of the gear set (gear, square, mesh) register themselves on import (issue #4).
+from vicjax.sim import gearset as _gearset  # noqa: E402,F401
 
 __all__ = ["TASKS", "Task", "TaskSpec", "load_task", "mjcf_dir", "mjcf_path", "register_task"]
