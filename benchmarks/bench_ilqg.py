@@ -65,6 +65,26 @@ def timed(f, *args, min_time=0.3, min_reps=3, max_reps=200):
     return statistics.median(times)
 
 
+def round_robin(thunks, min_time=0.3, min_reps=3, max_reps=200):
+    """Median seconds of each blocked thunk, timed in interleaved rounds.
+
+    Interleaving makes the comparison fair when the machine's load changes (the
+    development CPU is shared).
+    """
+    for f in thunks.values():
+        f()
+    times = {k: [] for k in thunks}
+    start = time.perf_counter()
+    reps = 0
+    while reps < min_reps or (time.perf_counter() - start < min_time * len(thunks) and reps < max_reps):
+        for k, f in thunks.items():
+            t0 = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t0)
+        reps += 1
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def compiled(fn, *args, static=()):
     """``(compiled_fn, compile_seconds)``."""
     t0 = time.perf_counter()
@@ -150,11 +170,13 @@ def numpy_backward_times(p, eta=1.0, reps=5):
 
 
 def variants(dtype, everything):
+    """(method, unroll) pairs timed for the single-problem table."""
+    base = [("scan", 1), ("unrolled", 1), ("homogeneous", 1), ("fused", 1), ("fused", 2)]
     if everything:
-        return [("scan", 1), ("scan", 4), ("fused", 1), ("fused", 2), ("fused", 4), ("fused", 10)]
+        return base + [("scan", 4), ("fused", 4), ("fused", 10)]
     if dtype == np.float64:
         return [("scan", 1), ("fused", 1)]
-    return [("scan", 1), ("fused", 1), ("fused", 2)]
+    return base
 
 
 def main(argv=None):
@@ -198,22 +220,38 @@ def main(argv=None):
     print("|---|---|---|---|---|---|")
     for dU in dUs:
         p = problem(T, dX, dU)
-        t_np, t_lean = numpy_backward_times(p, reps=3 if args.quick else 5)
-        res["single"].append(dict(dU=dU, impl="numpy-reference", dtype="float64", time_s=t_np))
-        res["single"].append(dict(dU=dU, impl="numpy-lean", dtype="float64", time_s=t_lean))
-        print(f"| {dU} | NumPy reference loop (GPS-style, scipy) | float64 | {t_np * 1e3:.3f} | 1.0x | - |")
-        print(f"| {dU} | NumPy lean loop (one solve per step) | float64 | {t_lean * 1e3:.3f} | {t_np / t_lean:.1f}x | - |")
+        rchol = np.stack([np.linalg.cholesky(S) for S in p["rcov"]])
+        ref_args = (p["Fm"], p["fv"], p["Cm"], p["cv"], p["rK"], p["rk"], rchol, 1.0)
+        fCm, fcv = R.compute_costs(p["Cm"], p["cv"], p["rK"], p["rk"], rchol, 1.0)
+        thunks = {
+            ("NumPy reference loop (GPS-style, scipy)", "float64"): lambda: R.backward(*ref_args),
+            ("NumPy lean loop (one solve per step)", "float64"): lambda: numpy_lean_backward(
+                p["Fm"], p["fv"], fCm, fcv, dX),
+        }
+        compile_s = {}
         for dtype in (np.float32, np.float64):
-            with jax.enable_x64(dtype == np.float64):
+            x64 = dtype == np.float64
+            with jax.enable_x64(x64):
                 tree = to_jax(p, dtype)
                 eta = jnp.asarray(1.0, dtype)
                 for method, unroll in variants(dtype, args.all):
                     fn = lambda d, c, r, e, m=method, u=unroll: ilqg.backward_pass(d, c, r, e, method=m, unroll=u)  # noqa: E731
                     f, t_c = compiled(fn, *tree, eta)
-                    t = timed(f, *tree, eta, min_time=min_time)
-                    name = f"jax {method} unroll={unroll}"
-                    res["single"].append(dict(dU=dU, impl=name, dtype=np.dtype(dtype).name, time_s=t, compile_s=t_c))
-                    print(f"| {dU} | {name} | {np.dtype(dtype).name} | {t * 1e3:.3f} | {t_np / t:.1f}x | {t_c:.2f} |")
+                    key = (f"jax {method} unroll={unroll}", np.dtype(dtype).name)
+                    compile_s[key] = t_c
+
+                    def thunk(f=f, tree=tree, eta=eta, x64=x64):
+                        with jax.enable_x64(x64):
+                            jax.block_until_ready(f(*tree, eta))
+
+                    thunks[key] = thunk
+        times = round_robin(thunks, min_time=min_time / 2)
+        t_np = times[("NumPy reference loop (GPS-style, scipy)", "float64")]
+        for (name, dtn), t in times.items():
+            t_c = compile_s.get((name, dtn))
+            res["single"].append(dict(dU=dU, impl=name, dtype=dtn, time_s=t, compile_s=t_c))
+            cs = "-" if t_c is None else f"{t_c:.2f}"
+            print(f"| {dU} | {name} | {dtn} | {t * 1e3:.3f} | {t_np / t:.1f}x | {cs} |")
     print()
 
     # 2. batch scaling (float32) -----------------------------------------------------
@@ -223,18 +261,22 @@ def main(argv=None):
     print(f"## Backward pass, batch of B problems (vmap), dU={dU}, float32\n")
     print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
     print("|---|---|---|---|---|")
-    batch_variants = [("scan", 1), ("fused", 1)] + ([("fused", 4)] if args.all else [])
+    batch_variants = [("scan", 1), ("homogeneous", 1), ("fused", 1)] + ([("unrolled", 1), ("fused", 4)] if args.all else [])
     for B in batches:
         tb = batch_of(tree, B, jax.random.key(B))
         eta = jnp.ones((B,), jnp.float32)
+        thunks, compile_s = {}, {}
         for method, unroll in batch_variants:
             fn = jax.vmap(lambda d, c, r, e, m=method, u=unroll: ilqg.backward_pass(d, c, r, e, method=m, unroll=u))
             f, t_c = compiled(fn, *tb, eta)
-            t = timed(f, *tb, eta, min_time=min_time, min_reps=2)
             name = f"jax {method} unroll={unroll}"
-            res["batch"].append(dict(dU=dU, impl=name, B=B, time_s=t, compile_s=t_c))
-            print(f"| {name} | {B} | {t * 1e3:.3f} | {t / B * 1e6:.1f} | {t_c:.2f} |")
-        del tb
+            compile_s[name] = t_c
+            thunks[name] = lambda f=f, tb=tb, eta=eta: jax.block_until_ready(f(*tb, eta))
+        times = round_robin(thunks, min_time=min_time / 2, min_reps=2)
+        for name, t in times.items():
+            res["batch"].append(dict(dU=dU, impl=name, B=B, time_s=t, compile_s=compile_s[name]))
+            print(f"| {name} | {B} | {t * 1e3:.3f} | {t / B * 1e6:.1f} | {compile_s[name]:.2f} |")
+        del tb, thunks
     print()
 
     # 3. C-step ---------------------------------------------------------------------
@@ -248,20 +290,22 @@ def main(argv=None):
     kls = jnp.asarray(kl_step, jnp.float32)
     eta_star = float(ilqg.update_bisection(d, c, r, kls, 1.0)[1].eta)
     rows = []
+    fns = {}
     for name, M in searches:
         if M is None:
             fn = lambda d, c, r, k, e: ilqg.update_bisection(d, c, r, k, e)  # noqa: E731
         else:
             fn = lambda d, c, r, k, e, M=M: ilqg.update_with_info(d, c, r, k, e, num_candidates=M)  # noqa: E731
-        f, t_c = compiled(fn, d, c, r, kls, jnp.asarray(1.0, jnp.float32))
-        for start, e0 in (("cold (eta_init=1)", 1.0), ("warm (eta_init=2 eta*)", 2.0 * eta_star)):
-            e0 = jnp.asarray(e0, jnp.float32)
+        fns[name] = compiled(fn, d, c, r, kls, jnp.asarray(1.0, jnp.float32))
+    for start, e0 in (("cold (eta_init=1)", 1.0), ("warm (eta_init=2 eta*)", 2.0 * eta_star)):
+        e0 = jnp.asarray(e0, jnp.float32)
+        thunks = {name: (lambda f=f: jax.block_until_ready(f(d, c, r, kls, e0))) for name, (f, _) in fns.items()}
+        times = round_robin(thunks, min_time=min_time / 2, min_reps=2)
+        for name, (f, t_c) in fns.items():
             _, info = f(d, c, r, kls, e0)
-            t = timed(f, d, c, r, kls, e0, min_time=min_time, min_reps=2)
-            row = dict(search=name, start=start, passes=int(info.passes), rounds=int(info.rounds),
-                       kl=float(info.kl), kl_step=kl_step, eta=float(info.eta), converged=bool(info.converged),
-                       time_s=t, compile_s=t_c)
-            rows.append(row)
+            rows.append(dict(search=name, start=start, passes=int(info.passes), rounds=int(info.rounds),
+                             kl=float(info.kl), kl_step=kl_step, eta=float(info.eta),
+                             converged=bool(info.converged), time_s=times[name], compile_s=t_c))
     rows.sort(key=lambda r: r["start"])
     for row in rows:
         res["cstep"].append(row)

@@ -56,8 +56,15 @@ def check_against_reference(p, eta, omega, dtype, tol, method):
     assert abs(float(ilqg.expected_cost(cost, traj)) - c) <= tol * max(1.0, abs(c))
 
 
-@pytest.mark.parametrize("method", ["scan", "fused"])
-@pytest.mark.parametrize("shape", SHAPES)
+# every backward-pass variant against the reference; the two main ones on every shape
+METHOD_SHAPES = [(m, s) for m in ("scan", "fused") for s in SHAPES] + [
+    ("unrolled", SHAPES[1]),
+    ("homogeneous", SHAPES[1]),
+    ("fused", (4, 3, 8)),  # dU > 7: falls back to the library Cholesky
+]
+
+
+@pytest.mark.parametrize("method,shape", METHOD_SHAPES)
 def test_matches_reference_float64(x64, shape, method):
     rng = np.random.default_rng(hash(shape) % 2**32)
     for trial in range(2):
@@ -250,9 +257,11 @@ def indefinite_problem(dtype):
 def test_update_recovers_from_indefinite_quu(dtype):
     with jax.enable_x64(dtype == np.float64):
         p, (dyn, cost, ref) = indefinite_problem(dtype)
-        policy, ok = ilqg.backward_pass(dyn, cost, ref, 1e-2)
-        assert not bool(ok)
-        assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in policy)  # never NaN silently
+        for method in ilqg.METHODS if dtype == np.float32 else ("auto",):
+            policy, ok = ilqg.backward_pass(dyn, cost, ref, 1e-2, method=method)
+            assert not bool(ok), method
+            assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in policy), method  # never NaN silently
+            assert bool(ilqg.backward_pass(dyn, cost, ref, 1e3, method=method)[1]), method
         with pytest.raises(R.NotPD):
             reference_solution(p, 1e-2, 0.0)
         policy, info = ilqg.update_with_info(dyn, cost, ref, 1.0, 1e-2)

@@ -350,7 +350,8 @@ def _step_solve_fused(Quu, Qux, Qu):
     return K, k, cov, chol, ok & ok_c
 
 
-_STEP_SOLVERS = {"scan": _step_solve_library, "fused": _step_solve_fused}
+_STEP_SOLVERS = {"scan": _step_solve_library, "unrolled": _step_solve_fused}
+METHODS = ("auto", "scan", "unrolled", "homogeneous", "fused")
 _MAX_FUSED_DU = 7
 
 
@@ -376,14 +377,22 @@ def default_backward_method(dU: int, backend: str | None = None) -> tuple[str, i
 
 def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
     """Unvalidated backward pass; see :func:`backward_pass`."""
-    dX = dynamics.Fm.shape[-2]
     dU = ref_policy.K.shape[-2]
     if method == "auto":
         method, auto_unroll = default_backward_method(dU)
         unroll = auto_unroll if unroll is None else unroll
     unroll = 1 if unroll is None else unroll
-    if method == "fused" and dU > _MAX_FUSED_DU:
-        method = "scan"
+    if method in ("unrolled", "fused") and dU > _MAX_FUSED_DU:
+        method = {"unrolled": "scan", "fused": "homogeneous"}[method]
+    if method in ("homogeneous", "fused"):
+        return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, method == "fused")
+    return _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
+
+
+def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll):
+    """The reference layout: ``Qtt``, ``Qt`` and ``V`` as in the formulas, one step at a time."""
+    dX = dynamics.Fm.shape[-2]
+    dU = ref_policy.K.shape[-2]
     solve = _STEP_SOLVERS[method]
     fcost = augment_cost(cost, ref_policy, eta, omega)
     dt = fcost.Cm.dtype
@@ -416,6 +425,130 @@ def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
         step, init, (fcost.Cm, fcost.cv, Fm, fv), reverse=True, unroll=unroll
     )
     return LinearGaussianPolicy(K, k, cov, chol, inv_cov), jnp.all(ok)
+
+
+def _cho_solve_unrolled(L, inv_d, B, n):
+    """``(L L')^-1 B`` by unrolled substitution; ``B [..., n, m]``, ``L`` from :func:`_chol_unrolled`."""
+    z = [None] * n
+    for i in range(n):
+        acc = B[..., i, :]
+        for j in range(i):
+            acc = acc - L[i][j][..., None] * z[j]
+        z[i] = acc * inv_d[i][..., None]
+    x = [None] * n
+    for i in reversed(range(n)):
+        acc = z[i]
+        for j in range(i + 1, n):
+            acc = acc - L[j][i][..., None] * x[j]
+        x[i] = acc * inv_d[i][..., None]
+    return jnp.stack(x, axis=-2)
+
+
+def _homogeneous_cost(cost, dX):
+    """``Cbar [T, dY+1, dY+1]``: ``1/2 ybar' Cbar ybar = 1/2 y' Cm y + y' cv`` for ``ybar = [x; 1; u]``."""
+    Cm, cv = cost.Cm, cost.cv
+    T = Cm.shape[0]
+    z = jnp.zeros((T, 1, 1), Cm.dtype)
+    return jnp.concatenate(
+        [
+            jnp.concatenate([Cm[:, :dX, :dX], cv[:, :dX, None], Cm[:, :dX, dX:]], axis=2),
+            jnp.concatenate([cv[:, None, :dX], z, cv[:, None, dX:]], axis=2),
+            jnp.concatenate([Cm[:, dX:, :dX], cv[:, dX:, None], Cm[:, dX:, dX:]], axis=2),
+        ],
+        axis=1,
+    )
+
+
+def _homogeneous_kl_cost(ref_policy):
+    """``M' P M`` with ``M = [-K_r, -k_r, I]``: ``-log p_ref`` in ``ybar = [x; 1; u]``.
+
+    (Its "1,1" entry ``k_r' P k_r`` is a constant the recursion never uses.) The
+    contractions run over ``dU`` only, written as broadcast sums so XLA fuses them.
+    """
+    K, k, P = ref_policy.K, ref_policy.k, ref_policy.inv_cov
+    T, dU, _ = K.shape
+    eye = jnp.broadcast_to(jnp.eye(dU, dtype=K.dtype), (T, dU, dU))
+    M = jnp.concatenate([-K, -k[..., None], eye], axis=2)  # [T, dU, n]
+    PM = jnp.sum(P[:, :, :, None] * M[:, None, :, :], axis=2)  # [T, dU, n]
+    return jnp.sum(M[:, :, :, None] * PM[:, :, None, :], axis=1)  # [T, n, n]
+
+
+def _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, unrolled):
+    """The same recursion in homogeneous coordinates ``ybar = [x; 1; u]``.
+
+    With ``Vbar = [[Vxx, Vx], [Vx', *]]``, ``Fbar_t = [[A_t, fv_t, B_t], [0, 1, 0]]`` and
+    ``Cbar_t`` holding ``fcv_t`` in its "1" row and column, ``Qbar = Cbar + Fbar' Vbar Fbar``
+    holds ``Qtt`` and ``Qt`` at once, ``Kbar = -Quu^-1 Qbar_u,xbar = [K, k]`` and
+    ``Vbar = Qbar_xbar,xbar + Qbar_xbar,u Kbar``: three small dots and one solve per
+    step instead of eight. ``cov``, its Cholesky factor and the precision do not feed
+    back, so they are computed after the scan, vectorised over T. With ``unrolled``
+    the per-step Cholesky and substitutions are unrolled element-wise jnp (``dU <= 7``).
+    """
+    dX = dynamics.Fm.shape[-2]
+    dU = ref_policy.K.shape[-2]
+    dt = _dtype(cost.Cm)
+    T = cost.Cm.shape[0]
+    n1 = dX + 1
+    eta = jnp.asarray(eta, dt)
+    omega = jnp.asarray(omega, dt)
+    denom = eta + omega
+    denom = jnp.where(denom > 0, denom, jnp.ones_like(denom))
+    Cbar = (_homogeneous_cost(cost, dX) + eta * _homogeneous_kl_cost(ref_policy)) / denom
+    Fm = dynamics.Fm.astype(dt)
+    fv = dynamics.fv.astype(dt)
+    one_row = jnp.concatenate([jnp.zeros((T, 1, dX), dt), jnp.ones((T, 1, 1), dt), jnp.zeros((T, 1, dU), dt)], axis=2)
+    Fbar = jnp.concatenate(
+        [jnp.concatenate([Fm[:, :, :dX], fv[:, :, None], Fm[:, :, dX:]], axis=2), one_row], axis=1
+    )
+    Fbar = Fbar.at[-1].set(0.0)  # the horizon ends after step T-1 (V_T = 0)
+
+    def step(Vbar, xs):
+        C_t, F_t = xs
+        Q = C_t + _mm(F_t.T, _mm(Vbar, F_t))
+        Q = _sym(Q)
+        Quu = Q[n1:, n1:]
+        Qux = Q[n1:, :n1]
+        if unrolled:
+            L, inv_d, ok = _chol_unrolled(Quu, dU)
+            Kbar = -_cho_solve_unrolled(L, inv_d, Qux, dU)
+        else:
+            Lm = jnp.linalg.cholesky(Quu)
+            ok = jnp.all(jnp.isfinite(Lm)) & jnp.all(jnp.diagonal(Lm) > 0)
+            Lm = jnp.where(ok, Lm, jnp.eye(dU, dtype=dt))
+            Kbar = -cho_solve((Lm, True), Qux)
+        # failed pivot: K = 0 and the recursion restarts from V = 0. (Overflow is
+        # detected after the scan, vectorised over T: a per-step reduction costs ~10%.)
+        Kbar = jnp.where(ok, Kbar, 0.0)
+        Vnew = jnp.where(ok, _sym(Q[:n1, :n1] + _mm(Q[:n1, n1:], Kbar)), 0.0)
+        return Vnew, (Kbar, Quu, ok)
+
+    _, (Kbar, Quu, ok) = lax.scan(step, jnp.zeros((n1, n1), dt), (Cbar, Fbar), reverse=True, unroll=unroll)
+    finite = jnp.all(jnp.isfinite(Kbar), axis=(-2, -1)) & jnp.all(jnp.isfinite(Quu), axis=(-2, -1))
+    ok = ok & finite
+    Kbar = jnp.where(ok[:, None, None], Kbar, 0.0)
+    eye = jnp.broadcast_to(jnp.eye(dU, dtype=dt), (T, dU, dU))
+    okb = ok[:, None, None]
+    Quu = jnp.where(okb, Quu, eye)
+    if unrolled:
+        L, inv_d, _ = _chol_unrolled(Quu, dU)
+        cov = _cho_solve_unrolled(L, inv_d, eye, dU)
+        C, _, ok_c = _chol_unrolled(cov, dU)
+        chol = _stack_lower(C, dU, cov[..., 0, 0])
+    else:
+        Lm = jnp.linalg.cholesky(Quu)
+        cov = cho_solve((Lm, True), eye)
+        chol = jnp.linalg.cholesky(cov)
+        ok_c = jnp.all(jnp.isfinite(chol), axis=(-2, -1))
+    ok = ok & ok_c
+    okb = ok[:, None, None]
+    policy = LinearGaussianPolicy(
+        K=Kbar[:, :, :dX],
+        k=Kbar[:, :, dX],
+        cov=jnp.where(okb, cov, eye),
+        chol=jnp.where(okb, chol, eye),
+        inv_cov=Quu,
+    )
+    return policy, jnp.all(ok)
 
 
 @functools.partial(jax.jit, static_argnames=("method", "unroll"))
@@ -471,8 +604,8 @@ def backward_pass(
     _check_problem(dynamics, cost, ref_policy)
     _check_scalar("eta", eta, nonnegative=True)
     _check_scalar("omega", omega, nonnegative=True)
-    if method not in ("auto", "scan", "fused"):
-        raise ValueError(f"method: expected 'auto', 'scan' or 'fused', got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     return _backward_jit(dynamics, cost, ref_policy, eta, omega, method, unroll)
 
 
@@ -854,8 +987,8 @@ def update_with_info(
     M = default_num_candidates() if num_candidates is None else int(num_candidates)
     if M < 1:
         raise ValueError(f"num_candidates: must be >= 1, got {M}")
-    if method not in ("auto", "scan", "fused"):
-        raise ValueError(f"method: expected 'auto', 'scan' or 'fused', got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     return _update_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
                        M, int(max_rounds), method, unroll)
 
@@ -948,7 +1081,7 @@ def update_bisection(
     max_eta=1e16,
     tol=0.1,
     max_iter: int = 50,
-    method: str = "scan",
+    method: str = "auto",
     unroll: int | None = None,
 ) -> tuple[LinearGaussianPolicy, UpdateInfo]:
     """The reference implementation's C-step, sequential: for comparison with :func:`update`.
