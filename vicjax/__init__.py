@@ -20,6 +20,7 @@ from vicjax.types import (  # noqa: E402
     Samples,
     TrajectoryDistribution,
 )
+from vicjax import ilqg  # noqa: E402  (the C-step; +~35 ms on a ~2 s import)
 
 __version__ = "0.1.0"
 
@@ -30,4 +31,5 @@ __all__ = [
     "Samples",
     "TrajectoryDistribution",
     "enable_compilation_cache",
+    "ilqg",
 ]

@@ -358,21 +358,23 @@ _MAX_FUSED_DU = 7
 def default_backward_method(dU: int, backend: str | None = None) -> tuple[str, int]:
     """The backward-pass variant :func:`backward_pass` uses for ``method="auto"``.
 
-    ``"fused"`` (unrolled Cholesky / substitutions, element-wise jnp) for ``dU <= 7``,
-    ``"scan"`` (library Cholesky per step) otherwise; the scan unroll factor by backend.
-    Chosen from the measurements in ``benchmarks/README.md``.
+    ``"fused"`` (homogeneous coordinates, unrolled element-wise Cholesky) for
+    ``dU <= 7``, ``"homogeneous"`` (library Cholesky) otherwise, scan unroll 1: the
+    fastest measured on the CPU for one problem and for batches (``benchmarks/README.md``;
+    on a GPU it also avoids a solver-library call per step).
 
     Args:
       dU: action size.
-      backend: ``jax.default_backend()`` when ``None``.
+      backend: ``jax.default_backend()`` when ``None`` (reserved: the choice is the
+        same on every backend measured so far).
 
     Returns:
       ``(method, unroll)``.
     """
-    backend = jax.default_backend() if backend is None else backend
+    del backend
     if dU > _MAX_FUSED_DU:
-        return "scan", 1
-    return "fused", (1 if backend == "cpu" else 1)
+        return "homogeneous", 1
+    return "fused", 1
 
 
 def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
@@ -585,9 +587,15 @@ def backward_pass(
       ref_policy: reference controller ``p_ref`` (leaves ``[T, dU, ...]``).
       eta: scalar KL multiplier ``>= 0``.
       omega: scalar entropy weight ``>= 0`` (0 in the reference).
-      method: ``"scan"`` (library Cholesky per step: the reference path), ``"fused"``
-        (unrolled element-wise Cholesky and substitutions, ``dU <= 7``; larger ``dU``
-        falls back to ``"scan"``) or ``"auto"`` (:func:`default_backward_method`).
+      method: ``"scan"``: the formulas as written, library Cholesky and solves per
+        step (the reference path the tests compare everything against);
+        ``"unrolled"``: the same with the Cholesky and substitutions unrolled in
+        element-wise jnp (``dU <= 7``); ``"homogeneous"``: the recursion in
+        homogeneous coordinates ``[x; 1; u]`` (three dots and one solve per step,
+        covariances after the scan), library Cholesky; ``"fused"``: homogeneous with
+        the unrolled Cholesky (``dU <= 7``; larger ``dU`` falls back to
+        ``"homogeneous"``, ``"unrolled"`` to ``"scan"``); ``"auto"``:
+        :func:`default_backward_method`. All agree to rounding.
       unroll: ``lax.scan`` unroll factor (``None``: the method's default).
 
     Returns:
@@ -614,34 +622,53 @@ def backward_pass(
 # --------------------------------------------------------------------------------------
 
 
-def _forward(dynamics, policy):
+def _forward_states(dynamics, policy):
+    """State marginals ``(mx [T, dX], Sx [T, dX, dX])`` of ``policy`` under ``dynamics``.
+
+    ``Fm sigma_t Fm'`` is evaluated as ``Acl Sx Acl' + B cov B'`` with the closed-loop
+    ``Acl = A + B K`` (the same quantity, fewer operations per step); the action blocks
+    of ``sigma_t`` do not feed back, so they are assembled after the scan.
+    """
     dt = _dtype(dynamics.Fm, policy.K)
-    T, dU, dX = policy.K.shape
+    dX = policy.K.shape[-1]
+    # the last step's transition is never used (zeroed: it may hold anything)
     Fm = dynamics.Fm.astype(dt).at[-1].set(0.0)
-    fv = dynamics.fv.astype(dt).at[-1].set(0.0)
-    W = dynamics.cov.astype(dt).at[-1].set(0.0)
+    A, Bm = Fm[:, :, :dX], Fm[:, :, dX:]
+    Acl = A + _mm(Bm, policy.K)  # [T, dX, dX], vectorised over T
+    BcB = _mm(_mm(Bm, policy.cov), jnp.swapaxes(Bm, -1, -2)) + dynamics.cov.astype(dt).at[-1].set(0.0)
+    off = jnp.einsum("tij,tj->ti", Bm, policy.k, precision=_HI) + dynamics.fv.astype(dt).at[-1].set(0.0)
 
     def step(carry, xs):
         mx, Sx = carry
-        K, k, cov, Fm_t, fv_t, W_t = xs
-        KS = _mm(K, Sx)
-        sigma = jnp.concatenate(
-            [jnp.concatenate([Sx, KS.T], axis=1), jnp.concatenate([KS, _mm(KS, K.T) + cov], axis=1)], axis=0
-        )
-        mu = jnp.concatenate([mx, _mm(K, mx) + k])
-        Sx_next = _mm(_mm(Fm_t, sigma), Fm_t.T) + W_t
-        mx_next = _mm(Fm_t, mu) + fv_t
-        return (mx_next, Sx_next), (mu, sigma)
+        Acl_t, BcB_t, off_t = xs
+        return (_mm(Acl_t, mx) + off_t, _mm(_mm(Acl_t, Sx), Acl_t.T) + BcB_t), (mx, Sx)
 
     init = (dynamics.x0_mean.astype(dt), dynamics.x0_cov.astype(dt))
-    _, (mu, sigma) = lax.scan(step, init, (policy.K, policy.k, policy.cov, Fm, fv, W))
+    _, (mx, Sx) = lax.scan(step, init, (Acl, BcB, off))
+    return mx, Sx
+
+
+def _forward(dynamics, policy):
+    mx, Sx = _forward_states(dynamics, policy)
+    K, k, cov = policy.K, policy.k, policy.cov.astype(mx.dtype)
+    KS = _mm(K, Sx)  # [T, dU, dX]
+    sigma = jnp.concatenate(
+        [
+            jnp.concatenate([Sx, jnp.swapaxes(KS, -1, -2)], axis=2),
+            jnp.concatenate([KS, _mm(KS, jnp.swapaxes(K, -1, -2)) + cov], axis=2),
+        ],
+        axis=1,
+    )
+    mu = jnp.concatenate([mx, jnp.einsum("tij,tj->ti", K, mx, precision=_HI) + k], axis=1)
     return TrajectoryDistribution(mu, sigma)
 
 
 def _kl(policy, ref_policy, traj):
     dX = policy.K.shape[-1]
-    mx = traj.mu[:, :dX]
-    Sx = traj.sigma[:, :dX, :dX]
+    return _kl_states(policy, ref_policy, traj.mu[:, :dX], traj.sigma[:, :dX, :dX])
+
+
+def _kl_states(policy, ref_policy, mx, Sx):
     dK = ref_policy.K - policy.K  # [T, dU, dX]
     dk = ref_policy.k - policy.k
     P = ref_policy.inv_cov
@@ -768,8 +795,7 @@ class UpdateInfo(NamedTuple):
 
 def _evaluate(dynamics, cost, ref_policy, eta, omega, method, unroll):
     policy, ok = _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
-    traj = _forward(dynamics, policy)
-    kl = jnp.sum(_kl(policy, ref_policy, traj))
+    kl = jnp.sum(_kl_states(policy, ref_policy, *_forward_states(dynamics, policy)))
     kl = jnp.where(ok & jnp.isfinite(kl), kl, jnp.inf)
     return policy, ok, kl
 
@@ -1038,8 +1064,7 @@ def _bisection(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, ma
     def body(c):
         _, _, _, eta, _, lo, hi, it, passes, _ = c
         pol, ok, eta, n = pd_backward(eta)
-        traj = _forward(dynamics, pol)
-        kl = jnp.sum(_kl(pol, ref_policy, traj))
+        kl = jnp.sum(_kl_states(pol, ref_policy, *_forward_states(dynamics, pol)))
         con = kl - kl_step
         conv = jnp.abs(con) < tol * kl_step
         too_big = con < 0  # eta too big
