@@ -262,15 +262,12 @@ def test_float32_at_paper_sizes_is_finite_pd_and_close_to_float64():
         assert d.Fm.dtype == jnp.float32
         assert all(np.all(np.isfinite(np.asarray(f))) for f in d)
         assert _is_pd(d.cov) and _is_pd(d.x0_cov)
-    with jax.enable_x64(True):
-        prior64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, prior)
-        dyn64 = fit_dynamics(jnp.asarray(x32, jnp.float64), jnp.asarray(u32, jnp.float64), prior64)
-        ref = _np_fit_dynamics(x32.astype(np.float64), u32.astype(np.float64), _np_prior(prior64))
-    assert _rel(dyn64.Fm, ref[0]) < 1e-9
+    # Against the float64 NumPy reference on the same data and GMM.
+    ref = _np_fit_dynamics(x32.astype(np.float64), u32.astype(np.float64), _np_prior(prior))
     # Measured: Fm ~3e-4, W ~2e-3 (W is the small Schur complement of Sigma), x0 ~1e-7.
-    assert _rel(dyn.Fm, dyn64.Fm) < 3e-3, _rel(dyn.Fm, dyn64.Fm)
-    assert _rel(dyn.cov, dyn64.cov) < 2e-2, _rel(dyn.cov, dyn64.cov)
-    assert _rel(dyn.x0_cov, dyn64.x0_cov) < 1e-5
+    assert _rel(dyn.Fm, ref[0]) < 3e-3, _rel(dyn.Fm, ref[0])
+    assert _rel(dyn.cov, ref[2]) < 2e-2, _rel(dyn.cov, ref[2])
+    assert _rel(dyn.x0_cov, ref[4]) < 1e-5, _rel(dyn.x0_cov, ref[4])
 
 
 def test_ring_buffer_keeps_the_last_rollouts():
@@ -296,8 +293,8 @@ def test_ring_buffer_keeps_the_last_rollouts():
 
 
 def test_whole_update_in_one_jitted_step_compiles_once():
-    sys_ = LGSystem(4, 2, 10, seed=7)
-    buf = buffer_init(12, sys_.T, sys_.dx, sys_.du)
+    sys_ = LGSystem(4, 2, 10, seed=7)  # sizes shared with the test above (compile cache)
+    buf = buffer_init(20, sys_.T, sys_.dx, sys_.du)
     prior = dynamics_prior_init(buf)
 
     @jax.jit
@@ -308,7 +305,7 @@ def test_whole_update_in_one_jitted_step_compiles_once():
 
     key = jax.random.key(0)
     buf_e, prior_e = buf, prior
-    for i in range(4):  # cluster count grows 2 -> 4 -> 6 -> 6: fresh fits and warm starts
+    for i in range(4):  # clusters used: 2, 2, 2, 3 -> fresh fits and warm starts
         x, u = (a.astype(np.float32) for a in sys_.rollouts(4))
         key, sub = jax.random.split(key)
         buf, prior, dyn = step(buf, prior, x, u, sub)
@@ -318,7 +315,8 @@ def test_whole_update_in_one_jitted_step_compiles_once():
         assert all(np.all(np.isfinite(np.asarray(f))) for f in dyn)
         np.testing.assert_allclose(np.asarray(dyn.Fm), np.asarray(dyn_e.Fm), rtol=1e-3, atol=1e-4)
     assert step._cache_size() == 1
-    assert int(jnp.sum(prior.gmm.active)) == min(num_clusters_for(12, 10), (12 * 9) // 40) == 2
+    assert num_clusters_for(20, 10) == 4
+    assert int(jnp.sum(prior.gmm.active)) == (16 * 9) // 40 == 3
     assert int(prior.em_iters) >= 1 and np.isfinite(float(prior.log_likelihood))
 
 

@@ -43,6 +43,10 @@ Differences from the reference, all deliberate:
   - ``N_gmm`` is the number of valid tuples in the buffer at the latest refit (the
     reference keeps the count of its first fit), and ``n0`` is clamped at 0 (it is only
     negative with fewer than ``D + 2`` tuples).
+  - ``ridge`` is added to the diagonal of the ``[x, u]`` block. The reference's
+    ``sig_reg[it, it] = 1e-6`` (NumPy slice assignment) sets every entry of that block,
+    a rank-one term that does not regularise; it changes ``Fm`` by ~1e-2 relative
+    where the prior is nearly singular (``benchmarks/bench_dynamics.py`` measures it).
   - The buffer keeps the last ``M`` rollouts (the reference keeps ``max_samples - 1``).
   - The last step (no successor state) repeats step ``T - 2``'s fit instead of zeros,
     so every ``W_t`` is PD; the backward pass does not use it.
@@ -53,17 +57,15 @@ Differences from the reference, all deliberate:
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import solve_triangular
 
 from vicjax._checks import check_finite, check_shape
 from vicjax._linalg import robust_cholesky, symmetrise
-from vicjax.gmm import GMM, gmm_fit_core, gmm_mixture_moments
+from vicjax.gmm import GMM, _log_joint, gmm_refit_core
 from vicjax.types import LinearGaussianDynamics
 
 # ------------------------------------------------------------------ NIW regression
@@ -140,7 +142,7 @@ def conditional_gaussian_core(
     l_oi = chol[:, d_in:, :d_in]
     l_oo = chol[:, d_in:, d_in:]
     # F^T = L_ii^{-T} L_oi^T, i.e. F = L_oi L_ii^{-1} = Sigma_oi Sigma_ii^{-1}.
-    f_t = jax.vmap(lambda a, b: solve_triangular(a, b, lower=True, trans="T"))(l_ii, jnp.swapaxes(l_oi, -1, -2))
+    f_t = jax.lax.linalg.triangular_solve(l_ii, jnp.swapaxes(l_oi, -1, -2), left_side=True, lower=True, transpose_a=True)
     gain = jnp.swapaxes(f_t, -1, -2)
     offset = mean[:, d_in:] - jnp.einsum("toi,ti->to", gain, mean[:, :d_in])
     cov = symmetrise(l_oo @ jnp.swapaxes(l_oo, -1, -2))
@@ -408,13 +410,9 @@ def update_prior_core(
     # Warm start (the reference's default) while the cluster count is unchanged; a
     # fresh k-means++ fit otherwise (the reference re-initialises when K changes).
     warm = prior.fitted & (jnp.sum(prior.gmm.active) == n_active)
-    def warm_fit(_):
-        return gmm_fit_core(pts, prior.gmm, None, w, n_active, max_iters=max_iters, tol=tol, cov_floor=cov_floor)
-
-    def fresh_fit(_):
-        return gmm_fit_core(pts, k, fresh_key, w, n_active, max_iters=max_iters, tol=tol, cov_floor=cov_floor)
-
-    gmm, info = jax.lax.cond(warm, warm_fit, fresh_fit, None)
+    gmm, info = gmm_refit_core(
+        pts, prior.gmm, warm, fresh_key, w, n_active, max_iters=max_iters, tol=tol, cov_floor=cov_floor
+    )
     x0 = buffer.x[:, 0]
     mask = buffer.mask.astype(x0.dtype)
     cnt = jnp.maximum(jnp.sum(mask), 1.0)
@@ -476,8 +474,8 @@ def niw_prior_from_gmm(gmm: GMM, points: jax.Array, strength: float | jax.Array 
     """The reference's per-step NIW prior from a GMM, evaluated at each step's samples.
 
     For each ``t``: cluster weights are the mean responsibilities of ``points[:, t]``;
-    ``mu0`` and ``Phi`` are the re-weighted mixture's mean and covariance
-    (``gmm_mixture_moments``); ``m = strength``,
+    ``mu0`` and ``Phi`` are the re-weighted mixture's mean and covariance (as
+    ``vicjax.gmm.gmm_mixture_moments``, batched over all steps); ``m = strength``,
     ``n0 = strength * max(0, (N_gmm - 2 - D) / N_gmm)`` with ``N_gmm = gmm.n_points``;
     ``Phi *= m``. Works for any GMM over ``[in; out]`` (the MDGPS policy prior too).
     No boundary checks (pure, jit/vmap-able).
@@ -490,8 +488,16 @@ def niw_prior_from_gmm(gmm: GMM, points: jax.Array, strength: float | jax.Array 
     Returns:
       ``NIWPrior`` with ``mu0 [T, D]``, ``Phi [T, D, D]``, ``m [T]``, ``n0 [T]``.
     """
-    _, t, d = points.shape
-    mu0, phi = jax.vmap(lambda p: gmm_mixture_moments(gmm, p), in_axes=1)(points)
+    n, t, d = points.shape
+    # All N*T query points in one batched E-step, then per-step mean responsibilities.
+    lj = _log_joint(gmm, points.reshape(n * t, d)).reshape(n, t, -1)  # [N, T, K]
+    log_r = lj - jax.nn.logsumexp(lj, axis=-1, keepdims=True)
+    c = jnp.exp(jax.nn.logsumexp(log_r, axis=0) - jnp.log(n))  # [T, K]
+    c = jnp.where(gmm.active[None, :], c, 0.0)
+    mu0 = c @ gmm.means  # [T, D]
+    diff = gmm.means[None, :, :] - mu0[:, None, :]  # [T, K, D]
+    phi = jnp.einsum("tk,kde->tde", c, gmm.covs) + jnp.einsum("tk,tkd,tke->tde", c, diff, diff)
+    phi = symmetrise(phi)
     n_gmm = jnp.maximum(gmm.n_points, 1.0)
     strength = jnp.asarray(strength, points.dtype)
     m = jnp.full((t,), 1.0, points.dtype) * strength

@@ -49,14 +49,12 @@ Example:
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import solve_triangular
 
 from vicjax._checks import check_finite, check_shape
 from vicjax._linalg import robust_cholesky, symmetrise
@@ -113,13 +111,12 @@ class GMMFitInfo(NamedTuple):
 def _log_component_densities(means: jax.Array, chols: jax.Array, y: jax.Array) -> jax.Array:
     """``[N, K]`` ``log N(y_n | mu_k, L_k L_k^T)``; ``means [K,D]``, ``chols [K,D,D]``, ``y [N,D]``."""
     d = y.shape[-1]
-
-    def one(mu, chol):
-        z = solve_triangular(chol, (y - mu).T, lower=True)  # [D, N]
-        logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
-        return -0.5 * (jnp.sum(z * z, axis=0) + logdet + d * math.log(2.0 * math.pi))
-
-    return jax.vmap(one)(means, chols).T
+    diff = jnp.swapaxes(y[None, :, :] - means[:, None, :], -1, -2)  # [K, D, N]
+    # One batched triangular solve (lax's batched kernel: much faster on CPU than a
+    # vmapped jax.scipy solve_triangular).
+    z = jax.lax.linalg.triangular_solve(chols, diff, left_side=True, lower=True)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chols, axis1=-2, axis2=-1)), axis=-1)  # [K]
+    return (-0.5 * (jnp.sum(z * z, axis=1) + logdet[:, None] + d * math.log(2.0 * math.pi))).T
 
 
 def _log_joint(gmm: GMM, y: jax.Array) -> jax.Array:
@@ -234,10 +231,13 @@ def _init(y, w, key, num_clusters: int, num_active, cov_floor: float) -> GMM:
     centres = jnp.zeros((k_all,), jnp.int32).at[0].set(first)
     d2 = jnp.sum((z - z[first]) ** 2, axis=1)
     eps = float(jnp.finfo(y.dtype).eps)
+    tiny = float(jnp.finfo(y.dtype).tiny)
 
     def body(i, carry):
         centres, d2 = carry
-        idx = jax.random.categorical(keys[i], logw + jnp.log(d2 + eps)).astype(jnp.int32)
+        # D^2 sampling; the eps floor (relative to the spread) keeps duplicates drawable.
+        floor = eps * jnp.max(jnp.where(w > 0, d2, 0.0)) + tiny
+        idx = jax.random.categorical(keys[i], logw + jnp.log(d2 + floor)).astype(jnp.int32)
         centres = centres.at[i].set(idx)
         d2 = jnp.minimum(d2, jnp.sum((z - z[idx]) ** 2, axis=1))
         return centres, d2
@@ -315,6 +315,54 @@ def _shift(gmm: GMM, c: jax.Array) -> GMM:
     return gmm._replace(means=gmm.means + c)
 
 
+def _centred(data, weights):
+    """``(w [N], centre [D], y [N, D])``: weights (>= 0), weighted mean, centred points."""
+    w = jnp.ones(data.shape[:1], data.dtype) if weights is None else jnp.asarray(weights, data.dtype)
+    w = jnp.where(w > 0, w, 0.0)
+    centre, _ = _weighted_moments(jnp.where(w[:, None] > 0, data, 0.0), w)
+    # Masked rows are replaced by the centre: finite whatever the buffer holds there.
+    y = jnp.where(w[:, None] > 0, data - centre, 0.0)
+    return w, centre, y
+
+
+def gmm_refit_core(
+    data: jax.Array,
+    previous: GMM,
+    warm_start: jax.Array,
+    key: jax.Array,
+    weights: jax.Array | None = None,
+    num_active: int | jax.Array | None = None,
+    *,
+    max_iters: int = 100,
+    tol: float = 1e-5,
+    cov_floor: float = 1e-6,
+    reboot_threshold: float = 1e-4,
+) -> tuple[GMM, GMMFitInfo]:
+    """Refit with a traced choice of warm start or fresh seeding, in one EM loop (jit-able).
+
+    The step a training loop runs each iteration: EM starts from ``previous`` when
+    ``warm_start`` (a bool array) is true, else from a fresh k-means++ seeding with
+    ``key``; either way with ``K = previous.means.shape[0]`` clusters of which
+    ``num_active`` (default all) are used. Only one EM ``while_loop`` is compiled.
+
+    Args:
+      data: ``[N, D]`` points; weights: optional ``[N]`` (mask); others as ``gmm_fit``.
+
+    Returns:
+      ``(gmm, info)`` as ``gmm_fit``.
+    """
+    k = previous.means.shape[0]
+    na = k if num_active is None else num_active
+    w, centre, y = _centred(data, weights)
+    fresh = _init(y, w, key, k, na, cov_floor)
+    act = jnp.arange(k) < na
+    warm = _shift(previous, -centre)
+    warm = warm._replace(log_weights=jnp.where(act, warm.log_weights, -jnp.inf))
+    gmm0 = jax.tree.map(lambda a, b: jnp.where(warm_start, a, b), warm, fresh)
+    gmm, info = _em(y, w, gmm0, max_iters, tol, cov_floor, reboot_threshold)
+    return _shift(gmm, centre)._replace(n_points=jnp.sum(w)), info
+
+
 def gmm_fit_core(
     data: jax.Array,
     init: GMM | int,
@@ -332,11 +380,7 @@ def gmm_fit_core(
     Same arguments and results as ``gmm_fit``; ``init`` (when an int) and the keyword
     hyperparameters must be static.
     """
-    w = jnp.ones(data.shape[:1], data.dtype) if weights is None else jnp.asarray(weights, data.dtype)
-    w = jnp.where(w > 0, w, 0.0)
-    centre, _ = _weighted_moments(jnp.where(w[:, None] > 0, data, 0.0), w)
-    # Masked rows are replaced by the centre: finite whatever the buffer holds there.
-    y = jnp.where(w[:, None] > 0, data - centre, 0.0)
+    w, centre, y = _centred(data, weights)
     if isinstance(init, (int, np.integer)):
         if key is None:
             raise ValueError("gmm_fit: a fresh fit (init = number of clusters) needs a PRNG key")
@@ -440,5 +484,6 @@ __all__ = [
     "gmm_fit_core",
     "gmm_log_likelihood",
     "gmm_mixture_moments",
+    "gmm_refit_core",
     "gmm_responsibilities",
 ]
