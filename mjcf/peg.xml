@@ -63,8 +63,9 @@
                           <body name="held" pos="0 0 0.16" gravcomp="1">
                             <inertial pos="0 0 -0.03" mass="0.03" diaginertia="9e-06 9e-06 3e-07"/>
                             <site name="part_tip" pos="0 0 0" size="0.003" group="3"/>
-                            <geom name="peg_tip0" type="box" size="0.00461939766 0.00461939766 0.0025" pos="0 0 -0.0025" rgba=".8 .7 .2 1"/>
-                            <geom name="peg_tip1" type="box" size="0.00461939766 0.00461939766 0.0025" pos="0 0 -0.0025" quat="0.923879533 0 0 0.382683432" rgba=".8 .7 .2 1"/>
+                            <geom name="peg_spoke0" type="capsule" fromto="-0.0046 -0 -0.0004 0.0046 0 -0.0004" size="0.0004" rgba=".8 .7 .2 1"/>
+                            <geom name="peg_spoke1" type="capsule" fromto="-0.0023 -0.00398371686 -0.0004 0.0023 0.00398371686 -0.0004" size="0.0004" rgba=".8 .7 .2 1"/>
+                            <geom name="peg_spoke2" type="capsule" fromto="0.0023 -0.00398371686 -0.0004 -0.0023 0.00398371686 -0.0004" size="0.0004" rgba=".8 .7 .2 1"/>
                             <geom name="peg_shank" type="capsule" fromto="0 0 -0.005 0 0 -0.06" size="0.005" rgba=".8 .7 .2 1"/>
                           </body>
                         </body>
@@ -80,33 +81,45 @@
     </body>
   </worldbody>
   <contact>
-    <pair geom1="peg_tip0" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore4" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore5" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore6" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore7" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore8" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore9" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore10" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip0" geom2="bore11" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore4" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore5" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore6" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore7" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore8" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore9" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore10" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_tip1" geom2="bore11" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="peg_shank" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore4" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore5" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore6" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore7" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore8" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore9" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore10" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke0" geom2="bore11" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore4" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore5" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore6" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore7" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore8" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore9" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore10" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke1" geom2="bore11" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore4" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore5" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore6" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore7" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore8" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore9" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore10" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="peg_spoke2" geom2="bore11" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="peg_shank" geom2="bore0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="peg_shank" geom2="bore1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="peg_shank" geom2="bore2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>

@@ -8,8 +8,8 @@ boxes is error-prone, so the geometry lives here, as functions the other tasks r
   limits, armature, damping, friction loss), the wrist F/T sensor body, the gripper and a
   ``held`` body that carries the held part's collision geoms (rigidly welded: no joint).
 - :func:`ring_of_boxes` — a bore (hole) or an outer ring as ``n`` boxes around an axis.
-- :func:`octagon_peg` — a round peg: a capsule for the shank and two 45-degree-rotated
-  boxes forming a flat octagonal tip (no rounded end that would act as a chamfer).
+- :func:`spoke_peg` — a round peg from capsules: the shank and a flat tip of horizontal
+  capsule spokes (no rounded end that would act as a chamfer).
 - :func:`scene_xml` — ``<mujoco>`` wrapper with the physics options and explicit
   contact ``<pair>``s (every geom has ``contype = conaffinity = 0``; only listed pairs
   collide, so the collision cost is exactly the listed pairs).
@@ -154,30 +154,59 @@ def arm_xml(part: HeldPart) -> str:
     return "\n".join(lines)
 
 
-def octagon_peg(radius: float, length: float, tip_height: float | None = None, prefix: str = "peg", **attrs) -> list[str]:
-    """A round, chamfer-free peg of ``radius`` and ``length`` built from primitives.
+def spoke_peg(radius: float, length: float, n_spokes: int = 3, spoke_radius: float = 0.0004,
+              prefix: str = "peg", **attrs) -> list[str]:
+    """A round, chamfer-free peg of ``radius`` and ``length``, capsules only.
 
-    The peg's tip centre is the body origin and the peg extends towards the gripper along
-    -z (the held body's z axis points away from the gripper). Geoms:
-    ``{prefix}_tip0``/``{prefix}_tip1``: two boxes rotated 45 degrees about the axis, an
-    octagonal prism of circumradius ``radius`` (flats at ``radius cos(22.5 deg)``) from
-    the tip up to ``tip_height`` (default ``radius``); ``{prefix}_shank``: a capsule of
-    ``radius`` whose lower hemisphere is buried in the octagon, so the outer profile has no
-    rounded (chamfer-like) end. Circumradius ``radius`` means the peg never exceeds its
-    nominal radius; the flat tip rests on a surface like a real chamfer-free peg.
+    The body origin is the tip centre; the peg extends along -z (towards the gripper).
+    Geoms: ``{prefix}_spoke0..`` — ``n_spokes`` horizontal capsules of radius
+    ``spoke_radius`` through the axis (ends every ``180 / n_spokes`` degrees, reaching
+    exactly ``radius``), their undersides forming the flat tip face at z = 0;
+    ``{prefix}_shank`` — a capsule of ``radius`` whose lower hemisphere ends on the tip
+    plane. Resting on a rim, the spoke ends catch it whenever the peg is more than about
+    0.12 mm (3 spokes, 10 mm peg, 0.1 mm radial clearance) off the bore axis, so the
+    shank's round end never acts as a chamfer; only the spokes' end caps round the tip's
+    edge (by ``spoke_radius``). Capsule-box pairs are ~5x cheaper in MJX than box-box.
+    """
+    rho = spoke_radius
+    half = radius - rho
+    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+    out = []
+    for i in range(n_spokes):
+        a = math.pi * i / n_spokes
+        c, s = half * math.cos(a), half * math.sin(a)
+        out.append(f'<geom name="{prefix}_spoke{i}" type="capsule" fromto="{-c:.9g} {-s:.9g} {-rho:.9g} '
+                   f'{c:.9g} {s:.9g} {-rho:.9g}" size="{rho:.9g}" {extra}/>')
+    out.append(f'<geom name="{prefix}_shank" type="capsule" fromto="0 0 {-radius:.9g} 0 0 {-length:.9g}" '
+               f'size="{radius:.9g}" {extra}/>')
+    return out
+
+
+def octagon_peg(radius: float, length: float, tip_height: float | None = None, prefix: str = "peg",
+                **attrs) -> list[str]:
+    """A round peg with a flat regular-octagon tip (boxes) and a capsule shank.
+
+    The body origin is the tip centre; the peg extends along -z. Geoms
+    ``{prefix}_tip0..3``: four boxes ``w x w tan(22.5 deg)`` (``w = radius cos(22.5 deg)``)
+    rotated 0/45/90/135 degrees about the axis, whose union is exactly the regular octagon
+    of circumradius ``radius``, from the tip to ``tip_height`` (default ``radius``);
+    ``{prefix}_shank``: a capsule of ``radius`` with its lower hemisphere buried in the
+    octagon prism. (Earlier versions used two w x w squares, whose union is an 8-pointed
+    star reaching 1.31 radius: fixed.) Box-box pairs are ~5x costlier in MJX than
+    capsule-box: prefer :func:`spoke_peg` where it does the job.
     """
     h = radius if tip_height is None else tip_height
     w = radius * math.cos(math.pi / 8)  # octagon apothem
+    s = w * math.tan(math.pi / 8)  # half side
     extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
-    q45 = _f(_quat((0, 0, math.pi / 4)))
-    return [
-        f'<geom name="{prefix}_tip0" type="box" size="{w:.9g} {w:.9g} {h / 2:.9g}" '
-        f'pos="0 0 {-h / 2:.9g}" {extra}/>',
-        f'<geom name="{prefix}_tip1" type="box" size="{w:.9g} {w:.9g} {h / 2:.9g}" pos="0 0 {-h / 2:.9g}" '
-        f'quat="{q45}" {extra}/>',
-        f'<geom name="{prefix}_shank" type="capsule" fromto="0 0 {-radius:.9g} 0 0 {-length:.9g}" '
-        f'size="{radius:.9g}" {extra}/>',
+    out = [
+        f'<geom name="{prefix}_tip{i}" type="box" size="{w:.9g} {s:.9g} {h / 2:.9g}" pos="0 0 {-h / 2:.9g}" '
+        f'quat="{_f(_quat((0, 0, i * math.pi / 4)))}" {extra}/>'
+        for i in range(4)
     ]
+    out.append(f'<geom name="{prefix}_shank" type="capsule" fromto="0 0 {-radius:.9g} 0 0 {-length:.9g}" '
+               f'size="{radius:.9g}" {extra}/>')
+    return out
 
 
 def ring_of_boxes(prefix: str, apothem: float, thickness: float, z0: float, z1: float, n: int = 12,
@@ -259,6 +288,8 @@ PEG = dict(
     hole_depth=0.02,
     boss_thickness=0.01,  # radial wall thickness of the bore ring
     n_boxes=12,
+    n_spokes=3,
+    spoke_radius=0.0004,
     plate_size=(0.08, 0.08, 0.005),  # half sizes of the base plate box
     plate_pos=(0.55, 0.16, TABLE_Z + 0.005),  # nominal base plate centre (world)
     timestep=0.002,
@@ -271,6 +302,9 @@ PEG = dict(
 def peg_xml(p: dict = PEG) -> str:
     """Task 1 ``peg``: a 10 mm round peg into a 12-box bore standing on a base plate.
 
+    (The bore is a boss: 12 boxes standing on the plate, so the peg's tip meets the
+    boss's top face when off the hole and the plate's top face at the bottom of the hole.)
+
     Body ``plate`` (static, pose = the task parameter) holds the base plate box
     ``plate_top`` (its top face is the hole's bottom) and the bore ring ``bore0..`` from
     the plate top up by ``hole_depth``. Sites ``goal`` (the bore's entrance centre, z up
@@ -282,7 +316,7 @@ def peg_xml(p: dict = PEG) -> str:
     depth = p["hole_depth"]
     peg_col = dict(rgba=".8 .7 .2 1")
     part = HeldPart(
-        geoms=octagon_peg(r, p["length"], **peg_col),
+        geoms=spoke_peg(r, p["length"], n_spokes=p["n_spokes"], spoke_radius=p["spoke_radius"], **peg_col),
         grip_length=p["length"],
         mass=p["mass"],
     )
@@ -295,9 +329,10 @@ def peg_xml(p: dict = PEG) -> str:
         f'  <site name="hole_bottom" pos="0 0 {hz}" size="0.003" group="3"/>',
         "</body>",
     ]
-    peg_geoms = ["peg_tip0", "peg_tip1", "peg_shank"]
-    work = ["plate_top"] + [f"bore{i}" for i in range(p["n_boxes"])]
-    pairs = [(a, b) for a in peg_geoms for b in work]
+    bore = [f"bore{i}" for i in range(p["n_boxes"])]
+    spokes = [f"peg_spoke{i}" for i in range(p["n_spokes"])]
+    # The tip (spokes) meets the bore's rim, walls and bottom; the shank only the walls.
+    pairs = [(a, b) for a in spokes for b in ["plate_top"] + bore] + [("peg_shank", b) for b in bore]
     contact = dict(friction=p["friction"], solref=p["solref"], solimp=p["solimp"])
     return scene_xml("vicjax_peg", part, world, pairs, timestep=p["timestep"], contact=contact)
 

@@ -59,7 +59,7 @@ class TaskSpec:
     goal_offset_std: float = 0.0003
     grasp_pos_std: float = 0.0002
     grasp_rot_std_deg: float = 0.2
-    q0_std: float = 0.002
+    q0_std: float = 0.0005
     rest_posture: tuple = (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, 3.3161)
 
 

@@ -1,0 +1,478 @@
+"""The MJX environment of the env/policy contract: batched rollouts of one task.
+
+State of the paper (``x``, ``dX = 32``)::
+
+    x = [q (7), qd (7), p0, p1, p2 (9), v0, v1, v2 (9)]
+
+``q, qd``: arm joint angles/velocities; ``p0`` the tool-centre point (nominal tip of the
+held part, from the arm's kinematics: the grasp offset is invisible to it, as on the real
+robot), ``p1 = p0 + r x_tool``, ``p2 = p0 + r y_tool`` (``r = POINT_OFFSET``): three
+points defining the tool plane; ``v_i = J_i(q) qd`` their velocities. The augmented state
+appends the filtered F/T reading: ``[x, f]`` (``dX = 38``).
+
+F/T reading ``f [6] = [Fx, Fy, Fz, Mx, My, Mz]``: the wrench the tool (the sensor's child
+subtree: sensor body, gripper, part) applies to the environment, in the sensor frame
+(z along the tool axis, away from the arm), moments about the sensor origin, with the
+tool's own weight biased out; averaged over the control period, plus the paper's noise
+(std ``FT_NOISE_STD``), through a first-order low-pass filter
+``f_{t+1} = f_t + a (f_meas - f_t)``, ``a = dt / (tau_f + dt)``, whose state is carried
+through the rollout. In static contact ``f[:3] = R_sensor^T F_tip``.
+
+Timing: the policy acts at ``1 / dt_control`` (20 Hz); each control step is
+``n_substeps`` MJX physics steps (``dt_control / timestep``: 25 x 2 ms), the controller's
+torque law evaluated at every substep with the held action.
+
+Trial variation (all from the rollout key, per sample): initial joint offsets
+``N(0, q0_std)``; grasp offset of the part in the gripper ``N(0, grasp_pos_std)`` (x, y,
+z) and ``N(0, grasp_rot_std_deg)`` (about x, y, z); the goal's true position off
+nominal ``N(0, goal_offset_std)`` in x, y; F/T noise; the policy's ``eps ~ N(0, I)``
+scaled by ``noise_scale``. The grasp offset and goal error are applied by vmapping over
+per-sample copies of ``model.body_pos`` / ``model.body_quat``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from vicjax import control as ctl
+from vicjax._checks import check_shape
+from vicjax.sim.tasks import Task, load_task
+from vicjax.types import Samples
+
+POINT_OFFSET = 0.05  # m, distance of p1, p2 from the tool-centre point
+FT_NOISE_STD = (2.0, 2.0, 0.5, 0.5, 0.5, 0.1)  # Fx, Fy (N); Fz (N); Mx, My (N m); Mz (N m)
+GRAVITY = np.array([0.0, 0.0, -9.81])
+# Tool orientation at the goal, in the goal frame: tool z = -goal z (pointing into the
+# goal), tool x = goal y, tool y = goal x (the Sawyer's neutral wrist orientation).
+TOOL_IN_GOAL = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+class Condition(NamedTuple):
+    """One initial condition (leaves stack along a leading axis for vmapping).
+
+    Attributes:
+      plate_offset: ``[3]`` offset of the work body (base plate) from its nominal pose (m).
+      q0: ``[7]`` nominal initial joint angles (IK of the start pose).
+      q_star: ``[7]`` IK joint angles of the target end-effector pose (the goal).
+      points_target: ``[9]`` the three tool points at the target pose.
+    """
+
+    plate_offset: jax.Array
+    q0: jax.Array
+    q_star: jax.Array
+    points_target: jax.Array
+
+
+class RolloutInfo(NamedTuple):
+    """Diagnostics of a batch of rollouts (not part of the contract).
+
+    Attributes:
+      tip_local: ``[N, T+1, 3]`` true part tip in the true goal frame (z up along the goal
+        axis; depth = -z), at the start of each control step and at the end.
+      tilt_deg: ``[N, T+1]`` angle between the part axis and the goal axis.
+      min_dist: ``[N, T]`` most negative contact distance (penetration, m) over each control
+        step's substeps (positive when nothing touches).
+      final_qpos: ``[N, nq]``.
+    """
+
+    tip_local: jax.Array
+    tilt_deg: jax.Array
+    min_dist: jax.Array
+    final_qpos: jax.Array
+
+
+PolicyFn = Callable[[Any, jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+# --------------------------------------------------------------------------------------
+# Inverse kinematics (host, native MuJoCo): run once per condition, outside jit.
+# --------------------------------------------------------------------------------------
+def ik(task: Task, pos: np.ndarray, rot: np.ndarray, q_init=None, *, plate_offset=(0.0, 0.0, 0.0),
+       iters: int = 200, tol: float = 1e-9) -> np.ndarray:
+    """Joint angles placing the tool-centre point at ``pos`` with orientation ``rot``.
+
+    Damped least squares on the 6-D pose error with a null-space pull towards the task's
+    rest posture, within the joint ranges (native MuJoCo, float64).
+
+    Args:
+      task: the task (its ``mj_model``).
+      pos: ``[3]`` target position of site ``tcp`` (world).
+      rot: ``[3, 3]`` target orientation of site ``tcp`` (world).
+      q_init: ``[7]`` start (default: the rest posture).
+      plate_offset: unused by the arm's kinematics; accepted for symmetry.
+
+    Returns:
+      ``[7]`` joint angles (float64).
+
+    Raises:
+      RuntimeError: when the residual stays above 1e-6 m / rad (pose out of reach).
+    """
+    del plate_offset
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    rest = np.asarray(task.spec.rest_posture, float)
+    q = rest.copy() if q_init is None else np.asarray(q_init, float).copy()
+    qa = np.array(task.qpos_adr)
+    da = np.array(task.dof_adr)
+    lo, hi = m.jnt_range[: len(qa)].T
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    err = np.inf
+    for _ in range(iters):
+        d.qpos[qa] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        R = d.site_xmat[task.tcp_site].reshape(3, 3)
+        e_p = pos - d.site_xpos[task.tcp_site]
+        e_r = 0.5 * sum(np.cross(R[:, i], rot[:, i]) for i in range(3))
+        e = np.concatenate([e_p, e_r])
+        err = np.abs(e).max()
+        if err < tol:
+            break
+        mujoco.mj_jacSite(m, d, jp, jr, task.tcp_site)
+        J = np.concatenate([jp, jr])[:, da]
+        JJt = J @ J.T + 1e-8 * np.eye(6)
+        dq = J.T @ np.linalg.solve(JJt, e)
+        null = np.eye(7) - J.T @ np.linalg.solve(JJt, J)
+        dq = dq + null @ (0.1 * (rest - q))
+        q = np.clip(q + dq, lo, hi)
+    if err > 1e-6:
+        raise RuntimeError(f"ik: target pose not reached (residual {err:.2e}); pos={pos}")
+    return q
+
+
+def joint_inertia_diag(task: Task, q=None) -> np.ndarray:
+    """``[7]`` diagonal of the arm's joint-space inertia (armature included) at ``q`` (default: rest)."""
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[list(task.qpos_adr)] = task.spec.rest_posture if q is None else q
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, M, d.qM) if hasattr(d, "qM") else mujoco.mj_fullM(m, d, M)
+    return np.diag(M)[list(task.dof_adr)]
+
+
+def _host_site(task: Task, site: int, plate_offset) -> tuple[np.ndarray, np.ndarray]:
+    """World pose of a site of the (possibly offset) work body, native MuJoCo."""
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    saved = m.body_pos[task.work_body].copy()
+    try:
+        m.body_pos[task.work_body] = saved + np.asarray(plate_offset, float)
+        mujoco.mj_kinematics(m, d)
+        return d.site_xpos[site].copy(), d.site_xmat[site].reshape(3, 3).copy()
+    finally:
+        m.body_pos[task.work_body] = saved
+
+
+def tool_points(p0: np.ndarray, R: np.ndarray):
+    """The three tool points ``[9]`` from the tcp position ``[3]`` and orientation ``[3, 3]``."""
+    return np.concatenate([p0, p0 + POINT_OFFSET * R[:, 0], p0 + POINT_OFFSET * R[:, 1]])
+
+
+# --------------------------------------------------------------------------------------
+# The environment.
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class MJXEnv:
+    """Batched MJX rollouts of one task with one controller and state variant.
+
+    Hashable by identity, so it can be a static argument of ``jax.jit``.
+
+    Attributes:
+      task: the loaded :class:`vicjax.sim.Task`.
+      control: ``"opspace"`` (ours, 6-D wrench action, Eq. weak_hybrid), ``"torque"``
+        (7 joint torques), or ``"joint_pd"`` (kinematics only: 7-D joint reference).
+      augmented: append the filtered F/T reading to the state (``dX = 38``).
+      T: control steps per rollout.
+      dt_control: control period (s).
+      ft_filter_tau: time constant of the F/T low-pass filter (s).
+      ft_noise_std: ``[6]`` F/T noise std.
+      gains: controller gains (:class:`vicjax.control.WeakHybridGains` or
+        :class:`vicjax.control.JointPDGains`; ``None`` = defaults).
+    """
+
+    task: Task
+    control: str = "opspace"
+    augmented: bool = False
+    T: int = 100
+    dt_control: float = 0.05
+    ft_filter_tau: float = 0.05
+    ft_noise_std: tuple = FT_NOISE_STD
+    gains: Any = None
+
+    def __post_init__(self):
+        if self.control not in ctl.CONTROLLERS:
+            raise ValueError(f"unknown controller {self.control!r}; known: {', '.join(ctl.CONTROLLERS)}")
+        n = self.dt_control / float(self.task.mj_model.opt.timestep)
+        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+            raise ValueError(f"dt_control={self.dt_control} is not a multiple of the physics step "
+                             f"{self.task.mj_model.opt.timestep}")
+        if self.T < 1:
+            raise ValueError(f"T must be >= 1, got {self.T}")
+        if self.gains is None:
+            object.__setattr__(self, "gains", ctl.default_gains(self.control, joint_inertia_diag(self.task)))
+
+    # ---- sizes and indices ----
+    @property
+    def dX(self) -> int:
+        return 38 if self.augmented else 32
+
+    @property
+    def dU(self) -> int:
+        return ctl.ACTION_DIM[self.control]
+
+    @property
+    def n_substeps(self) -> int:
+        return int(round(self.dt_control / float(self.task.mj_model.opt.timestep)))
+
+    @property
+    def point_index(self) -> tuple:
+        """Where the three tool points ``[9]`` sit in ``x``."""
+        return tuple(range(14, 23))
+
+    @property
+    def velocity_index(self) -> tuple:
+        """Where the three points' velocities ``[9]`` sit in ``x``."""
+        return tuple(range(23, 32))
+
+    @functools.cached_property
+    def arm(self) -> ctl.ArmIndex:
+        return ctl.ArmIndex.from_task(self.task)
+
+    # ---- conditions ----
+    def make_condition(self, plate_offset=(0.0, 0.0, 0.0)) -> Condition:
+        """A :class:`Condition` for the work body moved by ``plate_offset [3]`` (m).
+
+        Runs IK on the host (native MuJoCo) for the start pose (tip ``start_height``
+        above the goal) and the target pose (tip ``goal_depth`` below the goal entrance).
+        """
+        off = np.asarray(plate_offset, float)
+        check_shape("plate_offset", off, (3,))
+        gp, gR = _host_site(self.task, self.task.goal_site, off)
+        R = gR @ TOOL_IN_GOAL
+        axis = gR[:, 2]
+        q_star = ik(self.task, gp - self.task.spec.goal_depth * axis, R)
+        q0 = ik(self.task, gp + self.task.spec.start_height * axis, R, q_init=q_star)
+        pts = tool_points(gp - self.task.spec.goal_depth * axis, R)
+        f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+        return Condition(f32(off), f32(q0), f32(q_star), f32(pts))
+
+    @functools.cached_property
+    def _default_condition(self) -> Condition:
+        return self.make_condition()
+
+    def default_condition(self) -> Condition:
+        """The nominal condition: base plate at its nominal pose."""
+        return self._default_condition
+
+    def target_x_for(self, cond: Condition) -> jax.Array:
+        """``[dX]`` the state at the goal of ``cond``: ``q*``, zero velocities, target points."""
+        z = jnp.zeros((7,), jnp.float32)
+        parts = [cond.q_star, z, cond.points_target, jnp.zeros((9,), jnp.float32)]
+        if self.augmented:
+            parts.append(jnp.zeros((6,), jnp.float32))
+        return jnp.concatenate(parts, axis=-1)
+
+    @property
+    def target_x(self) -> jax.Array:
+        """``[dX]`` the goal state of the default condition."""
+        return self.target_x_for(self.default_condition())
+
+    def x0_mean(self, cond: Condition) -> jax.Array:
+        """``[dX]`` nominal initial state of ``cond`` (arm at rest at ``q0``)."""
+        return self.observe(self._initial_data(self.task.model, cond.q0), jnp.zeros(6))
+
+    # ---- state and sensing ----
+    def observe(self, data: mjx.Data, ft: jax.Array) -> jax.Array:
+        """``[dX]`` state from fresh MJX data (kinematics + com_pos) and the filtered F/T ``[6]``."""
+        q, qd = ctl.arm_state(data, self.arm)
+        p0 = data.site_xpos[self.task.tcp_site]
+        R = data.site_xmat[self.task.tcp_site]
+        pts = [p0, p0 + POINT_OFFSET * R[:, 0], p0 + POINT_OFFSET * R[:, 1]]
+        vel = [ctl.point_jacobian(data, p, self.arm)[0] @ qd for p in pts]
+        parts = [q, qd, *pts, *vel]
+        if self.augmented:
+            parts.append(ft)
+        return jnp.concatenate(parts)
+
+    def point_jacobians(self, data: mjx.Data) -> jax.Array:
+        """``[9, 7]`` Jacobian of the three tool points w.r.t. the arm joints (``dp = J dq``)."""
+        p0 = data.site_xpos[self.task.tcp_site]
+        R = data.site_xmat[self.task.tcp_site]
+        pts = [p0, p0 + POINT_OFFSET * R[:, 0], p0 + POINT_OFFSET * R[:, 1]]
+        return jnp.concatenate([ctl.point_jacobian(data, p, self.arm)[0] for p in pts], axis=0)
+
+    def ft_reading(self, model: mjx.Model, data: mjx.Data) -> jax.Array:
+        """``[6]`` noise-free, weight-biased F/T reading (see module docstring)."""
+        raw = data.sensordata[self.task.ft_adr: self.task.ft_adr + 6]
+        R = data.site_xmat[self.task.ft_site]
+        mg = model.body_subtreemass[self.task.ft_body] * jnp.asarray(GRAVITY, raw.dtype)
+        lever = data.subtree_com[self.task.ft_body] - data.site_xpos[self.task.ft_site]
+        return jnp.concatenate([raw[:3] + R.T @ mg, raw[3:] + R.T @ jnp.cross(lever, mg)])
+
+    # ---- simulation ----
+    def _initial_data(self, model: mjx.Model, q0: jax.Array) -> mjx.Data:
+        d = mjx.make_data(model)
+        qpos = d.qpos.at[jnp.array(self.task.qpos_adr)].set(q0.astype(d.qpos.dtype))
+        # Position-dependent quantities only (what observe() and the controllers read);
+        # mjx.step runs the full forward pass itself.
+        return mjx.com_pos(model, mjx.kinematics(model, d.replace(qpos=qpos)))
+
+    def _trial_model(self, key: jax.Array, cond: Condition) -> tuple[mjx.Model, jax.Array]:
+        """Per-trial model (goal error, grasp offset) and initial joint angles."""
+        s = self.task.spec
+        m = self.task.model
+        kg, kp, kr, kq = jax.random.split(key, 4)
+        goal_err = jnp.concatenate([s.goal_offset_std * jax.random.normal(kg, (2,)), jnp.zeros(1)])
+        body_pos = m.body_pos.at[self.task.work_body].add(cond.plate_offset + goal_err)
+        body_pos = body_pos.at[self.task.held_body].add(s.grasp_pos_std * jax.random.normal(kp, (3,)))
+        rv = jnp.deg2rad(s.grasp_rot_std_deg) * jax.random.normal(kr, (3,))
+        dquat = _axis_angle_quat(rv)
+        body_quat = m.body_quat.at[self.task.held_body].set(
+            _quat_mul(m.body_quat[self.task.held_body], dquat))
+        q0 = cond.q0 + s.q0_std * jax.random.normal(kq, (7,))
+        return m.replace(body_pos=body_pos, body_quat=body_quat), q0
+
+    def _tip_in_goal(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
+        gp = data.site_xpos[self.task.goal_site]
+        gR = data.site_xmat[self.task.goal_site]
+        tip = gR.T @ (data.site_xpos[self.task.part_tip_site] - gp)
+        part_axis = data.xmat[self.task.held_body][:, 2]  # points into the goal when aligned
+        cos = jnp.clip(-part_axis @ gR[:, 2], -1.0, 1.0)
+        return tip, jnp.rad2deg(jnp.arccos(cos))
+
+    def success(self, tip_local: jax.Array, tilt_deg: jax.Array) -> jax.Array:
+        """Task success from the final true tip position in the goal frame ``[..., 3]`` and tilt."""
+        s = self.task.spec
+        depth = -tip_local[..., 2]
+        lateral = jnp.linalg.norm(tip_local[..., :2], axis=-1)
+        return (depth >= s.success_depth) & (lateral <= s.success_lateral) & (tilt_deg <= s.success_tilt_deg)
+
+    def _single(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale):
+        k_model, k_sense, k_eps = jax.random.split(key, 3)
+        model, q0 = self._trial_model(k_model, cond)
+        d = self._initial_data(model, q0)
+        alpha = self.dt_control / (self.ft_filter_tau + self.dt_control)
+        std = jnp.asarray(self.ft_noise_std, jnp.float32)
+        sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std
+        eps_all = jax.random.normal(k_eps, (self.T, self.dU)) * noise_scale
+        arm, control, gains = self.arm, self.control, self.gains
+
+        def control_step(carry, inp):
+            d, ft = carry
+            t, noise_t, eps_t = inp
+            x = self.observe(d, ft)
+            tip, tilt = self._tip_in_goal(d)
+            u = policy_fn(params, x, ft, t, eps_t)
+
+            def substep(c, _):
+                d, ft_sum, mind = c
+                tau = ctl.command(control, d, u, cond.q_star, arm, gains)
+                d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
+                dist = d._impl.contact.dist
+                if dist.size:
+                    mind = jnp.minimum(mind, jnp.min(dist))
+                return (d, ft_sum + self.ft_reading(model, d), mind), None
+
+            init = (d, jnp.zeros(6, d.qpos.dtype), jnp.asarray(1.0, d.qpos.dtype))
+            (d, ft_sum, mind), _ = jax.lax.scan(substep, init, None, length=self.n_substeps)
+            d = mjx.com_pos(model, mjx.kinematics(model, d))
+            meas = ft_sum / self.n_substeps + noise_t
+            ft_next = ft + alpha * (meas - ft)
+            return (d, ft_next), (x, u, ft, tip, tilt, mind)
+
+        (d, _), (xs, us, fts, tips, tilts, minds) = jax.lax.scan(
+            control_step, (d, jnp.zeros(6)), (jnp.arange(self.T, dtype=jnp.int32), sense_noise, eps_all))
+        tip_f, tilt_f = self._tip_in_goal(d)
+        samples = Samples(x=xs, u=us, ft=fts, success=self.success(tip_f, tilt_f))
+        info = RolloutInfo(
+            tip_local=jnp.concatenate([tips, tip_f[None]]),
+            tilt_deg=jnp.concatenate([tilts, tilt_f[None]]),
+            min_dist=minds,
+            final_qpos=d.qpos,
+        )
+        return samples, info
+
+    def _check(self, key, num_samples, cond):
+        if not isinstance(num_samples, (int, np.integer)) or num_samples < 1:
+            raise ValueError(f"num_samples must be a positive int, got {num_samples!r}")
+        check_shape("cond.plate_offset", cond.plate_offset, (3,))
+        check_shape("cond.q0", cond.q0, (7,))
+        check_shape("cond.q_star", cond.q_star, (7,))
+        check_shape("cond.points_target", cond.points_target, (9,))
+
+    def rollout_info(self, policy_fn: PolicyFn, params, key: jax.Array, num_samples: int, cond: Condition,
+                     noise_scale=1.0) -> tuple[Samples, RolloutInfo]:
+        """:meth:`rollout` plus :class:`RolloutInfo` diagnostics (same randomness)."""
+        self._check(key, num_samples, cond)
+        keys = jax.random.split(key, num_samples)
+        ns = jnp.asarray(noise_scale, jnp.float32)
+        return jax.vmap(lambda k: self._single(policy_fn, params, k, cond, ns))(keys)
+
+    def rollout(self, policy_fn: PolicyFn, params, key: jax.Array, num_samples: int, cond: Condition,
+                noise_scale=1.0) -> Samples:
+        """``num_samples`` rollouts of ``policy_fn`` from condition ``cond``.
+
+        Pure and jittable (``policy_fn`` and ``num_samples`` static), deterministic in
+        ``key``.
+
+        Args:
+          policy_fn: ``(params, x_t [dX], ft_t [6], t int32, eps_t [dU]) -> u_t [dU]``.
+          params: the policy's pytree.
+          key: PRNG key; all trial randomisation is drawn from it.
+          num_samples: N.
+          cond: a :class:`Condition`.
+          noise_scale: multiplies the policy's ``eps ~ N(0, I)`` (0 = mean action).
+
+        Returns:
+          :class:`vicjax.types.Samples` with ``x [N, T, dX]``, ``u [N, T, dU]``,
+          ``ft [N, T, 6]`` (the filtered reading the policy saw at t), ``success [N]``.
+        """
+        return self.rollout_info(policy_fn, params, key, num_samples, cond, noise_scale)[0]
+
+
+def _axis_angle_quat(rv: jax.Array) -> jax.Array:
+    angle = jnp.linalg.norm(rv)
+    axis = rv / jnp.maximum(angle, 1e-12)
+    return jnp.concatenate([jnp.cos(angle / 2)[None], jnp.sin(angle / 2) * axis])
+
+
+def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.stack([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])
+
+
+def make_env(task: str | Task = "peg", control: str = "opspace", state: str = "plain", **kwargs) -> MJXEnv:
+    """Build an :class:`MJXEnv` by names.
+
+    Args:
+      task: a task name (loaded with :func:`vicjax.sim.load_task`) or a loaded Task.
+      control: ``"opspace"`` | ``"torque"`` | ``"joint_pd"``.
+      state: ``"plain"`` (dX 32) | ``"augmented"`` (dX 38).
+      **kwargs: further :class:`MJXEnv` fields (T, dt_control, gains, ...).
+    """
+    if state not in ("plain", "augmented"):
+        raise ValueError(f"state must be 'plain' or 'augmented', got {state!r}")
+    if isinstance(task, str):
+        task = load_task(task)
+    return MJXEnv(task=task, control=control, augmented=(state == "augmented"), **kwargs)
+
+
+def with_options(env: MJXEnv, **changes) -> MJXEnv:
+    """A copy of ``env`` with fields replaced (e.g. ``T=20``)."""
+    return dataclasses.replace(env, **changes)
