@@ -11,7 +11,8 @@ EM (Dempster, Laird & Rubin 1977), as the reference GPS code does it
 invalid (masked) rows can be fitted inside ``jit``:
 
 - E-step, in log space: ``log r_nk = log pi_k + log N(y_n | mu_k, Sigma_k) - logsumexp_k(.)``,
-  Gaussian log densities from Cholesky factors (triangular solves, no inverses).
+  Gaussian log densities from Cholesky factors ``Sigma_k = L_k L_k^T`` (Mahalanobis terms
+  as ``|L_k^{-1} (y - mu_k)|^2``, log-determinants from ``diag L_k``).
 - M-step with point weights ``w_n``: ``N_k = sum_n w_n r_nk``, ``pi_k = N_k / sum N_k``,
   ``mu_k = sum w r y / N_k``, ``Sigma_k`` the weighted *centred* scatter ``/ N_k`` plus
   ``cov_floor * I`` (the reference's 1e-6), symmetrised; should a Cholesky factor still
@@ -112,9 +113,13 @@ def _log_component_densities(means: jax.Array, chols: jax.Array, y: jax.Array) -
     """``[N, K]`` ``log N(y_n | mu_k, L_k L_k^T)``; ``means [K,D]``, ``chols [K,D,D]``, ``y [N,D]``."""
     d = y.shape[-1]
     diff = jnp.swapaxes(y[None, :, :] - means[:, None, :], -1, -2)  # [K, D, N]
-    # One batched triangular solve (lax's batched kernel: much faster on CPU than a
-    # vmapped jax.scipy solve_triangular).
-    z = jax.lax.linalg.triangular_solve(chols, diff, left_side=True, lower=True)
+    # z = L_k^{-1} (y - mu_k). The inverse *factor* L_k^{-1} (one [K, D, D] triangular
+    # solve against I; the "precision Cholesky" of scikit-learn's GaussianMixture) is then
+    # applied as a batched matmul: the same flops as a triangular solve with N right-hand
+    # sides, but GEMM, which XLA runs 4-20x faster on the CPU (measured, K=20, D=70, N=1980).
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=y.dtype), chols.shape)
+    chol_inv = jax.lax.linalg.triangular_solve(chols, eye, left_side=True, lower=True)
+    z = chol_inv @ diff
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chols, axis1=-2, axis2=-1)), axis=-1)  # [K]
     return (-0.5 * (jnp.sum(z * z, axis=1) + logdet[:, None] + d * math.log(2.0 * math.pi))).T
 
