@@ -365,3 +365,14 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match=r"prior.Phi"):
         bad = NIWPrior(jnp.zeros((4, 5)), jnp.zeros((4, 5, 4)), jnp.ones(4), jnp.ones(4))
         conditional_gaussian_fit(x[:, :4], u[:, :4], bad)
+
+
+def test_empty_buffer_inside_jit_leaves_prior_unchanged():
+    from vicjax.dynamics import _update_prior_jit  # the compiled function update_prior calls
+
+    buf = buffer_init(20, 10, 4, 2)  # sizes shared with the tests above (compile cache)
+    prior = dynamics_prior_init(buf)
+    out = _update_prior_jit(prior, buf, jax.random.key(0))
+    assert not bool(out.fitted)
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(prior)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -419,7 +419,9 @@ def update_prior_core(
     x0_mean = (mask @ x0) / cnt
     x0_var = (mask @ (x0 - x0_mean) ** 2) / cnt
     ll = info.log_likelihood[jnp.maximum(info.num_iters - 1, 0)] / jnp.maximum(jnp.sum(w), 1.0)
-    return DynamicsPrior(gmm, x0_mean, x0_var, prior.strength, jnp.asarray(True), info.num_iters, ll)
+    new = DynamicsPrior(gmm, x0_mean, x0_var, prior.strength, jnp.asarray(True), info.num_iters, ll)
+    # An empty buffer (possible only inside jit; update_prior raises) leaves the prior as it was.
+    return jax.tree.map(lambda a, b: jnp.where(buffer.count > 0, a, b), new, prior)
 
 
 _update_prior_jit = jax.jit(
@@ -458,6 +460,10 @@ def update_prior(
     """
     m, t, dx = buffer.x.shape
     d = 2 * dx + buffer.u.shape[-1]
+    if int(min_samples_per_cluster) < 1 or int(max_iters) < 1:
+        raise ValueError(
+            f"min_samples_per_cluster and max_iters must be >= 1, got {min_samples_per_cluster}, {max_iters}"
+        )
     check_shape("prior.gmm.means", prior.gmm.means, [None, d])
     check_shape("prior.x0_mean", prior.x0_mean, [dx])
     if not isinstance(buffer.count, jax.core.Tracer) and int(buffer.count) < 1:
