@@ -30,7 +30,28 @@ responsibilities of that step's ``N`` samples; ``mu0`` and ``Phi`` are its momen
 ``m = strength``, ``n0 = strength * (N_gmm - 2 - D) / N_gmm`` and ``Phi *= m``.
 
 Everything after the boundary checks is pure and jit-compatible, so a train step can
-do ``buffer_add -> update_prior -> fit_dynamics`` inside one ``jax.jit``.
+do ``buffer_add -> update_prior -> fit_dynamics`` inside one ``jax.jit``. The public
+functions check their arguments (shapes always, finiteness outside ``jit``) and call a
+jitted ``*_core`` twin; inside your own ``jit`` call the ``*_core`` functions directly::
+
+    buf = buffer_init(20, T, dX, dU)                  # last 20 rollouts
+    prior = dynamics_prior_init(buf)                  # K = 20 clusters (static)
+
+    @jax.jit
+    def dynamics_step(buf, prior, x, u, key):         # x [N, T, dX], u [N, T, dU]
+        buf = buffer_add_core(buf, x, u)
+        prior = update_prior_core(prior, buf, key)    # warm-started EM
+        return buf, prior, fit_dynamics_core(x, u, prior)
+
+The MDGPS policy linearisation (the reference's ``PolicyPriorGMM.fit``) reuses the
+pieces on ``[x_t, pi(o_t)]`` with its own GMM::
+
+    pts = jnp.concatenate([x, pol_mu], -1)            # [N, T, dX + dU]
+    prev_gmm = gmm_placeholder(K, dX + dU)          # or last iteration's fit (warm=True)
+    gmm, _ = gmm_refit_core(pts.reshape(-1, dX + dU), prev_gmm, warm, key)
+    niw = niw_prior_from_gmm(gmm, pts, strength)
+    fit = conditional_gaussian_core(x, pol_mu, niw, jnp.zeros(T).at[0].set(1e-8))
+    # pol_K = fit.F, pol_k = fit.f, pol_S = fit.cov + mean_n(pol_sig)
 
 Differences from the reference, all deliberate:
   - Initial state: ``x0_mean`` is the sample mean; ``x0_cov`` is the NIW posterior of
@@ -65,7 +86,7 @@ import numpy as np
 
 from vicjax._checks import check_finite, check_shape
 from vicjax._linalg import robust_cholesky, symmetrise
-from vicjax.gmm import GMM, _log_joint, gmm_refit_core
+from vicjax.gmm import GMM, _log_joint, gmm_placeholder, gmm_refit_core
 from vicjax.types import LinearGaussianDynamics
 
 # ------------------------------------------------------------------ NIW regression
@@ -378,10 +399,8 @@ def dynamics_prior_init(
     d = 2 * dx + du
     k = num_clusters_for(m, t, max_clusters, min_samples_per_cluster)
     dtype = buffer.x.dtype
-    eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), (k, d, d))
-    gmm = GMM(jnp.full((k,), -jnp.log(k), dtype), jnp.zeros((k, d), dtype), eye, eye, jnp.asarray(0.0, dtype))
     return DynamicsPrior(
-        gmm,
+        gmm_placeholder(k, d, dtype),
         jnp.zeros((dx,), dtype),
         jnp.ones((dx,), dtype),
         jnp.asarray(strength, dtype),

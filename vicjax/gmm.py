@@ -106,6 +106,33 @@ class GMMFitInfo(NamedTuple):
     converged: jax.Array
 
 
+def gmm_placeholder(num_clusters: int, dim: int, dtype=None) -> GMM:
+    """A GMM of the right shapes to carry in a train state before the first fit.
+
+    Uniform weights, zero means, identity covariances, ``n_points = 0``: the
+    ``previous`` argument of ``gmm_refit_core`` with ``warm_start=False``.
+
+    Args:
+      num_clusters: ``K`` (static).
+      dim: ``D``.
+      dtype: float dtype (default: JAX's default float).
+
+    Returns:
+      ``GMM`` with ``log_weights [K]``, ``means [K, D]``, ``covs``/``chols [K, D, D]``.
+    """
+    if int(num_clusters) < 1 or int(dim) < 1:
+        raise ValueError(f"num_clusters and dim must be >= 1, got {num_clusters}, {dim}")
+    dtype = jnp.zeros(()).dtype if dtype is None else dtype
+    eye = jnp.broadcast_to(jnp.eye(dim, dtype=dtype), (num_clusters, dim, dim))
+    return GMM(
+        jnp.full((num_clusters,), -math.log(num_clusters), dtype),
+        jnp.zeros((num_clusters, dim), dtype),
+        eye,
+        eye,
+        jnp.asarray(0.0, dtype),
+    )
+
+
 # --------------------------------------------------------------------------- densities
 
 
@@ -489,6 +516,7 @@ __all__ = [
     "gmm_fit_core",
     "gmm_log_likelihood",
     "gmm_mixture_moments",
+    "gmm_placeholder",
     "gmm_refit_core",
     "gmm_responsibilities",
 ]
