@@ -72,6 +72,25 @@ class Condition(NamedTuple):
     points_target: jax.Array
 
 
+class Variation(NamedTuple):
+    """Scales of the per-trial randomisation (scalars; traced, so changing them does not
+    recompile). Defaults come from the task's spec (:meth:`MJXEnv.default_variation`).
+
+    Attributes:
+      goal_offset_std: goal position error std in x, y (m).
+      grasp_pos_std: grasp position offset std (m).
+      grasp_rot_std_deg: grasp rotation offset std (deg).
+      q0_std: initial joint angle offset std (rad).
+      ft_noise: multiplies the F/T noise std (1 = the paper's).
+    """
+
+    goal_offset_std: jax.Array
+    grasp_pos_std: jax.Array
+    grasp_rot_std_deg: jax.Array
+    q0_std: jax.Array
+    ft_noise: jax.Array
+
+
 class RolloutInfo(NamedTuple):
     """Diagnostics of a batch of rollouts (not part of the contract).
 
@@ -288,8 +307,12 @@ class MJXEnv:
         return self.target_x_for(self.default_condition())
 
     def x0_mean(self, cond: Condition) -> jax.Array:
-        """``[dX]`` nominal initial state of ``cond`` (arm at rest at ``q0``)."""
-        return self.observe(self._initial_data(self.task.model, cond.q0), jnp.zeros(6))
+        """``[dX]`` nominal initial state of ``cond`` (arm at rest at ``q0``); jittable."""
+        return self._x0_fn(cond.q0)
+
+    @functools.cached_property
+    def _x0_fn(self):
+        return jax.jit(lambda q0: self.observe(self._initial_data(self.task.model, q0), jnp.zeros(6)))
 
     # ---- state and sensing ----
     def observe(self, data: mjx.Data, ft: jax.Array) -> jax.Array:
@@ -327,9 +350,18 @@ class MJXEnv:
         # mjx.step runs the full forward pass itself.
         return mjx.com_pos(model, mjx.kinematics(model, d.replace(qpos=qpos)))
 
-    def _trial_model(self, key: jax.Array, cond: Condition) -> tuple[mjx.Model, jax.Array]:
-        """Per-trial model (goal error, grasp offset) and initial joint angles."""
+    def default_variation(self) -> Variation:
+        """The task spec's randomisation scales (F/T noise at the paper's level)."""
         s = self.task.spec
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        return Variation(f(s.goal_offset_std), f(s.grasp_pos_std), f(s.grasp_rot_std_deg), f(s.q0_std), f(1.0))
+
+    def nominal_variation(self) -> Variation:
+        """No randomisation at all (nominal start, exact goal, perfect grasp, no F/T noise)."""
+        return Variation(*[jnp.zeros((), jnp.float32)] * 5)
+
+    def _trial_model(self, key: jax.Array, cond: Condition, s: Variation) -> tuple[mjx.Model, jax.Array]:
+        """Per-trial model (goal error, grasp offset) and initial joint angles."""
         m = self.task.model
         kg, kp, kr, kq = jax.random.split(key, 4)
         goal_err = jnp.concatenate([s.goal_offset_std * jax.random.normal(kg, (2,)), jnp.zeros(1)])
@@ -357,12 +389,12 @@ class MJXEnv:
         lateral = jnp.linalg.norm(tip_local[..., :2], axis=-1)
         return (depth >= s.success_depth) & (lateral <= s.success_lateral) & (tilt_deg <= s.success_tilt_deg)
 
-    def _single(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale):
+    def _single(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale, var: Variation):
         k_model, k_sense, k_eps = jax.random.split(key, 3)
-        model, q0 = self._trial_model(k_model, cond)
+        model, q0 = self._trial_model(k_model, cond, var)
         d = self._initial_data(model, q0)
         alpha = self.dt_control / (self.ft_filter_tau + self.dt_control)
-        std = jnp.asarray(self.ft_noise_std, jnp.float32)
+        std = jnp.asarray(self.ft_noise_std, jnp.float32) * var.ft_noise
         sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std
         eps_all = jax.random.normal(k_eps, (self.T, self.dU)) * noise_scale
         arm, control, gains = self.arm, self.control, self.gains
@@ -411,12 +443,17 @@ class MJXEnv:
         check_shape("cond.points_target", cond.points_target, (9,))
 
     def rollout_info(self, policy_fn: PolicyFn, params, key: jax.Array, num_samples: int, cond: Condition,
-                     noise_scale=1.0) -> tuple[Samples, RolloutInfo]:
-        """:meth:`rollout` plus :class:`RolloutInfo` diagnostics (same randomness)."""
+                     noise_scale=1.0, variation: Variation | None = None) -> tuple[Samples, RolloutInfo]:
+        """:meth:`rollout` plus :class:`RolloutInfo` diagnostics (same randomness).
+
+        ``variation`` overrides the randomisation scales (default
+        :meth:`default_variation`; :meth:`nominal_variation` switches it all off).
+        """
         self._check(key, num_samples, cond)
+        var = self.default_variation() if variation is None else variation
         keys = jax.random.split(key, num_samples)
         ns = jnp.asarray(noise_scale, jnp.float32)
-        return jax.vmap(lambda k: self._single(policy_fn, params, k, cond, ns))(keys)
+        return jax.vmap(lambda k: self._single(policy_fn, params, k, cond, ns, var))(keys)
 
     def rollout(self, policy_fn: PolicyFn, params, key: jax.Array, num_samples: int, cond: Condition,
                 noise_scale=1.0) -> Samples:

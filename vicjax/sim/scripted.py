@@ -87,9 +87,9 @@ def position_loop_wrench(env: MJXEnv, cond: Condition, depth: float = 0.0) -> np
     return np.linalg.lstsq(J.T, tau, rcond=None)[0]
 
 
-def spiral_search(env: MJXEnv, cond: Condition | None = None, *, press: float = 1.5, insert_force: float = 10.0,
-                  k_lat: float = 1500.0, d_lat: float = 60.0, d_ax: float = 40.0, pitch: float = 0.0002,
-                  speed: float = 0.002, t_search: float = 1.5, hover: float = 0.001, k_ax: float = 1000.0,
+def spiral_search(env: MJXEnv, cond: Condition | None = None, *, press: float = 3.0, insert_force: float = 10.0,
+                  k_lat: float = 2000.0, d_lat: float = 60.0, d_ax: float = 40.0, pitch: float = 0.00025,
+                  speed: float = 0.006, t_search: float = 1.0, hover: float = 0.001, k_ax: float = 1000.0,
                   insert_depth: float = 0.0002,
                   offset=(0.0, 0.0), spiral: bool = True):
     """``(policy_fn, params)`` of the press / spiral-search / insert strategy for ``env``.

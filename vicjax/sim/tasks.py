@@ -153,7 +153,7 @@ def task_from_model(spec: TaskSpec, mj_model: mujoco.MjModel) -> Task:
     def _id(kind, name):
         i = mujoco.mj_name2id(mj_model, kind, name)
         if i < 0:
-            raise ValueError(f"task {spec.name!r}: model has no {kind.name[5:].lower()} named {name!r}")
+            raise ValueError(f"task {spec.name!r}: model has no {kind.name[6:].lower()} named {name!r}")
         return i
 
     jids = [_id(mujoco.mjtObj.mjOBJ_JOINT, j) for j in ARM_JOINTS]

@@ -1,0 +1,118 @@
+"""Controllers vs a float64 NumPy transcription of the paper's Eq. (weak_hybrid).
+
+The MJX data come from a native MuJoCo state (``mjx.put_data`` after ``mj_forward``), the
+reference Jacobian from MuJoCo's own ``mj_jacSite``; controllers run eagerly (no MJX
+compile), so this file is cheap.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import jax.numpy as jnp
+
+from vicjax import control as ctl
+from vicjax.sim import load_task
+
+
+@pytest.fixture(scope="module")
+def setup():
+    task = load_task("peg")
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    q = np.asarray(task.spec.rest_posture) + 0.1 * rng.standard_normal(7)
+    qd = 0.3 * rng.standard_normal(7)
+    d.qpos[list(task.qpos_adr)] = q
+    d.qvel[list(task.dof_adr)] = qd
+    mujoco.mj_forward(m, d)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, task.tcp_site)
+    J = np.concatenate([jp, jr])[:, list(task.dof_adr)]
+    data = mjx.put_data(m, d)
+    return task, ctl.ArmIndex.from_task(task), data, q, qd, J, d
+
+
+def test_tip_jacobian_matches_mujoco(setup):
+    task, arm, data, q, qd, J, d = setup
+    np.testing.assert_allclose(np.asarray(ctl.tip_jacobian(data, arm)), J, atol=2e-5)
+    # any point on the tool: compare with mj_jac at an offset point of the held body
+    pt = d.site_xpos[task.tcp_site] + np.array([0.03, -0.02, 0.05])
+    jp, jr = np.zeros((3, task.mj_model.nv)), np.zeros((3, task.mj_model.nv))
+    mujoco.mj_jac(task.mj_model, d, jp, jr, pt, task.held_body)
+    jacp, jacr = ctl.point_jacobian(data, jnp.asarray(pt, jnp.float32), arm)
+    np.testing.assert_allclose(np.asarray(jacp), jp[:, list(task.dof_adr)], atol=2e-5)
+    np.testing.assert_allclose(np.asarray(jacr), jr[:, list(task.dof_adr)], atol=2e-5)
+
+
+def test_weak_hybrid_matches_reference(setup):
+    task, arm, data, q, qd, J, _ = setup
+    gains = ctl.WeakHybridGains(s1=(1.0, 0.5, 1.0, 0.8, 1.0, 1.0, 0.3), s2=(1.0, 1.0, 0.7, 1.0, 0.9, 1.0, 1.0))
+    q_star = q + 0.02
+    F = np.array([1.5, -2.0, -4.0, 0.1, -0.05, 0.02])
+    got = np.asarray(ctl.weak_hybrid_torque(data, jnp.asarray(F, jnp.float32), jnp.asarray(q_star, jnp.float32), arm,
+                                            gains))
+    kp, kd = np.asarray(gains.kp), np.asarray(gains.kd)
+    ref = np.asarray(gains.s1) * (-kp * (q - q_star) - kd * qd) + np.asarray(gains.s2) * (J.T @ F)
+    lim = np.asarray(task.torque_limit)
+    ref = np.clip(ref, -lim, lim)
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
+
+
+def test_null_space_term_is_invisible_at_the_tip(setup):
+    """(I - J^T J^T+) tau_null produces no tip wrench: J^T+ of the difference is ~0."""
+    task, arm, data, q, qd, J, _ = setup
+    q_star = q + np.linspace(-0.05, 0.05, 7)
+    g0 = ctl.WeakHybridGains(kp=(0.0,) * 7, kd=(0.0,) * 7)
+    g1 = ctl.WeakHybridGains(kp=(0.0,) * 7, kd=(0.0,) * 7, kn=(5.0,) * 7, damping=1e-9)
+    F = jnp.zeros(6)
+    qs = jnp.asarray(q_star, jnp.float32)
+    dtau = np.asarray(ctl.weak_hybrid_torque(data, F, qs, arm, g1)) - np.asarray(ctl.weak_hybrid_torque(data, F, qs, arm, g0))
+    assert np.abs(dtau).max() > 1e-3  # the term is there...
+    wrench = np.linalg.lstsq(J.T, dtau, rcond=None)[0]
+    np.testing.assert_allclose(J.T @ wrench, 0.0, atol=2e-3 * np.abs(dtau).max() + 1e-4)  # ...and in the null space
+
+
+def test_torque_limits_clip(setup):
+    task, arm, data, *_ = setup
+    big = jnp.full((7,), 1e4)
+    np.testing.assert_allclose(np.asarray(ctl.torque_control(data, big, arm)), task.torque_limit)
+    out = ctl.weak_hybrid_torque(data, jnp.array([0, 0, -1e5, 0, 0, 0.0]), jnp.zeros(7), arm)
+    assert np.all(np.abs(np.asarray(out)) <= np.asarray(task.torque_limit) + 1e-6)
+
+
+def test_joint_pd_reference(setup):
+    task, arm, data, q, qd, _, _ = setup
+    gains = ctl.JointPDGains()
+    q_ref = q - 0.001
+    got = np.asarray(ctl.joint_pd(data, jnp.asarray(q_ref, jnp.float32), arm, gains))
+    ref = np.clip(-np.asarray(gains.kp) * (q - q_ref) - np.asarray(gains.kd) * qd, -np.asarray(task.torque_limit),
+                  np.asarray(task.torque_limit))
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
+
+
+def test_gravity_torque_is_mujoco_gravcomp(setup):
+    task, arm, data, *_ , d = setup
+    np.testing.assert_allclose(np.asarray(ctl.gravity_torque(data, arm)), d.qfrc_gravcomp[list(task.dof_adr)],
+                               rtol=1e-4, atol=1e-4)
+
+
+def test_inertia_scaled_gains():
+    kp, kd = ctl.inertia_scaled_gains([2.0, 1.0], omega=5.0, zeta=0.5)
+    assert kp == (50.0, 25.0) and kd == (10.0, 5.0)
+
+
+@pytest.mark.parametrize("control,bad", [("opspace", (7,)), ("torque", (6,)), ("joint_pd", (7, 1))])
+def test_wrong_action_shape(setup, control, bad):
+    task, arm, data, *_ = setup
+    with pytest.raises(ValueError, match="action"):
+        ctl.command(control, data, jnp.zeros(bad), jnp.zeros(7), arm)
+
+
+def test_unknown_controller(setup):
+    task, arm, data, *_ = setup
+    with pytest.raises(ValueError, match="unknown controller"):
+        ctl.command("impedance", data, jnp.zeros(6), jnp.zeros(7), arm)

@@ -1,0 +1,272 @@
+"""The simulated world: models, MJX rollouts, F/T sensing, feasibility of the peg task.
+
+CPU cost is dominated by two MJX compiles, each shared by several tests through module
+fixtures: a 60-step ``mjx.step`` scan (model tests) and ONE batched rollout program of the
+``opspace`` environment (T = 100, 5 s), vmapped over four cases x two samples:
+
+0. the scripted press/spiral/insert strategy from the nominal start, no randomisation;
+1. a straight-down insertion 1 mm off the hole, no randomisation;
+2. pressing with a commanded 10 N on the base plate's flat face (boss moved 3 cm away),
+   default randomisation (F/T noise included);
+3. the scripted strategy under the default randomisation.
+
+The same program runs twice with the same key (determinism).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import jax
+import jax.numpy as jnp
+
+from vicjax.sim import TASKS, build, load_task, mjcf_path, scripted
+from vicjax.sim.env import Condition, make_env
+from vicjax.types import Samples
+
+N_PER_CASE = 2
+
+
+# ---------------------------------------------------------------------------- models ---
+@pytest.fixture(scope="module")
+def task():
+    return load_task("peg")
+
+
+def test_shipped_model_matches_generator():
+    assert mjcf_path("peg.xml").read_text() == build.peg_xml(), "run `python -m vicjax.sim.build`"
+
+
+def test_model_dimensions(task):
+    m = task.mj_model
+    assert m.nq == 7 and m.nv == 7 and m.nu == 7
+    # arm masses: the Sawyer's ~20.7 kg (links + base + head) minus the head, plus tool
+    arm = sum(m.body_mass[m.body(f"l{i}").id] for i in range(7))
+    assert 16.5 < arm < 17.5
+    assert m.opt.timestep == pytest.approx(0.002)
+    # every collision is an explicit pair; stiff contacts with solref[0] >= 2 dt
+    assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
+    assert m.npair > 0 and np.all(m.pair_solref[:, 0] >= 2 * m.opt.timestep)
+    # clearance: bore apothem - peg radius = 0.1 mm radial
+    bore0 = m.geom("bore0")
+    apothem = np.linalg.norm(bore0.pos[:2]) - bore0.size[0]
+    assert apothem - m.geom("peg_shank").size[0] == pytest.approx(build.PEG["clearance"] / 2, abs=1e-9)
+
+
+@pytest.fixture(scope="module")
+def mjx_rest(task):
+    """60 MJX steps (0.12 s) from the rest posture with zero command; and native MuJoCo."""
+    m = task.mj_model
+    q0 = np.asarray(task.spec.rest_posture)
+    d = mujoco.MjData(m)
+    d.qpos[:] = q0
+    native = []
+    for _ in range(60):
+        mujoco.mj_step(m, d)
+        native.append(d.qpos.copy())
+    dx = mjx.make_data(task.model).replace(qpos=jnp.asarray(q0, jnp.float32))
+    step = jax.jit(lambda d: jax.lax.scan(lambda d, _: (mjx.step(task.model, d), d.qpos), d, None, length=60)[1])
+    return np.asarray(step(dx)), np.array(native), q0
+
+
+def test_mjx_steps_like_mujoco(mjx_rest):
+    traj, native, q0 = mjx_rest
+    assert np.all(np.isfinite(traj))
+    np.testing.assert_allclose(traj[-1], native[-2], atol=1e-4)
+
+
+def test_gravity_compensation_holds_still(task, mjx_rest):
+    """Zero command: gravity compensation alone holds the arm; drift < 1e-4 rad over 5 s (native)."""
+    traj, _, q0 = mjx_rest
+    assert np.abs(traj - q0).max() < 1e-4  # MJX, first 0.12 s
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = q0
+    for _ in range(2500):
+        mujoco.mj_step(m, d)
+    assert np.abs(d.qpos - q0).max() < 1e-4
+    assert np.abs(d.qvel).max() < 1e-4
+
+
+# ------------------------------------------------------------------------- bad input ---
+def test_unknown_task_lists_tasks():
+    with pytest.raises(KeyError, match="known tasks: .*peg"):
+        load_task("pegg")
+    assert "peg" in TASKS
+
+
+def test_unknown_parameter():
+    with pytest.raises(TypeError, match="unknown parameter"):
+        load_task("peg", hole_size=3)
+
+
+def test_missing_and_malformed_model(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        load_task("peg", path=tmp_path / "nope.xml")
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody><body><geom type='sphere'/></body></worldbody")
+    with pytest.raises(ValueError, match="could not load model file"):
+        load_task("peg", path=bad)
+    other = tmp_path / "other.xml"
+    other.write_text("<mujoco><worldbody><body><joint/><geom size='.1'/></body></worldbody></mujoco>")
+    with pytest.raises(ValueError, match="no joint named 'j0'"):
+        load_task("peg", path=other)
+
+
+def test_bad_env_arguments(task):
+    with pytest.raises(ValueError, match="unknown controller"):
+        make_env(task, control="impedance")
+    with pytest.raises(ValueError, match="state must be"):
+        make_env(task, state="full")
+    with pytest.raises(ValueError, match="multiple of the physics step"):
+        make_env(task, dt_control=0.051)
+
+
+# -------------------------------------------------------------------------- rollouts ---
+@pytest.fixture(scope="module")
+def env(task):
+    return make_env(task, control="opspace", state="plain", T=100)
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *a: jnp.stack(a), *trees)
+
+
+@pytest.fixture(scope="module")
+def cases(env):
+    cond = env.default_condition()
+    pol, spiral = scripted.spiral_search(env, cond)
+    _, straight = scripted.spiral_search(env, cond, offset=(0.001, 0.0), spiral=False)
+    press = spiral._replace(f_ff=jnp.zeros(6), press=jnp.float32(10.0), insert_force=jnp.float32(10.0),
+                            k_lat=jnp.float32(0.0), spiral=jnp.float32(0.0), t_search=jnp.float32(0.0))
+    flat = cond._replace(plate_offset=jnp.array([0.03, 0.0, 0.0], jnp.float32))  # boss 3 cm away
+    nominal, default = env.nominal_variation(), env.default_variation()
+    params = _stack([spiral, straight, press, spiral])
+    conds = _stack([cond, cond, flat, cond])
+    var = _stack([nominal, nominal, default, default])
+
+    @jax.jit
+    def run(params, conds, var, key):
+        return jax.vmap(lambda p, c, v: env.rollout_info(pol, p, key, N_PER_CASE, c, 1.0, v))(params, conds, var)
+
+    key = jax.random.key(42)
+    out1 = jax.block_until_ready(run(params, conds, var, key))
+    out2 = jax.block_until_ready(run(params, conds, var, key))
+    return out1, out2
+
+
+def test_shapes_and_contract(env, cases):
+    (s, info), _ = cases
+    assert isinstance(s, Samples)
+    assert s.x.shape == (4, N_PER_CASE, env.T, 32) and s.u.shape == (4, N_PER_CASE, env.T, 6)
+    assert s.ft.shape == (4, N_PER_CASE, env.T, 6) and s.success.shape == (4, N_PER_CASE)
+    assert env.dX == 32 and env.dU == 6 and env.point_index == tuple(range(14, 23))
+    assert env.target_x.shape == (32,)
+
+
+def test_deterministic(cases):
+    a, b = cases
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_no_nan_no_penetration(env, cases):
+    (s, info), _ = cases
+    for leaf in jax.tree.leaves((s, info)):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    # contact penetration stays far below the 0.1 mm radial clearance
+    assert np.asarray(info.min_dist).min() > -0.5e-3
+    tip = np.asarray(info.tip_local)
+    depth = -tip[..., 2]
+    # never through the hole's bottom; inside the bore never further off-axis than the clearance
+    assert depth.max() < env.task.spec.goal_depth + 2e-4
+    lateral = np.linalg.norm(tip[..., :2], axis=-1)
+    inside = (depth > 1e-3) & (lateral < build.PEG["radius"])  # in the bore (not on the plate beside it)
+    assert lateral[inside].max() < build.PEG["clearance"] / 2 + 1e-4
+
+
+def test_scripted_strategy_succeeds_from_nominal(cases):
+    (s, info), _ = cases
+    assert np.all(np.asarray(s.success[0]))
+    assert np.asarray(-info.tip_local[0, :, -1, 2]).min() > 0.019  # seated: tip ~20 mm deep
+
+
+def test_straight_insertion_1mm_off_fails(cases):
+    (s, info), _ = cases
+    assert not np.any(np.asarray(s.success[1]))
+    assert np.asarray(-info.tip_local[1, :, :, 2]).max() < 0.2e-3  # never even 0.2 mm into the hole
+
+
+def _friction_bound(env, q):
+    """Largest tool force (per world axis) the joints' friction loss can hold: sum_i |[(J^T)^+]_ki| f_i."""
+    m = env.task.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[list(env.task.qpos_adr)] = q
+    mujoco.mj_forward(m, d)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, env.task.tcp_site)
+    J = np.concatenate([jp, jr])[:, list(env.task.dof_adr)]
+    floss = m.dof_frictionloss[list(env.task.dof_adr)]
+    return np.abs(np.linalg.pinv(J.T))[:3] @ floss
+
+
+def test_press_reads_commanded_force(env, cases):
+    """Commanded F_tip = -10 N world z on a flat face: the F/T sensor (tool axis = -world z)
+    reads Fz = +10 N, averaged over the last 2 s, within the joints' friction loss (static
+    friction can hold that much of the command, ~1 N at the tool) plus 0.3 N (3 std of the
+    filtered, averaged noise)."""
+    (s, info), _ = cases
+    ft = np.asarray(s.ft[2, :, -40:])  # [N, 40, 6]
+    fz = ft[..., 2].mean(axis=1)
+    bound = _friction_bound(env, np.asarray(env.default_condition().q_star))
+    assert np.all(np.abs(fz - 10.0) < bound[2] + 0.3), (fz, bound)
+    assert np.all(np.abs(fz - 10.0) < 1.5)
+    assert np.abs(ft[..., :2].mean(axis=1)).max() < 1.5  # lateral forces small (noise std 2 N)
+
+
+def test_scripted_under_randomisation(cases):
+    (s, info), _ = cases
+    # the strategy also copes with goal/grasp/joint randomisation and sensor noise
+    assert np.asarray(s.success[3]).sum() >= 1
+
+
+def test_x0_mean_and_target(env):
+    cond = env.default_condition()
+    x0 = np.asarray(env.x0_mean(cond))
+    assert x0.shape == (32,)
+    np.testing.assert_allclose(x0[:7], np.asarray(cond.q0), atol=1e-6)
+    np.testing.assert_allclose(x0[7:14], 0.0)
+    # the start is start_height above the target along the goal axis (z up)
+    pts0, pts_t = x0[14:23].reshape(3, 3), np.asarray(cond.points_target).reshape(3, 3)
+    np.testing.assert_allclose(pts0 - pts_t, [[0, 0, env.task.spec.start_height + env.task.spec.goal_depth]] * 3,
+                               atol=1e-5)
+
+
+def test_rollout_rejects_bad_condition(env):
+    cond = env.default_condition()
+    with pytest.raises(ValueError, match="cond.q0"):
+        env.rollout(lambda p, x, f, t, e: jnp.zeros(6), None, jax.random.key(0), 1, cond._replace(q0=jnp.zeros(6)))
+    with pytest.raises(ValueError, match="num_samples"):
+        env.rollout(lambda p, x, f, t, e: jnp.zeros(6), None, jax.random.key(0), 0, cond)
+
+
+def test_policy_with_wrong_action_shape(env):
+    cond = env.default_condition()
+    short = env.__class__(task=env.task, T=1)
+    with pytest.raises(ValueError, match="action"):
+        jax.eval_shape(lambda k: short.rollout(lambda p, x, f, t, e: jnp.zeros(7), None, k, 1, cond),
+                       jax.random.key(0))
+
+
+def test_augmented_and_torque_variants(task):
+    aug = make_env(task, control="torque", state="augmented", T=1)
+    assert aug.dX == 38 and aug.dU == 7
+    cond = aug.default_condition()
+    assert isinstance(cond, Condition)
+    assert aug.target_x.shape == (38,)
+    np.testing.assert_allclose(np.asarray(aug.target_x[32:]), 0.0)
+    kin = make_env(task, control="joint_pd", T=1)
+    assert kin.dX == 32 and kin.dU == 7 and kin.gains.kp[0] > 10 * make_env(task).gains.kp[0]
