@@ -6,6 +6,7 @@ name and versions. Runs on whatever ``jax.devices()[0]`` is.
     python benchmarks/bench_dynamics.py            # full size: T=100, dX=32, dU=6, N=4, 20, 100
     python benchmarks/bench_dynamics.py --quick    # T=20, N=4, 20
     python benchmarks/bench_dynamics.py --out dynamics.json
+    python benchmarks/bench_dynamics.py --ref-threads 0   # reference with the BLAS default threads
 
 Measured, for each N (rollouts per iteration), with a buffer of ``M = max(20, N)``
 rollouts (the reference keeps the last 20) and ``K = 20`` clusters over
@@ -21,18 +22,39 @@ rollouts (the reference keeps the last 20) and ``K = 20`` clusters over
 3. a warm-started JAX refit (``update_prior`` again on the same buffer, tolerance 1e-5,
    as in training) for scale.
 
-Timings: best (minimum) wall time over repeated calls after ``block_until_ready``,
-compilation excluded (reported separately). JAX runs in its default float32; the NumPy reference in float64 (what the
+Timings: best (minimum) wall time over repeated calls after ``block_until_ready``, in
+interleaved rounds (JAX, reference, JAX, ...), compilation excluded (reported separately). JAX runs in its default float32; the NumPy reference in float64 (what the
 reference does). On a shared CPU the figures are noisy: the baseline is timed in the
 same process, interleaved.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import time
+import os
+import sys
+
+
+def _ref_threads_from_argv(argv) -> str:
+    for i, a in enumerate(argv):
+        if a == "--ref-threads" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--ref-threads="):
+            return a.split("=", 1)[1]
+    return "1"
+
+
+# BLAS threads of the NumPy reference, set before NumPy loads. Default 1: the reference
+# works on 70 x 70 matrices, where OpenBLAS threads only add overhead, and on a loaded
+# machine they make it up to 30x slower (measured here), which would inflate the speed-ups.
+_REF_THREADS = _ref_threads_from_argv(sys.argv)
+if _REF_THREADS != "0":
+    for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_v, _REF_THREADS)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
 
 import vicjax  # noqa: F401  (XLA flags before jax starts)
 
@@ -217,20 +239,25 @@ def bench_one(N, T, dX, dU, reps, ref_reps, key):
     fit_c = fit.lower(xj, uj, prior).compile()
     c_fit = time.perf_counter() - t0
 
-    t_fit = best_time(lambda: fit_c(xj, uj, prior), reps)
-    t_fresh = best_time(lambda: fresh_c(prior0, buf, key), max(2, reps // 4))
-    t_warm = best_time(lambda: warm(prior, buf, key), max(2, reps // 4))
-    warm_iters = int(warm(prior, buf, key).em_iters)
-
     # Reference: GMM with the same parameters (float64) for the fit; its own EM for the refit.
     g = prior.gmm
     lw = np.asarray(g.log_weights, np.float64)
     ref_gmm = RefGMM(np.asarray(g.means, np.float64), np.asarray(g.covs, np.float64), lw, float(g.n_points))
-    t_ref_fit = best_time(lambda: ref_fit(x, u, ref_gmm), ref_reps, min_time=0.0)
     pts = np.concatenate([bx[:, :-1], bu[:, :-1], bx[:, 1:]], axis=-1).reshape(M * (T - 1), -1)
     em = RefGMM(None, None, np.zeros(K), 0)
-    em_reps = 1 if M > 20 else max(1, ref_reps // 2)
-    t_ref_em = best_time(lambda: em.update(pts, K, EM_ITERS, np.random.default_rng(0)), em_reps, 0.0)
+    em_reps = 1 if M > 20 else ref_reps
+
+    # Interleaved rounds (JAX, then the reference), minimum of each: bursts of load from
+    # other processes hit both sides alike.
+    t_fit = t_ref_fit = t_fresh = t_ref_em = t_warm = float("inf")
+    for r in range(ref_reps):
+        t_fit = min(t_fit, best_time(lambda: fit_c(xj, uj, prior), max(1, reps // ref_reps), 0.05))
+        t_ref_fit = min(t_ref_fit, best_time(lambda: ref_fit(x, u, ref_gmm), 1, 0.0))
+        t_fresh = min(t_fresh, best_time(lambda: fresh_c(prior0, buf, key), 1, 0.0))
+        t_warm = min(t_warm, best_time(lambda: warm(prior, buf, key), 1, 0.0))
+        if r < em_reps:
+            t_ref_em = min(t_ref_em, best_time(lambda: em.update(pts, K, EM_ITERS, np.random.default_rng(0)), 1, 0.0))
+    warm_iters = int(warm(prior, buf, key).em_iters)
 
     # Sanity: the JAX fit agrees with the reference fit on the same GMM (float32 vs float64).
     Fm_lit = ref_fit(x, u, ref_gmm)[0]
@@ -239,6 +266,8 @@ def bench_one(N, T, dX, dU, reps, ref_reps, key):
     fm_err = float(np.max(np.abs(Fm[:-1] - Fm_ref[:-1])) / np.max(np.abs(Fm_ref[:-1])))
     with jax.enable_x64(True):  # the same fit in float64: agrees with the reference to rounding
         p64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, prior)
+        # Re-factor the covariances in float64, as the reference does on every evaluation.
+        p64 = p64._replace(gmm=p64.gmm._replace(chols=jnp.linalg.cholesky(p64.gmm.covs)))
         Fm64 = np.asarray(jax.jit(fit_dynamics_core)(jnp.asarray(x), jnp.asarray(u), p64).Fm)
     fm_err64 = float(np.max(np.abs(Fm64[:-1] - Fm_ref[:-1])) / np.max(np.abs(Fm_ref[:-1])))
     fm_lit = float(np.max(np.abs(Fm64[:-1] - Fm_lit[:-1])) / np.max(np.abs(Fm_lit[:-1])))
@@ -257,17 +286,19 @@ def main():
     ap.add_argument("--quick", action="store_true", help="T=20, N=4, 20")
     ap.add_argument("--out", type=str, default=None, help="write all figures to this JSON file")
     ap.add_argument("--T", type=int, default=None)
+    ap.add_argument("--ref-threads", type=str, default="1", help="BLAS threads for the NumPy reference (0: BLAS default)")
     args = ap.parse_args()
     T = args.T or (20 if args.quick else 100)
     Ns = [4, 20] if args.quick else [4, 20, 100]
     dX, dU = 32, 6
-    reps, ref_reps = (5, 2) if args.quick else (10, 3)
+    reps, ref_reps = (6, 2) if args.quick else (9, 3)
     dev = jax.devices()[0]
     key = jax.random.key(0)
     rows = [bench_one(N, T, dX, dU, reps, ref_reps, key) for N in Ns]
     device = f"{dev.platform}: {dev.device_kind}"
     print(f"\nDynamics fit with GMM prior, T={T}, dX={dX}, dU={dU}, D={2 * dX + dU}; device {device}; "
-          f"JAX float32 vs NumPy reference float64; EM {EM_ITERS} iterations fixed\n")
+          f"JAX float32 vs NumPy reference float64 ({os.environ.get('OPENBLAS_NUM_THREADS', 'default')} BLAS "
+          f"thread(s)); EM {EM_ITERS} iterations fixed\n")
     print("| N | buffer M x (T-1) pts | K | fit_dynamics JAX | reference loop | speed-up "
           "| GMM refit JAX | reference EM | speed-up | warm refit JAX (iters) | compile fit / refit |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -284,7 +315,9 @@ def main():
     if args.out:
         meta = {
             "device": device, "jax": jax.__version__, "numpy": np.__version__, "python": platform.python_version(),
-            "machine": platform.machine(), "cpu_count": __import__("os").cpu_count(), "quick": args.quick,
+            "machine": platform.machine(), "cpu_count": os.cpu_count(), "quick": args.quick,
+            "ref_blas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
+            "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
         }
         with open(args.out, "w") as f:
             json.dump({"meta": meta, "rows": rows}, f, indent=1)
