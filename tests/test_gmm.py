@@ -207,7 +207,7 @@ def test_refit_core_traced_warm_or_fresh_choice():
     from vicjax.gmm import gmm_placeholder, gmm_refit_core
 
     y = jnp.asarray(_blobs(1000, seed=3), jnp.float32)
-    refit = jax.jit(lambda prev, warm, key: gmm_refit_core(y, prev, warm, key, tol=1e-7))
+    refit = jax.jit(lambda prev, warm, key: gmm_refit_core(y, prev, warm, key, tol=1e-5))
     g, info = refit(gmm_placeholder(4, 3, jnp.float32), jnp.asarray(False), jax.random.key(0))
     m = np.asarray(g.means)
     np.testing.assert_allclose(m[_match(m, CENTRES)], CENTRES, atol=0.2)

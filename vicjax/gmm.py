@@ -285,8 +285,8 @@ def _init(y, w, key, num_clusters: int, num_active, cov_floor: float) -> GMM:
     onehot = jax.nn.one_hot(jnp.argmin(dist, axis=1), k_all, dtype=y.dtype) * w[:, None]
     n_k = jnp.sum(onehot, axis=0)  # [K], >= the centre's own weight for a used cluster
     means = jnp.where(active[:, None], (onehot.T @ y) / jnp.maximum(n_k, 1e-30)[:, None], mean)
-    a = jnp.sqrt(onehot)[:, :, None] * (y[:, None, :] - means[None, :, :])
-    scatter = jnp.einsum("nkd,nke->kde", a, a)
+    a = jnp.sqrt(onehot.T)[:, :, None] * (y[None, :, :] - means[:, None, :])  # [K, N, D]
+    scatter = jnp.swapaxes(a, -1, -2) @ a
     prior_n = d + 2.0
     covs = (scatter + prior_n * cov) / (n_k + prior_n)[:, None, None]
     covs, chols = _finalise_covs(covs, cov_floor)
@@ -306,8 +306,10 @@ def _m_step(y, w, log_r, active, cov_floor: float, reboot_threshold: float) -> G
     uniform = (w / jnp.sum(w))[:, None]
     wn = jnp.where(reboot[None, :], uniform, wn)
     means = wn.T @ y  # [K, D]
-    a = jnp.sqrt(wn)[:, :, None] * (y[:, None, :] - means[None, :, :])  # [N, K, D]
-    covs = jnp.einsum("nkd,nke->kde", a, a)
+    # Weighted centred scatter as a batched GEMM in [K, N, D] layout (2x faster on the CPU
+    # than the [N, K, D] einsum).
+    a = jnp.sqrt(wn.T)[:, :, None] * (y[None, :, :] - means[:, None, :])  # [K, N, D]
+    covs = jnp.swapaxes(a, -1, -2) @ a
     covs, chols = _finalise_covs(covs, cov_floor)
     return GMM(log_weights, means, covs, chols, jnp.sum(w))
 
