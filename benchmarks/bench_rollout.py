@@ -103,7 +103,7 @@ def main(argv=None):
         batches = [2] if not gpu else [1024]
     else:
         batches = [1, 4, 16] if not gpu else [1024, 4096, 16384]
-    T = args.T or (4 if args.quick else (20 if not gpu else 40))
+    T = args.T or (4 if args.quick else 20)
     env = make_env(load_task(args.task), control="opspace", T=T)
 
     rows = []
@@ -111,7 +111,9 @@ def main(argv=None):
         r = bench_mjx(env, b, args.repeats)
         rows.append(dict(kind="mjx", **r))
         print(f"mjx   batch {b:6d}: {r['steps_per_s']:12.0f} steps/s  (compile {r['compile_s']:.1f} s)", flush=True)
-    nat_batches = sorted(set(batches) | ({64} if not args.quick else set()))
+    # native cost is linear in the batch: cap it so the GPU run stays short
+    nat_batches = sorted({b for b in batches if b <= 1024} | ({64} if not args.quick else set()) | {min(batches)})
+    nat_batches = [b for b in nat_batches if b <= 1024] or [64]
     nstep = T * env.n_substeps
     for state in ("free", "contact"):
         for b in nat_batches:

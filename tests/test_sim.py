@@ -177,8 +177,10 @@ def test_no_nan_no_penetration(env, cases):
     (s, info), _ = cases
     for leaf in jax.tree.leaves((s, info)):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    # contact penetration stays far below the 0.1 mm radial clearance
-    assert np.asarray(info.min_dist).min() > -0.5e-3
+    # resting penetration is a few um; impacts (entering the bore at a few cm/s) reach ~0.2 mm
+    md = np.asarray(info.min_dist)
+    assert md.min() > -0.3e-3
+    assert np.median(md[0, :, -20:]) > -0.01e-3  # seated and pressed with 5 N: < 10 um
     tip = np.asarray(info.tip_local)
     depth = -tip[..., 2]
     # never through the hole's bottom; inside the bore never further off-axis than the clearance
@@ -270,3 +272,17 @@ def test_augmented_and_torque_variants(task):
     np.testing.assert_allclose(np.asarray(aug.target_x[32:]), 0.0)
     kin = make_env(task, control="joint_pd", T=1)
     assert kin.dX == 32 and kin.dU == 7 and kin.gains.kp[0] > 10 * make_env(task).gains.kp[0]
+
+
+@pytest.mark.slow
+def test_kinematics_only_baseline(task):
+    """Kinematics only (joint way-points + stiff PD): inserts when the goal is exactly where
+    the model says, fails under the default goal/grasp randomisation (a few tenths of a mm)."""
+    kin = make_env(task, control="joint_pd", T=100)
+    pol, params = scripted.kinematic_baseline(kin)
+    cond = kin.default_condition()
+    run = jax.jit(lambda v, k: kin.rollout_info(pol, params, k, 4, cond, 0.0, v))
+    s_nom, info = run(kin.nominal_variation(), jax.random.key(0))
+    assert np.all(np.asarray(s_nom.success))
+    s_rand, _ = run(kin.default_variation(), jax.random.key(1))
+    assert np.asarray(s_rand.success).mean() <= 0.5

@@ -147,4 +147,58 @@ def make_spiral_policy(dt_control: float):
     return policy
 
 
-__all__ = ["SpiralParams", "make_spiral_policy", "position_loop_wrench", "spiral_search"]
+
+
+
+# --------------------------------------------------------------------------------------
+# Kinematics-only baseline: joint-space way-points tracked by the stiff joint PD loop.
+# --------------------------------------------------------------------------------------
+class WaypointParams(NamedTuple):
+    """Joint way-points of :func:`waypoint_policy`.
+
+    Attributes:
+      q: ``[K, 7]`` joint way-points (IK of target poses).
+      t: ``[K]`` their times (s), increasing; the reference is piecewise linear between
+        them and holds the last one.
+    """
+
+    q: jax.Array
+    t: jax.Array
+
+
+@functools.lru_cache(maxsize=None)
+def make_waypoint_policy(dt_control: float):
+    """The ``policy_fn`` of the kinematics-only baseline (``joint_pd`` environments)."""
+
+    def policy(p: WaypointParams, x, ft, t, eps):
+        del x, ft, eps
+        time = t.astype(jnp.float32) * dt_control
+        return jax.vmap(lambda qk: jnp.interp(time, p.t, qk), in_axes=1)(p.q)
+
+    return policy
+
+
+def kinematic_baseline(env: MJXEnv, cond: Condition | None = None, *, t_above: float = 1.0,
+                       t_goal: float = 2.5, above: float = 0.002):
+    """``(policy_fn, params)`` of the paper's *kinematics only* baseline for an insertion task.
+
+    Way-points: the start ``q0`` (t = 0), the pose ``above`` m over the nominal goal
+    (t = ``t_above``), the target pose ``q*`` (t = ``t_goal``), from IK of the nominal
+    goal; tracked by the stiff joint PD of a ``joint_pd`` environment. Deterministic: it
+    succeeds only when the goal is where the model says it is.
+
+    Raises:
+      ValueError: ``env`` is not a ``joint_pd`` environment.
+    """
+    if env.control != "joint_pd":
+        raise ValueError(f"kinematic_baseline needs a 'joint_pd' environment, got control={env.control!r}")
+    cond = env.default_condition() if cond is None else cond
+    gp, gR = _host_site(env.task, env.task.goal_site, np.asarray(cond.plate_offset, float))
+    q_above = ik(env.task, gp + above * gR[:, 2], gR @ TOOL_IN_GOAL, q_init=np.asarray(cond.q_star, float))
+    q = jnp.asarray(np.stack([np.asarray(cond.q0), q_above, np.asarray(cond.q_star)]), jnp.float32)
+    params = WaypointParams(q=q, t=jnp.asarray([0.0, t_above, t_goal], jnp.float32))
+    return make_waypoint_policy(env.dt_control), params
+
+
+__all__ = ["SpiralParams", "WaypointParams", "kinematic_baseline", "make_spiral_policy", "make_waypoint_policy",
+           "position_loop_wrench", "spiral_search"]
