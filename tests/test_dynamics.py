@@ -376,3 +376,23 @@ def test_empty_buffer_inside_jit_leaves_prior_unchanged():
     assert not bool(out.fitted)
     for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(prior)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_robust_cholesky_cascade(x64):
+    from vicjax._linalg import robust_cholesky
+
+    rng = np.random.default_rng(10)
+    a = rng.standard_normal((3, 6, 6))
+    pd = a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(6)
+    low_rank = a[:, :, :2] @ np.swapaxes(a[:, :, :2], 1, 2)  # PSD, rank 2
+    indefinite = pd - 3.0 * np.eye(6) * np.linalg.eigvalsh(pd).max(-1)[:, None, None]
+    batch = np.concatenate([pd, low_rank, indefinite])
+    chol, mat = robust_cholesky(jnp.asarray(batch))
+    chol_v, mat_v = jax.jit(jax.vmap(robust_cholesky))(jnp.asarray(batch[:, None]))  # levels all run
+    for c, m in ((chol, mat), (chol_v[:, 0], mat_v[:, 0])):
+        assert np.all(np.isfinite(np.asarray(c)))
+        np.testing.assert_allclose(np.asarray(c @ jnp.swapaxes(c, -1, -2)), np.asarray(m), rtol=1e-10, atol=1e-12)
+        assert all(_is_pd(x) for x in np.asarray(m))
+        # PD matrices are factored as they are; the others are regularised only as needed.
+        np.testing.assert_allclose(np.asarray(m[:3]), pd, rtol=1e-14, atol=1e-14)
+        assert np.max(np.abs(np.asarray(m[3:6]) - low_rank)) < 1e-6 * np.abs(low_rank).max()

@@ -39,21 +39,6 @@ def add_jitter(s: jax.Array) -> jax.Array:
     return s + (delta * jnp.abs(diag) + tiny)[..., None] * jnp.eye(d, dtype=s.dtype)
 
 
-def eig_floor(s: jax.Array, rel: float | None = None) -> jax.Array:
-    """Symmetric ``s: [..., D, D]`` with eigenvalues floored at ``rel * max(|eig|)`` (PD).
-
-    ``rel`` defaults to ``rel_jitter_scale(D)``. Used only as a fallback (eigh is slower
-    than Cholesky on every backend).
-    """
-    d = s.shape[-1]
-    rel = rel_jitter_scale(d, s.dtype) if rel is None else rel
-    lam, v = jnp.linalg.eigh(symmetrise(s))
-    top = jnp.max(jnp.abs(lam), axis=-1, keepdims=True)
-    floor = rel * top + float(jnp.finfo(s.dtype).tiny) ** 0.5
-    lam = jnp.maximum(lam, floor)
-    return symmetrise(jnp.einsum("...ij,...j,...kj->...ik", v, lam, v))
-
-
 def _all_finite(c: jax.Array) -> jax.Array:
     return jnp.all(jnp.isfinite(c), axis=(-2, -1))
 
@@ -62,17 +47,38 @@ def _pick(ok: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.where(ok[..., None, None], a, b)
 
 
+def gershgorin_shift(s: jax.Array) -> jax.Array:
+    """``s + c I`` with ``c`` from Gershgorin's theorem, so that the result is PD.
+
+    ``s: [..., D, D]`` symmetric. Every eigenvalue of ``s`` is at least
+    ``min_i (s_ii - sum_{j != i} |s_ij|)``; shifting by the negative part of that bound
+    plus ``rel_jitter_scale(D) * mean |diag|`` floors all eigenvalues at the latter. Cheap
+    (no eigendecomposition), and heavy-handed: the last resort for a matrix that is
+    indefinite well beyond rounding.
+    """
+    d = s.shape[-1]
+    diag = jnp.diagonal(s, axis1=-2, axis2=-1)
+    radius = jnp.sum(jnp.abs(s), axis=-1) - jnp.abs(diag)
+    lower = jnp.min(diag - radius, axis=-1)
+    floor = rel_jitter_scale(d, s.dtype) * jnp.mean(jnp.abs(diag), axis=-1) + float(jnp.finfo(s.dtype).tiny) ** 0.5
+    shift = jnp.maximum(-lower, 0.0) + floor
+    return s + shift[..., None, None] * jnp.eye(d, dtype=s.dtype)
+
+
 def robust_cholesky(s: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Lower Cholesky factor of a batch of symmetric PSD matrices, PD guaranteed.
 
     ``s: [..., D, D]``. A cascade, each level run only if some matrix of the batch
-    failed the previous one (``lax.cond``, free when not needed outside ``vmap``), and
-    each matrix keeps the first level that factored it:
+    failed the previous one (``lax.cond``; under ``vmap`` the levels all run, which is
+    why none of them needs an eigendecomposition), and each matrix keeps the first level
+    that factored it:
 
     1. ``cholesky(symmetrise(s) + tiny I)`` (``tiny = sqrt(finfo.tiny)``): exact when
        the matrix is numerically PD;
-    2. with a relative diagonal jitter (``add_jitter``);
-    3. after an eigenvalue floor (``eig_floor``).
+    2. with a relative per-coordinate jitter (``add_jitter``), for PSD matrices that
+       rounding made slightly indefinite (float32, rank-deficient scatter);
+    3. after a Gershgorin shift (``gershgorin_shift``), for anything else (non-finite
+       entries are zeroed first).
 
     Returns:
       ``(chol [..., D, D], matrix [..., D, D])``: the factor and the (possibly
@@ -85,7 +91,7 @@ def robust_cholesky(s: jax.Array) -> tuple[jax.Array, jax.Array]:
     ok0 = _all_finite(c0)
 
     def level3(a1):
-        a2 = add_jitter(eig_floor(jnp.where(jnp.isfinite(a1), a1, 0.0)))
+        a2 = gershgorin_shift(add_jitter(jnp.where(jnp.isfinite(a1), a1, 0.0)))
         return jnp.linalg.cholesky(a2), a2
 
     def level2(_):

@@ -73,7 +73,8 @@ Differences from the reference, all deliberate:
     so every ``W_t`` is PD; the backward pass does not use it.
   - Should a step's Cholesky fail (float32, rank-deficient data), that step is
     refactored with a per-coordinate relative jitter ``4 D eps diag(Sigma)``, then if
-    need be after an eigenvalue floor: the fit never returns NaN from finite data.
+    need be after an eigenvalue floor (a Gershgorin shift; no eigendecomposition, so it
+    stays cheap under ``vmap``): the fit never returns NaN from finite data.
 """
 
 from __future__ import annotations

@@ -16,8 +16,8 @@ invalid (masked) rows can be fitted inside ``jit``:
 - M-step with point weights ``w_n``: ``N_k = sum_n w_n r_nk``, ``pi_k = N_k / sum N_k``,
   ``mu_k = sum w r y / N_k``, ``Sigma_k`` the weighted *centred* scatter ``/ N_k`` plus
   ``cov_floor * I`` (the reference's 1e-6), symmetrised; should a Cholesky factor still
-  fail (float32, rank-deficient cluster) a relative jitter, then an eigenvalue floor, is
-  applied (``vicjax._linalg.robust_cholesky``).
+  fail (float32, rank-deficient cluster) a relative jitter, then an eigenvalue floor
+  (Gershgorin shift), is applied (``vicjax._linalg.robust_cholesky``).
 - Reboot of empty clusters (the reference's rule): a used cluster whose weight falls
   below ``reboot_threshold / K_used`` is refitted to all points with equal weights (the
   data mean and covariance), so it cannot collapse onto a point.
