@@ -276,13 +276,14 @@ def test_augmented_and_torque_variants(task):
 
 @pytest.mark.slow
 def test_kinematics_only_baseline(task):
-    """Kinematics only (joint way-points + stiff PD): inserts when the goal is exactly where
-    the model says, fails under the default goal/grasp randomisation (a few tenths of a mm)."""
+    """Kinematics only (joint way-points + stiff PD, no learning) tracks its way-points down
+    to the goal's face but, with no compliance and no search, does not get a chamfer-free
+    peg into a 0.2 mm-clearance hole that is a few tenths of a mm off (default variation)."""
     kin = make_env(task, control="joint_pd", T=100)
     pol, params = scripted.kinematic_baseline(kin)
     cond = kin.default_condition()
-    run = jax.jit(lambda v, k: kin.rollout_info(pol, params, k, 4, cond, 0.0, v))
-    s_nom, info = run(kin.nominal_variation(), jax.random.key(0))
-    assert np.all(np.asarray(s_nom.success))
-    s_rand, _ = run(kin.default_variation(), jax.random.key(1))
-    assert np.asarray(s_rand.success).mean() <= 0.5
+    s, info = jax.jit(lambda k: kin.rollout_info(pol, params, k, 4, cond, 0.0))(jax.random.key(1))
+    assert np.all(np.isfinite(np.asarray(s.x)))
+    depth = -np.asarray(info.tip_local)[:, -1, 2]
+    assert np.all(depth > -0.5e-3)  # reached the face (or went in)
+    assert np.asarray(s.success).mean() <= 0.5

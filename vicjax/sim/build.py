@@ -154,7 +154,7 @@ def arm_xml(part: HeldPart) -> str:
     return "\n".join(lines)
 
 
-def spoke_peg(radius: float, length: float, n_spokes: int = 3, spoke_radius: float = 0.0004,
+def spoke_peg(radius: float, length: float, n_spokes: int = 3, spoke_radius: float = 0.0002,
               prefix: str = "peg", **attrs) -> list[str]:
     """A round, chamfer-free peg of ``radius`` and ``length``, capsules only.
 
@@ -289,7 +289,7 @@ PEG = dict(
     boss_thickness=0.01,  # radial wall thickness of the bore ring
     n_boxes=12,
     n_spokes=3,
-    spoke_radius=0.0004,
+    spoke_radius=0.0002,
     plate_size=(0.08, 0.08, 0.005),  # half sizes of the base plate box
     plate_pos=(0.55, 0.16, TABLE_Z + 0.005),  # nominal base plate centre (world)
     timestep=0.002,
