@@ -396,3 +396,30 @@ def test_robust_cholesky_cascade(x64):
         # PD matrices are factored as they are; the others are regularised only as needed.
         np.testing.assert_allclose(np.asarray(m[:3]), pd, rtol=1e-14, atol=1e-14)
         assert np.max(np.abs(np.asarray(m[3:6]) - low_rank)) < 1e-6 * np.abs(low_rank).max()
+
+
+def test_vmap_over_conditions_matches_one_by_one():
+    # The MDGPS train step vmaps the dynamics update over initial conditions.
+    systems = [LGSystem(4, 2, 10, seed=s) for s in (11, 12)]
+    data = [tuple(a.astype(np.float32) for a in s_.rollouts(8)) for s_ in systems]
+    x = jnp.stack([d[0] for d in data])
+    u = jnp.stack([d[1] for d in data])
+    buf0 = buffer_init(20, 10, 4, 2)
+    bufs = jax.tree.map(lambda a: jnp.stack([a, a]), buf0)
+    priors = jax.tree.map(lambda a: jnp.stack([a, a]), dynamics_prior_init(buf0))
+    keys = jax.random.split(jax.random.key(3), 2)
+
+    @jax.jit
+    def step(bufs, priors, x, u, keys):
+        bufs = jax.vmap(buffer_add_core)(bufs, x, u)
+        priors = jax.vmap(update_prior_core)(priors, bufs, keys)
+        return priors, jax.vmap(fit_dynamics_core)(x, u, priors)
+
+    priors, dyn = step(bufs, priors, x, u, keys)
+    for c in range(2):
+        b = buffer_add(buf0, data[c][0], data[c][1])
+        p = update_prior(dynamics_prior_init(buf0), b, keys[c])
+        d = fit_dynamics(data[c][0], data[c][1], p)
+        np.testing.assert_allclose(np.asarray(dyn.Fm[c]), np.asarray(d.Fm), rtol=1e-3, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(dyn.cov[c]), np.asarray(d.cov), rtol=1e-3, atol=1e-6)
+        assert _is_pd(dyn.cov[c]) and _is_pd(dyn.x0_cov[c])
