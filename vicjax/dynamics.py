@@ -355,7 +355,8 @@ class DynamicsPrior(NamedTuple):
       strength: ``[]`` prior strength multiplier (the reference's 1.0).
       fitted: ``[]`` bool; an unfitted prior is no prior (``m = n0 = 0``).
       em_iters: ``[]`` int32, EM iterations of the latest refit (diagnostic).
-      log_likelihood: ``[]`` mean per-tuple log-likelihood at the latest refit.
+      log_likelihood: ``[]`` mean per-tuple log-likelihood at the latest refit (NaN before
+        the first).
     """
 
     gmm: GMM
