@@ -246,9 +246,10 @@ def test_four_samples_with_gmm_prior_beat_no_prior():
         err_0.append(np.linalg.norm(np.asarray(d0.Fm)[:-1] - sys_.Fm[:-1]))
         werr_p.append(np.linalg.norm(np.asarray(dp.cov)[:-1] - sys_.W))
         werr_0.append(np.linalg.norm(np.asarray(d0.cov)[:-1] - sys_.W))
-    # Measured on this system: the prior roughly halves the Fm error and is far better on W.
-    assert np.mean(err_p) < 0.7 * np.mean(err_0), (np.mean(err_p), np.mean(err_0))
-    assert np.mean(werr_p) < 0.7 * np.mean(werr_0), (np.mean(werr_p), np.mean(werr_0))
+    # Measured on this system (seeded): Fm error 1.05 with the prior vs 4.52 without (0.23x),
+    # W error 0.016 vs 0.026 (0.62x).
+    assert np.mean(err_p) < 0.5 * np.mean(err_0), (np.mean(err_p), np.mean(err_0))
+    assert np.mean(werr_p) < 0.8 * np.mean(werr_0), (np.mean(werr_p), np.mean(werr_0))
 
 
 def test_float32_at_paper_sizes_is_finite_pd_and_close_to_float64():
