@@ -1,0 +1,125 @@
+"""vicjax.cost against a float64 closed form written from the formulas, and finite differences."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vicjax.cost import CostConfig, PointCostTerm, make_step_cost, point_indices, quadratic_expansion, ramp_multiplier, trajectory_costs
+
+T, dX, dU = 7, 12, 3
+IDX = np.array([0, 1, 2, 4, 5, 6, 8, 9, 10])
+CFG = CostConfig(
+    terms=(PointCostTerm(l1=0.3, l2=2.0, alpha=1e-2, ramp="linear", final_mult=3.0),
+           PointCostTerm(l1=1.0, l2=0.5, alpha=1e-3, ramp="final_only", final_mult=10.0)),
+    point_weights=(1.0, 2.0, 0.5, 1.0, 1.0, 3.0, 1.0, 0.2, 1.0),
+    action_weight=0.1,
+)
+
+
+def _ref_cost(cfg, x, u, t, target, idx):
+    """Float64 step cost, value / gradient / Hessian over y = [x; u] from the closed form."""
+    wp = np.asarray(cfg.point_weights)
+    z = wp * (x[idx] - target[idx])
+    val, g_p, H_p = 0.0, np.zeros(9), np.zeros((9, 9))
+    for term in cfg.terms:
+        r = ramp_multiplier(term.ramp, T, term.final_mult)[t]
+        s = np.sqrt(term.alpha + z @ z)
+        val += r * (0.5 * term.l2 * z @ z + term.l1 * s)
+        g_p += r * (term.l2 * wp * z + term.l1 * wp * z / s)
+        H_p += r * (term.l2 * np.diag(wp**2) + term.l1 * np.diag(wp) @ (np.eye(9) / s - np.outer(z, z) / s**3) @ np.diag(wp))
+    val += 0.5 * cfg.action_weight * u @ u
+    g = np.zeros(dX + dU)
+    H = np.zeros((dX + dU, dX + dU))
+    g[idx] = g_p
+    H[np.ix_(idx, idx)] = H_p
+    g[dX:] = cfg.action_weight * u
+    H[dX:, dX:] = cfg.action_weight * np.eye(dU)
+    return val, g, H
+
+
+def test_ramps():
+    np.testing.assert_allclose(ramp_multiplier("constant", 4, 2.0), [1, 1, 1, 2])
+    np.testing.assert_allclose(ramp_multiplier("linear", 4), [0.25, 0.5, 0.75, 1.0])
+    np.testing.assert_allclose(ramp_multiplier("quadratic", 4, 10.0), [1 / 16, 0.25, 9 / 16, 10.0])
+    np.testing.assert_allclose(ramp_multiplier("final_only", 4, 10.0), [0, 0, 0, 10.0])
+    with pytest.raises(ValueError, match="ramp"):
+        ramp_multiplier("cubic", 4)
+
+
+def test_step_cost_and_expansion_match_closed_form(x64):
+    rng = np.random.default_rng(0)
+    N = 5
+    x = rng.normal(size=(N, T, dX)) * 0.3
+    u = rng.normal(size=(N, T, dU))
+    target = rng.normal(size=dX) * 0.1
+    step_cost = make_step_cost(CFG, target, IDX, T)
+    costs = np.asarray(jax.jit(lambda x, u: trajectory_costs(step_cost, x, u))(x, u))
+    qc, cc, ls = jax.jit(lambda x, u: quadratic_expansion(step_cost, x, u))(x, u)
+    Cm_ref = np.zeros((T, dX + dU, dX + dU))
+    cv_ref = np.zeros((T, dX + dU))
+    cc_ref = np.zeros(T)
+    for t in range(T):
+        for n in range(N):
+            val, g, H = _ref_cost(CFG, x[n, t], u[n, t], t, target, IDX)
+            y = np.concatenate([x[n, t], u[n, t]])
+            assert abs(costs[n, t] - val) <= 1e-12 * max(1.0, abs(val))
+            assert abs(float(ls[n, t]) - val) <= 1e-12 * max(1.0, abs(val))
+            Cm_ref[t] += H / N
+            cv_ref[t] += (g - H @ y) / N
+            cc_ref[t] += (val - g @ y + 0.5 * y @ H @ y) / N
+    np.testing.assert_allclose(np.asarray(qc.Cm), Cm_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(qc.cv), cv_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(cc), cc_ref, rtol=1e-10, atol=1e-12)
+    # The Hessians of the convex cost are PSD.
+    assert np.linalg.eigvalsh(np.asarray(qc.Cm)).min() >= -1e-12
+
+
+def test_expansion_is_exact_second_order_taylor(x64):
+    """N = 1: the expansion reproduces the cost at the sample and matches finite differences nearby."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(1, T, dX)) * 0.2
+    u = rng.normal(size=(1, T, dU))
+    target = np.zeros(dX)
+    step_cost = make_step_cost(CFG, target, IDX, T)
+    qc, cc, _ = quadratic_expansion(step_cost, x, u)
+    t = T - 1
+    y0 = np.concatenate([x[0, t], u[0, t]])
+    quad = lambda y: 0.5 * y @ np.asarray(qc.Cm[t]) @ y + np.asarray(qc.cv[t]) @ y + float(cc[t])  # noqa: E731
+    f = lambda y: float(step_cost(jnp.asarray(y[:dX]), jnp.asarray(y[dX:]), t))  # noqa: E731
+    assert abs(quad(y0) - f(y0)) <= 1e-10 * abs(f(y0))
+    # central second differences along random directions: d^2 f = v' Cm v
+    for _ in range(3):
+        v = rng.normal(size=dX + dU)
+        h = 1e-4
+        fd2 = (f(y0 + h * v) - 2 * f(y0) + f(y0 - h * v)) / h**2
+        assert abs(fd2 - v @ np.asarray(qc.Cm[t]) @ v) <= 1e-4 * max(1.0, abs(fd2))
+        fd1 = (f(y0 + h * v) - f(y0 - h * v)) / (2 * h)
+        grad = np.asarray(qc.Cm[t]) @ y0 + np.asarray(qc.cv[t])
+        assert abs(fd1 - grad @ v) <= 1e-6 * max(1.0, abs(fd1))
+
+
+def test_default_cost_is_the_reference_example():
+    cfg = CostConfig()
+    assert cfg.terms[0].l1 == 0.1 and cfg.terms[0].l2 == 10.0 and cfg.terms[0].ramp == "constant"
+    assert cfg.terms[1].ramp == "final_only" and cfg.terms[1].final_mult == 10.0
+    # float32 works and is finite at the target (the sqrt is smoothed by alpha)
+    step_cost = make_step_cost(cfg, np.zeros(dX), IDX, T)
+    g = jax.grad(step_cost)(jnp.zeros(dX, jnp.float32), jnp.zeros(dU, jnp.float32), T - 1)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="9 state entries"):
+        point_indices(slice(0, 6), dX)
+    with pytest.raises(ValueError, match="out of range"):
+        point_indices(list(range(8)) + [99], dX)
+    with pytest.raises(ValueError, match="ramp"):
+        PointCostTerm(ramp="cubic")
+    with pytest.raises(ValueError, match="point_weights"):
+        CostConfig(point_weights=(1.0, 2.0))
+    step_cost = make_step_cost(CostConfig(), np.zeros(dX), IDX, T)
+    with pytest.raises(ValueError, match="u:"):
+        quadratic_expansion(step_cost, np.zeros((2, T, dX)), np.zeros((3, T, dU)))

@@ -1,0 +1,274 @@
+"""vicjax.mdgps on the linear test system: the step-size rule, the initial controllers, the
+iteration-0 policy fit, non-PD recovery of the C-step, one compilation over three iterations,
+vmap over seeds, and convergence to the LQR optimum (float64 closed form)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from vicjax import ilqg
+from vicjax.cost import CostConfig, PointCostTerm, make_step_cost, quadratic_expansion, trajectory_costs
+from vicjax.envs import LinearPointMass
+from vicjax.mdgps import (
+    MDGPSConfig,
+    c_step,
+    init_local_controller,
+    lg_policy_fn,
+    linearise_policy,
+    make_train,
+    network_policy_fn,
+    s_step,
+    s_step_data,
+    step_size,
+)
+from vicjax.policy import PolicyConfig, fit_standardisation, init_policy, make_net, policy_mean
+from vicjax.types import LinearGaussianDynamics, QuadraticCost
+
+T = 30
+ENV = LinearPointMass(T=T, x0_std=0.05)
+QUAD_COST = CostConfig(terms=(PointCostTerm(l1=0.0, l2=10.0),), action_weight=1e-2)
+BASE = dict(cost=QUAD_COST, em_iters=10, buffer_size=8, sgd_steps=1500, policy=PolicyConfig(hidden=(32, 32)))
+
+
+# ------------------------------------------------------------------ float64 LQR reference
+
+
+def _true_quadratic_cost(env, cost_cfg):
+    with jax.enable_x64(True):
+        sc = make_step_cost(cost_cfg, env.target_x, env.point_index, env.T)
+        qc, cc, _ = quadratic_expansion(sc, jnp.zeros((1, env.T, env.dX)), jnp.zeros((1, env.T, env.dU)))
+        return np.asarray(qc.Cm), np.asarray(qc.cv), np.asarray(cc)
+
+
+def lqr_reference(env, cost_cfg):
+    """Finite-horizon LQR of the true system (float64): gains and an exact expected-cost evaluator."""
+    A, B, W = env.linear_model()
+    C, c, cc = _true_quadratic_cost(env, cost_cfg)
+    dX, dU = env.dX, env.dU
+    x0 = np.asarray(env.x0_mean(env.default_condition()), np.float64)
+    S0 = env.x0_cov()
+    F = np.hstack([A, B])
+    Vxx, vx = np.zeros((dX, dX)), np.zeros(dX)
+    K, k = np.zeros((env.T, dU, dX)), np.zeros((env.T, dU))
+    for t in reversed(range(env.T)):
+        Q = C[t] + F.T @ Vxx @ F
+        q = c[t] + F.T @ vx
+        K[t] = -np.linalg.solve(Q[dX:, dX:], Q[dX:, :dX])
+        k[t] = -np.linalg.solve(Q[dX:, dX:], q[dX:])
+        Vxx = Q[:dX, :dX] + Q[:dX, dX:] @ K[t]
+        Vxx = 0.5 * (Vxx + Vxx.T)
+        vx = q[:dX] + Q[:dX, dX:] @ k[t]
+
+    def expected_cost(K, k):
+        mu, S, total = x0.copy(), S0.copy(), 0.0
+        for t in range(env.T):
+            G = np.vstack([np.eye(dX), K[t]])
+            my = np.concatenate([mu, K[t] @ mu + k[t]])
+            total += 0.5 * np.trace(C[t] @ G @ S @ G.T) + 0.5 * my @ C[t] @ my + c[t] @ my + cc[t]
+            Acl = A + B @ K[t]
+            mu, S = A @ mu + B @ (K[t] @ mu + k[t]), Acl @ S @ Acl.T + W
+        return total
+
+    return K, k, expected_cost
+
+
+# ------------------------------------------------------------------ pieces
+
+
+def test_step_size_rule():
+    """new_mult = pred / (2 max(1e-4, pred - act)) in [0.1, 5]; step_mult clipped to [min, max]."""
+    f = lambda m, prev, pred, act: float(step_size(jnp.float32(m), prev, pred, act, 0.5, 3.0))  # noqa: E731
+    assert f(1.0, 10.0, 6.0, 8.0) == pytest.approx(1.0)  # pred 4, act 2: 4 / (2 * 2)
+    assert f(1.0, 10.0, 6.0, 9.0) == pytest.approx(4 / 6)  # act 1: 4 / (2 * 3)
+    assert f(1.0, 10.0, 6.0, 12.0) == pytest.approx(0.5)  # got worse: 4 / 12 -> clip at min_step_mult
+    assert f(2.0, 10.0, 6.0, 5.0) == pytest.approx(3.0)  # better than predicted: x5 -> clip at 3
+    assert f(1.0, 10.0, 6.0, 6.0) == pytest.approx(3.0)  # exactly as predicted: 4 / 2e-4 -> 5 -> 3
+    assert f(2.0, 10.0, 8.0, 9.0) == pytest.approx(2.0)  # pred 2, act 1: x1
+
+
+def test_initial_local_controller_is_pd_about_the_start():
+    cond = ENV.default_condition()
+    lg = init_local_controller(ENV, cond, T, init_var=1.0)
+    x0 = ENV.x0_mean(cond)
+    np.testing.assert_allclose(np.asarray(lg.K[0] @ x0 + lg.k[0]), 0.0, atol=1e-6)  # holds at the start
+    dx = jnp.zeros(ENV.dX).at[0].set(0.1).at[3].set(0.2)
+    np.testing.assert_allclose(np.asarray(lg.K[5] @ (x0 + dx) + lg.k[5]), [-10 * 0.1 - 5 * 0.2, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(lg.cov), np.broadcast_to(np.eye(3), (T, 3, 3)))
+    np.testing.assert_allclose(np.asarray(lg.inv_cov), np.broadcast_to(np.eye(3), (T, 3, 3)))
+    # an environment without init_controller: zero gains, zero action, variance init_var
+    @dataclasses.dataclass(frozen=True)
+    class Bare:
+        dX: int = 4
+        dU: int = 2
+
+        def x0_mean(self, cond):
+            return jnp.ones(4)
+
+    lg = init_local_controller(Bare(), None, 5, init_var=0.5)
+    assert float(jnp.abs(lg.K).max()) == 0 and float(jnp.abs(lg.k).max()) == 0
+    np.testing.assert_allclose(np.asarray(lg.chol[0]), np.sqrt(0.5) * np.eye(2), rtol=1e-6)
+
+
+def test_iteration0_policy_fit():
+    """The catch-up S-step: the network reproduces the initial controller on its samples,
+    its variance is the controller's (1 / mean P_jj), and its linearisation recovers K0, k0."""
+    cond = ENV.default_condition()
+    lg = init_local_controller(ENV, cond, T, init_var=1.0)
+    samples = ENV.rollout(lg_policy_fn, lg, jax.random.key(0), 8, cond)
+    cfg = PolicyConfig(hidden=(32, 32))
+    net = make_net(cfg, ENV.dU)
+    params = init_policy(cfg, jax.random.key(1), ENV.dX, ENV.dU, init_var=3.0)
+    params = fit_standardisation(params, samples.x.reshape(-1, ENV.dX), samples.ft.reshape(-1, 6))
+    opt = optax.adam(1e-3)
+    stack = lambda tree: jax.tree.map(lambda a: a[None], tree)  # noqa: E731
+    data = s_step_data(stack(lg), stack(samples))
+    fit = jax.jit(lambda p, o, k: s_step(net, opt, p, o, data, k, 2000, 25, 1e-4))
+    params, _, loss = fit(params, opt.init(params.net), jax.random.key(2))
+    u_net = policy_mean(net, params, samples.x, samples.ft)
+    u_lg = jnp.einsum("tux,ntx->ntu", lg.K, samples.x) + lg.k
+    scale = float(jnp.sqrt(jnp.mean(u_lg**2)))
+    rms = float(jnp.sqrt(jnp.mean((u_net - u_lg) ** 2)))
+    assert rms < 0.05 * scale, (rms, scale)
+    np.testing.assert_allclose(np.asarray(params.var), 1.0, rtol=1e-6)
+    assert float(loss) < 0.01
+    lin = jax.jit(lambda p, x, f: linearise_policy(net, p, x, f, 1.0))(params, samples.x, samples.ft)
+    u_lin = jnp.einsum("tux,ntx->ntu", lin.K, samples.x) + lin.k
+    assert float(jnp.sqrt(jnp.mean((u_lin - u_lg) ** 2))) < 0.05 * scale
+    # the linearised covariance is the network's variance plus a small residual
+    np.testing.assert_allclose(np.asarray(jnp.diagonal(lin.cov, axis1=-2, axis2=-1)), 1.0, atol=0.05)
+
+
+def _indefinite_problem(T=6, dX=3, dU=2, neg=-5.0):
+    """A problem whose Quu is indefinite at small eta: the cost is concave in u."""
+    rng = np.random.default_rng(0)
+    Fm = np.tile(np.hstack([np.eye(dX), 0.1 * rng.normal(size=(dX, dU))]), (T, 1, 1))
+    dyn = LinearGaussianDynamics(jnp.asarray(Fm, jnp.float32), jnp.zeros((T, dX)), jnp.tile(1e-3 * jnp.eye(dX), (T, 1, 1)),
+                                 jnp.ones(dX), 0.01 * jnp.eye(dX))
+    Cm = np.zeros((T, dX + dU, dX + dU))
+    Cm[:, :dX, :dX] = np.eye(dX)
+    Cm[:, dX:, dX:] = neg * np.eye(dU)
+    cost = QuadraticCost(jnp.asarray(Cm, jnp.float32), jnp.zeros((T, dX + dU)))
+    ref = ilqg.make_policy(jnp.zeros((T, dU, dX)), jnp.zeros((T, dU)), jnp.tile(jnp.eye(dU), (T, 1, 1)))
+    return dyn, cost, ref
+
+
+def test_c_step_non_pd_recovery():
+    dyn, cost, ref = _indefinite_problem()
+    step = jax.jit(c_step)
+    # eta_init far too small: Quu = (Cuu + eta P) / eta is indefinite until eta > 5
+    local, eta, info, ok = step(dyn, cost, ref, ref, jnp.float32(0.5), jnp.float32(1e-3))
+    assert bool(ok) and bool(info.ok)
+    assert float(eta) > 5.0
+    assert np.linalg.eigvalsh(np.asarray(local.cov)).min() > 0
+    assert np.all(np.isfinite(np.asarray(local.K)))
+    # a broken problem (non-finite dynamics): the previous controller is kept, ok is False
+    bad = dyn._replace(Fm=dyn.Fm.at[2, 0, 0].set(jnp.nan))
+    prev = ref._replace(k=ref.k + 0.3)
+    local, eta, info, ok = step(bad, cost, ref, prev, jnp.float32(0.5), jnp.float32(2.0))
+    assert not bool(ok)
+    np.testing.assert_array_equal(np.asarray(local.k), np.asarray(prev.k))
+    assert float(eta) == 2.0
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="algorithm"):
+        MDGPSConfig(algorithm="badmm")
+    with pytest.raises(ValueError, match="num_samples"):
+        MDGPSConfig(num_samples=1)
+    with pytest.raises(ValueError, match="step_mult"):
+        MDGPSConfig(init_step_mult=5.0)
+    with pytest.raises(ValueError, match="conditions"):
+        make_train(MDGPSConfig(), ENV, conditions=jnp.zeros(3))
+
+
+# ------------------------------------------------------------------ the train step
+
+
+@pytest.fixture(scope="module")
+def mdgps_run():
+    """One MDGPS run on the linear system, shared by the tests below (one compile)."""
+    cfg = MDGPSConfig(**BASE)
+    init, step = make_train(cfg, ENV)
+    state = init(jax.random.key(0))
+    states, rows = [state], []
+    for i in range(12):
+        state, m = step(state, jax.random.key(100 + i))
+        states.append(state)
+        rows.append(jax.device_get(m))
+    return cfg, init, step, states, rows
+
+
+def test_train_step_compiles_once(mdgps_run):
+    _, _, step, _, rows = mdgps_run
+    assert step._cache_size() == 1
+    assert [int(r["iteration"]) for r in rows[:3]] == [0, 1, 2]
+    for r in rows:
+        assert bool(r["cstep_ok"])
+        for k in ("cost_mean", "kl", "eta", "step_mult", "policy_loss", "success_rate"):
+            assert np.isfinite(r[k]), k
+        assert r["cost_samples"].shape == (4,)
+
+
+def test_mdgps_reaches_lqr_optimum_and_network_matches(mdgps_run):
+    cfg, _, _, states, rows = mdgps_run
+    K_opt, k_opt, expected_cost = lqr_reference(ENV, QUAD_COST)
+    opt = expected_cost(K_opt, k_opt)
+    start = expected_cost(*[np.asarray(a[0], np.float64) for a in (states[0].local.K, states[0].local.k)])
+    final = states[-1]
+    lg_cost = expected_cost(np.asarray(final.local.K[0], np.float64), np.asarray(final.local.k[0], np.float64))
+    assert start > 3 * opt
+    assert lg_cost <= 1.05 * opt, (lg_cost, opt)
+    # the network's mean actions match the final local controller's on the latter's rollouts
+    cond = ENV.default_condition()
+    lg = jax.tree.map(lambda a: a[0], final.local)
+    s = ENV.rollout(lg_policy_fn, lg, jax.random.key(7), 16, cond, noise_scale=0.0)
+    net = make_net(cfg.policy, ENV.dU)
+    u_net = policy_mean(net, final.policy, s.x, s.ft)
+    scale = float(jnp.sqrt(jnp.mean(s.u**2)))
+    rms = float(jnp.sqrt(jnp.mean((u_net - s.u) ** 2)))
+    print(f"network vs local controller: rms {rms:.3f}, action rms {scale:.3f}")
+    assert rms < 0.25 * scale
+    # and the network alone (mean action) is near-optimal too
+    sc = make_step_cost(QUAD_COST, ENV.target_x, ENV.point_index, T)
+    s_nn = ENV.rollout(network_policy_fn(cfg, ENV), final.policy, jax.random.key(8), 64, cond, noise_scale=0.0)
+    nn_cost = float(jnp.mean(jnp.sum(trajectory_costs(sc, s_nn.x, s_nn.u), -1)))
+    print(f"LQR optimum {opt:.4f}, local controller {lg_cost:.4f}, network {nn_cost:.4f}")
+    assert nn_cost <= 1.10 * opt, (nn_cost, opt)
+
+
+def test_vmap_over_seeds_matches_single_runs(mdgps_run):
+    _, init, step, states, rows = mdgps_run
+    keys = jnp.stack([jax.random.key(0), jax.random.key(1)])
+    vstep = jax.jit(jax.vmap(step))
+    batch = jax.vmap(init)(keys)
+    for i in range(3):
+        batch, m = vstep(batch, jnp.stack([jax.random.key(100 + i), jax.random.key(200 + i)]))
+        if i == 0:
+            # seed 0 of the batch is the single run with the same keys, up to float32 rounding
+            # (later iterations amplify rounding differences through the eta search and SGD)
+            np.testing.assert_allclose(np.asarray(batch.local.k[0]), np.asarray(states[1].local.k), rtol=1e-2, atol=1e-2)
+            np.testing.assert_allclose(float(m["cost_mean"][0]), float(rows[0]["cost_mean"]), rtol=1e-5)
+    assert vstep._cache_size() == 1
+    assert not np.allclose(np.asarray(batch.local.k[0]), np.asarray(batch.local.k[1]))
+    assert m["cost_mean"].shape == (2,) and m["cost_samples"].shape == (2, 4)
+    assert np.asarray(batch.iteration).tolist() == [3, 3]
+
+
+def test_traj_opt_variant_reaches_lqr_optimum():
+    """iLQG alone (no network), through the same train step."""
+    cfg = MDGPSConfig(algorithm="traj_opt", **BASE)
+    init, step = make_train(cfg, ENV)
+    state = init(jax.random.key(0))
+    for i in range(6):
+        state, m = step(state, jax.random.key(i))
+    assert state.policy is None and np.isnan(float(m["policy_loss"]))
+    K_opt, k_opt, expected_cost = lqr_reference(ENV, QUAD_COST)
+    opt = expected_cost(K_opt, k_opt)
+    lg_cost = expected_cost(np.asarray(state.local.K[0], np.float64), np.asarray(state.local.k[0], np.float64))
+    assert lg_cost <= 1.03 * opt, (lg_cost, opt)

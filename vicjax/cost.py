@@ -1,0 +1,227 @@
+"""The paper's cost and its quadratic expansion along sampled trajectories.
+
+Three end-effector points define the tool's plane (Luo et al. 2019, Sec. V-A). With
+``d = wp * (p_t - p*)`` the weighted offsets of the 9 point coordinates ``p_t`` (taken from
+the state at ``point_index``) from their targets ``p*`` (the same entries of the
+environment's ``target_x``), each cost term is the l1/l2 mixture in its sqrt form::
+
+    phi(d) = 1/2 l2 sum(d^2) + l1 sqrt(alpha + sum(d^2))
+
+and the step cost is::
+
+    l_t(x, u) = sum_terms r_t * phi(d) + 1/2 action_weight sum(u^2)
+
+with ``r_t`` each term's time ramp (constant, linear ``(t+1)/T``, quadratic
+``((t+1)/T)^2`` or final-only), its last entry multiplied by the term's ``final_mult``
+(as in the reference GPS code's ``get_ramp_multiplier``). The reference's own
+end-effector cost defaults to a log form; the paper says l1/l2, so the sqrt form is used.
+The default is the reference example's: a running term (l1 0.1, l2 10) plus a final-only
+l1 term (l1 1, x10 at the last step), action penalty 1e-3.
+
+Quadratic expansion (``quadratic_expansion``): exact second-order Taylor expansion of
+``l_t`` about every sample ``y = [x_t; u_t]`` by JAX autodiff (``jax.hessian``, vmapped over
+samples and time), then averaged over samples into a ``QuadraticCost`` plus the constant
+``cc``, as the reference does. Why the exact Hessian rather than the reference's
+Gauss-Newton through the point Jacobians: here the points are entries of the state, so
+``d`` is linear in ``x`` and Gauss-Newton would drop nothing -- the exact Hessian *is*
+the Gauss-Newton matrix, and it is positive semi-definite because every term is convex
+(``sqrt(alpha + |d|^2)`` is convex, the ramps are >= 0). Computing it by autodiff keeps the
+code free of hand-derived derivatives and stays correct if a user adds a non-convex term
+(the C-step handles an indefinite Quu, see ``vicjax.ilqg``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vicjax._checks import check_shape
+from vicjax.types import QuadraticCost
+
+Ramp = Literal["constant", "linear", "quadratic", "final_only"]
+RAMPS = ("constant", "linear", "quadratic", "final_only")
+
+
+@dataclasses.dataclass(frozen=True)
+class PointCostTerm:
+    """One l1/l2 term on the 9 end-effector point offsets.
+
+    Attributes:
+      l1: weight of ``sqrt(alpha + |wp d|^2)``.
+      l2: weight of ``1/2 |wp d|^2``.
+      alpha: smoothing of the l1 term (reference: 1e-5).
+      ramp: time ramp, one of ``constant``, ``linear``, ``quadratic``, ``final_only``.
+      final_mult: multiplier on the ramp's last step.
+    """
+
+    l1: float = 0.1
+    l2: float = 10.0
+    alpha: float = 1e-5
+    ramp: Ramp = "constant"
+    final_mult: float = 1.0
+
+    def __post_init__(self):
+        if self.ramp not in RAMPS:
+            raise ValueError(f"PointCostTerm.ramp must be one of {RAMPS}, got {self.ramp!r}")
+        if self.l1 < 0 or self.l2 < 0 or self.alpha <= 0 or self.final_mult < 0:
+            raise ValueError(f"PointCostTerm needs l1 >= 0, l2 >= 0, alpha > 0, final_mult >= 0, got {self}")
+
+
+@dataclasses.dataclass(frozen=True)
+class CostConfig:
+    """The paper's cost: l1/l2 terms on the end-effector points plus an action penalty.
+
+    Attributes:
+      terms: the point-cost terms (default: running l1 0.1 / l2 10, plus final-only l1 1 x10).
+      point_weights: ``wp``, 9 weights of the point coordinates, or ``None`` for ones.
+      action_weight: ``w_u`` of ``1/2 w_u |u|^2``.
+    """
+
+    terms: tuple[PointCostTerm, ...] = (
+        PointCostTerm(l1=0.1, l2=10.0, alpha=1e-5, ramp="constant", final_mult=1.0),
+        PointCostTerm(l1=1.0, l2=0.0, alpha=1e-5, ramp="final_only", final_mult=10.0),
+    )
+    point_weights: tuple[float, ...] | None = None
+    action_weight: float = 1e-3
+
+    def __post_init__(self):
+        if self.point_weights is not None and len(self.point_weights) != 9:
+            raise ValueError(f"CostConfig.point_weights needs 9 entries, got {len(self.point_weights)}")
+        if self.action_weight < 0:
+            raise ValueError(f"CostConfig.action_weight must be >= 0, got {self.action_weight}")
+
+
+def ramp_multiplier(ramp: Ramp, T: int, final_mult: float = 1.0) -> np.ndarray:
+    """Time ramp ``r [T]`` of a cost term (float64 NumPy; static under jit).
+
+    ``constant``: 1; ``linear``: ``(t+1)/T``; ``quadratic``: ``((t+1)/T)^2``;
+    ``final_only``: 0 except 1 at ``t = T-1``; then ``r[T-1] *= final_mult``.
+    """
+    t = np.arange(1, T + 1, dtype=np.float64) / T
+    if ramp == "constant":
+        r = np.ones(T)
+    elif ramp == "linear":
+        r = t
+    elif ramp == "quadratic":
+        r = t**2
+    elif ramp == "final_only":
+        r = np.zeros(T)
+        r[-1] = 1.0
+    else:
+        raise ValueError(f"ramp must be one of {RAMPS}, got {ramp!r}")
+    r = r.copy()
+    r[-1] *= final_mult
+    return r
+
+
+def point_indices(point_index, dX: int) -> np.ndarray:
+    """The 9 state indices of the end-effector points, from a slice or a sequence."""
+    idx = np.arange(dX)[point_index] if isinstance(point_index, slice) else np.asarray(point_index, dtype=np.int64)
+    if idx.shape != (9,):
+        raise ValueError(f"point_index must select 9 state entries (3 points x 3), selects {idx.shape}")
+    if idx.min() < 0 or idx.max() >= dX:
+        raise ValueError(f"point_index {idx.tolist()} out of range for dX={dX}")
+    return idx
+
+
+def _term_weights(config: CostConfig, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-step weights ``(w_l2 [T], w_l1 [T], alpha [n_terms])`` combined over terms."""
+    rl2 = sum((term.l2 * ramp_multiplier(term.ramp, T, term.final_mult) for term in config.terms), np.zeros(T))
+    rl1 = np.stack([term.l1 * ramp_multiplier(term.ramp, T, term.final_mult) for term in config.terms])
+    alphas = np.array([term.alpha for term in config.terms])
+    return rl2, rl1, alphas
+
+
+def make_step_cost(config: CostConfig, target_x, point_index, T: int):
+    """Build the step cost ``l(y [dX+dU], t int) -> scalar`` for one environment.
+
+    Args:
+      config: the cost configuration.
+      target_x: ``[dX]`` goal state; its ``point_index`` entries are the target points.
+      point_index: where the 9 point coordinates sit in ``x`` (slice or sequence).
+      T: horizon (for the ramps).
+
+    Returns:
+      ``step_cost(x [dX], u [dU], t) -> scalar``, pure and differentiable.
+    """
+    target_x = np.asarray(target_x)
+    dX = target_x.shape[-1]
+    idx = point_indices(point_index, dX)
+    target_p = target_x[idx]
+    wp = np.ones(9) if config.point_weights is None else np.asarray(config.point_weights, dtype=np.float64)
+    rl2, rl1, alphas = _term_weights(config, T)
+    wu = config.action_weight
+
+    def step_cost(x, u, t):
+        dtype = x.dtype
+        d = jnp.asarray(wp, dtype) * (x[idx] - jnp.asarray(target_p, dtype))
+        dd = jnp.sum(d * d)
+        l2_part = 0.5 * jnp.asarray(rl2, dtype)[t] * dd
+        l1_part = jnp.sum(jnp.asarray(rl1, dtype)[:, t] * jnp.sqrt(jnp.asarray(alphas, dtype) + dd))
+        return l2_part + l1_part + 0.5 * wu * jnp.sum(u * u)
+
+    return step_cost
+
+
+def trajectory_costs(step_cost, x, u):
+    """Per-step costs ``[..., T]`` of trajectories ``x [..., T, dX]``, ``u [..., T, dU]``."""
+    T = x.shape[-2]
+    ts = jnp.arange(T)
+    f = jax.vmap(step_cost, in_axes=(0, 0, 0))
+    for _ in range(x.ndim - 2):
+        f = jax.vmap(f, in_axes=(0, 0, None))
+    return f(x, u, ts)
+
+
+def quadratic_expansion(step_cost, x, u) -> tuple[QuadraticCost, jax.Array, jax.Array]:
+    """Second-order expansion of the cost along samples, averaged over samples.
+
+    About each sample ``y_s = [x_{s,t}; u_{s,t}]`` the exact expansion is
+    ``l(y) ~= l_s + g_s'(y - y_s) + 1/2 (y - y_s)' H_s (y - y_s)``, i.e.
+    ``1/2 y' H_s y + y'(g_s - H_s y_s) + (l_s - g_s'y_s + 1/2 y_s' H_s y_s)``; ``H_s`` and
+    ``g_s`` come from ``jax.hessian`` / ``jax.grad`` (vmapped over samples and time) and the
+    three coefficients are averaged over the ``N`` samples.
+
+    Args:
+      step_cost: ``l(x [dX], u [dU], t) -> scalar`` (e.g. from ``make_step_cost``).
+      x: ``[N, T, dX]`` sampled states.
+      u: ``[N, T, dU]`` sampled actions.
+
+    Returns:
+      ``(QuadraticCost(Cm [T, dX+dU, dX+dU], cv [T, dX+dU]), cc [T], costs [N, T])`` with
+      ``costs`` the actual per-sample step costs.
+    """
+    dims = check_shape("x", x, ("N", "T", "dX"))
+    check_shape("u", u, ("N", "T", "dU"), dims)
+    dX = x.shape[-1]
+    T = x.shape[1]
+
+    def l_y(y, t):
+        return step_cost(y[:dX], y[dX:], t)
+
+    y = jnp.concatenate([x, u], axis=-1)
+    ts = jnp.arange(T)
+    over_t = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, 0)), in_axes=(0, None))  # noqa: E731
+    ls = over_t(l_y)(y, ts)
+    gs = over_t(jax.grad(l_y))(y, ts)
+    Hs = over_t(jax.hessian(l_y))(y, ts)
+    Hs = 0.5 * (Hs + jnp.swapaxes(Hs, -1, -2))
+    Hy = jnp.einsum("ntij,ntj->nti", Hs, y)
+    cv = gs - Hy
+    cc = ls - jnp.sum(gs * y, -1) + 0.5 * jnp.sum(y * Hy, -1)
+    return QuadraticCost(Cm=jnp.mean(Hs, 0), cv=jnp.mean(cv, 0)), jnp.mean(cc, 0), ls
+
+
+__all__ = [
+    "CostConfig",
+    "PointCostTerm",
+    "make_step_cost",
+    "point_indices",
+    "quadratic_expansion",
+    "ramp_multiplier",
+    "trajectory_costs",
+]

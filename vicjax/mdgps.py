@@ -1,0 +1,595 @@
+"""Mirror-descent guided policy search, composed into one jit-compiled train step.
+
+The paper's Algorithm 1 (Luo et al. 2019): each iteration trains the local
+linear-Gaussian controllers with the KL-constrained iLQG C-step (the action is the
+operational-space wrench, or joint torques for the baseline: the environment decides),
+then trains the force-aware network by MDGPS (Montgomery & Levine 2016). One call of
+``train_step(state, key)`` is one iteration, as the reference GPS code does it
+(``gps-algorithm.md``, "MDGPS iteration"), for ``M`` initial conditions at once::
+
+    1. rollouts       N samples per condition from the local controllers (env.rollout)
+    2. cost           exact quadratic expansion along the samples   (vicjax.cost)
+    3. dynamics       ring buffer -> GMM prior refit -> per-step NIW fit  (vicjax.dynamics)
+    4. (iteration 0)  S-step: catch the network up to the initial controllers
+    5. linearise      the network along the samples: p_ref = N(K x + k, S)
+                      (traj_opt: p_ref = the previous local controller)
+    6. step size      Laplace rule: new_mult = pred / (2 max(1e-4, pred - act))
+    7. C-step         KL(p || p_ref) <= base_kl_step * step_mult * T   (vicjax.ilqg)
+    8. S-step         Adam on the precision-weighted KL loss, minibatches in lax.scan
+
+All of it is one ``jax.jit`` program (no host round trips; ``lax.cond`` for the
+iteration-0 step), compiled once for a given configuration and environment, and
+``jax.vmap``-able over seeds (batched ``TrainState`` and keys).
+
+Choices, where the reference leaves room:
+
+- Local controllers start (``init_local_controllers``) as the reference's ``init_pd``:
+  ``u = K0 (x - x0) + u0`` with ``(K0, u0) = env.init_controller(cond)`` when the
+  environment provides it (a PD-like stabilising gain about the start), else zero gains
+  and zero action (the MJX tasks hold their pose under the weak position loop), with
+  covariance ``init_var * I`` (reference: ~1).
+- Policy linearisation (``linearise_policy``): the reference's per-step prior-regularised
+  regression of the network's mean actions on the state (``conditional_gaussian_core``
+  of ``vicjax.dynamics``), plus the network's covariance ``diag(var)``. The reference's
+  prior is a second GMM over ``(x, pi(x))``; here the network is differentiable, so the
+  prior is the network's own first-order expansion: a normal-inverse-Wishart prior whose
+  conditional mean gain is the sample-averaged Jacobian ``d mu / d x`` and whose state
+  scatter is the condition's pooled diagonal state variance (strength
+  ``policy_prior_strength``). With 4 samples and 32+ state dimensions, the data fix the
+  gain only in the sampled directions; the prior fills in the others with the exact
+  local gain instead of shrinking them to zero.
+- Step size: the reference's "classic" rule. ``prev`` is the Laplace estimate of the
+  previous ``p_ref`` under the previous dynamics and cost expansion, ``pred`` that of the
+  previous C-step output, ``act`` that of the current ``p_ref`` under the current fit
+  (all including the cost expansion's constant); so both are computed at the end of an
+  iteration and carried as two scalars per condition.
+- A C-step that finds no positive-definite controller (``info.ok`` False) or returns
+  non-finite values keeps the previous local controller and eta; ``metrics['cstep_ok']``
+  says so (never silent).
+
+References:
+  Levine & Abbeel, "Learning neural network policies with guided policy search under
+  unknown dynamics", NIPS 2014. Montgomery & Levine, "Guided policy search via
+  approximate mirror descent", NIPS 2016. Luo et al., ICRA 2019, Sec. IV-D, Alg. 1.
+
+Example:
+  >>> from vicjax.envs import LinearPointMass
+  >>> from vicjax.mdgps import MDGPSConfig, make_train
+  >>> env = LinearPointMass(T=20)
+  >>> init, step = make_train(MDGPSConfig(sgd_steps=50), env)
+  >>> state = init(jax.random.key(0))
+  >>> state, metrics = step(state, jax.random.key(1))
+  >>> sorted(metrics)[:3]
+  ['cost_mean', 'cost_samples', 'cstep_ok']
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax import lax
+
+from vicjax import dynamics as dyn_lib
+from vicjax import ilqg
+from vicjax._checks import check_shape, check_tree_finite
+from vicjax.cost import CostConfig, make_step_cost, quadratic_expansion
+from vicjax.dynamics import DynamicsPrior, NIWPrior, TransitionBuffer
+from vicjax.policy import PolicyConfig, PolicyParams, fit_standardisation, init_policy, kl_loss, make_net, make_policy_fn, policy_mean
+from vicjax.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, Samples
+
+Algorithm = Literal["mdgps", "traj_opt"]
+
+
+# ------------------------------------------------------------------------------ configuration
+
+
+@dataclasses.dataclass(frozen=True)
+class MDGPSConfig:
+    """Hyperparameters of a GPS run (hashable: it is static under jit).
+
+    Attributes:
+      algorithm: ``"mdgps"`` (network + local controllers; the paper) or ``"traj_opt"``
+        (iLQG alone: the C-step against the previous local controller, no network).
+      num_samples: rollouts per condition and iteration (paper: 4).
+      base_kl_step: the C-step's KL bound is ``base_kl_step * step_mult * T``
+        (reference library 0.2, its MDGPS examples 1.0).
+      init_step_mult, min_step_mult, max_step_mult: the step multiplier's start and
+        clip (reference MDGPS example: [0.5, 3]; the library: [0.01, 10]).
+      init_eta: first eta probe of the C-step (warm-started afterwards).
+      init_var: initial local controller variance (reference ~1).
+      cost: the cost (``vicjax.cost.CostConfig``).
+      policy: the network (``vicjax.policy.PolicyConfig``).
+      sgd_steps: Adam steps per S-step (reference: a few thousand).
+      batch_size: S-step minibatch (reference 25).
+      learning_rate: Adam learning rate (reference 1e-3).
+      buffer_size: rollouts per condition kept for the dynamics prior (reference ~20).
+      max_clusters, min_samples_per_cluster: GMM size rule of the dynamics prior.
+      prior_strength: dynamics prior strength (reference 1.0).
+      em_iters: EM iterations per prior refit (at most).
+      policy_prior_strength: strength of the Jacobian prior of the policy linearisation.
+      cstep_max_rounds: rounds of the C-step's eta search.
+    """
+
+    algorithm: Algorithm = "mdgps"
+    num_samples: int = 4
+    base_kl_step: float = 1.0
+    init_step_mult: float = 1.0
+    min_step_mult: float = 0.5
+    max_step_mult: float = 3.0
+    init_eta: float = 1.0
+    init_var: float = 1.0
+    cost: CostConfig = dataclasses.field(default_factory=CostConfig)
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
+    sgd_steps: int = 3000
+    batch_size: int = 25
+    learning_rate: float = 1e-3
+    buffer_size: int = 20
+    max_clusters: int = 20
+    min_samples_per_cluster: int = 40
+    prior_strength: float = 1.0
+    em_iters: int = 100
+    policy_prior_strength: float = 1.0
+    policy_prior: Literal["jacobian", "pooled", "none"] = "pooled"
+    cstep_max_rounds: int = 12
+
+    def __post_init__(self):
+        if self.algorithm not in ("mdgps", "traj_opt"):
+            raise ValueError(f"MDGPSConfig.algorithm must be 'mdgps' or 'traj_opt', got {self.algorithm!r}")
+        if self.num_samples < 2:
+            raise ValueError(f"MDGPSConfig.num_samples must be >= 2 (a Gaussian fit needs 2 rollouts), got {self.num_samples}")
+        for name in ("base_kl_step", "init_step_mult", "min_step_mult", "max_step_mult", "init_eta", "init_var",
+                     "learning_rate", "prior_strength"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MDGPSConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not self.min_step_mult <= self.init_step_mult <= self.max_step_mult:
+            raise ValueError("MDGPSConfig: need min_step_mult <= init_step_mult <= max_step_mult")
+        for name in ("sgd_steps", "batch_size", "buffer_size", "max_clusters", "min_samples_per_cluster", "em_iters",
+                     "cstep_max_rounds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"MDGPSConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.policy_prior_strength < 0:
+            raise ValueError(f"MDGPSConfig.policy_prior_strength must be >= 0, got {self.policy_prior_strength}")
+
+    @property
+    def uses_network(self) -> bool:
+        """Whether a network policy is trained (MDGPS)."""
+        return self.algorithm == "mdgps"
+
+
+class TrainState(NamedTuple):
+    """Everything that changes across GPS iterations (a pytree; leading axis M = conditions).
+
+    Attributes:
+      iteration: ``[]`` int32, completed iterations.
+      key: PRNG key of the state's own stream (S-step minibatch order, GMM seeding);
+        advanced every iteration. Rollout noise comes from ``train_step``'s ``key``.
+      conditions: the ``M`` initial conditions, stacked (env-specific pytree).
+      local: ``LinearGaussianPolicy`` with leaves ``[M, T, ...]``: the local controllers.
+      eta: ``[M]`` last C-step multipliers (warm start).
+      step_mult: ``[M]`` step-size multipliers.
+      prev_obj: ``[M]`` Laplace cost of the last ``p_ref`` (step rule's baseline).
+      pred_obj: ``[M]`` Laplace cost predicted for the last C-step output.
+      buffer: ``TransitionBuffer`` per condition (``[M, buffer_size, T, .]``).
+      dyn_prior: ``DynamicsPrior`` per condition.
+      policy: ``PolicyParams`` of the network (``None`` for ``traj_opt``).
+      opt_state: Adam state of the network (``None`` for ``traj_opt``).
+    """
+
+    iteration: jax.Array
+    key: jax.Array
+    conditions: Any
+    local: LinearGaussianPolicy
+    eta: jax.Array
+    step_mult: jax.Array
+    prev_obj: jax.Array
+    pred_obj: jax.Array
+    buffer: TransitionBuffer
+    dyn_prior: DynamicsPrior
+    policy: PolicyParams | None
+    opt_state: Any
+
+
+# ------------------------------------------------------------------------------ controllers
+
+
+def lg_policy_fn(params: LinearGaussianPolicy, x_t, ft_t, t, eps_t):
+    """The local controller as an environment policy: ``u = K_t x + k_t + chol_t eps``."""
+    del ft_t
+    return params.K[t] @ x_t + params.k[t] + params.chol[t] @ eps_t
+
+
+def network_policy_fn(config: MDGPSConfig, env) -> Callable:
+    """The network as an environment policy: ``u = mu(x, ft) + sqrt(var) eps`` (params: ``PolicyParams``)."""
+    return make_policy_fn(config.policy, env.dU)
+
+
+def init_local_controller(env, cond, T: int, init_var: float) -> LinearGaussianPolicy:
+    """The reference's initial controller for one condition: ``u = K0 (x - x0) + u0``, cov ``init_var I``.
+
+    ``(K0 [dU, dX], u0 [dU]) = env.init_controller(cond)`` if the environment has it, else
+    zero gains and zero action. ``x0 = env.x0_mean(cond)``.
+
+    Returns:
+      ``LinearGaussianPolicy`` with leaves ``[T, ...]``.
+    """
+    x0 = jnp.asarray(env.x0_mean(cond))
+    dtype = x0.dtype
+    if hasattr(env, "init_controller"):
+        K0, u0 = env.init_controller(cond)
+        K0, u0 = jnp.asarray(K0, dtype), jnp.asarray(u0, dtype)
+    else:
+        K0, u0 = jnp.zeros((env.dU, env.dX), dtype), jnp.zeros((env.dU,), dtype)
+    K = jnp.broadcast_to(K0, (T, env.dU, env.dX))
+    k = jnp.broadcast_to(u0 - K0 @ x0, (T, env.dU))
+    eye = jnp.broadcast_to(jnp.eye(env.dU, dtype=dtype), (T, env.dU, env.dU))
+    return LinearGaussianPolicy(K, k, init_var * eye, np.sqrt(init_var) * eye, eye / init_var)
+
+
+def make_lg_policy(K, k, cov) -> LinearGaussianPolicy:
+    """``LinearGaussianPolicy`` from ``K [T,dU,dX]``, ``k [T,dU]``, ``cov [T,dU,dU]`` (Cholesky and precision filled in; jit-safe)."""
+    cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+    chol = jnp.linalg.cholesky(cov)
+    eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
+    inv = jax.scipy.linalg.cho_solve((chol, True), eye)
+    return LinearGaussianPolicy(K, k, cov, chol, 0.5 * (inv + jnp.swapaxes(inv, -1, -2)))
+
+
+# ------------------------------------------------------------------------------ algorithm steps
+
+
+def laplace_cost(policy: LinearGaussianPolicy, dynamics: LinearGaussianDynamics, cost: QuadraticCost, cc) -> jax.Array:
+    """Laplace estimate of ``E[sum_t l_t]`` of ``policy`` under ``dynamics``, constant ``cc [T]`` included."""
+    traj = ilqg._forward(dynamics, policy)
+    return ilqg._expected_cost(cost, traj) + jnp.sum(cc)
+
+
+def step_size(step_mult, prev_obj, pred_obj, actual_obj, min_step_mult: float, max_step_mult: float) -> jax.Array:
+    """The Laplace step-size rule (reference "classic"): new ``step_mult``.
+
+    ``pred = prev_obj - pred_obj``, ``act = prev_obj - actual_obj``,
+    ``step_mult * clip(pred / (2 max(1e-4, pred - act)), 0.1, 5)`` clipped to
+    ``[min_step_mult, max_step_mult]`` (``vicjax.ilqg.update_step_mult``).
+    """
+    return ilqg.update_step_mult(step_mult, prev_obj - pred_obj, prev_obj - actual_obj,
+                                 min_step_mult=min_step_mult, max_step_mult=max_step_mult)
+
+
+def c_step(dynamics, cost, ref_policy, prev_local, kl_step, eta, max_rounds: int = 12):
+    """KL-constrained iLQG with a safe fallback (one condition; vmap over conditions).
+
+    Calls ``vicjax.ilqg.update_with_info`` (which already raises eta past non-PD ``Quu``).
+    If it reports no positive-definite controller, or any leaf is non-finite, the
+    previous controller ``prev_local`` and ``eta`` are kept and ``ok`` is False.
+
+    Returns:
+      ``(local, eta, info, ok)``.
+    """
+    new, info = ilqg.update_with_info(dynamics, cost, ref_policy, kl_step, eta, max_rounds=max_rounds)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(new)]))
+    ok = info.ok & finite & jnp.isfinite(info.kl)
+    local = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, prev_local)
+    return local, jnp.where(ok, info.eta, eta), info, ok
+
+
+def policy_prior(jac, x, mu, strength, var_floor: float = 1e-6) -> NIWPrior:
+    """The Jacobian NIW prior of the policy linearisation (one condition).
+
+    Args:
+      jac: ``[N, T, dU, dX]`` network Jacobians ``d mu / d x`` at the samples.
+      x: ``[N, T, dX]`` states; mu: ``[N, T, dU]`` network mean actions.
+      strength: ``m = n0``.
+
+    Returns:
+      ``NIWPrior`` over ``[x; u]`` (``T`` steps): ``mu0 = [mean x_t; mean mu_t]``,
+      ``Phi = n0 [[Sx, Sx Kj'], [Kj Sx, Kj Sx Kj' + floor I]]`` with ``Kj = mean_n jac``,
+      ``Sx = diag(pooled variance of x over samples and steps) + floor``.
+    """
+    N, T, dX = x.shape
+    dU = mu.shape[-1]
+    Kj = jnp.mean(jac, 0)
+    sx = jnp.var(x.reshape(N * T, dX), 0) + var_floor
+    Sx = jnp.diag(sx)
+    KS = Kj * sx[None, None, :]  # [T, dU, dX] = Kj Sx
+    top = jnp.concatenate([jnp.broadcast_to(Sx, (T, dX, dX)), jnp.swapaxes(KS, -1, -2)], -1)
+    bot = jnp.concatenate([KS, jnp.einsum("tux,tvx->tuv", KS, Kj) + var_floor * jnp.eye(dU, dtype=x.dtype)], -1)
+    Phi = strength * jnp.concatenate([top, bot], -2)
+    mu0 = jnp.concatenate([jnp.mean(x, 0), jnp.mean(mu, 0)], -1)
+    s = jnp.full((T,), strength, x.dtype)
+    return NIWPrior(mu0, Phi, s, s)
+
+
+def pooled_policy_prior(x, mu, strength, var_floor: float = 1e-6) -> NIWPrior:
+    """A one-cluster version of the reference's GMM policy prior (one condition).
+
+    The joint Gaussian of ``[x; mu]`` pooled over all samples and steps of the
+    condition, as the same prior for every step: ``mu0`` its mean, ``Phi = strength * cov``
+    (+ ``var_floor I``), ``m = n0 = strength``. It carries the network's total dependence
+    on the state (through the F/T reading too), averaged over time.
+    """
+    N, T, dX = x.shape
+    y = jnp.concatenate([x, mu], -1).reshape(N * T, -1)
+    mean = jnp.mean(y, 0)
+    d = y - mean
+    cov = d.T @ d / (N * T) + var_floor * jnp.eye(y.shape[-1], dtype=y.dtype)
+    s = jnp.full((T,), strength, x.dtype)
+    return NIWPrior(jnp.broadcast_to(mean, (T,) + mean.shape), strength * jnp.broadcast_to(cov, (T,) + cov.shape), s, s)
+
+
+def linearise_policy(net, params: PolicyParams, x, ft, prior_strength: float, prior: str = "jacobian") -> LinearGaussianPolicy:
+    """Linear-Gaussian fit of the network along one condition's samples.
+
+    Per step ``t``: prior-regularised regression (``vicjax.dynamics.conditional_gaussian_core``,
+    ridge 1e-8 at ``t = 0`` only, as the reference) of ``mu(x, ft)`` on ``x`` under
+    ``policy_prior``; then the network's covariance ``diag(var)`` is added to the
+    residual covariance.
+
+    Args:
+      net: the Flax module; params: its ``PolicyParams``.
+      x: ``[N, T, dX]``; ft: ``[N, T, 6]``.
+      prior_strength: strength of the Jacobian prior (0: plain regression).
+
+    Returns:
+      ``LinearGaussianPolicy`` ``p_ref`` with leaves ``[T, ...]``.
+    """
+    N, T, dX = x.shape
+    mean = lambda xx, ff: policy_mean(net, params, xx, ff)  # noqa: E731
+    mu = mean(x, ft)
+    niw = None
+    if prior_strength > 0 and prior == "jacobian":
+        jac = jax.vmap(jax.vmap(jax.jacfwd(mean)))(x, ft)
+        niw = policy_prior(jac, x, mu, prior_strength)
+    elif prior_strength > 0 and prior == "pooled":
+        niw = pooled_policy_prior(x, mu, prior_strength)
+    ridge = jnp.zeros((T,), x.dtype).at[0].set(1e-8)
+    fit = dyn_lib.conditional_gaussian_core(x, mu, niw, ridge)
+    return make_lg_policy(fit.F, fit.f, fit.cov + jnp.diag(params.var))
+
+
+def s_step_data(local: LinearGaussianPolicy, samples: Samples):
+    """S-step targets from local controllers ``[M, T, ...]`` and samples ``[M, N, T, .]``.
+
+    Returns:
+      ``(x [B, dX], ft [B, 6], u_target [B, dU], prec [B, dU, dU])`` with ``B = M N T``:
+      ``u_target = K_t x + k_t`` and ``prec = inv_cov_t`` (equal per-step weights, so the
+      reference's weight normalisation leaves them unchanged).
+    """
+    u_tgt = jnp.einsum("mtux,mntx->mntu", local.K, samples.x) + local.k[:, None]
+    M, N, T, dU = u_tgt.shape
+    prec = jnp.broadcast_to(local.inv_cov[:, None], (M, N, T, dU, dU))
+    flat = lambda a: a.reshape((M * N * T,) + a.shape[3:])  # noqa: E731
+    return flat(samples.x), flat(samples.ft), flat(u_tgt), flat(prec)
+
+
+def s_step(net, optimizer, params: PolicyParams, opt_state, data, key, steps: int, batch_size: int, weight_decay: float):
+    """Train the network on ``data = (x, ft, u_target, prec)`` (all ``[B, ...]``).
+
+    As the reference: one shuffle, then ``steps`` Adam steps cycling through
+    ``floor(B / batch_size)`` minibatches, inside ``lax.scan``; the loss is
+    ``vicjax.policy.kl_loss``. Then the Gaussian head's variance:
+    ``var_j = 1 / mean_b(prec_b,jj)``.
+
+    Returns:
+      ``(params, opt_state, loss)`` with ``loss`` the full-data loss after training.
+    """
+    x, ft, u_tgt, prec = data
+    B = x.shape[0]
+    bs = min(batch_size, B)
+    nb = B // bs
+    batches = jax.random.permutation(key, B)[: nb * bs].reshape(nb, bs)
+
+    def loss_fn(net_params, idx):
+        return kl_loss(net, params._replace(net=net_params), x[idx], ft[idx], u_tgt[idx], prec[idx], weight_decay)
+
+    def body(carry, i):
+        p, o = carry
+        loss, g = jax.value_and_grad(loss_fn)(p, batches[i % nb])
+        updates, o = optimizer.update(g, o, p)
+        return (optax.apply_updates(p, updates), o), loss
+
+    (net_params, opt_state), _ = lax.scan(body, (params.net, opt_state), jnp.arange(steps))
+    params = params._replace(net=net_params, var=1.0 / jnp.mean(jnp.diagonal(prec, axis1=-2, axis2=-1), 0))
+    loss = kl_loss(net, params, x, ft, u_tgt, prec, weight_decay)
+    return params, opt_state, loss
+
+
+# ------------------------------------------------------------------------------ the train step
+
+
+def _stack_conditions(env, conditions):
+    default = jax.tree.map(jnp.asarray, env.default_condition())
+    if conditions is None:
+        return jax.tree.map(lambda a: a[None], default)
+    conds = jax.tree.map(jnp.asarray, conditions)
+    if jax.tree.structure(conds) != jax.tree.structure(default):
+        raise ValueError(f"conditions: expected the structure of env.default_condition() "
+                         f"({jax.tree.structure(default)}), got {jax.tree.structure(conds)}")
+    ms = set()
+    for c, d in zip(jax.tree.leaves(conds), jax.tree.leaves(default)):
+        if c.ndim != d.ndim + 1 or c.shape[1:] != d.shape:
+            raise ValueError(f"conditions: each leaf needs shape [M, *default_condition().shape]; "
+                             f"got {list(c.shape)} for a default of shape {list(d.shape)}")
+        ms.add(c.shape[0])
+    if len(ms) != 1 or 0 in ms:
+        raise ValueError(f"conditions: all leaves need the same leading axis M >= 1, got {sorted(ms)}")
+    check_tree_finite("conditions", conds)
+    return jax.tree.map(lambda c, d: c.astype(d.dtype), conds, default)
+
+
+def make_train(config: MDGPSConfig, env, conditions=None):
+    """Build the pure ``init`` and jit-compiled ``train_step`` for ``env``.
+
+    Args:
+      config: ``MDGPSConfig``.
+      env: an environment implementing the contract (``env-contract.md``): ``T, dX,
+        dU, rollout, default_condition, x0_mean, target_x, point_index`` (optional
+        ``init_controller``).
+      conditions: initial conditions stacked along a leading axis ``M`` (a pytree like
+        ``env.default_condition()`` with an extra axis), or ``None`` for
+        ``env.default_condition()`` alone (``M = 1``).
+
+    Returns:
+      ``(init_fn, train_step)``:
+      ``init_fn(key) -> TrainState`` (pure, vmap-able over keys) and
+      ``train_step(state, key) -> (state, metrics)``, one GPS iteration, jit-compiled once.
+      ``metrics`` (scalars unless noted): ``iteration``, ``cost_mean`` (mean total cost of
+      the samples), ``cost_samples [M*N]``, ``success_rate``, ``kl`` / ``eta`` /
+      ``step_mult`` / ``kl_step`` (means over conditions) and ``kl_cond``, ``eta_cond``,
+      ``step_mult_cond`` ``[M]``, ``cstep_ok`` (all conditions' C-steps found a PD
+      controller), ``policy_loss`` (S-step loss after training; NaN for traj_opt),
+      ``predicted_cost``, ``expected_cost`` (Laplace, means over conditions).
+
+    Raises:
+      ValueError: a bad config/env pairing (e.g. ``num_samples * T < batch_size`` is fine,
+        but the env must have ``dX, dU, T >= 2``).
+    """
+    T, dX, dU = int(env.T), int(env.dX), int(env.dU)
+    if T < 2:
+        raise ValueError(f"env.T must be >= 2, got {T}")
+    conds = _stack_conditions(env, conditions)
+    M = jax.tree.leaves(conds)[0].shape[0]
+    N = config.num_samples
+    step_cost = make_step_cost(config.cost, env.target_x, env.point_index, T)
+    net = make_net(config.policy, dU)
+    optimizer = optax.adam(config.learning_rate)
+    mdgps = config.uses_network
+    dyn_kw = dict(min_samples_per_cluster=config.min_samples_per_cluster, max_iters=config.em_iters)
+
+    def init_fn(key) -> TrainState:
+        k_state, k_net = jax.random.split(key)
+        local = jax.vmap(lambda c: init_local_controller(env, c, T, config.init_var))(conds)
+        dtype = local.K.dtype
+        buffer0 = dyn_lib.buffer_init(config.buffer_size, T, dX, dU, dtype)
+        prior0 = dyn_lib.dynamics_prior_init(buffer0, max_clusters=config.max_clusters,
+                                             min_samples_per_cluster=config.min_samples_per_cluster,
+                                             strength=config.prior_strength)
+        tile = lambda a: jnp.broadcast_to(a, (M,) + jnp.shape(a))  # noqa: E731
+        if mdgps:
+            policy = init_policy(config.policy, k_net, dX, dU, config.init_var)
+            policy = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, policy)
+            opt_state = optimizer.init(policy.net)
+        else:
+            policy, opt_state = None, None
+        full = lambda v: jnp.full((M,), v, dtype)  # noqa: E731
+        return TrainState(
+            iteration=jnp.zeros((), jnp.int32),
+            key=k_state,
+            conditions=conds,
+            local=local,
+            eta=full(config.init_eta),
+            step_mult=full(config.init_step_mult),
+            prev_obj=full(0.0),
+            pred_obj=full(0.0),
+            buffer=jax.tree.map(tile, buffer0),
+            dyn_prior=jax.tree.map(tile, prior0),
+            policy=policy,
+            opt_state=opt_state,
+        )
+
+    def step(state: TrainState, key):
+        first = state.iteration == 0
+        k_roll, k_prior = jax.random.split(key)
+        k_next, k_sgd0, k_sgd1 = jax.random.split(state.key, 3)
+
+        # 1. rollouts of the local controllers, per condition
+        samples = jax.vmap(lambda lg, k, c: env.rollout(lg_policy_fn, lg, k, N, c))(
+            state.local, jax.random.split(k_roll, M), state.conditions)
+
+        # 2. cost expansion along the samples
+        qcost, cc, costs = jax.vmap(lambda x, u: quadratic_expansion(step_cost, x, u))(samples.x, samples.u)
+
+        # 3. dynamics: buffer, GMM prior, per-step fit
+        buffer = jax.vmap(dyn_lib.buffer_add_core)(state.buffer, samples.x, samples.u)
+        prior = jax.vmap(lambda p, b, k: dyn_lib.update_prior_core(p, b, k, **dyn_kw))(
+            state.dyn_prior, buffer, jax.random.split(k_prior, M))
+        dynamics = jax.vmap(dyn_lib.fit_dynamics_core)(samples.x, samples.u, prior)
+
+        policy, opt_state = state.policy, state.opt_state
+        if mdgps:
+            # 4. iteration 0: fit the standardisation once, catch the network up to the initial controllers
+            x_all = samples.x.reshape(-1, dX)
+            ft_all = samples.ft.reshape(-1, samples.ft.shape[-1])
+            fitted = fit_standardisation(policy, x_all, ft_all)
+            policy = jax.tree.map(lambda a, b: jnp.where(first, a, b), fitted, policy)
+            data0 = s_step_data(state.local, samples)
+            policy, opt_state = lax.cond(
+                first,
+                lambda p, o: s_step(net, optimizer, p, o, data0, k_sgd0, config.sgd_steps, config.batch_size,
+                                    config.policy.weight_decay)[:2],
+                lambda p, o: (p, o),
+                policy, opt_state)
+            # 5. linearise the network along the samples
+            ref = jax.vmap(lambda x, ft: linearise_policy(net, policy, x, ft, config.policy_prior_strength,
+                                              config.policy_prior))(
+                samples.x, samples.ft)
+        else:
+            ref = state.local
+
+        # 6. step size (from iteration 1 on)
+        actual = jax.vmap(laplace_cost)(ref, dynamics, qcost, cc)
+        new_mult = step_size(state.step_mult, state.prev_obj, state.pred_obj, actual,
+                             config.min_step_mult, config.max_step_mult)
+        step_mult = jnp.where(first, state.step_mult, new_mult)
+
+        # 7. C-step
+        kl_step = config.base_kl_step * step_mult * T
+        local, eta, info, ok = jax.vmap(
+            lambda d, c, r, p, s, e: c_step(d, c, r, p, s, e, config.cstep_max_rounds))(
+            dynamics, qcost, ref, state.local, kl_step, state.eta)
+        predicted = jax.vmap(laplace_cost)(local, dynamics, qcost, cc)
+
+        # 8. S-step
+        if mdgps:
+            policy, opt_state, loss = s_step(net, optimizer, policy, opt_state, s_step_data(local, samples), k_sgd1,
+                                             config.sgd_steps, config.batch_size, config.policy.weight_decay)
+        else:
+            loss = jnp.asarray(jnp.nan, qcost.Cm.dtype)
+
+        total = jnp.sum(costs, -1)  # [M, N]
+        new_state = TrainState(
+            iteration=state.iteration + 1, key=k_next, conditions=state.conditions, local=local, eta=eta,
+            step_mult=step_mult, prev_obj=actual, pred_obj=predicted, buffer=buffer, dyn_prior=prior,
+            policy=policy, opt_state=opt_state)
+        metrics = {
+            "iteration": state.iteration,
+            "cost_mean": jnp.mean(total),
+            "cost_samples": total.reshape(-1),
+            "success_rate": jnp.mean(samples.success.astype(total.dtype)),
+            "kl": jnp.mean(info.kl),
+            "kl_step": jnp.mean(kl_step),
+            "eta": jnp.mean(eta),
+            "step_mult": jnp.mean(step_mult),
+            "kl_cond": info.kl,
+            "eta_cond": eta,
+            "step_mult_cond": step_mult,
+            "cstep_ok": jnp.all(ok),
+            "policy_loss": loss,
+            "expected_cost": jnp.mean(actual),
+            "predicted_cost": jnp.mean(predicted),
+        }
+        return new_state, metrics
+
+    return init_fn, jax.jit(step)
+
+
+__all__ = [
+    "MDGPSConfig",
+    "TrainState",
+    "c_step",
+    "init_local_controller",
+    "laplace_cost",
+    "linearise_policy",
+    "lg_policy_fn",
+    "make_lg_policy",
+    "make_train",
+    "network_policy_fn",
+    "policy_prior",
+    "s_step",
+    "s_step_data",
+    "step_size",
+]
