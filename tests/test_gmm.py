@@ -204,11 +204,11 @@ def test_bad_inputs_raise_clear_errors():
 
 def test_refit_core_traced_warm_or_fresh_choice():
     # The train-step path: one compiled function, warm start or fresh seeding chosen by a traced flag.
-    from vicjax.gmm import gmm_placeholder, gmm_refit_core
+    from vicjax.gmm import gmm_unfitted, gmm_refit_core
 
     y = jnp.asarray(_blobs(1000, seed=3), jnp.float32)
     refit = jax.jit(lambda prev, warm, key: gmm_refit_core(y, prev, warm, key, tol=1e-5))
-    g, info = refit(gmm_placeholder(4, 3, jnp.float32), jnp.asarray(False), jax.random.key(0))
+    g, info = refit(gmm_unfitted(4, 3, jnp.float32), jnp.asarray(False), jax.random.key(0))
     m = np.asarray(g.means)
     np.testing.assert_allclose(m[_match(m, CENTRES)], CENTRES, atol=0.2)
     g2, info2 = refit(g, jnp.asarray(True), jax.random.key(1))
@@ -216,4 +216,4 @@ def test_refit_core_traced_warm_or_fresh_choice():
     np.testing.assert_allclose(np.asarray(g2.means), m, atol=1e-3)
     assert refit._cache_size() == 1
     with pytest.raises(ValueError, match="num_clusters and dim"):
-        gmm_placeholder(0, 3)
+        gmm_unfitted(0, 3)

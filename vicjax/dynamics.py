@@ -47,7 +47,7 @@ The MDGPS policy linearisation (the reference's ``PolicyPriorGMM.fit``) reuses t
 pieces on ``[x_t, pi(o_t)]`` with its own GMM::
 
     pts = jnp.concatenate([x, pol_mu], -1)            # [N, T, dX + dU]
-    prev_gmm = gmm_placeholder(K, dX + dU)          # or last iteration's fit (warm=True)
+    prev_gmm = gmm_unfitted(K, dX + dU)          # or last iteration's fit (warm=True)
     gmm, _ = gmm_refit_core(pts.reshape(-1, dX + dU), prev_gmm, warm, key)
     niw = niw_prior_from_gmm(gmm, pts, strength)
     fit = conditional_gaussian_core(x, pol_mu, niw, jnp.zeros(T).at[0].set(1e-8))
@@ -87,7 +87,7 @@ import numpy as np
 
 from vicjax._checks import check_finite, check_shape
 from vicjax._linalg import robust_cholesky, symmetrise
-from vicjax.gmm import GMM, _log_joint, gmm_placeholder, gmm_refit_core
+from vicjax.gmm import GMM, _log_joint, gmm_unfitted, gmm_refit_core
 from vicjax.types import LinearGaussianDynamics
 
 # ------------------------------------------------------------------ NIW regression
@@ -402,7 +402,7 @@ def dynamics_prior_init(
     k = num_clusters_for(m, t, max_clusters, min_samples_per_cluster)
     dtype = buffer.x.dtype
     return DynamicsPrior(
-        gmm_placeholder(k, d, dtype),
+        gmm_unfitted(k, d, dtype),
         jnp.zeros((dx,), dtype),
         jnp.ones((dx,), dtype),
         jnp.asarray(strength, dtype),

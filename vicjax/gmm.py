@@ -106,7 +106,7 @@ class GMMFitInfo(NamedTuple):
     converged: jax.Array
 
 
-def gmm_placeholder(num_clusters: int, dim: int, dtype=None) -> GMM:
+def gmm_unfitted(num_clusters: int, dim: int, dtype=None) -> GMM:
     """A GMM of the right shapes to carry in a train state before the first fit.
 
     Uniform weights, zero means, identity covariances, ``n_points = 0``: the
@@ -518,7 +518,7 @@ __all__ = [
     "gmm_fit_core",
     "gmm_log_likelihood",
     "gmm_mixture_moments",
-    "gmm_placeholder",
+    "gmm_unfitted",
     "gmm_refit_core",
     "gmm_responsibilities",
 ]
