@@ -169,14 +169,18 @@ def numpy_backward_times(p, eta=1.0, reps=5):
     return out
 
 
-def variants(dtype, everything):
+def variants(dtype, everything, quick, on_gpu):
     """(method, unroll) pairs timed for the single-problem table."""
-    base = [("scan", 1), ("unrolled", 1), ("homogeneous", 1), ("fused", 1), ("fused", 2)]
-    if everything:
-        return base + [("scan", 4), ("fused", 4), ("fused", 10)]
+    if quick:
+        return [("scan", 1), ("fused", 1)]
     if dtype == np.float64:
         return [("scan", 1), ("fused", 1)]
-    return base
+    out = [("scan", 1), ("unrolled", 1), ("homogeneous", 1), ("fused", 1), ("fused", 2)]
+    if on_gpu or everything:
+        out += [("scan", 10), ("fused", 4), ("fused", 10)]
+    if everything:
+        out += [("fused", 100)]
+    return out
 
 
 def main(argv=None):
@@ -234,7 +238,7 @@ def main(argv=None):
             with jax.enable_x64(x64):
                 tree = to_jax(p, dtype)
                 eta = jnp.asarray(1.0, dtype)
-                for method, unroll in variants(dtype, args.all):
+                for method, unroll in variants(dtype, args.all, args.quick, on_gpu):
                     fn = lambda d, c, r, e, m=method, u=unroll: ilqg.backward_pass(d, c, r, e, method=m, unroll=u)  # noqa: E731
                     f, t_c = compiled(fn, *tree, eta)
                     key = (f"jax {method} unroll={unroll}", np.dtype(dtype).name)
@@ -261,7 +265,11 @@ def main(argv=None):
     print(f"## Backward pass, batch of B problems (vmap), dU={dU}, float32\n")
     print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
     print("|---|---|---|---|---|")
-    batch_variants = [("scan", 1), ("homogeneous", 1), ("fused", 1)] + ([("unrolled", 1), ("fused", 4)] if args.all else [])
+    batch_variants = [("scan", 1), ("homogeneous", 1), ("fused", 1)]
+    if on_gpu or args.all:
+        batch_variants += [("fused", 10)]
+    if args.all:
+        batch_variants += [("unrolled", 1)]
     for B in batches:
         tb = batch_of(tree, B, jax.random.key(B))
         eta = jnp.ones((B,), jnp.float32)
@@ -272,7 +280,8 @@ def main(argv=None):
             name = f"jax {method} unroll={unroll}"
             compile_s[name] = t_c
             thunks[name] = lambda f=f, tb=tb, eta=eta: jax.block_until_ready(f(*tb, eta))
-        times = round_robin(thunks, min_time=min_time / 2, min_reps=2)
+        slow = not on_gpu and B >= 512
+        times = round_robin(thunks, min_time=0.0 if slow else min_time / 2, min_reps=1 if slow else 2)
         for name, t in times.items():
             res["batch"].append(dict(dU=dU, impl=name, B=B, time_s=t, compile_s=compile_s[name]))
             print(f"| {name} | {B} | {t * 1e3:.3f} | {t / B * 1e6:.1f} | {compile_s[name]:.2f} |")
@@ -284,7 +293,7 @@ def main(argv=None):
     print(f"## C-step (eta search), dU={dU}, float32, kl_step = 0.2 T = {kl_step:g}, tolerance 10%\n")
     print("| search | start | passes | sequential rounds | KL / target | time (ms) | compile (s) |")
     print("|---|---|---|---|---|---|---|")
-    Ms = (1, 4, 8, 32) if args.all else (1, 4, 32)
+    Ms = (1, 4, 8, 32) if args.all else ((4,) if args.quick else (1, 4, 32))
     searches = [("bisection (reference)", None)] + [(f"update M={m}", m) for m in Ms]
     d, c, r = tree
     kls = jnp.asarray(kl_step, jnp.float32)
@@ -311,6 +320,28 @@ def main(argv=None):
         res["cstep"].append(row)
         print(f"| {row['search']} | {row['start']} | {row['passes']} | {row['rounds']} | {row['kl'] / kl_step:.3f} "
               f"| {row['time_s'] * 1e3:.2f} | {row['compile_s']:.2f} |")
+    print()
+
+    # 4. batched C-step -------------------------------------------------------------
+    Bc = 8 if args.quick else 64
+    tb = batch_of(tree, Bc, jax.random.key(1))
+    kb = jnp.full((Bc,), kl_step, jnp.float32)
+    eb = jnp.ones((Bc,), jnp.float32)
+    print(f"## C-step for a batch of {Bc} problems (vmap), dU={dU}, float32, cold start\n")
+    print("| search | B | max rounds | time (ms) | per problem (ms) | compile (s) |")
+    print("|---|---|---|---|---|---|")
+    for name, fn in (
+        ("bisection (reference)", lambda d, c, r, k, e: ilqg.update_bisection(d, c, r, k, e)),
+        (f"update M={ilqg.default_num_candidates()} (default)", lambda d, c, r, k, e: ilqg.update_with_info(d, c, r, k, e)),
+    ):
+        f, t_c = compiled(jax.vmap(fn), *tb, kb, eb)
+        _, info = f(*tb, kb, eb)
+        t = round_robin({name: lambda f=f: jax.block_until_ready(f(*tb, kb, eb))},
+                        min_time=0.0 if not on_gpu else min_time, min_reps=2)[name]
+        row = dict(search=name, B=Bc, max_rounds=int(jnp.max(info.rounds)), all_converged=bool(jnp.all(info.converged)),
+                   time_s=t, compile_s=t_c)
+        res.setdefault("cstep_batch", []).append(row)
+        print(f"| {name} | {Bc} | {row['max_rounds']} | {t * 1e3:.2f} | {t / Bc * 1e3:.3f} | {t_c:.2f} |")
     print()
     print(f"auto backward method here: {res['auto_method']}; update's default candidates per round: "
           f"{ilqg.default_num_candidates()}")

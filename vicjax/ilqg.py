@@ -413,9 +413,9 @@ def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
         Qxu = Qtt[:dX, dX:]
         Vxx = _sym(Qtt[:dX, :dX] + _mm(Qxu, K))
         Vx = Qt[:dX] + _mm(Qxu, k)
-        ok = ok & jnp.all(jnp.isfinite(Vxx)) & jnp.all(jnp.isfinite(Vx)) & jnp.all(jnp.isfinite(K))
-        # A failed step (Quu not PD, or overflow) gets the controller N(0, I) and restarts
-        # the recursion from V = 0, so every value stays finite; ok reports the failure.
+        # A failed step (Quu not PD) gets the controller N(0, I) and restarts the
+        # recursion from V = 0, so every value stays finite; ok reports the failure.
+        # (Overflow is caught after the scan.)
         eye = jnp.eye(dU, dtype=dt)
         K, k = jnp.where(ok, K, 0.0), jnp.where(ok, k, 0.0)
         cov, chol, inv_cov = (jnp.where(ok, a, eye) for a in (cov, chol, Quu))
@@ -426,7 +426,14 @@ def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
     _, (K, k, cov, chol, inv_cov, ok) = lax.scan(
         step, init, (fcost.Cm, fcost.cv, Fm, fv), reverse=True, unroll=unroll
     )
-    return LinearGaussianPolicy(K, k, cov, chol, inv_cov), jnp.all(ok)
+    ok = ok & jnp.all(jnp.isfinite(K), axis=(-2, -1)) & jnp.all(jnp.isfinite(k), axis=-1)
+    okb = ok[:, None, None]
+    eye = jnp.eye(dU, dtype=dt)
+    policy = LinearGaussianPolicy(
+        jnp.where(okb, K, 0.0), jnp.where(ok[:, None], k, 0.0),
+        *(jnp.where(okb & jnp.isfinite(a), a, eye) for a in (cov, chol, inv_cov)),
+    )
+    return policy, jnp.all(ok)
 
 
 def _cho_solve_unrolled(L, inv_d, B, n):
