@@ -247,6 +247,23 @@ def test_x0_mean_and_target(env):
                                atol=1e-5)
 
 
+def test_point_jacobians_match_mujoco(env):
+    """The three tool points' Jacobian [9, 7] vs MuJoCo's mj_jac (float64) at the start pose."""
+    cond = env.default_condition()
+    J = np.asarray(jax.jit(env.point_jacobians_at)(cond.q0))
+    m = env.task.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[list(env.task.qpos_adr)] = np.asarray(cond.q0, float)
+    mujoco.mj_forward(m, d)
+    p0, R = d.site_xpos[env.task.tcp_site], d.site_xmat[env.task.tcp_site].reshape(3, 3)
+    ref = []
+    for p in (p0, p0 + 0.05 * R[:, 0], p0 + 0.05 * R[:, 1]):
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jac(m, d, jp, jr, p, env.task.held_body)
+        ref.append(jp[:, list(env.task.dof_adr)])
+    np.testing.assert_allclose(J, np.concatenate(ref), atol=2e-5)
+
+
 def test_rollout_rejects_bad_condition(env):
     cond = env.default_condition()
     with pytest.raises(ValueError, match="cond.q0"):

@@ -334,6 +334,12 @@ class MJXEnv:
         pts = [p0, p0 + POINT_OFFSET * R[:, 0], p0 + POINT_OFFSET * R[:, 1]]
         return jnp.concatenate([ctl.point_jacobian(data, p, self.arm)[0] for p in pts], axis=0)
 
+    def point_jacobians_at(self, q: jax.Array) -> jax.Array:
+        """``[9, 7]`` Jacobian of the three tool points at joint angles ``q [7]`` (nominal model;
+        jittable, vmappable): ``d points / d q``, for the cost's linearisation."""
+        check_shape("q", q, (7,))
+        return self.point_jacobians(self._initial_data(self.task.model, q))
+
     def ft_reading(self, model: mjx.Model, data: mjx.Data) -> jax.Array:
         """``[6]`` noise-free, weight-biased F/T reading (see module docstring)."""
         raw = data.sensordata[self.task.ft_adr: self.task.ft_adr + 6]
