@@ -11,16 +11,7 @@
   <worldbody>
     <light pos="0.5 0 2" dir="0 0 -1"/>
     <geom name="table_vis" type="box" size="0.5 0.5 0.01" pos="0.6 0 -0.01" group="1" rgba=".8 .8 .75 1"/>
-    <body name="plate" pos="0.55 0.16 0.005">
-      <geom name="plate_top" type="box" size="0.08 0.08 0.005" rgba=".4 .4 .5 1"/>
-      <body name="shaft" pos="0 0 0.025">
-        <geom name="shaft_tip0" type="box" size="0.0055432772 0.0055432772 0.003" pos="0 0 -0.003" rgba=".6 .6 .65 1"/>
-        <geom name="shaft_tip1" type="box" size="0.0055432772 0.0055432772 0.003" pos="0 0 -0.003" quat="0.923879533 0 0 0.382683432" rgba=".6 .6 .65 1"/>
-        <geom name="shaft_shank" type="capsule" fromto="0 0 -0.006 0 0 -0.02" size="0.006" rgba=".6 .6 .65 1"/>
-      </body>
-      <site name="goal" pos="0 0 0.025" size="0.003" group="3"/>
-      <site name="hole_bottom" pos="0 0 0.005" size="0.003" group="3"/>
-    </body>
+
     <body name="base" pos="0 0 0">
       <geom name="base_vis" type="cylinder" size="0.09 0.04" pos="0 0 0.04" group="1" contype="0" conaffinity="0" mass="2.07" rgba=".5 .1 .1 1"/>
       <body name="l0" pos="0 0 0.08" quat="1 0 0 0" gravcomp="1">
@@ -56,18 +47,14 @@
                           <body name="held" pos="0 0 0.12000000000000001" gravcomp="1">
                             <inertial pos="0 0 -0.01" mass="0.08" diaginertia="2.66666667e-06 2.66666667e-06 8e-07"/>
                             <site name="part_tip" pos="0 0 0" size="0.003" group="3"/>
-                            <geom name="gbore0" type="box" size="0.002 0.00279020989 0.005" pos="0.00804 0 -0.005" quat="1 0 0 0" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore1" type="box" size="0.002 0.00279020989 0.005" pos="0.00696284425 0.00402 -0.005" quat="0.965925826 0 0 0.258819045" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore2" type="box" size="0.002 0.00279020989 0.005" pos="0.00402 0.00696284425 -0.005" quat="0.866025404 0 0 0.5" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore3" type="box" size="0.002 0.00279020989 0.005" pos="4.92308013e-19 0.00804 -0.005" quat="0.707106781 0 0 0.707106781" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore4" type="box" size="0.002 0.00279020989 0.005" pos="-0.00402 0.00696284425 -0.005" quat="0.5 0 0 0.866025404" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore5" type="box" size="0.002 0.00279020989 0.005" pos="-0.00696284425 0.00402 -0.005" quat="0.258819045 0 0 0.965925826" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore6" type="box" size="0.002 0.00279020989 0.005" pos="-0.00804 9.84616027e-19 -0.005" quat="6.123234e-17 0 0 1" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore7" type="box" size="0.002 0.00279020989 0.005" pos="-0.00696284425 -0.00402 -0.005" quat="-0.258819045 0 0 0.965925826" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore8" type="box" size="0.002 0.00279020989 0.005" pos="-0.00402 -0.00696284425 -0.005" quat="-0.5 0 0 0.866025404" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore9" type="box" size="0.002 0.00279020989 0.005" pos="-1.47692404e-18 -0.00804 -0.005" quat="-0.707106781 0 0 0.707106781" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore10" type="box" size="0.002 0.00279020989 0.005" pos="0.00402 -0.00696284425 -0.005" quat="-0.866025404 0 0 0.5" rgba=".55 .3 .15 1"/>
-                            <geom name="gbore11" type="box" size="0.002 0.00279020989 0.005" pos="0.00696284425 -0.00402 -0.005" quat="-0.965925826 0 0 0.258819045" rgba=".55 .3 .15 1"/>
+                            <geom name="gbore0" type="box" size="0.002 0.00425870417 0.005" pos="0.00804 0 -0.005" quat="1 0 0 0" rgba=".55 .3 .15 1"/>
+                            <geom name="gbore1" type="box" size="0.002 0.00425870417 0.005" pos="0.00568513852 0.00568513852 -0.005" quat="0.923879533 0 0 0.382683432" rgba=".55 .3 .15 1"/>
+                            <geom name="gbore2" type="box" size="0.002 0.00425870417 0.005" pos="4.92308013e-19 0.00804 -0.005" quat="0.707106781 0 0 0.707106781" rgba=".55 .3 .15 1"/>
+                            <geom name="gbore3" type="box" size="0.002 0.00425870417 0.005" pos="-0.00568513852 0.00568513852 -0.005" quat="0.382683432 0 0 0.923879533" rgba=".55 .3 .15 1"/>
+                            <geom name="gbore4" type="box" size="0.002 0.00425870417 0.005" pos="-0.00804 9.84616027e-19 -0.005" quat="6.123234e-17 0 0 1" rgba=".55 .3 .15 1"/>
+                            <geom name="gbore5" type="box" size="0.002 0.00425870417 0.005" pos="-0.00568513852 -0.00568513852 -0.005" quat="-0.382683432 0 0 0.923879533" rgba=".55 .3 .15 1"/>
+                            <geom name="gbore6" type="box" size="0.002 0.00425870417 0.005" pos="-1.47692404e-18 -0.00804 -0.005" quat="-0.707106781 0 0 0.707106781" rgba=".55 .3 .15 1"/>
+                            <geom name="gbore7" type="box" size="0.002 0.00425870417 0.005" pos="0.00568513852 -0.00568513852 -0.005" quat="-0.923879533 0 0 0.382683432" rgba=".55 .3 .15 1"/>
                             <geom name="gear_vis" type="cylinder" size="0.03 0.005" pos="0 0 -0.005" group="1" rgba=".55 .3 .15 1"/>
                             <geom name="hub_vis" type="cylinder" size="0.01204 0.005" pos="0 0 -0.015" group="1" rgba=".55 .3 .15 1"/>
                           </body>
@@ -82,48 +69,64 @@
         </body>
       </body>
     </body>
+    <body name="plate" pos="0.55 0.16 0.005">
+      <geom name="plate_top" type="box" size="0.08 0.08 0.005" rgba=".4 .4 .5 1"/>
+      <body name="shaft" pos="0 0 0.025">
+        <geom name="shaft_tip0" type="box" size="0.00528238629 0.00218803604 0.003" pos="0 0 -0.003" quat="1 0 0 0" rgba=".6 .6 .65 1"/>
+        <geom name="shaft_tip1" type="box" size="0.00528238629 0.00218803604 0.003" pos="0 0 -0.003" quat="0.923879533 0 0 0.382683432" rgba=".6 .6 .65 1"/>
+        <geom name="shaft_tip2" type="box" size="0.00528238629 0.00218803604 0.003" pos="0 0 -0.003" quat="0.707106781 0 0 0.707106781" rgba=".6 .6 .65 1"/>
+        <geom name="shaft_tip3" type="box" size="0.00528238629 0.00218803604 0.003" pos="0 0 -0.003" quat="0.382683432 0 0 0.923879533" rgba=".6 .6 .65 1"/>
+        <geom name="shaft_shank" type="capsule" fromto="0 0 -0.006 0 0 -0.02" size="0.006" rgba=".6 .6 .65 1"/>
+      </body>
+      <site name="goal" pos="0 0 0.025" size="0.003" group="3"/>
+      <site name="hole_bottom" pos="0 0 0.005" size="0.003" group="3"/>
+    </body>
   </worldbody>
   <contact>
     <pair geom1="gbore0" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore0" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore0" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore0" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore0" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore1" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore1" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore1" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore1" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore1" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore2" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore2" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore2" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore2" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore2" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore3" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore3" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore3" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore3" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore3" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore4" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore4" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore4" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore4" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore4" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore5" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore5" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore5" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore5" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore5" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore6" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore6" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore6" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore6" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore6" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore7" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore7" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore7" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore7" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore7" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore8" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore8" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore8" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore9" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore9" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore9" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore10" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore10" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore10" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore11" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore11" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore11" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore0" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore3" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore2" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="gbore4" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="gbore6" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
-    <pair geom1="gbore9" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
   </contact>
   <actuator>
     <motor name="m0" joint="j0" gear="1" ctrllimited="true" ctrlrange="-80.0 80.0"/>

@@ -11,40 +11,7 @@
   <worldbody>
     <light pos="0.5 0 2" dir="0 0 -1"/>
     <geom name="table_vis" type="box" size="0.5 0.5 0.01" pos="0.6 0 -0.01" group="1" rgba=".8 .8 .75 1"/>
-    <body name="plate" pos="0.55 0.16 0.005">
-      <geom name="plate_top" type="box" size="0.08 0.08 0.005" rgba=".4 .4 .5 1"/>
-      <body name="shaft" pos="0 0 0.025">
-        <geom name="shaft_tip0" type="box" size="0.00461939766 0.00461939766 0.0025" pos="0 0 -0.0025" rgba=".6 .6 .65 1"/>
-        <geom name="shaft_tip1" type="box" size="0.00461939766 0.00461939766 0.0025" pos="0 0 -0.0025" quat="0.923879533 0 0 0.382683432" rgba=".6 .6 .65 1"/>
-        <geom name="shaft_shank" type="capsule" fromto="0 0 -0.005 0 0 -0.02" size="0.005" rgba=".6 .6 .65 1"/>
-      </body>
-      <body name="mate" pos="0.04 0 0.005">
-        <joint name="mate_hinge" type="hinge" axis="0 0 1" frictionloss="0.05" damping="0.005" armature="0.0001"/>
-        <geom name="mate_hub" type="cylinder" size="0.0175 0.004" pos="0 0 0.004" mass="0.06" group="1" rgba=".6 .6 .65 1"/>
-        <geom name="mtooth0" type="box" size="0.00225 0.0012 0.004" pos="-0.0189658003 -0.00551007434 0.004" quat="-0.140901232 0 0 0.990023658" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth1" type="box" size="0.00225 0.0012 0.004" pos="-0.0163348413 -0.0111011467 0.004" quat="-0.294040325 0 0 0.955793015" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth2" type="box" size="0.00225 0.0012 0.004" pos="-0.0121049143 -0.0156055615 0.004" quat="-0.43993917 0 0 0.898027576" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth3" type="box" size="0.00225 0.0012 0.004" pos="-0.00669007392 -0.0185823952 0.004" quat="-0.575005252 0 0 0.818149717" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth4" type="box" size="0.00225 0.0012 0.004" pos="-0.000620362492 -0.0197402546 0.004" quat="-0.695912797 0 0 0.718126298" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth5" type="box" size="0.00225 0.0012 0.004" pos="0.00551007434 -0.0189658003 0.004" quat="-0.799684658 0 0 0.600420225" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth6" type="box" size="0.00225 0.0012 0.004" pos="0.0111011467 -0.0163348413 0.004" quat="-0.88376563 0 0 0.467929814" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth7" type="box" size="0.00225 0.0012 0.004" pos="0.0156055615 -0.0121049143 0.004" quat="-0.946085359 0 0 0.323917418" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth8" type="box" size="0.00225 0.0012 0.004" pos="0.0185823952 -0.00669007392 0.004" quat="-0.985109326 0 0 0.1719291" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth9" type="box" size="0.00225 0.0012 0.004" pos="0.0197402546 -0.000620362492 0.004" quat="-0.999876632 0 0 0.0157073173" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth10" type="box" size="0.00225 0.0012 0.004" pos="0.0189658003 0.00551007434 0.004" quat="-0.990023658 0 0 -0.140901232" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth11" type="box" size="0.00225 0.0012 0.004" pos="0.0163348413 0.0111011467 0.004" quat="-0.955793015 0 0 -0.294040325" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth12" type="box" size="0.00225 0.0012 0.004" pos="0.0121049143 0.0156055615 0.004" quat="-0.898027576 0 0 -0.43993917" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth13" type="box" size="0.00225 0.0012 0.004" pos="0.00669007392 0.0185823952 0.004" quat="-0.818149717 0 0 -0.575005252" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth14" type="box" size="0.00225 0.0012 0.004" pos="0.000620362492 0.0197402546 0.004" quat="-0.718126298 0 0 -0.695912797" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth15" type="box" size="0.00225 0.0012 0.004" pos="-0.00551007434 0.0189658003 0.004" quat="-0.600420225 0 0 -0.799684658" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth16" type="box" size="0.00225 0.0012 0.004" pos="-0.0111011467 0.0163348413 0.004" quat="-0.467929814 0 0 -0.88376563" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth17" type="box" size="0.00225 0.0012 0.004" pos="-0.0156055615 0.0121049143 0.004" quat="-0.323917418 0 0 -0.946085359" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth18" type="box" size="0.00225 0.0012 0.004" pos="-0.0185823952 0.00669007392 0.004" quat="-0.1719291 0 0 -0.985109326" rgba=".6 .6 .65 1" mass="0"/>
-        <geom name="mtooth19" type="box" size="0.00225 0.0012 0.004" pos="-0.0197402546 0.000620362492 0.004" quat="-0.0157073173 0 0 -0.999876632" rgba=".6 .6 .65 1" mass="0"/>
-      </body>
-      <site name="goal" pos="0 0 0.025" size="0.003" group="3"/>
-      <site name="hole_bottom" pos="0 0 0.005" size="0.003" group="3"/>
-    </body>
+
     <body name="base" pos="0 0 0">
       <geom name="base_vis" type="cylinder" size="0.09 0.04" pos="0 0 0.04" group="1" contype="0" conaffinity="0" mass="2.07" rgba=".5 .1 .1 1"/>
       <body name="l0" pos="0 0 0.08" quat="1 0 0 0" gravcomp="1">
@@ -121,31 +88,83 @@
         </body>
       </body>
     </body>
+    <body name="plate" pos="0.55 0.16 0.005">
+      <geom name="plate_top" type="box" size="0.08 0.08 0.005" rgba=".4 .4 .5 1"/>
+      <body name="shaft" pos="0 0 0.025">
+        <geom name="shaft_tip0" type="box" size="0.00432195242 0.00179021131 0.0025" pos="0 0 -0.0025" quat="1 0 0 0" rgba=".6 .6 .65 1"/>
+        <geom name="shaft_tip1" type="box" size="0.00432195242 0.00179021131 0.0025" pos="0 0 -0.0025" quat="0.923879533 0 0 0.382683432" rgba=".6 .6 .65 1"/>
+        <geom name="shaft_tip2" type="box" size="0.00432195242 0.00179021131 0.0025" pos="0 0 -0.0025" quat="0.707106781 0 0 0.707106781" rgba=".6 .6 .65 1"/>
+        <geom name="shaft_tip3" type="box" size="0.00432195242 0.00179021131 0.0025" pos="0 0 -0.0025" quat="0.382683432 0 0 0.923879533" rgba=".6 .6 .65 1"/>
+        <geom name="shaft_shank" type="capsule" fromto="0 0 -0.005 0 0 -0.02" size="0.005" rgba=".6 .6 .65 1"/>
+      </body>
+      <body name="mate" pos="0.04 0 0.005">
+        <joint name="mate_hinge" type="hinge" axis="0 0 1" frictionloss="0.05" damping="0.005" armature="0.0001"/>
+        <geom name="mate_hub" type="cylinder" size="0.0175 0.004" pos="0 0 0.004" mass="0.06" group="1" rgba=".6 .6 .65 1"/>
+        <geom name="mtooth0" type="box" size="0.00225 0.0012 0.004" pos="-0.0189658003 -0.00551007434 0.004" quat="-0.140901232 0 0 0.990023658" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth1" type="box" size="0.00225 0.0012 0.004" pos="-0.0163348413 -0.0111011467 0.004" quat="-0.294040325 0 0 0.955793015" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth2" type="box" size="0.00225 0.0012 0.004" pos="-0.0121049143 -0.0156055615 0.004" quat="-0.43993917 0 0 0.898027576" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth3" type="box" size="0.00225 0.0012 0.004" pos="-0.00669007392 -0.0185823952 0.004" quat="-0.575005252 0 0 0.818149717" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth4" type="box" size="0.00225 0.0012 0.004" pos="-0.000620362492 -0.0197402546 0.004" quat="-0.695912797 0 0 0.718126298" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth5" type="box" size="0.00225 0.0012 0.004" pos="0.00551007434 -0.0189658003 0.004" quat="-0.799684658 0 0 0.600420225" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth6" type="box" size="0.00225 0.0012 0.004" pos="0.0111011467 -0.0163348413 0.004" quat="-0.88376563 0 0 0.467929814" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth7" type="box" size="0.00225 0.0012 0.004" pos="0.0156055615 -0.0121049143 0.004" quat="-0.946085359 0 0 0.323917418" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth8" type="box" size="0.00225 0.0012 0.004" pos="0.0185823952 -0.00669007392 0.004" quat="-0.985109326 0 0 0.1719291" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth9" type="box" size="0.00225 0.0012 0.004" pos="0.0197402546 -0.000620362492 0.004" quat="-0.999876632 0 0 0.0157073173" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth10" type="box" size="0.00225 0.0012 0.004" pos="0.0189658003 0.00551007434 0.004" quat="-0.990023658 0 0 -0.140901232" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth11" type="box" size="0.00225 0.0012 0.004" pos="0.0163348413 0.0111011467 0.004" quat="-0.955793015 0 0 -0.294040325" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth12" type="box" size="0.00225 0.0012 0.004" pos="0.0121049143 0.0156055615 0.004" quat="-0.898027576 0 0 -0.43993917" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth13" type="box" size="0.00225 0.0012 0.004" pos="0.00669007392 0.0185823952 0.004" quat="-0.818149717 0 0 -0.575005252" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth14" type="box" size="0.00225 0.0012 0.004" pos="0.000620362492 0.0197402546 0.004" quat="-0.718126298 0 0 -0.695912797" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth15" type="box" size="0.00225 0.0012 0.004" pos="-0.00551007434 0.0189658003 0.004" quat="-0.600420225 0 0 -0.799684658" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth16" type="box" size="0.00225 0.0012 0.004" pos="-0.0111011467 0.0163348413 0.004" quat="-0.467929814 0 0 -0.88376563" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth17" type="box" size="0.00225 0.0012 0.004" pos="-0.0156055615 0.0121049143 0.004" quat="-0.323917418 0 0 -0.946085359" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth18" type="box" size="0.00225 0.0012 0.004" pos="-0.0185823952 0.00669007392 0.004" quat="-0.1719291 0 0 -0.985109326" rgba=".6 .6 .65 1" mass="0"/>
+        <geom name="mtooth19" type="box" size="0.00225 0.0012 0.004" pos="-0.0197402546 0.000620362492 0.004" quat="-0.0157073173 0 0 -0.999876632" rgba=".6 .6 .65 1" mass="0"/>
+      </body>
+      <site name="goal" pos="0 0 0.025" size="0.003" group="3"/>
+      <site name="hole_bottom" pos="0 0 0.005" size="0.003" group="3"/>
+    </body>
   </worldbody>
   <contact>
     <pair geom1="mbore0" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore0" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore0" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore0" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore0" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore1" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore1" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore1" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore1" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore1" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore2" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore2" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore2" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore2" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore2" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore3" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore3" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore3" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore3" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore3" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore4" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore4" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore4" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore4" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore4" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore5" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore5" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore5" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore5" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore5" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore6" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore6" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore6" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore6" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore6" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore7" geom2="shaft_tip0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore7" geom2="shaft_tip1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore7" geom2="shaft_tip2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="mbore7" geom2="shaft_tip3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore7" geom2="shaft_shank" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore0" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore2" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>

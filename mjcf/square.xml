@@ -11,15 +11,7 @@
   <worldbody>
     <light pos="0.5 0 2" dir="0 0 -1"/>
     <geom name="table_vis" type="box" size="0.5 0.5 0.01" pos="0.6 0 -0.01" group="1" rgba=".8 .8 .75 1"/>
-    <body name="plate" pos="0.55 0.16 0.005">
-      <geom name="plate_top" type="box" size="0.08 0.08 0.005" rgba=".4 .4 .5 1"/>
-      <body name="sq_shaft" pos="0 0 0.005" quat="0.984807753 0 0 0.173648178">
-        <joint name="shaft_hinge" type="hinge" axis="0 0 1" frictionloss="0.02" damping="0.002" armature="0.0001"/>
-        <geom name="sq_shaft_box" type="box" size="0.004 0.004 0.0075" pos="0 0 0.0075" mass="0.05" rgba=".6 .6 .65 1"/>
-      </body>
-      <site name="goal" pos="0 0 0.02" size="0.003" group="3"/>
-      <site name="hole_bottom" pos="0 0 0.005" size="0.003" group="3"/>
-    </body>
+
     <body name="base" pos="0 0 0">
       <geom name="base_vis" type="cylinder" size="0.09 0.04" pos="0 0 0.04" group="1" contype="0" conaffinity="0" mass="2.07" rgba=".5 .1 .1 1"/>
       <body name="l0" pos="0 0 0.08" quat="1 0 0 0" gravcomp="1">
@@ -72,12 +64,47 @@
         </body>
       </body>
     </body>
+    <body name="plate" pos="0.55 0.16 0.005">
+      <geom name="plate_top" type="box" size="0.08 0.08 0.005" rgba=".4 .4 .5 1"/>
+      <body name="sq_shaft" pos="0 0 0.005" quat="0.984807753 0 0 0.173648178">
+        <joint name="shaft_hinge" type="hinge" axis="0 0 1" frictionloss="0.02" damping="0.002" armature="0.0001"/>
+        <inertial pos="0 0 0.0075" mass="0.05" diaginertia="1.20416667e-06 1.20416667e-06 5.33333333e-07"/>
+        <geom name="sq_shaft_box" type="box" size="0.004 0.004 0.00725" pos="0 0 0.00725" rgba=".6 .6 .65 1"/>
+        <geom name="sq_shaft_top" type="box" size="0.0035 0.0035 0.00025" pos="0 0 0.01475" rgba=".6 .6 .65 1"/>
+        <geom name="sq_shaft_ch0" type="box" size="0.0035 0.000353553391 0.000353553391" pos="0.0035 0 0.0145" quat="0.653281482 0.27059805 0.27059805 0.653281482" rgba=".6 .6 .65 1"/>
+        <geom name="sq_shaft_ch1" type="box" size="0.0035 0.000353553391 0.000353553391" pos="2.1431319e-19 0.0035 0.0145" quat="5.65713056e-17 2.3432602e-17 0.382683432 0.923879533" rgba=".6 .6 .65 1"/>
+        <geom name="sq_shaft_ch2" type="box" size="0.0035 0.000353553391 0.000353553391" pos="-0.0035 4.2862638e-19 0.0145" quat="-0.653281482 -0.27059805 0.27059805 0.653281482" rgba=".6 .6 .65 1"/>
+        <geom name="sq_shaft_ch3" type="box" size="0.0035 0.000353553391 0.000353553391" pos="-6.4293957e-19 -0.0035 0.0145" quat="-0.923879533 -0.382683432 4.68652041e-17 1.13142611e-16" rgba=".6 .6 .65 1"/>
+      </body>
+      <site name="goal" pos="0 0 0.02" size="0.003" group="3"/>
+      <site name="hole_bottom" pos="0 0 0.005" size="0.003" group="3"/>
+    </body>
   </worldbody>
   <contact>
     <pair geom1="sqbore0" geom2="sq_shaft_box" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore0" geom2="sq_shaft_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore0" geom2="sq_shaft_ch0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore0" geom2="sq_shaft_ch1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore0" geom2="sq_shaft_ch2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore0" geom2="sq_shaft_ch3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="sqbore1" geom2="sq_shaft_box" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore1" geom2="sq_shaft_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore1" geom2="sq_shaft_ch0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore1" geom2="sq_shaft_ch1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore1" geom2="sq_shaft_ch2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore1" geom2="sq_shaft_ch3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="sqbore2" geom2="sq_shaft_box" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore2" geom2="sq_shaft_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore2" geom2="sq_shaft_ch0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore2" geom2="sq_shaft_ch1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore2" geom2="sq_shaft_ch2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore2" geom2="sq_shaft_ch3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="sqbore3" geom2="sq_shaft_box" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore3" geom2="sq_shaft_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore3" geom2="sq_shaft_ch0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore3" geom2="sq_shaft_ch1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore3" geom2="sq_shaft_ch2" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="sqbore3" geom2="sq_shaft_ch3" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="sqbore0" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="sqbore1" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="sqbore2" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>

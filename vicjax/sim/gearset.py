@@ -4,7 +4,7 @@ Every scene is the ``peg`` scene of :mod:`vicjax.sim.build` (same arm, gripper, 
 sensor, base plate, physics options and contact settings, explicit contact ``<pair>``s
 only) with another held part and other work pieces on the plate:
 
-- :func:`gear_xml` — Task 2 ``gear``: the large gear (a 12-box bore, 12 mm nominal) onto a
+- :func:`gear_xml` — Task 2 ``gear``: the large gear (an 8-box bore, 12 mm nominal) onto a
   round, flat-topped 12 mm shaft; diametral clearance 0.08 mm (the tightest fit of the
   set, paper: "tighter than 0.1 mm").
 - :func:`square_xml` — Task 3 ``square``: the small gear with an 8 mm square bore (four
@@ -38,7 +38,7 @@ from typing import NamedTuple
 import numpy as np
 
 from vicjax.sim import build
-from vicjax.sim.build import PEG, TABLE_Z, HeldPart, _f, _quat, octagon_peg, ring_of_boxes, scene_xml
+from vicjax.sim.build import PEG, HeldPart, _f, _quat, ring_of_boxes, scene_xml
 from vicjax.sim.tasks import TaskSpec, register_task
 
 # Tool orientation at the goal, in the goal frame (same as vicjax.sim.env.TOOL_IN_GOAL):
@@ -58,9 +58,10 @@ GEAR = dict(
     shaft_radius=0.006,  # 12 mm shaft
     clearance=0.00008,  # diametral: bore apothem 6.04 mm
     shaft_height=0.02,  # above the plate top
+    chamfer=0.0005,  # radial width of the shaft's lead-in
     thickness=0.01,  # gear (bore length)
     ring_thickness=0.004,  # radial wall of the bore boxes
-    n_bore=12,
+    n_bore=8,
     outer_radius=0.03,  # visual
     grip_length=0.02,  # gear bottom to the fingertips (a 10 mm hub above the gear)
     mass=0.08,
@@ -69,6 +70,7 @@ SQUARE = dict(
     half_side=0.004,  # 8 mm square shaft
     clearance=0.0002,  # diametral (0.1 mm a side): socket half side 4.1 mm
     shaft_height=0.015,
+    chamfer=0.0005,  # 45-degree chamfer on the shaft's top edges
     shaft_yaw_deg=20.0,  # the shaft's faces off the gear's nominal orientation
     shaft_mass=0.05,
     hinge_frictionloss=0.02,  # N m: holds against light contact friction, not heavy
@@ -84,6 +86,7 @@ MESH = dict(
     shaft_radius=0.005,  # 10 mm shaft of the held gear
     clearance=0.0002,  # diametral: 8-box bore apothem 5.1 mm
     shaft_height=0.02,
+    chamfer=0.0005,
     n_bore=8,
     ring_thickness=0.004,
     teeth=20,  # both gears, module 2 mm
@@ -115,6 +118,89 @@ def _plate_open() -> list[str]:
     ]
 
 
+def octagon_boxes(prefix: str, apothem: float, z0: float, z1: float, **attrs) -> list[str]:
+    """A regular octagonal prism of ``apothem`` spanning ``z0..z1`` as the union of four
+    boxes ``{prefix}0..3`` (half sizes ``apothem x apothem tan(22.5 deg)``, turned by
+    0/45/90/135 degrees): each box's end faces are two opposite faces of the octagon and its
+    corners are octagon vertices, so the union is exactly the octagon (two squares turned
+    45 degrees would make an 8-pointed star reaching ``sqrt(2) apothem``)."""
+    half_w = apothem * math.tan(math.pi / 8)
+    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+    return [
+        f'<geom name="{prefix}{i}" type="box" size="{apothem:.9g} {half_w:.9g} {(z1 - z0) / 2:.9g}" '
+        f'pos="0 0 {(z0 + z1) / 2:.9g}" quat="{_f(_quat((0, 0, i * math.pi / 4)))}" {extra}/>'
+        for i in range(4)
+    ]
+
+
+def chamfered_shaft(radius: float, height: float, chamfer: float, prefix: str = "shaft", **attrs) -> list[str]:
+    """A round shaft of ``radius`` with a flat top and a ``chamfer``-wide lead-in, from primitives.
+
+    The body origin is the centre of the shaft's top face; the shaft extends along ``-z``
+    for ``height``. Geoms: ``{prefix}_tip0..3`` (:func:`octagon_boxes`), a flat-topped
+    octagonal prism whose mean of face and vertex radii is ``radius - chamfer``, from the
+    top down by ``radius``;
+    ``{prefix}_shank``, a capsule of ``radius`` whose upper hemisphere reaches the top
+    face. The outer profile is the octagon near the top, widening along the hemisphere to
+    the full ``radius`` at depth ``radius``: a curved lead-in ``chamfer`` wide (radially),
+    like the small chamfer of a turned shaft. A bore arriving more than about ``chamfer``
+    off the axis lands on the flat top and stays there.
+    """
+    # octagon apothem a with (a + a / cos 22.5 deg) / 2 = radius - chamfer: the mean of its
+    # face and vertex radii sits ``chamfer`` inside the shaft's radius
+    a = (radius - chamfer) * 2 / (1 + 1 / math.cos(math.pi / 8))
+    out = octagon_boxes(f"{prefix}_tip", a, -radius, 0.0, **attrs)
+    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+    out.append(f'<geom name="{prefix}_shank" type="capsule" fromto="0 0 {-radius:.9g} 0 0 {-height:.9g}" '
+               f'size="{radius:.9g}" {extra}/>')
+    return out
+
+
+SHAFT_GEOMS = tuple(f"shaft_tip{i}" for i in range(4)) + ("shaft_shank",)
+
+
+def _scene(model_name: str, part: HeldPart, world: list[str], pairs: list[tuple[str, str]]) -> str:
+    """:func:`vicjax.sim.build.scene_xml` with the peg scene's physics and contact settings,
+    the work pieces placed *after* the arm in the world body, so that the arm's joints keep
+    ids 0..6 and qpos/dof addresses 0..6 (as in ``peg``) when a work piece has a joint."""
+    xml = scene_xml(model_name, part, [], pairs, timestep=PEG["timestep"], contact=_CONTACT)
+    marker = "  </worldbody>"
+    if xml.count(marker) != 1:
+        raise RuntimeError("unexpected scene_xml output: no unique </worldbody>")
+    return xml.replace(marker, "\n".join("    " + w for w in world) + "\n" + marker)
+
+
+def chamfered_square_shaft(half_side: float, height: float, chamfer: float, prefix: str = "sq_shaft",
+                           **attrs) -> list[str]:
+    """A square shaft (``2 half_side`` wide, ``height`` tall, base at the body origin) whose
+    four top edges carry a 45-degree ``chamfer``, as the union of six boxes: ``{prefix}_box``
+    up to ``height - chamfer``, ``{prefix}_top`` (``half_side - chamfer`` wide) above it, and
+    ``{prefix}_ch0..3``, square bars turned 45 degrees about the edges whose outer faces
+    are the chamfers (their other faces are inside the first two boxes)."""
+    s, c, H = half_side, chamfer, height
+    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+    out = [
+        f'<geom name="{prefix}_box" type="box" size="{s:.9g} {s:.9g} {(H - c) / 2:.9g}" pos="0 0 {(H - c) / 2:.9g}" '
+        f'{extra}/>',
+        f'<geom name="{prefix}_top" type="box" size="{s - c:.9g} {s - c:.9g} {c / 2:.9g}" pos="0 0 {H - c / 2:.9g}" '
+        f'{extra}/>',
+    ]
+    h = c / math.sqrt(2)  # half side of the bar's square cross-section (half-diagonal = c)
+    for k in range(4):
+        a = k * math.pi / 2  # the edge's outward normal direction in the xy plane
+        nx, ny = math.cos(a), math.sin(a)
+        # bar along the edge (the body's local x after turning by a + pi/2), turned 45 deg
+        quat = _f(_quat((math.pi / 4, 0.0, a + math.pi / 2)))
+        out.append(
+            f'<geom name="{prefix}_ch{k}" type="box" size="{s - c:.9g} {h:.9g} {h:.9g}" '
+            f'pos="{(s - c) * nx:.9g} {(s - c) * ny:.9g} {H - c:.9g}" quat="{quat}" {extra}/>'
+        )
+    return out
+
+
+SQUARE_SHAFT_GEOMS = ("sq_shaft_box", "sq_shaft_top") + tuple(f"sq_shaft_ch{k}" for k in range(4))
+
+
 def _seat_boxes(prefix: str, n: int, k: int = 4) -> list[str]:
     """``k`` of the ``n`` bore boxes, evenly spread, that seat the part on the plate."""
     return [f"{prefix}{i}" for i in range(0, n, max(n // k, 1))][:k]
@@ -124,13 +210,13 @@ def _seat_boxes(prefix: str, n: int, k: int = 4) -> list[str]:
 # Task 2: the large gear onto its shaft.
 # --------------------------------------------------------------------------------------
 def gear_xml(p: dict = GEAR) -> str:
-    """Task 2 ``gear``: the large gear (12-box bore) onto a flat-topped round shaft.
+    """Task 2 ``gear``: the large gear (8-box bore) onto a flat-topped round shaft.
 
     Held body: bore boxes ``gbore0..`` (inner faces at ``shaft_radius + clearance / 2``)
     from the gear's bottom face (the part tip, held-frame z = 0) up by ``thickness``.
-    Plate: the shaft (:func:`vicjax.sim.build.octagon_peg`: flat octagonal top, capsule
-    shank) standing ``shaft_height`` on the plate; site ``goal`` on the shaft's top face
-    (z up), ``hole_bottom`` on the plate top. Pairs: every bore box with the three shaft
+    Plate: the shaft (:func:`chamfered_shaft`: flat octagonal top, a 0.5 mm curved lead-in,
+    capsule shank) standing ``shaft_height`` on the plate; site ``goal`` on the shaft's top face
+    (z up), ``hole_bottom`` on the plate top. Pairs: every bore box with the five shaft
     geoms, four bore boxes with the plate top (the seat).
     """
     r, n = p["shaft_radius"], p["n_bore"]
@@ -150,16 +236,16 @@ def gear_xml(p: dict = GEAR) -> str:
     )
     world = _plate_open() + [
         f'  <body name="shaft" pos="0 0 {hz + p["shaft_height"]}">',
-        *["    " + g for g in octagon_peg(r, p["shaft_height"], prefix="shaft", rgba=_STEEL_RGBA)],
+        *["    " + g for g in chamfered_shaft(r, p["shaft_height"], p["chamfer"], rgba=_STEEL_RGBA)],
         "  </body>",
         f'  <site name="goal" pos="0 0 {hz + p["shaft_height"]}" size="0.003" group="3"/>',
         f'  <site name="hole_bottom" pos="0 0 {hz}" size="0.003" group="3"/>',
         "</body>",
     ]
     bore = [f"gbore{i}" for i in range(n)]
-    pairs = [(b, s) for b in bore for s in ("shaft_tip0", "shaft_tip1", "shaft_shank")]
+    pairs = [(b, s) for b in bore for s in SHAFT_GEOMS]
     pairs += [(b, "plate_top") for b in _seat_boxes("gbore", n)]
-    return scene_xml("vicjax_gear", part, world, pairs, timestep=PEG["timestep"], contact=_CONTACT)
+    return _scene("vicjax_gear", part, world, pairs)
 
 
 # --------------------------------------------------------------------------------------
@@ -171,8 +257,9 @@ def square_xml(p: dict = SQUARE) -> str:
     Held body: ``sqbore0..3`` (inner faces at ``half_side + clearance / 2``; in the held
     frame, whose x/y are the goal's y/x, so the socket is in line with the goal axes).
     Plate: body ``sq_shaft`` turned ``shaft_yaw_deg`` about the goal axis, with hinge
-    ``shaft_hinge`` (z, ``frictionloss``, ``damping``, ``armature``) and the box
-    ``sq_shaft_box``. Pairs: each socket box with the shaft box and with the plate top.
+    ``shaft_hinge`` (z, ``frictionloss``, ``damping``, ``armature``) and the shaft's six
+    boxes (:func:`chamfered_square_shaft`). Pairs: each socket box with the six shaft boxes
+    and with the plate top.
     """
     s = p["half_side"]
     a = s + p["clearance"] / 2
@@ -192,16 +279,17 @@ def square_xml(p: dict = SQUARE) -> str:
         f'  <body name="sq_shaft" pos="0 0 {hz}" quat="{_f(_quat((0, 0, yaw)))}">',
         f'    <joint name="shaft_hinge" type="hinge" axis="0 0 1" '
         f'{_attrs(frictionloss=p["hinge_frictionloss"], damping=p["hinge_damping"], armature=p["hinge_armature"])}/>',
-        f'    <geom name="sq_shaft_box" type="box" size="{s} {s} {H / 2}" pos="0 0 {H / 2}" '
-        f'mass="{p["shaft_mass"]}" rgba="{_STEEL_RGBA}"/>',
+        f'    <inertial pos="0 0 {H / 2}" mass="{p["shaft_mass"]}" '
+        f'diaginertia="{_f([p["shaft_mass"] * (4 * s * s + H * H) / 12] * 2 + [p["shaft_mass"] * 8 * s * s / 12])}"/>',
+        *["    " + g for g in chamfered_square_shaft(s, H, p["chamfer"], rgba=_STEEL_RGBA)],
         "  </body>",
         f'  <site name="goal" pos="0 0 {hz + H}" size="0.003" group="3"/>',
         f'  <site name="hole_bottom" pos="0 0 {hz}" size="0.003" group="3"/>',
         "</body>",
     ]
     bore = [f"sqbore{i}" for i in range(4)]
-    pairs = [(b, "sq_shaft_box") for b in bore] + [(b, "plate_top") for b in bore]
-    return scene_xml("vicjax_square", part, world, pairs, timestep=PEG["timestep"], contact=_CONTACT)
+    pairs = [(b, g) for b in bore for g in SQUARE_SHAFT_GEOMS] + [(b, "plate_top") for b in bore]
+    return _scene("vicjax_square", part, world, pairs)
 
 
 # --------------------------------------------------------------------------------------
@@ -218,7 +306,7 @@ def _tooth_angles(n: int, phase: float) -> np.ndarray:
     return phase + 2 * np.pi * np.arange(n) / n
 
 
-def prune_tooth_pairs(p: dict = MESH, samples: int = 61, margin: float = 0.0005) -> list[tuple[int, int]]:
+def prune_tooth_pairs(p: dict = MESH, samples: int = 41, margin: float = 0.0005) -> list[tuple[int, int]]:
     """Tooth pairs ``(held i, mate j)`` that can touch while the held gear's yaw stays within
     ``+- search_range`` pitches of nominal and the mating gear's within the same range of
     its mounted phase.
@@ -242,15 +330,13 @@ def prune_tooth_pairs(p: dict = MESH, samples: int = 61, margin: float = 0.0005)
         return center + (rc + hl * s[:, None]) * u
 
     keep = set()
+    j = np.arange(n)
     for i in range(n):
-        a = 2 * np.pi * i / n + al  # [S]
-        P = seg(np.zeros(2), a)  # [S, 9, 2]
-        for j in range(n):
-            b = np.pi + (j + 0.5 + p["mate_phase"]) * pitch + al
-            Q = seg(c2, b)  # [S, 9, 2]
-            d = np.linalg.norm(P[:, None, :, None, :] - Q[None, :, None, :, :], axis=-1).min()
-            if d < 2 * ht + margin:
-                keep.add((i, j))
+        P = seg(np.zeros(2), 2 * np.pi * i / n + al)  # [S, 9, 2]
+        b = np.pi + (j[:, None] + 0.5 + p["mate_phase"]) * pitch + al[None, :]  # [n, S]
+        Q = seg(c2, b)  # [n, S, 9, 2]
+        dmin = np.sqrt(((P[None, :, None, :, None, :] - Q[:, None, :, None, :, :]) ** 2).sum(-1)).min(axis=(1, 2, 3, 4))
+        keep.update((i, int(jj)) for jj in np.nonzero(dmin < 2 * ht + margin)[0])
     return sorted(keep)
 
 
@@ -300,7 +386,7 @@ def mesh_xml(p: dict = MESH) -> str:
     # the goal frame's x axis is the plate's x axis (the goal site is not rotated)
     world = _plate_open() + [
         f'  <body name="shaft" pos="0 0 {hz + p["shaft_height"]}">',
-        *["    " + g for g in octagon_peg(r, p["shaft_height"], prefix="shaft", rgba=_STEEL_RGBA)],
+        *["    " + g for g in chamfered_shaft(r, p["shaft_height"], p["chamfer"], rgba=_STEEL_RGBA)],
         "  </body>",
         f'  <body name="mate" pos="{2 * p["pitch_radius"]} 0 {hz}">',
         f'    <joint name="mate_hinge" type="hinge" axis="0 0 1" '
@@ -313,10 +399,10 @@ def mesh_xml(p: dict = MESH) -> str:
         f'  <site name="hole_bottom" pos="0 0 {hz}" size="0.003" group="3"/>',
         "</body>",
     ]
-    pairs = [(f"mbore{i}", s) for i in range(nb) for s in ("shaft_tip0", "shaft_tip1", "shaft_shank")]
+    pairs = [(f"mbore{i}", s) for i in range(nb) for s in SHAFT_GEOMS]
     pairs += [(b, "plate_top") for b in _seat_boxes("mbore", nb)]
     pairs += [(f"tooth{i}", f"mtooth{j}") for i, j in prune_tooth_pairs(p)]
-    return scene_xml("vicjax_mesh", part, world, pairs, timestep=PEG["timestep"], contact=_CONTACT)
+    return _scene("vicjax_mesh", part, world, pairs)
 
 
 GEARSET_SCENES = {"gear": gear_xml, "square": square_xml, "mesh": mesh_xml}
@@ -347,6 +433,406 @@ GEARSET_TASKS = {
         name="mesh", file="mesh.xml", start_height=0.02, goal_depth=MESH["shaft_height"],
         success_depth=MESH["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0)),
 }
+
+
+
+# --------------------------------------------------------------------------------------
+# Host geometry helpers.
+# --------------------------------------------------------------------------------------
+def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """``[3, 3]`` rotation by ``angle`` (rad) about the unit vector ``axis`` (Rodrigues)."""
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def _goal_frame(env, cond) -> tuple[np.ndarray, np.ndarray]:
+    """Nominal goal site pose (world) of ``cond``: ``(pos [3], R [3, 3])`` (host, float64)."""
+    from vicjax.sim.env import _host_site
+
+    return _host_site(env.task, env.task.goal_site, np.asarray(cond.plate_offset, float))
+
+
+def tool_pose(env, cond, height: float, yaw: float = 0.0, lateral=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """World pose ``(pos [3], R [3, 3])`` of the tool-centre point ``height`` above the goal
+    entrance along the goal axis (negative: below), ``lateral [2]`` off the axis in the goal's
+    x/y, turned ``yaw`` (rad) about the goal axis from the nominal goal orientation."""
+    from vicjax.sim.env import TOOL_IN_GOAL
+
+    gp, gR = _goal_frame(env, cond)
+    axis = gR[:, 2]
+    pos = gp + height * axis + gR[:, 0] * lateral[0] + gR[:, 1] * lateral[1]
+    return pos, _rot_about(axis, yaw) @ gR @ TOOL_IN_GOAL
+
+
+def _rot_err(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+    """Rotation-vector error from ``R`` towards ``R_ref`` (small-angle, world frame)."""
+    return 0.5 * sum(np.cross(R[:, i], R_ref[:, i]) for i in range(3))
+
+
+def _equilibrium_q(env, cond, pos: np.ndarray, rot: np.ndarray, iters: int = 100) -> np.ndarray:
+    """Joint angles holding the tcp at ``(pos, rot)`` that the weak-hybrid loop settles in:
+    the pose constraint with the loop's joint-spring energy ``(q - q*)^T Kp (q - q*)``
+    minimal over the arm's redundancy (no null-space torque left) — host, float64."""
+    import mujoco
+
+    from vicjax.sim.env import ik
+
+    task = env.task
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    qs = np.asarray(cond.q_star, float)
+    q = ik(task, pos, rot, q_init=qs)
+    Winv = np.diag(1.0 / (np.asarray(env.gains.kp) * np.asarray(env.gains.s1)))
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    for _ in range(iters):
+        d.qpos[list(task.qpos_adr)] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        R = d.site_xmat[task.tcp_site].reshape(3, 3)
+        e = np.concatenate([pos - d.site_xpos[task.tcp_site], _rot_err(R, rot)])
+        mujoco.mj_jacSite(m, d, jp, jr, task.tcp_site)
+        J = np.concatenate([jp, jr])[:, list(task.dof_adr)]
+        Jw = Winv @ J.T @ np.linalg.inv(J @ Winv @ J.T)
+        dq = Jw @ e + (np.eye(7) - Jw @ J) @ (qs - q) * 0.5
+        q = q + dq
+        if np.abs(dq).max() < 1e-12:
+            break
+    return q
+
+
+def _arm_jacobian(env, q: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    task = env.task
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[list(task.qpos_adr)] = q
+    mujoco.mj_forward(m, d)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, task.tcp_site)
+    return np.concatenate([jp, jr])[:, list(task.dof_adr)]
+
+
+def loop_wrench(env, cond, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """``[6]`` wrench (world, at the tcp) of the weak-hybrid position loop at rest at the tool
+    pose ``(pos, rot)``: ``(J^T)^+ (-S1 Kp (q - q*))`` at the loop's equilibrium joint angles
+    for that pose (:func:`_equilibrium_q`; host, float64)."""
+    q = _equilibrium_q(env, cond, pos, rot)
+    J = _arm_jacobian(env, q)
+    tau = -np.asarray(env.gains.kp) * np.asarray(env.gains.s1) * (q - np.asarray(cond.q_star, float))
+    return np.linalg.lstsq(J.T, tau, rcond=None)[0]
+
+
+def loop_damping(env, cond, height: float = 0.0) -> np.ndarray:
+    """``[6, 6]`` Cartesian damping of the loop's ``-S1 Kd qd`` at the pose ``height`` above the
+    entrance, ``D = (J^T)^+ S1 Kd J^+`` (wrench ``-D [v; omega]``), translational block only
+    (the rotational rows and columns are zero)."""
+    pe, Re = tool_pose(env, cond, height)
+    J = _arm_jacobian(env, _equilibrium_q(env, cond, pe, Re))
+    Jp = np.linalg.pinv(J)
+    D = Jp.T @ np.diag(np.asarray(env.gains.kd) * np.asarray(env.gains.s1)) @ Jp
+    # Only the translational block: cancelling the wrist's rotational damping with a 20 Hz
+    # estimate destabilises the light, heavily armatured wrist (the loop's damping acts
+    # at every substep; a sampled cancellation of it lags by up to one control period).
+    D[3:, :] = 0.0
+    D[:, 3:] = 0.0
+    return D
+
+
+def loop_model(env, cond, height: float = 0.0, dp: float = 0.001, dr: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Linear model of :func:`loop_wrench` about the pose ``height`` above the goal entrance:
+    ``(w0 [6], K [6, 6])`` with ``w(pose) ~ w0 + K [p - p_e; theta]`` (``theta`` the rotation
+    vector from the entrance orientation), by central differences."""
+    pe, Re = tool_pose(env, cond, height)
+    w0 = loop_wrench(env, cond, pe, Re)
+    K = np.zeros((6, 6))
+    for i in range(6):
+        e = np.zeros(3)
+        e[i % 3] = 1.0
+        if i < 3:
+            wp = loop_wrench(env, cond, pe + dp * e, Re)
+            wm = loop_wrench(env, cond, pe - dp * e, Re)
+            K[:, i] = (wp - wm) / (2 * dp)
+        else:
+            wp = loop_wrench(env, cond, pe, _rot_about(e, dr) @ Re)
+            wm = loop_wrench(env, cond, pe, _rot_about(e, -dr) @ Re)
+            K[:, i] = (wp - wm) / (2 * dr)
+    return w0, K
+
+
+# --------------------------------------------------------------------------------------
+# Scripted force-based strategy: press, search (spiral and/or twist), insert.
+# --------------------------------------------------------------------------------------
+class TwistParams(NamedTuple):
+    """Parameters of the :func:`twist_search` policy (all arrays; a pytree).
+
+    Attributes:
+      goal: ``[3]`` nominal goal entrance (world); axis: ``[3]`` goal axis (out of the goal).
+      lat: ``[2, 3]`` the goal's x and y axes (world).
+      R_goal: ``[3, 3]`` nominal tool orientation at the goal (world).
+      p_entry: ``[3]`` tcp at the entrance; w0 ``[6]``, K ``[6, 6]``, D ``[6, 6]``: the
+        weak-hybrid position loop's wrench model there (:func:`loop_model`,
+        :func:`loop_damping`), cancelled so that the policy's own impedance rules.
+      start_height, v_desc, hover: the axial reference starts ``start_height`` above the
+        entrance, descends at ``v_desc`` (m/s) to ``hover`` above it, stays there until
+        ``t_search`` (the arm settles), then goes on down to the seated depth.
+      press, insert_force: axial force cap before / after the part has dropped in (N).
+      k_lat, d_lat, k_ax, d_ax: translational stiffness (N/m) and damping (N s/m).
+      offset: ``[2]`` lateral aim off the nominal goal (goal x/y, m).
+      yaw0: yaw aim about the goal axis (rad); yaw_amp, yaw_rate: twist search
+        ``yaw0 + yaw_amp sin(yaw_rate (t - t_search) / yaw_amp)`` (rad, rad/s).
+      pitch, speed: spiral search pitch (m/turn) and speed along it (m/s).
+      t_search: time (s) the search starts; insert_depth: depth (m) past the entrance that
+        counts as "dropped in" (then lateral and yaw stiffness are released).
+      spiral, twist: 1.0 / 0.0 switches of the two searches.
+      goal_depth: seated depth (m).
+    """
+
+    goal: object
+    axis: object
+    lat: object
+    R_goal: object
+    p_entry: object
+    w0: object
+    K: object
+    D: object
+    start_height: object
+    v_desc: object
+    hover: object
+    press: object
+    insert_force: object
+    k_lat: object
+    d_lat: object
+    k_ax: object
+    d_ax: object
+    offset: object
+    yaw0: object
+    yaw_amp: object
+    yaw_rate: object
+    pitch: object
+    speed: object
+    t_search: object
+    insert_depth: object
+    spiral: object
+    twist: object
+    goal_depth: object
+
+
+# Per-task defaults of the strategy (see mjcf/README.md for the reasoning).
+STRATEGY = {
+    "gear": dict(press=4.0, insert_force=8.0, spiral=True, twist=False, pitch=0.0004, speed=0.003),
+    "square": dict(press=3.0, insert_force=8.0, spiral=False, twist=True, yaw_amp=math.radians(45.0),
+                   yaw_rate=math.radians(40.0)),
+    # the bore slides onto the shaft first; "in" is when the teeth have meshed
+    "mesh": dict(press=3.0, insert_force=8.0, spiral=False, twist=True, yaw_amp=math.radians(15.0),
+                 yaw_rate=math.radians(20.0), insert_depth=MESH["shaft_height"] - MESH["thickness"] + 0.001),
+}
+
+
+def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search: bool = True,
+                 start_height: float | None = None, v_desc: float = 0.015, hover: float = 0.002, settle: float = 0.5, press: float = 3.0,
+                 insert_force: float = 8.0, k_lat: float = 2000.0, d_lat: float = 0.0, k_ax: float = 1000.0,
+                 d_ax: float = 0.0, yaw_amp: float = 0.0,
+                 yaw_rate: float = 0.0, pitch: float = 0.0004, speed: float = 0.003, t_search: float | None = None,
+                 insert_depth: float = 0.001, spiral: bool = False, twist: bool = False):
+    """``(policy_fn, params)`` of the press / search / insert strategy for an ``opspace`` env.
+
+    A Cartesian impedance about a reference pose, in the 6-D wrench action. Translation:
+    the weak-hybrid position loop's stiffness and damping are cancelled by their linear
+    model about the goal entrance (:func:`loop_model`, :func:`loop_damping`) and the tool
+    is pulled laterally to the reference with ``k_lat``/``d_lat``. Orientation: no sampled
+    feedback (a 20 Hz rotational loop destabilises the light, armatured wrist); the action
+    moves the position loop's rest orientation to the reference (the nominal orientation
+    turned by the yaw reference), and the loop, evaluated at every substep, holds it. Axially it follows a reference descending from ``start_height`` at ``v_desc``, the push
+    capped at ``press`` (so on contact it presses lightly) and, once the tip is
+    ``insert_depth`` past the entrance, at ``insert_force``. Searches while not yet in: a
+    lateral Archimedean spiral around ``offset`` (``spiral``) and/or a twist about the goal
+    axis around ``yaw0`` (``twist``); once in, the lateral and yaw stiffness are released
+    and the fit guides the part. Memoryless in ``(x, t)``: it runs inside the batched
+    rollout. ``search=False`` turns both searches off (a straight insertion at
+    ``offset``/``yaw0``).
+
+    Args:
+      env: an ``opspace`` :class:`vicjax.sim.env.MJXEnv`.
+      cond: its condition (default ``env.default_condition()``); the strategy aims at the
+        condition's *nominal* goal (the true goal may be off by the trial's goal error).
+      others: see :class:`TwistParams` (SI units, angles in rad).
+
+    Returns:
+      ``(policy_fn, params)``: ``policy_fn(params, x [dX], ft [6], t, eps) -> [6]``.
+
+    Raises:
+      ValueError: ``env`` is not ``opspace``, or a non-positive force / speed.
+    """
+    import jax.numpy as jnp
+
+    if env.control != "opspace":
+        raise ValueError(f"twist_search needs an 'opspace' environment, got control={env.control!r}")
+    if press <= 0 or insert_force <= 0 or v_desc <= 0:
+        raise ValueError("press, insert_force and v_desc must be positive")
+    cond = env.default_condition() if cond is None else cond
+    spec = env.task.spec
+    h0 = spec.start_height if start_height is None else start_height
+    gp, gR = _goal_frame(env, cond)
+    pe, Re = tool_pose(env, cond, 0.0)
+    w0, K = loop_model(env, cond)
+    ts = ((h0 - hover) / v_desc + settle) if t_search is None else t_search
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    params = TwistParams(
+        goal=f32(gp), axis=f32(gR[:, 2]), lat=f32(gR[:, :2].T), R_goal=f32(Re), p_entry=f32(pe), w0=f32(w0),
+        K=f32(K), D=f32(loop_damping(env, cond)), start_height=f32(h0), v_desc=f32(v_desc), hover=f32(hover), press=f32(press),
+        insert_force=f32(insert_force), k_lat=f32(k_lat), d_lat=f32(d_lat), k_ax=f32(k_ax), d_ax=f32(d_ax),
+        offset=f32(offset), yaw0=f32(yaw0), yaw_amp=f32(max(yaw_amp, 1e-6)),
+        yaw_rate=f32(yaw_rate), pitch=f32(pitch), speed=f32(speed), t_search=f32(ts),
+        insert_depth=f32(insert_depth), spiral=f32(1.0 if (spiral and search) else 0.0),
+        twist=f32(1.0 if (twist and search) else 0.0), goal_depth=f32(spec.goal_depth),
+    )
+    return make_twist_policy(env.dt_control), params
+
+
+def task_strategy(env, cond=None, **overrides):
+    """:func:`twist_search` with the task's defaults of :data:`STRATEGY` (``overrides`` win)."""
+    kw = dict(STRATEGY.get(env.task.spec.name, {}))
+    kw.update(overrides)
+    return twist_search(env, cond, **kw)
+
+
+def _rotvec_err(ex, ey, ez, R_ref):
+    import jax.numpy as jnp
+
+    return 0.5 * (jnp.cross(ex, R_ref[:, 0]) + jnp.cross(ey, R_ref[:, 1]) + jnp.cross(ez, R_ref[:, 2]))
+
+
+def _rot_about_jnp(axis, angle):
+    import jax.numpy as jnp
+
+    Kx = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(angle) * Kx + (1 - jnp.cos(angle)) * Kx @ Kx
+
+
+@functools.lru_cache(maxsize=None)
+def make_twist_policy(dt_control: float):
+    """The memoryless ``policy_fn(params, x [32|38], ft [6], t, eps) -> F_tip [6]`` of
+    :func:`twist_search` for control period ``dt_control``."""
+    import jax.numpy as jnp
+
+    from vicjax.sim.env import POINT_OFFSET
+
+    def policy(p: TwistParams, x, ft, t, eps):
+        del ft, eps
+        p0, p1, p2 = x[14:17], x[17:20], x[20:23]
+        v0 = x[23:26]
+        ex, ey = (p1 - p0) / POINT_OFFSET, (p2 - p0) / POINT_OFFSET
+        ez = jnp.cross(ex, ey)
+        time = t.astype(jnp.float32) * dt_control
+        rel = p0 - p.goal
+        height = rel @ p.axis
+        inside = -height > p.insert_depth
+        out = jnp.where(inside, 0.0, 1.0)
+        lat_pos, lat_vel = p.lat @ rel, p.lat @ v0
+        ax_vel = v0 @ p.axis
+        tau = jnp.maximum(time - p.t_search, 0.0)
+        # lateral: spiral search around the aim; released (damping only) once in
+        s = tau * p.speed * p.spiral
+        theta = jnp.sqrt(4 * jnp.pi * s / p.pitch)
+        radius = p.pitch * theta / (2 * jnp.pi)
+        ref = p.offset + radius * jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+        f_lat = out * p.k_lat * (ref - lat_pos) - p.d_lat * lat_vel
+        # axial: impedance to a descending reference, push capped
+        # (down to ``hover`` above the entrance, settle there until ``t_search``, go on down)
+        h_ref = jnp.where(time < p.t_search, jnp.maximum(p.start_height - p.v_desc * time, p.hover),
+                          p.hover - p.v_desc * (time - p.t_search))
+        h_ref = jnp.maximum(h_ref, -p.goal_depth)
+        cap = jnp.where(inside, p.insert_force, p.press)
+        f_ax = jnp.maximum(p.k_ax * (h_ref - height) - p.d_ax * ax_vel, -cap)
+        # orientation: no sampled feedback (the wrist is light and heavily armatured); the
+        # loop's rest orientation is moved to the nominal one turned by the yaw reference
+        # (twist search; once in, the current yaw, i.e. yaw left to the fit)
+        yaw_ref = p.yaw0 + p.twist * p.yaw_amp * jnp.sin(p.yaw_rate * tau / p.yaw_amp)
+        yaw_now = -(_rotvec_err(ex, ey, ez, p.R_goal) @ p.axis)
+        yaw = jnp.where(inside, yaw_now, yaw_ref)
+        force = p.lat.T @ f_lat + f_ax * p.axis
+        # cancel the position loop at (current position, reference orientation)
+        dev = jnp.concatenate([p0 - p.p_entry, yaw * p.axis])
+        loop = p.w0 + p.K @ dev
+        return jnp.concatenate([force, jnp.zeros(3)]) - loop
+
+    return policy
+
+
+# --------------------------------------------------------------------------------------
+# Kinematics-only baseline: tool-pose way-points -> IK -> joint PD (the paper's baseline).
+# --------------------------------------------------------------------------------------
+def mesh_yaw(p: dict = MESH) -> float:
+    """Yaw (rad, about the goal axis) that brings the held gear's teeth into the mounted
+    gear's gaps, nearest to zero: ``-mate_phase`` pitches, wrapped to ``(-1/2, 1/2]``."""
+    frac = -p["mate_phase"] % 1.0
+    frac = frac - 1.0 if frac > 0.5 else frac
+    return 2 * math.pi / p["teeth"] * frac
+
+
+# (height above the goal entrance (m), yaw about the goal axis (rad), time (s)) after the
+# start pose (t = 0). Nominal geometry: the baseline knows where the model says things are.
+WAYPOINTS = {
+    "gear": ((0.002, 0.0, 1.2), (-GEAR["shaft_height"], 0.0, 2.7)),
+    "square": ((0.002, 0.0, 1.0), (0.002, math.radians(SQUARE["shaft_yaw_deg"]), 1.8),
+               (-SQUARE["shaft_height"], math.radians(SQUARE["shaft_yaw_deg"]), 3.3)),
+    "mesh": ((0.002, 0.0, 1.0), (-(MESH["shaft_height"] - MESH["thickness"]) + 0.002, 0.0, 1.8),
+             (-(MESH["shaft_height"] - MESH["thickness"]) + 0.002, mesh_yaw(), 2.5),
+             (-MESH["shaft_height"], mesh_yaw(), 3.5)),
+}
+
+
+def waypoint_targets(env, cond=None, waypoints=None) -> tuple[np.ndarray, np.ndarray]:
+    """Joint way-points of the kinematics-only baseline: ``(q [K, 7], t [K])``.
+
+    ``q[0]`` is the condition's start ``q0`` (t = 0); the others are the IK (host,
+    float64) of the tool poses of ``waypoints`` (default ``WAYPOINTS[task]``): height above
+    the nominal goal entrance along its axis and yaw about it (:func:`tool_pose`).
+
+    Raises:
+      KeyError: no default way-points for the task; ValueError: times not increasing.
+    """
+    from vicjax.sim.env import ik
+
+    cond = env.default_condition() if cond is None else cond
+    wps = WAYPOINTS[env.task.spec.name] if waypoints is None else waypoints
+    ts = np.array([0.0] + [w[2] for w in wps])
+    if np.any(np.diff(ts) <= 0):
+        raise ValueError(f"way-point times must increase, got {ts}")
+    qs = [np.asarray(cond.q0, float)]
+    for h, yaw, _ in wps:
+        pos, rot = tool_pose(env, cond, h, yaw)
+        qs.append(ik(env.task, pos, rot, q_init=qs[-1]))
+    return np.stack(qs), ts
+
+
+def waypoint_baseline(env, cond=None, waypoints=None):
+    """``(policy_fn, params)`` of the kinematics-only baseline for a ``joint_pd`` env: the
+    way-points of :func:`waypoint_targets`, piecewise linear in joint space, tracked by the
+    stiff joint PD loop (:func:`vicjax.sim.scripted.make_waypoint_policy`).
+
+    Raises:
+      ValueError: ``env`` is not a ``joint_pd`` environment.
+    """
+    import jax.numpy as jnp
+
+    from vicjax.sim.scripted import WaypointParams, make_waypoint_policy
+
+    if env.control != "joint_pd":
+        raise ValueError(f"waypoint_baseline needs a 'joint_pd' environment, got control={env.control!r}")
+    q, t = waypoint_targets(env, cond, waypoints)
+    params = WaypointParams(q=jnp.asarray(q, jnp.float32), t=jnp.asarray(t, jnp.float32))
+    return make_waypoint_policy(env.dt_control), params
+
+
+__all__ = [
+    "GEAR", "GEARSET_SCENES", "GEARSET_TASKS", "MESH", "SQUARE", "STRATEGY", "TwistParams", "WAYPOINTS",
+    "chamfered_shaft", "chamfered_square_shaft", "gear_xml", "loop_damping", "loop_model", "loop_wrench",
+    "make_twist_policy", "mesh_xml", "mesh_yaw", "octagon_boxes", "prune_tooth_pairs", "square_xml",
+    "task_strategy", "tool_pose", "twist_search", "waypoint_baseline", "waypoint_targets", "write_gearset",
+]
 
 
 if __name__ == "__main__":  # pragma: no cover
