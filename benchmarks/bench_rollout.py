@@ -14,7 +14,7 @@ pressed down with a constant 10 N command: active contacts every step).
     python benchmarks/bench_rollout.py --task peg --out rollout_gpu.json   # on the GPU
 
 Device-agnostic: runs on ``jax.devices()[0]``. Defaults: batches 1,4,16 on the CPU,
-1024,4096,16384 on a GPU.
+1024,16384 on a GPU (each batch size is one compile; ``--batches 1024,4096,16384`` for more).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from vicjax.sim.env import make_env
 def bench_mjx(env, batch: int, repeats: int) -> dict:
     cond = env.default_condition()
     pol, params = scripted.spiral_search(env, cond)
-    fn = jax.jit(lambda k: env.rollout(pol, params, k, batch, cond), )
+    fn = jax.jit(lambda k: env.rollout(pol, params, k, batch, cond))
     t0 = time.perf_counter()
     compiled = fn.lower(jax.random.key(0)).compile()
     compile_s = time.perf_counter() - t0
@@ -102,7 +102,7 @@ def main(argv=None):
     elif args.quick:
         batches = [2] if not gpu else [1024]
     else:
-        batches = [1, 4, 16] if not gpu else [1024, 4096, 16384]
+        batches = [1, 4, 16] if not gpu else [1024, 16384]  # one compile per batch size
     T = args.T or (4 if args.quick else 20)
     env = make_env(load_task(args.task), control="opspace", T=T)
 
