@@ -264,6 +264,15 @@ def test_point_jacobians_match_mujoco(env):
     np.testing.assert_allclose(J, np.concatenate(ref), atol=2e-5)
 
 
+@pytest.mark.parametrize("offset", [(0.01, 0, 0), (0, 0.02, 0), (-0.05, 0, 0), (0.035, -0.035, 0)])
+def test_moved_plate_conditions(env, offset):
+    """The generalisation test moves the base plate 1, 2, 5 cm: IK reaches start and target."""
+    base, moved = env.default_condition(), env.make_condition(offset)
+    shift = np.tile(np.asarray(offset, float), 3)
+    np.testing.assert_allclose(np.asarray(moved.points_target) - np.asarray(base.points_target), shift, atol=1e-6)
+    assert np.abs(np.asarray(moved.q_star) - np.asarray(base.q_star)).max() > 1e-3
+
+
 def test_rollout_rejects_bad_condition(env):
     cond = env.default_condition()
     with pytest.raises(ValueError, match="cond.q0"):

@@ -9,7 +9,7 @@ Results"), evaluated at every physics substep on the current MJX ``data``:
             + [I - J^T J^T+] tau_null + g(q)
 
   with ``q*`` from inverse kinematics of the target end-effector pose (computed once per
-  task/condition, :func:`vicjax.sim.ik`), ``qd* = 0``, small diagonal joint gains, and
+  task/condition, :func:`vicjax.sim.env.ik`), ``qd* = 0``, small diagonal joint gains, and
   ``F_tip = [Fx, Fy, Fz, Mx, My, Mz]`` (world frame, at the tool-centre point) the
   6-D action. The paper writes the position loop as ``K (q - q*)`` with negative gains;
   here the gains are positive and the signs explicit. ``tau_null`` is a joint-space

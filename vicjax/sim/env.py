@@ -16,7 +16,8 @@ subtree: sensor body, gripper, part) applies to the environment, in the sensor f
 tool's own weight biased out; averaged over the control period, plus the paper's noise
 (std ``FT_NOISE_STD``), through a first-order low-pass filter
 ``f_{t+1} = f_t + a (f_meas - f_t)``, ``a = dt / (tau_f + dt)``, whose state is carried
-through the rollout. In static contact ``f[:3] = R_sensor^T F_tip``.
+through the rollout. In static contact, with the position loop and joint friction
+contributing nothing, ``f[:3] = R_sensor^T F_tip``.
 
 Timing: the policy acts at ``1 / dt_control`` (20 Hz); each control step is
 ``n_substeps`` MJX physics steps (``dt_control / timestep``: 25 x 2 ms), the controller's
@@ -115,8 +116,8 @@ PolicyFn = Callable[[Any, jax.Array, jax.Array, jax.Array, jax.Array], jax.Array
 # --------------------------------------------------------------------------------------
 # Inverse kinematics (host, native MuJoCo): run once per condition, outside jit.
 # --------------------------------------------------------------------------------------
-def ik(task: Task, pos: np.ndarray, rot: np.ndarray, q_init=None, *, plate_offset=(0.0, 0.0, 0.0),
-       iters: int = 200, tol: float = 1e-9) -> np.ndarray:
+def ik(task: Task, pos: np.ndarray, rot: np.ndarray, q_init=None, *, iters: int = 200,
+       tol: float = 1e-9) -> np.ndarray:
     """Joint angles placing the tool-centre point at ``pos`` with orientation ``rot``.
 
     Damped least squares on the 6-D pose error with a null-space pull towards the task's
@@ -127,7 +128,7 @@ def ik(task: Task, pos: np.ndarray, rot: np.ndarray, q_init=None, *, plate_offse
       pos: ``[3]`` target position of site ``tcp`` (world).
       rot: ``[3, 3]`` target orientation of site ``tcp`` (world).
       q_init: ``[7]`` start (default: the rest posture).
-      plate_offset: unused by the arm's kinematics; accepted for symmetry.
+      iters, tol: iteration cap and convergence threshold on the pose error.
 
     Returns:
       ``[7]`` joint angles (float64).
@@ -135,7 +136,6 @@ def ik(task: Task, pos: np.ndarray, rot: np.ndarray, q_init=None, *, plate_offse
     Raises:
       RuntimeError: when the residual stays above 1e-6 m / rad (pose out of reach).
     """
-    del plate_offset
     m = task.mj_model
     d = mujoco.MjData(m)
     rest = np.asarray(task.spec.rest_posture, float)
