@@ -7,6 +7,10 @@ The flag is CPU-only, so it is harmless on GPU backends.
 
 The flag is merged into the user's ``XLA_FLAGS`` (a flag the user set explicitly
 wins). Set ``VICJAX_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` untouched.
+
+XLA aborts the process on an unknown flag, and jaxlib 0.11 no longer knows this one
+(seen on the GPU machine with jaxlib 0.11.2: ``Unknown flag in XLA_FLAGS``), so the flag
+is only added for the jaxlib releases known to accept it (:data:`FLAG_JAXLIB_MAX`).
 """
 
 from __future__ import annotations
@@ -16,6 +20,26 @@ import sys
 import warnings
 
 CPU_FLAGS: dict[str, str] = {"--xla_cpu_use_fusion_emitters": "false"}
+
+#: Newest (major, minor) jaxlib release whose XLA accepts :data:`CPU_FLAGS`.
+FLAG_JAXLIB_MAX: tuple[int, int] = (0, 10)
+
+
+def jaxlib_version() -> tuple[int, int] | None:
+    """(major, minor) of the installed jaxlib, read without importing it; None if unknown."""
+    from importlib import metadata
+
+    try:
+        parts = metadata.version("jaxlib").split(".")
+        return int(parts[0]), int(parts[1])
+    except Exception:
+        return None
+
+
+def flags_supported(version: tuple[int, int] | None = None) -> bool:
+    """Whether the installed (or given) jaxlib accepts :data:`CPU_FLAGS`."""
+    version = jaxlib_version() if version is None else version
+    return version is not None and version <= FLAG_JAXLIB_MAX
 
 
 def merged_xla_flags(current: str | None, extra: dict[str, str] = CPU_FLAGS) -> str:
@@ -49,6 +73,8 @@ def _backends_started() -> bool:
 def apply() -> None:
     """Merge vicjax's CPU flags into ``os.environ['XLA_FLAGS']`` (idempotent)."""
     if os.environ.get("VICJAX_KEEP_XLA_FLAGS", "") not in ("", "0"):
+        return
+    if not flags_supported():
         return
     new = merged_xla_flags(os.environ.get("XLA_FLAGS"))
     if new == os.environ.get("XLA_FLAGS", ""):
