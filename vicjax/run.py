@@ -194,10 +194,26 @@ def _remove_artifacts(path: Path) -> None:
                 p.unlink()
 
 
+def _flatten(d: Mapping, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def config_diff(saved: Mapping, current: Mapping, ignore: Iterable[str] = ()) -> list[str]:
-    """The keys whose values differ between two configurations, as ``"key: saved -> current"``."""
+    """The settings that differ between two configurations, as ``"key: saved -> current"``.
+
+    Nested mappings are compared leaf by leaf (keys joined with ``.``); top-level keys in
+    ``ignore`` (and everything below them) are skipped.
+    """
     ignore = set(ignore)
-    keys = sorted((set(saved) | set(current)) - ignore)
+    saved = {k: v for k, v in _flatten(saved).items() if k.split(".")[0] not in ignore}
+    current = {k: v for k, v in _flatten(current).items() if k.split(".")[0] not in ignore}
+    keys = sorted(set(saved) | set(current))
     missing = object()
     return [
         f"{k}: {saved.get(k, '<absent>')!r} -> {current.get(k, '<absent>')!r}"
@@ -244,7 +260,7 @@ def prepare_run_dir(
         if diff:
             raise RunError(
                 f"cannot resume {run.path}: its configuration ({run.config_path}) differs from this one in "
-                + "; ".join(diff)
+                + "; ".join(diff[:6]) + (f"; and {len(diff) - 6} more" if len(diff) > 6 else "")
                 + ". Resume with the same options, or start a new run (another --out, or --force to overwrite)"
             )
         if saved != config:  # only keys allowed to change differ: record the new values
@@ -433,11 +449,12 @@ class Checkpointer:
         ocp = self._ocp
         if step in self.steps():
             raise CheckpointError(f"checkpoint {self.path / str(step)} exists already; refusing to overwrite it")
-        state = jax.block_until_ready(state)
+        # orbax gets host (NumPy) copies: one device-to-host transfer, no sharding metadata
+        host = jax.tree.map(np.asarray, jax.device_get(_to_storable(state)))
         record = {"step": int(step), "digest": tree_digest(state), "signature": _tree_signature(state), **(meta or {})}
         self._manager.save(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(_to_storable(state)), meta=ocp.args.JsonSave(to_jsonable(record))),
+            args=ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(to_jsonable(record))),
         )
         self._manager.wait_until_finished()
 
@@ -480,12 +497,12 @@ class Checkpointer:
                 + ". It was written by another configuration or vicjax version: resume with the options it was "
                 "trained with, or start afresh with --force"
             )
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_storable(template))
+        abstract = jax.tree.map(lambda x: np.empty(np.shape(x), x.dtype), _to_storable(template))
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
         except Exception as e:
             raise CheckpointError(f"checkpoint {where} is corrupt or unreadable ({type(e).__name__}: {str(e)[:300]}); {fix}") from e
-        restored = jax.tree.unflatten(jax.tree.structure(template), jax.tree.leaves(restored))
+        restored = jax.tree.unflatten(jax.tree.structure(template), [jnp.asarray(x) for x in jax.tree.leaves(restored)])
         state = _from_storable(restored, template)
         if tree_digest(state) != meta.get("digest"):
             raise CheckpointError(f"checkpoint {where} is corrupt (its data does not match the digest saved with it); {fix}")
@@ -635,7 +652,9 @@ def train_loop(
       init: ``init(key) -> state``, pure; its key is ``fold_in(key(seed), 2^32 - 1)``, distinct
         from every iteration's key.
       step: ``step(state, key) -> (state, metrics)``, pure (jit it once before passing);
-        ``metrics`` is a flat mapping of scalars or small arrays.
+        ``metrics`` is a flat mapping of scalars or small arrays (its own ``iteration``
+        entry, if any, is replaced by the loop's). ``None`` when nothing is learned
+        (then ``iterations`` must be 0: the run holds the initial state only).
       seed: the run's seed.
       iterations: total iterations of the run.
       seeds: train this many seeds at once with ``jax.vmap`` (seed ``seed + i`` each);
@@ -653,7 +672,10 @@ def train_loop(
     if seeds is None:
         init_fn, step_fn = init, step
     else:
-        init_fn, step_fn = jax.vmap(init), jax.vmap(step)
+        init_fn = jax.vmap(init)
+        step_fn = jax.vmap(step) if step is not None else None
+    if step_fn is None and iterations > 0:
+        raise ValueError("step is None (nothing to learn) but iterations > 0")
     init_keys = _init_keys(seed_keys, seeds)
     log = MetricsLog(run.metrics_path)
     ckpt = Checkpointer(run.checkpoint_path, keep=keep)
@@ -675,6 +697,7 @@ def train_loop(
             keys = (jax.vmap(iteration_key, in_axes=(0, None))(seed_keys, i) if seeds else iteration_key(seed_keys, i))
             state, metrics = step_fn(state, keys)
             metrics = jax.device_get(jax.block_until_ready(metrics))
+            metrics = {k: v for k, v in metrics.items() if k not in ("iteration", "wall_s")}
             row = {"iteration": i, **reduce_metrics(metrics, seeds), "wall_s": time.perf_counter() - t0}
             log.append(row)
             ckpt.save(i + 1, state, {"iterations": i + 1})

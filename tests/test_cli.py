@@ -1,0 +1,207 @@
+"""vicjax-train / vicjax-eval / vicjax-render: options, errors, kill -9 and --resume, outputs.
+
+The reliability test runs the real command line in a subprocess on the cheapest real job
+(task ``linear``, the point-mass test system, local controllers only), kills it with
+SIGKILL mid-run, resumes it, and compares with an uninterrupted run of the same seed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from vicjax import cli
+from vicjax import run as R
+
+JOB = ["--task", "linear", "--policy", "lg", "--iterations", "6", "--seed", "3", "--no-progress", "--no-plots"]
+
+
+def _cli(entry: str, args: list[str], **kw) -> subprocess.Popen:
+    code = f"from vicjax.cli import {entry}; {entry}()"
+    return subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **kw)
+
+
+def _run(entry: str, args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
+    p = _cli(entry, args)
+    out, err = p.communicate(timeout=timeout)
+    return subprocess.CompletedProcess(p.args, p.returncode, out, err)
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    """An uninterrupted run of JOB (subprocess)."""
+    out = tmp_path_factory.mktemp("cli") / "ref"
+    p = _run("train_main", [*JOB, "--out", str(out)])
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.strip().splitlines()[-1] == f"results in {out}"
+    return out
+
+
+# --------------------------------------------------------------------------- options and errors
+
+
+@pytest.mark.parametrize(
+    "main,options",
+    [
+        (cli.train_main, ["--task", "--method", "--policy", "--iterations", "--rollouts", "--seed", "--seeds",
+                          "--conditions", "--out", "--resume", "--force", "kinematic", "opspace-ft", "nn-ft-first",
+                          "peg", "gear", "square", "mesh"]),
+        (cli.eval_main, ["DIR", "--trials", "--base-offset", "--direction", "--policy", "--video", "success_rate"]),
+        (cli.render_main, ["DIR", "--policy", "--output", "MUJOCO_GL"]),
+    ],
+)
+def test_help_explains_every_option(main, options, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for opt in options:
+        assert opt in text, opt
+
+
+def test_unknown_option_and_bad_values(capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--itterations", "3"])
+    assert e.value.code == 2 and "--itterations" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--method", "magic"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--task", "linear", "--method", "torque", "--out", str(tmp_path / "x")])
+    assert e.value.code == 1 and "--method opspace or kinematic" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--task", "linear", "--rollouts", "1", "--out", str(tmp_path / "x")])
+    assert e.value.code == 1 and "--rollouts must be >= 2" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_refuses_foreign_dir_and_other_run(tmp_path, capsys, reference_run):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "data.csv").write_text("1,2\n")
+    with pytest.raises(SystemExit) as e:
+        cli.train_main([*JOB, "--out", str(foreign)])
+    assert e.value.code == 1 and "holds no vicjax run (found: data.csv)" in capsys.readouterr().err
+    before = {p: p.stat().st_mtime_ns for p in reference_run.rglob("*")}
+    with pytest.raises(SystemExit) as e:
+        cli.train_main([*JOB, "--out", str(reference_run)])
+    assert e.value.code == 1 and "already holds a run" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.train_main([*JOB, "--rollouts", "3", "--out", str(reference_run), "--resume"])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "rollouts: 4 -> 3" in err
+    assert before == {p: p.stat().st_mtime_ns for p in reference_run.rglob("*")}  # nothing touched
+    with pytest.raises(SystemExit) as e:
+        cli.eval_main([str(tmp_path / "nothing")])
+    assert e.value.code == 1 and "holds no vicjax run" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- kill -9 and resume
+
+
+def test_kill9_then_resume_equals_uninterrupted(tmp_path, reference_run):
+    out = tmp_path / "killed"
+    p = _cli("train_main", [*JOB, "--out", str(out)])
+    metrics = out / "metrics.jsonl"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and p.poll() is None:
+        if metrics.exists() and metrics.read_text().count("\n") >= 2:
+            break
+        time.sleep(0.02)
+    assert p.poll() is None, "the run finished before it could be killed: " + p.communicate()[1][-2000:]
+    time.sleep(0.05)  # somewhere inside iteration 2 or 3: metrics written, checkpoint pending, or computing
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert p.returncode == -signal.SIGKILL
+    lines_at_kill = metrics.read_text().count("\n")
+    assert 2 <= lines_at_kill < 6
+
+    r = _run("train_main", [*JOB, "--out", str(out), "--resume"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resumed after" in r.stdout
+    got, want = R.MetricsLog(metrics).read(), R.MetricsLog(reference_run / "metrics.jsonl").read()
+    assert [row["iteration"] for row in got] == list(range(6))  # never duplicated, never lost
+    assert _strip(got) == _strip(want)  # bit-identical metrics
+    ck_got, ck_want = R.Checkpointer(out / "checkpoints"), R.Checkpointer(reference_run / "checkpoints")
+    assert ck_got.latest_step() == ck_want.latest_step() == 6
+    meta = lambda ck: json.loads((ck.path / "6" / "meta" / "metadata").read_text())  # noqa: E731
+    assert meta(ck_got)["digest"] == meta(ck_want)["digest"]  # identical final state
+
+
+# --------------------------------------------------------------------------- eval, kinematic, corrupt checkpoints
+
+
+def _last_json(text: str) -> dict:
+    return json.loads(text.strip().splitlines()[-1])
+
+
+def test_eval_prints_json_last(reference_run, capsys):
+    cli.eval_main([str(reference_run), "--trials", "8", "--base-offset", "0.01"])
+    res = _last_json(capsys.readouterr().out)
+    assert res["trials"] == 8 and res["policy"] == "lg" and 0 <= res["successes"] <= 8
+    assert res["success_rate"] == res["successes"] / 8
+    assert res["ci95"] == list(R.proportion_ci(res["successes"], 8))
+    assert json.loads((reference_run / "eval-lg-1cm.json").read_text()) == res
+    with pytest.raises(SystemExit) as e:
+        cli.eval_main([str(reference_run), "--policy", "nn"])
+    assert e.value.code == 1 and "trained no network" in capsys.readouterr().err
+
+
+def test_kinematic_run_is_evaluable(tmp_path, capsys):
+    out = tmp_path / "kin"
+    cli.train_main(["--task", "linear", "--method", "kinematic", "--no-progress", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert "0 iterations" in text and text.strip().splitlines()[-1] == f"results in {out}"
+    assert R.RunDir(out).read_config()["iterations"] == 0
+    assert (out / "plots" / "policy_action.png").exists() and (out / "plots" / "ftdata.png").exists()
+    cli.eval_main([str(out), "--trials", "10"])
+    res = _last_json(capsys.readouterr().out)
+    assert res["trials"] == 10 and res["policy"] == "lg"
+
+
+def test_corrupt_checkpoint_is_a_clear_error(reference_run, tmp_path, capsys):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(reference_run, bad)
+    for f in (bad / "checkpoints" / "6" / "state").rglob("*"):
+        if f.is_file() and f.parent.name == "d":
+            f.write_bytes(b"\xff" * f.stat().st_size)
+    with pytest.raises(SystemExit) as e:
+        cli.eval_main([str(bad)])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and f"{bad}/checkpoints/6 is corrupt" in err and "delete" in err
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def test_render_writes_mp4_or_says_why(reference_run, tmp_path):
+    from vicjax import render
+
+    env = {**os.environ, "MUJOCO_GL": "no-such-backend"}
+    p = subprocess.run([sys.executable, "-c", "from vicjax.cli import render_main; render_main()", str(reference_run)],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and "no OpenGL backend can render offscreen here" in p.stderr and "apt install" in p.stderr
+    if not any(render.probe_gl_backend(b)[0] for b in render.GL_CANDIDATES):
+        pytest.skip("no OpenGL backend on this machine (the clear error was checked)")
+    out = tmp_path / "roll.mp4"
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    p = subprocess.run([sys.executable, "-c", "from vicjax.cli import render_main; render_main()", str(reference_run),
+                        "--output", str(out), "--width", "160", "--height", "120"],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    data = out.read_bytes()
+    assert data[4:8] == b"ftyp" and len(data) > 2000

@@ -1,0 +1,399 @@
+"""Command-line entry points: ``vicjax-train``, ``vicjax-eval``, ``vicjax-render`` (tyro + rich).
+
+``vicjax-train`` with no arguments trains the default job (task ``peg``, the paper's method:
+the operational-space force controller with iLQG local controllers and the force-aware
+network trained by MDGPS, 4 rollouts per iteration) and prints where the results are.
+``vicjax-eval DIR`` evaluates a run's policy on randomised trials with its mean action and
+prints one JSON line; ``vicjax-render DIR`` writes an MP4 of one rollout.
+
+The job each configuration stands for is assembled by ``vicjax.jobs``; run directories,
+checkpoints, metrics and plots are ``vicjax.run``; rendering is ``vicjax.render``.
+"""
+
+from __future__ import annotations
+
+import os
+
+# jaxlib's CPU LAPACK kernels call SciPy's OpenBLAS, and XLA runs several of them at once
+# on its own threads; OpenBLAS's thread server then intermittently deadlocks (seen here: a
+# train step never finishing, a thread waiting in OpenBLAS's exec_blas_async_wait, 4 of 10
+# runs of the linear job). One BLAS thread per call avoids it. Must precede SciPy's import.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import tyro
+
+Task = Literal["peg", "gear", "square", "mesh", "linear"]
+Method = Literal["kinematic", "torque", "torque-ft", "opspace", "opspace-ft"]
+Policy = Literal["lg", "nn", "nn-ft-first"]
+
+
+@dataclasses.dataclass
+class TrainArgs:
+    """Train a controller for one assembly task and save it, with metrics, checkpoints and plots, in a run directory.
+
+    With no arguments: task peg, --method opspace --policy nn (the paper's method), 10 MDGPS
+    iterations of 4 rollouts each, seed 0, results under runs/. A run killed at any moment
+    continues where it stopped with --resume (same options) and ends exactly as an
+    uninterrupted run would.
+    """
+
+    task: Task = "peg"
+    """Assembly task: peg (round peg in hole), gear, square, mesh (the paper's tasks 1-4), or linear (a
+    point-mass test system that trains in seconds)."""
+    method: Method = "opspace"
+    """Controller the local policies act through (Table I rows): kinematic = kinematics-only motion to the
+    goal, nothing learned; torque = iLQG on joint torques; torque-ft = the same with the state augmented by
+    force/torque; opspace = iLQG on the operational-space wrench (the paper's); opspace-ft = the same,
+    F/T-augmented."""
+    policy: Policy = "nn"
+    """What is trained: lg = local linear-Gaussian controllers only (trajectory-optimisation GPS); nn = also the
+    force-aware network by MDGPS (F/T joins the second-last layer, the paper's); nn-ft-first = the Table II
+    ablation with F/T at the first layer."""
+    iterations: int = 10
+    """Training iterations (the paper converges in about 5). May be raised on --resume to train further."""
+    rollouts: int = 4
+    """Rollouts per iteration and initial condition (the paper: 4)."""
+    seed: int = 0
+    """PRNG seed; a run is deterministic given its options and seed."""
+    seeds: int = 1
+    """Train this many seeds (seed, seed+1, ...) in parallel with jax.vmap in one run."""
+    conditions: int = 1
+    """Initial conditions (base-plate positions) trained at once; 1 is the paper's setting, more generalise
+    better."""
+    out: Optional[Path] = None
+    """Run directory (default: runs/<time>-<task>-<method>-<policy>). Must be empty or absent, unless --resume
+    or --force."""
+    resume: bool = False
+    """Continue the run in --out from its last completed iteration; the options must match the saved ones."""
+    force: bool = False
+    """Overwrite the run in --out (only files a run writes are removed)."""
+    keep: int = 3
+    """Checkpoints to keep (the latest ones)."""
+    progress: bool = True
+    """Show a live progress bar (cost, success rate, KL per iteration)."""
+    plots: bool = True
+    """Write the plots (training curves, policy_action, ftdata) at the end."""
+
+
+@dataclasses.dataclass
+class EvalArgs:
+    """Evaluate a trained run's policy on randomised trials with its mean action; print one JSON object as the last line.
+
+    The JSON object (also written to DIR/eval-<policy>-<offset>.json) has success_rate, successes,
+    trials and a 95% confidence interval (Wilson score interval; per seed too when the run trained
+    several seeds).
+    """
+
+    dir: tyro.conf.Positional[Path]
+    """The run directory written by vicjax-train."""
+    trials: int = 100
+    """Randomised trials (each draws its own initial joint, grasp and goal errors)."""
+    base_offset: float = 0.0
+    """Move the base plate (the goal) by this many metres in a horizontal direction (Table II: 0.01, 0.02,
+    0.05)."""
+    direction: Optional[float] = None
+    """Direction of --base-offset in radians in the horizontal plane (default: random per trial)."""
+    policy: Optional[Literal["lg", "nn"]] = None
+    """Evaluate the network (nn) or the local controller of condition 0 (lg). Default: nn where one was trained,
+    else lg."""
+    seed: int = 1000
+    """PRNG seed of the trials (independent of the training seed)."""
+    output: Optional[Path] = None
+    """Where to write the JSON (default DIR/eval-<policy>-<offset>cm.json)."""
+    video: bool = False
+    """Also write an MP4 of the first trial (as vicjax-render does)."""
+
+
+@dataclasses.dataclass
+class RenderArgs:
+    """Render one rollout of a trained run's policy (mean action) to an MP4 with MuJoCo's offscreen renderer.
+
+    Uses MUJOCO_GL=egl where it works (GPU, or Mesa's software EGL), else osmesa; says what to install
+    when neither works.
+    """
+
+    dir: tyro.conf.Positional[Path]
+    """The run directory written by vicjax-train."""
+    policy: Optional[Literal["lg", "nn"]] = None
+    """Policy to render (default: nn where one was trained, else lg)."""
+    base_offset: float = 0.0
+    """Move the base plate by this many metres (see vicjax-eval)."""
+    direction: float = 0.0
+    """Direction of --base-offset in radians."""
+    seed: int = 1000
+    """PRNG seed of the rollout's randomisation."""
+    output: Optional[Path] = None
+    """MP4 to write (default DIR/rollout-<policy>.mp4)."""
+    width: int = 480
+    """Frame width in pixels."""
+    height: int = 360
+    """Frame height in pixels."""
+
+
+def _fail(prog: str, err: Exception) -> None:
+    print(f"{prog}: error: {err}", file=sys.stderr)
+    raise SystemExit(1)
+
+
+def _enable_cache() -> None:
+    """JAX's persistent compilation cache (``vicjax.enable_compilation_cache``): a second run skips compiling."""
+    import vicjax
+
+    vicjax.enable_compilation_cache()
+
+
+def _default_out(args: TrainArgs) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{stamp}-{args.task}-{args.method}-{args.policy}"
+
+
+# --------------------------------------------------------------------------- vicjax-train
+
+
+def train_main(argv: list[str] | None = None) -> None:
+    """Entry point of ``vicjax-train``."""
+    args = tyro.cli(TrainArgs, args=argv, prog="vicjax-train")
+    _enable_cache()
+    from vicjax import jobs, run as R
+
+    try:
+        if args.keep < 1:
+            raise ValueError(f"--keep must be >= 1, got {args.keep}")
+        job = jobs.build_job(
+            task=args.task, method=args.method, policy=args.policy, iterations=args.iterations,
+            rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
+        )
+        out = args.out or _default_out(args)
+        run = R.prepare_run_dir(out, job.config, resume=args.resume, force=args.force, resume_may_change=("iterations",))
+    except (ValueError, R.RunError) as e:
+        _fail("vicjax-train", e)
+
+    print(f"vicjax-train: {job.describe()} -> {run.path}", flush=True)
+    try:
+        result = _train_with_progress(run, job, args)
+    except R.RunError as e:
+        _fail("vicjax-train", e)
+    rows = result.rows
+    plots = _write_plots(run, job, result.state, rows) if args.plots else []
+    last = rows[-1] if rows else {}
+    print(
+        f"vicjax-train: done, {len(rows)} iterations"
+        + (f" (resumed after {result.resumed_from})" if result.resumed_from else "")
+        + (f"; last: cost {last.get('cost_mean')}, success rate {last.get('success_rate')}" if rows else "")
+    )
+    print(f"  configuration   {run.config_path}")
+    print(f"  metrics         {run.metrics_path}")
+    print(f"  checkpoints     {run.checkpoint_path}")
+    for p in plots:
+        print(f"  plot            {p}")
+    print(f"  evaluate with   vicjax-eval {run.path}")
+    print(f"  render with     vicjax-render {run.path}")
+    print(f"results in {run.path}")
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def _train_with_progress(run, job, args: TrainArgs):
+    from vicjax import run as R
+
+    iterations = job.config["iterations"]
+    seeds = job.config["seeds"] if job.config["seeds"] > 1 else None
+    if not args.progress:
+        def report(row):
+            print(
+                f"iteration {row['iteration']}: cost {_fmt(row.get('cost_mean'), '.4g')}, success "
+                f"{_fmt(row.get('success_rate'), '.2f')}, kl {_fmt(row.get('kl'), '.3g')}, {row['wall_s']:.1f} s",
+                flush=True,
+            )
+
+        return R.train_loop(run, job.init, job.step, seed=job.config["seed"], iterations=iterations, seeds=seeds,
+                            resume=args.resume, keep=args.keep, on_iteration=report)
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TextColumn("cost {task.fields[cost]}  success {task.fields[success]}  KL {task.fields[kl]}"),
+    )
+    with Progress(*columns, transient=False) as progress:
+        bar = progress.add_task("training (compiling)", total=iterations, cost="-", success="-", kl="-")
+
+        def update(row):
+            progress.update(
+                bar, completed=row["iteration"] + 1, description="training",
+                cost=_fmt(row.get("cost_mean"), ".4g"), success=_fmt(row.get("success_rate"), ".2f"),
+                kl=_fmt(row.get("kl"), ".3g"),
+            )
+
+        result = R.train_loop(run, job.init, job.step, seed=job.config["seed"], iterations=iterations, seeds=seeds,
+                              resume=args.resume, keep=args.keep, on_iteration=update)
+        progress.update(bar, completed=iterations, description="training")
+    return result
+
+
+def _first_seed(tree, seeds: int):
+    import jax
+
+    return jax.tree.map(lambda x: x[0], tree) if seeds > 1 else tree
+
+
+def _write_plots(run, job, state, rows) -> list[Path]:
+    """Training curves, and the paper's policy_action and ftdata figures from one mean-action rollout."""
+    import jax
+    import numpy as np
+
+    from vicjax import run as R
+
+    run.plots_path.mkdir(exist_ok=True)
+    paths = []
+    if rows:
+        paths.append(R.plot_training(rows, run.plots_path / "training.png"))
+    state = _first_seed(state, job.config["seeds"])
+    which = job.default_policy()
+    policy_fn, params = job.policy(state, which)
+    cond = job.eval_condition(state, np.zeros(3))
+    samples = jax.jit(lambda p, k, c: job.env.rollout(policy_fn, p, k, 8, c, noise_scale=0.0))(
+        params, jax.random.key(job.config["seed"] + 777), cond
+    )
+    success = np.asarray(samples.success)
+    i = int(np.argmax(success)) if success.any() else 0
+    note = "successful rollout" if success.any() else "no successful rollout among 8 trials; first trial shown"
+    mean, var = R.policy_action_stats(policy_fn, params, samples.x[i], samples.ft[i], job.env.dU)
+    paths.append(
+        R.plot_policy_action(mean, var, job.env.dt_control, run.plots_path / "policy_action.png",
+                             labels=job.action_labels, title=f"policy action ({which}, {note})")
+    )
+    paths.append(R.plot_ftdata(samples.ft[i], job.env.dt_control, run.plots_path / "ftdata.png",
+                               title=f"force/torque ({which}, {note})"))
+    return paths
+
+
+# --------------------------------------------------------------------------- vicjax-eval
+
+
+def _load(prog: str, path: Path):
+    _enable_cache()
+    from vicjax import jobs, run as R
+
+    try:
+        run = R.RunDir(Path(path))
+        config = run.read_config()
+        job = jobs.job_from_config(config)
+        state, step = R.restore_final(run, job.init, seed=config["seed"], seeds=config["seeds"] if config["seeds"] > 1 else None)
+    except (ValueError, R.RunError) as e:
+        _fail(prog, e)
+    return run, job, state, step
+
+
+def evaluate(job, state, *, trials: int, base_offset: float, direction: float | None, policy: str, seed: int) -> dict:
+    """Run ``trials`` mean-action trials of one single-seed ``state``; returns a success summary dict."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from vicjax import run as R
+
+    policy_fn, params = job.policy(state, policy)
+    key = jax.random.key(seed)
+    kdir, ktrial = jax.random.split(key)
+    if direction is None:
+        angles = np.asarray(jax.random.uniform(kdir, (trials,), minval=0.0, maxval=2 * math.pi))
+    else:
+        angles = np.full((trials,), float(direction))
+    offsets = base_offset * np.stack([np.cos(angles), np.sin(angles), np.zeros(trials)], 1)
+    conds = jax.tree.map(lambda *xs: jnp.stack(xs), *[job.eval_condition(state, o) for o in offsets])
+
+    @jax.jit
+    def run_trials(p, keys, cs):
+        return jax.vmap(lambda k, c: job.env.rollout(policy_fn, p, k, 1, c, noise_scale=0.0).success[0])(keys, cs)
+
+    success = np.asarray(run_trials(params, jax.random.split(ktrial, trials), conds))
+    return R.success_summary(success)
+
+
+def eval_main(argv: list[str] | None = None) -> None:
+    """Entry point of ``vicjax-eval``."""
+    args = tyro.cli(EvalArgs, args=argv, prog="vicjax-eval")
+    if args.trials < 1:
+        _fail("vicjax-eval", ValueError(f"--trials must be >= 1, got {args.trials}"))
+    if args.base_offset < 0:
+        _fail("vicjax-eval", ValueError(f"--base-offset must be >= 0 metres (use --direction), got {args.base_offset}"))
+    run, job, state, step = _load("vicjax-eval", args.dir)
+    from vicjax import run as R
+
+    which = args.policy or job.default_policy()
+    if which == "nn" and not job.has_network:
+        _fail("vicjax-eval", ValueError(f"{run.path} trained no network (--policy {job.config['policy']}); use --policy lg"))
+    seeds = job.config["seeds"]
+    per_seed = []
+    for s in range(seeds):
+        st = _first_seed(state, 1) if seeds == 1 else __import__("jax").tree.map(lambda x, s=s: x[s], state)
+        per_seed.append(evaluate(job, st, trials=args.trials, base_offset=args.base_offset, direction=args.direction,
+                                 policy=which, seed=args.seed + s))
+    k = sum(r["successes"] for r in per_seed)
+    n = sum(r["trials"] for r in per_seed)
+    lo, hi = R.proportion_ci(k, n)
+    result = {
+        "success_rate": k / n, "successes": k, "trials": n, "ci95": [lo, hi], "ci_method": "wilson",
+        "policy": which, "base_offset_m": args.base_offset, "direction_rad": args.direction,
+        "run": str(run.path), "iterations_trained": step, "task": job.config["task"],
+        "method": job.config["method"], "eval_seed": args.seed,
+    }
+    if seeds > 1:
+        result["per_seed"] = per_seed
+    output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm.json"
+    R.write_json_atomic(output, result)
+    if args.video:
+        path = _render(job, state if seeds == 1 else __import__("jax").tree.map(lambda x: x[0], state), which,
+                       args.base_offset, args.direction or 0.0, args.seed, run.path / f"rollout-{which}.mp4", 480, 360)
+        print(f"video: {path}", file=sys.stderr)
+    print(json.dumps(R.to_jsonable(result), sort_keys=True))
+
+
+# --------------------------------------------------------------------------- vicjax-render
+
+
+def _render(job, state, which, base_offset, direction, seed, output, width, height) -> Path:
+    import numpy as np
+
+    from vicjax import render
+
+    policy_fn, params = job.policy(state, which)
+    offset = base_offset * np.array([math.cos(direction), math.sin(direction), 0.0])
+    model, qpos, fps = job.render_trajectory(policy_fn, params, seed, job.eval_condition(state, offset))
+    frames = render.render_frames(model, qpos, width=width, height=height)
+    return render.write_mp4(frames, output, fps=fps)
+
+
+def render_main(argv: list[str] | None = None) -> None:
+    """Entry point of ``vicjax-render``."""
+    args = tyro.cli(RenderArgs, args=argv, prog="vicjax-render")
+    from vicjax import render
+
+    try:
+        backend = render.select_gl_backend()  # before anything imports mujoco
+    except render.RenderError as e:
+        _fail("vicjax-render", e)
+    run, job, state, _ = _load("vicjax-render", args.dir)
+    which = args.policy or job.default_policy()
+    if job.config["seeds"] > 1:
+        state = _first_seed(state, job.config["seeds"])
+    try:
+        path = _render(job, state, which, args.base_offset, args.direction, args.seed,
+                       args.output or run.path / f"rollout-{which}.mp4", args.width, args.height)
+    except (render.RenderError, ValueError) as e:
+        _fail("vicjax-render", e)
+    print(f"vicjax-render: wrote {path} (MUJOCO_GL={backend})")
+
+
+__all__ = ["EvalArgs", "RenderArgs", "TrainArgs", "eval_main", "evaluate", "render_main", "train_main"]

@@ -1,0 +1,369 @@
+"""From command-line choices to a runnable job: environment, train step, policies (used by ``vicjax.cli``).
+
+A job is what ``vicjax-train`` trains and ``vicjax-eval``/``vicjax-render`` load back: the
+environment of the task and method, the MDGPS configuration, the pure ``init(key)`` and the
+jit-compiled ``step(state, key)`` of ``vicjax.mdgps.make_train``, and how to get a policy
+function and its parameters out of a trained state. ``build_job`` is deterministic in its
+arguments; its ``config`` (saved as the run's ``config.json``) records every resolved
+setting, and loading a run rebuilds the job from the saved choices and checks that the
+resolved settings still agree (so a run made by another vicjax version, with other
+defaults, is refused with the differences rather than silently mis-loaded).
+
+Mapping of the paper's Table I rows (``--method``) to environments:
+
+==============  ============================================  ===========================
+method          controller (``vicjax.sim.make_env(control)``)  state
+==============  ============================================  ===========================
+kinematic       ``joint_pd``: a joint-space reference moving   plain; nothing is learned
+                from the start ``q0`` to the IK goal ``q*``
+torque          ``torque``: 7 joint torques                    plain
+torque-ft       ``torque``                                     F/T-augmented
+opspace         ``opspace``: the operational-space wrench      plain (the paper's method)
+opspace-ft      ``opspace``                                    F/T-augmented
+==============  ============================================  ===========================
+
+``--policy lg`` trains the local controllers only (``MDGPSConfig.algorithm="traj_opt"``:
+iLQG against the previous controller); ``nn`` and ``nn-ft-first`` train the network by
+MDGPS with the F/T reading at the second-last or the first layer.
+
+Task ``linear`` is the point-mass test system of ``vicjax.envs`` (force actions, T = 20,
+short S-steps): it trains in seconds, for tests and smoke runs; it supports
+``--method opspace`` (a force action, the analogue of a wrench) and ``kinematic`` (a
+hand-tuned PD controller to the goal).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MJX_TASKS = ("peg", "gear", "square", "mesh")
+TASKS = MJX_TASKS + ("linear",)
+METHODS = {
+    "kinematic": ("joint_pd", "plain"),
+    "torque": ("torque", "plain"),
+    "torque-ft": ("torque", "augmented"),
+    "opspace": ("opspace", "plain"),
+    "opspace-ft": ("opspace", "augmented"),
+}
+POLICIES = ("lg", "nn", "nn-ft-first")
+CONDITION_RADIUS = 0.02  # m: extra training conditions move the base plate this far, evenly around a circle
+KINEMATIC_FRACTION = 0.6  # the kinematic plan reaches q* after this fraction of the rollout
+LINEAR_T = 20
+
+
+class KinematicState(NamedTuple):
+    """The "trained" state of ``--method kinematic``: a fixed plan, nothing learned.
+
+    Attributes:
+      iteration: ``[]`` int32 (always 0).
+      conditions: the conditions, stacked ``[M, ...]``.
+      local: ``LinearGaussianPolicy`` ``[M, T, ...]``: the plan as a controller
+        (``K = 0`` for joint references, a PD law for the linear system; tiny covariance).
+    """
+
+    iteration: jax.Array
+    conditions: Any
+    local: Any
+
+
+def _action_labels(env, method: str, task: str) -> list[str]:
+    if task == "linear":
+        return ["Fx [N]", "Fy [N]", "Fz [N]"]
+    control = METHODS[method][0]
+    if control == "opspace":
+        return ["Fx [N]", "Fy [N]", "Fz [N]", "Mx [N m]", "My [N m]", "Mz [N m]"]
+    if control == "torque":
+        return [f"tau{i} [N m]" for i in range(env.dU)]
+    return [f"q{i} ref [rad]" for i in range(env.dU)]
+
+
+def _validate(task, method, policy, iterations, rollouts, seeds, conditions):
+    if task not in TASKS:
+        raise ValueError(f"--task must be one of {', '.join(TASKS)}, got {task!r}")
+    if method not in METHODS:
+        raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    if policy not in POLICIES:
+        raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+    if task == "linear" and method not in ("opspace", "kinematic"):
+        raise ValueError("the linear test system has one action space (a force): use --method opspace or kinematic")
+    if iterations < 0:
+        raise ValueError(f"--iterations must be >= 0, got {iterations}")
+    if rollouts < 2:
+        raise ValueError(f"--rollouts must be >= 2 (a Gaussian dynamics fit needs 2 rollouts), got {rollouts}")
+    if seeds < 1 or conditions < 1:
+        raise ValueError(f"--seeds and --conditions must be >= 1, got {seeds} and {conditions}")
+
+
+def _offsets(M: int) -> np.ndarray:
+    """``[M, 3]`` base-plate offsets of the training conditions: 0, then a circle of CONDITION_RADIUS."""
+    offs = np.zeros((M, 3))
+    for i in range(1, M):
+        a = 2 * math.pi * (i - 1) / (M - 1)
+        offs[i, :2] = CONDITION_RADIUS * math.cos(a), CONDITION_RADIUS * math.sin(a)
+    return offs
+
+
+def _stack(conds):
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *conds)
+
+
+def _make_env(task: str, method: str):
+    if task == "linear":
+        from vicjax.envs import LinearPointMass
+
+        return LinearPointMass(T=LINEAR_T)
+    from vicjax import sim
+
+    if task not in sim.TASKS:
+        raise ValueError(f"task {task!r} is not available in this vicjax (available: {', '.join(sorted(sim.TASKS))})")
+    control, state = METHODS[method]
+    return sim.make_env(task, control=control, state=state)
+
+
+def _offset_condition(env, task: str, offset) -> Any:
+    """The condition with the base plate moved by ``offset [3]`` (m)."""
+    offset = np.asarray(offset, float)
+    if task == "linear":
+        # the goal sits at the origin: moving it by +offset is moving the start by -offset
+        return jnp.asarray(np.asarray(env.start) - offset, jnp.float32)
+    return env.make_condition(plate_offset=offset)
+
+
+def _mdgps_config(task: str, policy: str, rollouts: int):
+    from vicjax.mdgps import MDGPSConfig
+    from vicjax.policy import PolicyConfig
+
+    kw = {}
+    if task == "linear":  # the test system: small S-steps and dynamics prior, seconds per run
+        kw = dict(sgd_steps=200, em_iters=20, max_clusters=4)
+    return MDGPSConfig(
+        algorithm="traj_opt" if policy == "lg" else "mdgps",
+        num_samples=rollouts,
+        policy=PolicyConfig(ft_input="first" if policy == "nn-ft-first" else "second_last"),
+        **kw,
+    )
+
+
+def _env_record(env) -> dict:
+    from vicjax.run import to_jsonable
+
+    if dataclasses.is_dataclass(env):
+        rec = {}
+        for f in dataclasses.fields(env):
+            v = getattr(env, f.name)
+            if f.name == "task":
+                rec["task"] = getattr(getattr(v, "spec", None), "name", str(v))
+                rec["task_spec"] = to_jsonable(v.spec) if hasattr(v, "spec") else None
+                continue
+            try:
+                rec[f.name] = to_jsonable(v)
+            except TypeError:
+                rec[f.name] = repr(v)
+        rec.update(dX=int(env.dX), dU=int(env.dU), T=int(env.T), dt_control=float(env.dt_control))
+        return rec
+    return {"type": type(env).__name__, "dX": int(env.dX), "dU": int(env.dU), "T": int(env.T)}
+
+
+@dataclasses.dataclass
+class Job:
+    """A training job (see the module docstring); built by ``build_job``.
+
+    Attributes:
+      config: the resolved configuration (JSON-able; the run's ``config.json``).
+      env: the environment (env contract).
+      init: ``init(key) -> state`` (pure).
+      step: ``step(state, key) -> (state, metrics)`` (jit-compiled), or ``None`` when
+        nothing is learned (``kinematic``).
+      mdgps_config: the ``MDGPSConfig`` (``None`` for ``kinematic``).
+      action_labels: ``dU`` names of the action dimensions.
+    """
+
+    config: dict
+    env: Any
+    init: Callable
+    step: Callable | None
+    mdgps_config: Any
+    action_labels: list[str]
+
+    @property
+    def has_network(self) -> bool:
+        """Whether a network policy was trained."""
+        return self.mdgps_config is not None and self.mdgps_config.uses_network
+
+    def default_policy(self) -> str:
+        """``"nn"`` where a network was trained, else ``"lg"``."""
+        return "nn" if self.has_network else "lg"
+
+    def describe(self) -> str:
+        c = self.config
+        return (f"task {c['task']}, method {c['method']}, policy {c['policy']}, {c['iterations']} iterations x "
+                f"{c['rollouts']} rollouts, {c['conditions']} condition(s), seed {c['seed']}"
+                + (f" (+{c['seeds'] - 1} more seeds, vmapped)" if c["seeds"] > 1 else ""))
+
+    def policy(self, state, which: str, condition: int = 0):
+        """``(policy_fn, params)`` of one single-seed ``state``.
+
+        Args:
+          state: a trained state (no seed axis).
+          which: ``"nn"`` (the network) or ``"lg"`` (the local controller of ``condition``).
+          condition: which condition's local controller.
+        """
+        from vicjax.mdgps import lg_policy_fn, network_policy_fn
+
+        if which == "nn":
+            if not self.has_network:
+                raise ValueError(f"this run trained no network (--policy {self.config['policy']}); use --policy lg")
+            return network_policy_fn(self.mdgps_config, self.env), state.policy
+        if which == "lg":
+            return lg_policy_fn, jax.tree.map(lambda a: a[condition], state.local)
+        raise ValueError(f"policy must be 'nn' or 'lg', got {which!r}")
+
+    def eval_condition(self, state, offset) -> Any:
+        """The nominal condition with the base plate moved by ``offset [3]`` (m) (host side)."""
+        offset = np.asarray(offset, float)
+        if not np.any(offset):
+            return jax.tree.map(lambda a: a[0], state.conditions)
+        return _offset_condition(self.env, self.config["task"], offset)
+
+    def render_trajectory(self, policy_fn, params, seed: int, cond):
+        """``(mj_model, qpos [F, nq], fps)`` of one mean-action rollout, for ``vicjax.render``."""
+        key = jax.random.key(seed)
+        if self.config["task"] == "linear":
+            import mujoco
+
+            samples = self.env.rollout(policy_fn, params, key, 1, cond, noise_scale=0.0)
+            return mujoco.MjModel.from_xml_string(_linear_scene(self.env)), np.asarray(samples.x[0, :, 0:3]), 1.0 / self.env.dt_control
+        samples, info = self.env.rollout_info(policy_fn, params, key, 1, cond, noise_scale=0.0)
+        return _mjx_render_trajectory(self.env, policy_fn, params, key, cond, samples, info)
+
+
+def _linear_scene(env) -> str:
+    """An MJCF scene of the point mass (slide joints x, y, z) with its tool points and the goal."""
+    off = np.asarray(env.offsets).reshape(3, 3)
+    pts = "".join(f'<geom type="sphere" size="0.008" pos="{o[0]} {o[1]} {o[2]}" rgba="0.9 0.6 0.1 1"/>' for o in off)
+    goal = "".join(f'<site type="sphere" size="0.009" pos="{o[0]} {o[1]} {o[2]}" rgba="0.1 0.8 0.2 0.6"/>' for o in off)
+    return f"""
+<mujoco model="linear point mass">
+  <visual><global offwidth="1280" offheight="960"/></visual>
+  <worldbody>
+    <light pos="0 0 2" dir="0 0 -1"/>
+    <geom type="plane" size="1 1 0.01" pos="0 0 -0.3" rgba="0.8 0.8 0.8 1"/>
+    <site type="sphere" size="0.02" pos="0 0 0" rgba="0.1 0.8 0.2 0.6"/>{goal}
+    <body name="mass">
+      <joint name="x" type="slide" axis="1 0 0"/><joint name="y" type="slide" axis="0 1 0"/>
+      <joint name="z" type="slide" axis="0 0 1"/>
+      <geom type="sphere" size="0.02" rgba="0.2 0.3 0.9 1"/>{pts}
+    </body>
+  </worldbody>
+</mujoco>"""
+
+
+def _mjx_render_trajectory(env, policy_fn, params, key, cond, samples, info):
+    """Replay the arm's joint angles from the rollout's states, with the plate moved as in ``cond``."""
+    model = env.task.mj_model
+    q = np.asarray(samples.x[0, :, 0:7])
+    qpos = np.tile(np.asarray(model.qpos0), (q.shape[0], 1))
+    qpos[:, np.asarray(env.arm.qpos_adr)] = q
+    body = model.body(env.task.spec.work_body).id
+    model = _copy_model(model)
+    model.body_pos[body] = model.body_pos[body] + np.asarray(cond.plate_offset)
+    return model, qpos, 1.0 / env.dt_control
+
+
+def _copy_model(model):
+    import copy
+
+    return copy.deepcopy(model)
+
+
+def _kinematic_local(env, task: str, conds):
+    """The kinematics-only plan of each condition, as a ``LinearGaussianPolicy`` ``[M, T, ...]``."""
+    from vicjax.mdgps import make_lg_policy
+
+    T, dU, dX = env.T, env.dU, env.dX
+
+    def one(cond):
+        if task == "linear":  # PD to the goal with the environment's gains
+            K0, _ = env.init_controller(cond)
+            k = -K0 @ jnp.asarray(env.target_x, K0.dtype)
+            K, kk = jnp.broadcast_to(K0, (T, dU, dX)), jnp.broadcast_to(k, (T, dU))
+        else:  # joint reference: smooth interpolation q0 -> q*, then hold q*
+            s = jnp.clip(jnp.arange(T, dtype=jnp.float32) / (KINEMATIC_FRACTION * T), 0.0, 1.0)
+            s = 0.5 - 0.5 * jnp.cos(jnp.pi * s)
+            kk = cond.q0[None] + s[:, None] * (cond.q_star - cond.q0)[None]
+            K = jnp.zeros((T, dU, dX), jnp.float32)
+        cov = jnp.broadcast_to(1e-8 * jnp.eye(dU, dtype=K.dtype), (T, dU, dU))
+        return make_lg_policy(K, kk, cov)
+
+    return jax.vmap(one)(conds)
+
+
+def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", iterations: int = 10,
+              rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1) -> Job:
+    """The job for these command-line choices (see ``vicjax-train --help``).
+
+    Raises:
+      ValueError: an unknown or unsupported choice, naming the option.
+    """
+    _validate(task, method, policy, iterations, rollouts, seeds, conditions)
+    env = _make_env(task, method)
+    conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
+    from vicjax.run import to_jsonable
+
+    choices = dict(task=task, method=method, policy=policy, iterations=iterations, rollouts=rollouts, seed=seed,
+                   seeds=seeds, conditions=conditions)
+    if method == "kinematic":
+        local = _kinematic_local(env, task, conds)
+
+        def init(key):
+            del key
+            return KinematicState(jnp.zeros((), jnp.int32), conds, local)
+
+        config = {**choices, "iterations": 0, "policy": "lg",
+                  "resolved": {"env": _env_record(env), "mdgps": None, "condition_offsets": _offsets(conditions)}}
+        return Job(to_jsonable(config), env, init, None, None, _action_labels(env, method, task))
+    from vicjax.mdgps import make_train
+
+    mcfg = _mdgps_config(task, policy, rollouts)
+    init, step = make_train(mcfg, env, conds)
+    config = {**choices, "resolved": {"env": _env_record(env), "mdgps": mcfg, "condition_offsets": _offsets(conditions)}}
+    return Job(to_jsonable(config), env, init, step, mcfg, _action_labels(env, method, task))
+
+
+CHOICES = ("task", "method", "policy", "iterations", "rollouts", "seed", "seeds", "conditions")
+
+
+def job_from_config(config: dict) -> Job:
+    """Rebuild the job of a saved run configuration; refuses one whose resolved settings differ.
+
+    Raises:
+      ValueError: the configuration lacks a choice, or this vicjax resolves the same choices
+        to other settings (the run was made by another version).
+    """
+    from vicjax.run import config_diff
+
+    missing = [k for k in CHOICES if k not in config]
+    if missing:
+        raise ValueError(f"run configuration lacks {', '.join(missing)}; it was not written by vicjax-train")
+    choices = {k: config[k] for k in CHOICES}
+    if config["method"] == "kinematic":
+        choices["iterations"] = 10  # resolved to 0 and policy lg either way
+    job = build_job(**choices)
+    diff = config_diff(config.get("resolved", {}), job.config["resolved"])
+    if diff:
+        raise ValueError(
+            "this run was made with other settings than this vicjax resolves its options to ("
+            + "; ".join(diff[:5]) + (f"; and {len(diff) - 5} more" if len(diff) > 5 else "")
+            + "): load it with the vicjax version that trained it, or train it again"
+        )
+    return job
+
+
+__all__ = ["Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job", "job_from_config"]
