@@ -53,18 +53,6 @@ from vicjax import ilqg  # noqa: E402
 from vicjax.types import LinearGaussianDynamics, QuadraticCost  # noqa: E402
 
 
-def timed(f, *args, min_time=0.3, min_reps=3, max_reps=200):
-    """Median wall time (s) of ``f(*args)`` (blocked), after one warm-up call."""
-    jax.block_until_ready(f(*args))
-    times = []
-    start = time.perf_counter()
-    while len(times) < min_reps or (time.perf_counter() - start < min_time and len(times) < max_reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def round_robin(thunks, min_time=0.3, min_reps=3, max_reps=200):
     """Median seconds of each blocked thunk, timed in interleaved rounds.
 
@@ -169,15 +157,13 @@ def numpy_backward_times(p, eta=1.0, reps=5):
     return out
 
 
-def variants(dtype, everything, quick, on_gpu):
+def variants(dtype, everything, quick, on_gpu, dU=6):
     """(method, unroll) pairs timed for the single-problem table."""
-    if quick:
+    if quick or dtype == np.float64 or (dU != 6 and not everything):
         return [("scan", 1), ("fused", 1)]
-    if dtype == np.float64:
-        return [("scan", 1), ("fused", 1)]
-    out = [("scan", 1), ("unrolled", 1), ("homogeneous", 1), ("fused", 1), ("fused", 2)]
+    out = [("scan", 1), ("homogeneous", 1), ("fused", 1)]
     if on_gpu or everything:
-        out += [("scan", 10), ("fused", 4), ("fused", 10)]
+        out += [("unrolled", 1), ("fused", 2), ("fused", 4), ("fused", 10), ("scan", 10)]
     if everything:
         out += [("fused", 100)]
     return out
@@ -238,7 +224,7 @@ def main(argv=None):
             with jax.enable_x64(x64):
                 tree = to_jax(p, dtype)
                 eta = jnp.asarray(1.0, dtype)
-                for method, unroll in variants(dtype, args.all, args.quick, on_gpu):
+                for method, unroll in variants(dtype, args.all, args.quick, on_gpu, dU):
                     fn = lambda d, c, r, e, m=method, u=unroll: ilqg.backward_pass(d, c, r, e, method=m, unroll=u)  # noqa: E731
                     f, t_c = compiled(fn, *tree, eta)
                     key = (f"jax {method} unroll={unroll}", np.dtype(dtype).name)
