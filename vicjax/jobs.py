@@ -14,8 +14,8 @@ Mapping of the paper's Table I rows (``--method``) to environments:
 ==============  ============================================  ===========================
 method          controller (``vicjax.sim.make_env(control)``)  state
 ==============  ============================================  ===========================
-kinematic       ``joint_pd``: a joint-space reference moving   plain; nothing is learned
-                from the start ``q0`` to the IK goal ``q*``
+kinematic       ``joint_pd``: joint way-points start -> above   plain; nothing is learned
+                the goal -> goal (``sim.scripted``)
 torque          ``torque``: 7 joint torques                    plain
 torque-ft       ``torque``                                     F/T-augmented
 opspace         ``opspace``: the operational-space wrench      plain (the paper's method)
@@ -54,7 +54,6 @@ METHODS = {
 }
 POLICIES = ("lg", "nn", "nn-ft-first")
 CONDITION_RADIUS = 0.02  # m: extra training conditions move the base plate this far, evenly around a circle
-KINEMATIC_FRACTION = 0.6  # the kinematic plan reaches q* after this fraction of the rollout
 LINEAR_T = 20
 
 
@@ -64,13 +63,15 @@ class KinematicState(NamedTuple):
     Attributes:
       iteration: ``[]`` int32 (always 0).
       conditions: the conditions, stacked ``[M, ...]``.
-      local: ``LinearGaussianPolicy`` ``[M, T, ...]``: the plan as a controller
-        (``K = 0`` for joint references, a PD law for the linear system; tiny covariance).
+      plan: per condition ``[M, ...]``: the MJX tasks' way-points
+        (``vicjax.sim.scripted.kinematic_baseline``: start, just above the goal, the goal,
+        tracked by the stiff joint PD), or for the linear system a PD law to the goal as a
+        ``LinearGaussianPolicy`` (tiny covariance).
     """
 
     iteration: jax.Array
     conditions: Any
-    local: Any
+    plan: Any
 
 
 def _action_labels(env, method: str, task: str) -> list[str]:
@@ -221,6 +222,13 @@ class Job:
             if not self.has_network:
                 raise ValueError(f"this run trained no network (--policy {self.config['policy']}); use --policy lg")
             return network_policy_fn(self.mdgps_config, self.env), state.policy
+        if which == "lg" and isinstance(state, KinematicState):
+            plan = jax.tree.map(lambda a: a[condition], state.plan)
+            if self.config["task"] == "linear":
+                return lg_policy_fn, plan
+            from vicjax.sim.scripted import make_waypoint_policy
+
+            return make_waypoint_policy(self.env.dt_control), plan
         if which == "lg":
             return lg_policy_fn, jax.tree.map(lambda a: a[condition], state.local)
         raise ValueError(f"policy must be 'nn' or 'lg', got {which!r}")
@@ -283,26 +291,24 @@ def _copy_model(model):
     return copy.deepcopy(model)
 
 
-def _kinematic_local(env, task: str, conds):
-    """The kinematics-only plan of each condition, as a ``LinearGaussianPolicy`` ``[M, T, ...]``."""
-    from vicjax.mdgps import make_lg_policy
+def _kinematic_plan(env, task: str, conds, M: int):
+    """The kinematics-only plan of each condition, stacked ``[M, ...]`` (see ``KinematicState``)."""
+    if task == "linear":  # PD to the goal with the environment's gains
+        from vicjax.mdgps import make_lg_policy
 
-    T, dU, dX = env.T, env.dU, env.dX
+        T, dU, dX = env.T, env.dU, env.dX
 
-    def one(cond):
-        if task == "linear":  # PD to the goal with the environment's gains
+        def one(cond):
             K0, _ = env.init_controller(cond)
             k = -K0 @ jnp.asarray(env.target_x, K0.dtype)
-            K, kk = jnp.broadcast_to(K0, (T, dU, dX)), jnp.broadcast_to(k, (T, dU))
-        else:  # joint reference: smooth interpolation q0 -> q*, then hold q*
-            s = jnp.clip(jnp.arange(T, dtype=jnp.float32) / (KINEMATIC_FRACTION * T), 0.0, 1.0)
-            s = 0.5 - 0.5 * jnp.cos(jnp.pi * s)
-            kk = cond.q0[None] + s[:, None] * (cond.q_star - cond.q0)[None]
-            K = jnp.zeros((T, dU, dX), jnp.float32)
-        cov = jnp.broadcast_to(1e-8 * jnp.eye(dU, dtype=K.dtype), (T, dU, dU))
-        return make_lg_policy(K, kk, cov)
+            cov = jnp.broadcast_to(1e-8 * jnp.eye(dU, dtype=K0.dtype), (T, dU, dU))
+            return make_lg_policy(jnp.broadcast_to(K0, (T, dU, dX)), jnp.broadcast_to(k, (T, dU)), cov)
 
-    return jax.vmap(one)(conds)
+        return jax.vmap(one)(conds)
+    from vicjax.sim.scripted import kinematic_baseline
+
+    plans = [kinematic_baseline(env, jax.tree.map(lambda a, i=i: a[i], conds))[1] for i in range(M)]
+    return _stack(plans)
 
 
 def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", iterations: int = 10,
@@ -320,11 +326,11 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
     choices = dict(task=task, method=method, policy=policy, iterations=iterations, rollouts=rollouts, seed=seed,
                    seeds=seeds, conditions=conditions)
     if method == "kinematic":
-        local = _kinematic_local(env, task, conds)
+        plan = _kinematic_plan(env, task, conds, conditions)
 
         def init(key):
             del key
-            return KinematicState(jnp.zeros((), jnp.int32), conds, local)
+            return KinematicState(jnp.zeros((), jnp.int32), conds, plan)
 
         config = {**choices, "iterations": 0, "policy": "lg",
                   "resolved": {"env": _env_record(env), "mdgps": None, "condition_offsets": _offsets(conditions)}}
