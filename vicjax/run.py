@@ -644,6 +644,7 @@ def train_loop(
     resume: bool = False,
     keep: int = 3,
     on_iteration: Callable[[dict], None] | None = None,
+    mesh: Any = None,
 ) -> LoopResult:
     """Run (or resume) ``iterations`` iterations of ``state, metrics = step(state, key)`` in ``run``.
 
@@ -662,6 +663,9 @@ def train_loop(
       resume: restore the latest checkpoint and continue from it.
       keep: checkpoints to keep.
       on_iteration: called with each new metrics row (for progress display).
+      mesh: a ``jax.sharding.Mesh`` (``vicjax.sharding.mesh_for_batch``, ``--devices``) to
+        split the seed axis (``seeds``) or else the condition axis of a ``TrainState`` over;
+        ``None``: one device.
 
     Returns:
       A ``LoopResult``.
@@ -674,6 +678,10 @@ def train_loop(
     else:
         init_fn = jax.vmap(init)
         step_fn = jax.vmap(step) if step is not None else None
+    if mesh is not None and step is not None:  # batch axes over the mesh's devices (vicjax.sharding)
+        from vicjax import sharding
+
+        init_fn, step_fn = (sharding.shard_seeds if seeds else sharding.shard_train_step)(init, step, mesh)
     if step_fn is None and iterations > 0:
         raise ValueError("step is None (nothing to learn) but iterations > 0")
     init_keys = _init_keys(seed_keys, seeds)
