@@ -68,6 +68,9 @@ class TrainArgs:
     conditions: int = 1
     """Initial conditions (base-plate positions) trained at once; 1 is the paper's setting, more generalise
     better."""
+    devices: Optional[int] = None
+    """Devices to split the batch over (jax.sharding): the seeds if --seeds > 1, else the conditions. Default:
+    as many of jax.devices() as divide that batch (1 device: no sharding); a given count must divide it."""
     out: Optional[Path] = None
     """Run directory (default: runs/<time>-<task>-<method>-<policy>). Must be empty or absent, unless --resume
     or --force."""
@@ -171,6 +174,10 @@ def train_main(argv: list[str] | None = None) -> None:
             task=args.task, method=args.method, policy=args.policy, iterations=args.iterations,
             rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
         )
+        from vicjax import sharding
+
+        batch = args.seeds if args.seeds > 1 else args.conditions
+        mesh = sharding.mesh_for_batch(args.devices, batch) if job.step is not None else None
         out = args.out or _default_out(args)
         run = R.prepare_run_dir(out, job.config, resume=args.resume, force=args.force, resume_may_change=("iterations",))
     except (ValueError, R.RunError) as e:
@@ -178,7 +185,7 @@ def train_main(argv: list[str] | None = None) -> None:
 
     print(f"vicjax-train: {job.describe()} -> {run.path}", flush=True)
     try:
-        result = _train_with_progress(run, job, args)
+        result = _train_with_progress(run, job, args, mesh)
     except R.RunError as e:
         _fail("vicjax-train", e)
     rows = result.rows
@@ -203,7 +210,7 @@ def _fmt(v, spec: str) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
-def _train_with_progress(run, job, args: TrainArgs):
+def _train_with_progress(run, job, args: TrainArgs, mesh=None):
     from vicjax import run as R
 
     iterations = job.config["iterations"]
@@ -217,7 +224,7 @@ def _train_with_progress(run, job, args: TrainArgs):
             )
 
         return R.train_loop(run, job.init, job.step, seed=job.config["seed"], iterations=iterations, seeds=seeds,
-                            resume=args.resume, keep=args.keep, on_iteration=report)
+                            resume=args.resume, keep=args.keep, on_iteration=report, mesh=mesh)
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -236,7 +243,7 @@ def _train_with_progress(run, job, args: TrainArgs):
             )
 
         result = R.train_loop(run, job.init, job.step, seed=job.config["seed"], iterations=iterations, seeds=seeds,
-                              resume=args.resume, keep=args.keep, on_iteration=update)
+                              resume=args.resume, keep=args.keep, on_iteration=update, mesh=mesh)
         progress.update(bar, completed=iterations, description="training")
     return result
 
