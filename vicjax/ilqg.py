@@ -811,10 +811,12 @@ def default_num_candidates(backend: str | None = None) -> int:
     """Candidates per round for :func:`update` (``num_candidates=None``), by backend.
 
     On a GPU a batch of candidates costs about as much as one (latency-bound), so many
-    are evaluated at once; on a CPU the work is linear in the batch, so few.
+    are evaluated at once (32: usually 1-2 rounds); on a CPU the work is linear in the
+    batch, so one per round (a safeguarded regula falsi: 3-5 passes where the reference
+    bisection takes 6-7; ``benchmarks/README.md``).
     """
     backend = jax.default_backend() if backend is None else backend
-    return 4 if backend == "cpu" else 32
+    return 1 if backend == "cpu" else 32
 
 
 _GLOBAL_GRID_MIN = 8  # from this many candidates on, the first round also spans [min_eta, max_eta]
