@@ -136,8 +136,29 @@ def _term_weights(config: CostConfig, T: int) -> tuple[np.ndarray, np.ndarray, n
     return rl2, rl1, alphas
 
 
+def make_target_cost(config: CostConfig, point_index, dX: int, T: int):
+    """Build the step cost with the target as an argument: ``l(x, u, t, target_x [dX]) -> scalar``.
+
+    For several initial conditions whose goals differ (the train step vmaps over them).
+    """
+    idx = point_indices(point_index, dX)
+    wp = np.ones(9) if config.point_weights is None else np.asarray(config.point_weights, dtype=np.float64)
+    rl2, rl1, alphas = _term_weights(config, T)
+    wu = config.action_weight
+
+    def step_cost(x, u, t, target_x):
+        dtype = x.dtype
+        d = jnp.asarray(wp, dtype) * (x[idx] - jnp.asarray(target_x, dtype)[idx])
+        dd = jnp.sum(d * d)
+        l2_part = 0.5 * jnp.asarray(rl2, dtype)[t] * dd
+        l1_part = jnp.sum(jnp.asarray(rl1, dtype)[:, t] * jnp.sqrt(jnp.asarray(alphas, dtype) + dd))
+        return l2_part + l1_part + 0.5 * wu * jnp.sum(u * u)
+
+    return step_cost
+
+
 def make_step_cost(config: CostConfig, target_x, point_index, T: int):
-    """Build the step cost ``l(y [dX+dU], t int) -> scalar`` for one environment.
+    """Build the step cost ``l(x [dX], u [dU], t int) -> scalar`` for one environment.
 
     Args:
       config: the cost configuration.
@@ -149,22 +170,8 @@ def make_step_cost(config: CostConfig, target_x, point_index, T: int):
       ``step_cost(x [dX], u [dU], t) -> scalar``, pure and differentiable.
     """
     target_x = np.asarray(target_x)
-    dX = target_x.shape[-1]
-    idx = point_indices(point_index, dX)
-    target_p = target_x[idx]
-    wp = np.ones(9) if config.point_weights is None else np.asarray(config.point_weights, dtype=np.float64)
-    rl2, rl1, alphas = _term_weights(config, T)
-    wu = config.action_weight
-
-    def step_cost(x, u, t):
-        dtype = x.dtype
-        d = jnp.asarray(wp, dtype) * (x[idx] - jnp.asarray(target_p, dtype))
-        dd = jnp.sum(d * d)
-        l2_part = 0.5 * jnp.asarray(rl2, dtype)[t] * dd
-        l1_part = jnp.sum(jnp.asarray(rl1, dtype)[:, t] * jnp.sqrt(jnp.asarray(alphas, dtype) + dd))
-        return l2_part + l1_part + 0.5 * wu * jnp.sum(u * u)
-
-    return step_cost
+    cost = make_target_cost(config, point_index, target_x.shape[-1], T)
+    return lambda x, u, t: cost(x, u, t, target_x)
 
 
 def trajectory_costs(step_cost, x, u):
@@ -220,6 +227,7 @@ __all__ = [
     "CostConfig",
     "PointCostTerm",
     "make_step_cost",
+    "make_target_cost",
     "point_indices",
     "quadratic_expansion",
     "ramp_multiplier",

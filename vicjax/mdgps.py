@@ -78,7 +78,7 @@ from jax import lax
 from vicjax import dynamics as dyn_lib
 from vicjax import ilqg
 from vicjax._checks import check_shape, check_tree_finite
-from vicjax.cost import CostConfig, make_step_cost, quadratic_expansion
+from vicjax.cost import CostConfig, make_target_cost, quadratic_expansion
 from vicjax.dynamics import DynamicsPrior, NIWPrior, TransitionBuffer
 from vicjax.policy import PolicyConfig, PolicyParams, fit_standardisation, init_policy, kl_loss, make_net, make_policy_fn, policy_mean
 from vicjax.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, Samples
@@ -427,8 +427,9 @@ def make_train(config: MDGPSConfig, env, conditions=None):
     Args:
       config: ``MDGPSConfig``.
       env: an environment implementing the contract (``env-contract.md``): ``T, dX,
-        dU, rollout, default_condition, x0_mean, target_x, point_index`` (optional
-        ``init_controller``).
+        dU, rollout, default_condition, x0_mean, target_x, point_index`` (optional:
+        ``init_controller(cond)``; ``target_x_for(cond)``, the goal state of each
+        condition, else ``target_x`` for all).
       conditions: initial conditions stacked along a leading axis ``M`` (a pytree like
         ``env.default_condition()`` with an extra axis), or ``None`` for
         ``env.default_condition()`` alone (``M = 1``).
@@ -454,7 +455,11 @@ def make_train(config: MDGPSConfig, env, conditions=None):
     conds = _stack_conditions(env, conditions)
     M = jax.tree.leaves(conds)[0].shape[0]
     N = config.num_samples
-    step_cost = make_step_cost(config.cost, env.target_x, env.point_index, T)
+    target_cost = make_target_cost(config.cost, env.point_index, dX, T)
+    if hasattr(env, "target_x_for"):  # per-condition goals (e.g. a moved base plate)
+        targets = jax.vmap(env.target_x_for)(conds)
+    else:
+        targets = jnp.broadcast_to(jnp.asarray(env.target_x), (M, dX))
     net = make_net(config.policy, dU)
     optimizer = optax.adam(config.learning_rate)
     mdgps = config.uses_network
@@ -501,7 +506,9 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             state.local, jax.random.split(k_roll, M), state.conditions)
 
         # 2. cost expansion along the samples
-        qcost, cc, costs = jax.vmap(lambda x, u: quadratic_expansion(step_cost, x, u))(samples.x, samples.u)
+        qcost, cc, costs = jax.vmap(
+            lambda x, u, g: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g), x, u))(
+            samples.x, samples.u, targets.astype(samples.x.dtype))
 
         # 3. dynamics: buffer, GMM prior, per-step fit
         buffer = jax.vmap(dyn_lib.buffer_add_core)(state.buffer, samples.x, samples.u)
