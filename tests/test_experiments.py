@@ -1,0 +1,157 @@
+"""The Table I / Table II experiment runner (``vicjax.experiments``, ``benchmarks/experiments.py``).
+
+Fast tests: the bookkeeping (convergence rule on hand-made histories, pooled counts and the
+Wilson interval against its closed form, the planned grid of the full setting, the moved
+condition keeps the controller's goal) and one end-to-end run of the runner on the linear
+test system (cells, trial counts, histories, JSON round trip, tables).
+Slow: the reduced setting on ``peg`` (ours vs kinematics only), which trains MJX tasks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import statistics
+from types import SimpleNamespace
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vicjax import experiments as E
+
+
+# ------------------------------------------------------------------ bookkeeping (no JAX programs)
+
+
+def test_convergence_rule():
+    # success from iteration 3; converges when two 100% iterations in a row change cost < 5%
+    succ = [0.0, 0.0, 0.25, 1.0, 1.0, 1.0]
+    cost = [10.0, 8.0, 6.0, 5.0, 4.0, 3.9]
+    assert E.convergence(succ, cost, 0.05, 2) == (3, 6)  # 5 -> 4 is 20%, 4 -> 3.9 is 2.5%
+    assert E.convergence(succ, cost, 0.25, 2) == (3, 5)
+    assert E.convergence(succ, cost, 0.25, 3) == (3, 6)
+    assert E.convergence([0, 0, 0], [3, 2, 1]) == (None, None)
+    assert E.convergence([1.0], [1.0], 0.05, 1) == (1, 1)
+    assert E.convergence([1.0, 0.75, 1.0], [1.0, 1.0, 1.0]) == (1, None)  # a dip breaks the run
+    with pytest.raises(ValueError, match="same length"):
+        E.convergence([1, 1], [1.0])
+
+
+def _wilson(k, n, z=statistics.NormalDist().inv_cdf(0.975)):
+    p = k / n
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return c - h, c + h
+
+
+def test_pooled_counts_and_wilson_interval():
+    per = [{"successes": 9, "trials": 10}, {"successes": 6, "trials": 10}, {"successes": 10, "trials": 10}]
+    r = E.pooled(per)
+    assert (r["successes"], r["trials"]) == (25, 30)
+    assert r["success_rate"] == pytest.approx(25 / 30)
+    assert r["seed_rates"] == [0.9, 0.6, 1.0]
+    lo, hi = _wilson(25, 30)
+    assert r["ci95"] == pytest.approx([lo, hi], abs=1e-12)
+    assert lo < 25 / 30 < hi
+    r0 = E.pooled([{"successes": 0, "trials": 100}])
+    assert r0["ci95"][0] == pytest.approx(0.0, abs=1e-12) and r0["ci95"][1] == pytest.approx(_wilson(0, 100)[1])
+
+
+def test_planned_grid_of_full_and_reduced_settings():
+    cells = E.planned_cells(E.FULL)
+    t1 = [c for c in cells if c[0] == "table1"]
+    assert len(t1) == 20 and {(c[1], c[2]) for c in t1} == {(t, m) for t in E.TABLE1_TASKS for m in E.TABLE1_METHODS}
+    assert all(c[3] == "lg" for c in t1)  # Table I rows are iLQG (local controller) rows
+    t2 = [c for c in cells if c[0] == "table2"]
+    assert [c[3] for c in t2] == ["lg", "nn", "nn-ft-first"]
+    assert all(c[1] == "gear" and c[2] == "opspace" and c[4] == 1 and c[5] == (0.01, 0.02, 0.05) for c in t2)
+    beyond = [c for c in cells if c[0] == "beyond"]
+    assert len(beyond) == 2 and all(c[4] == 5 and 0.05 in c[5] and 0.10 in c[5] for c in beyond)
+    assert E.FULL.seeds >= 3 and E.FULL.trials >= 100 and E.FULL.iterations == 10 and E.FULL.rollouts == 4
+    red = E.planned_cells(E.REDUCED)
+    assert [(c[1], c[2]) for c in red] == [("peg", "kinematic"), ("peg", "opspace")]
+    with pytest.raises(ValueError, match="unknown task"):
+        dataclasses.replace(E.FULL, tasks=("pegg",))
+    with pytest.raises(ValueError, match="unknown method"):
+        dataclasses.replace(E.FULL, methods=("ours",))
+    with pytest.raises(ValueError, match="seeds >= 1"):
+        dataclasses.replace(E.FULL, seeds=0)
+
+
+def test_moved_condition_moves_only_the_plate():
+    from vicjax.sim import Condition
+
+    nominal = Condition(jnp.zeros(3), jnp.arange(7.0), jnp.arange(7.0) + 1, jnp.arange(9.0))
+    job = SimpleNamespace(config={"task": "gear"})
+    moved = E.moved_condition(job, nominal, [0.03, -0.04, 0.0])
+    np.testing.assert_allclose(moved.plate_offset, [0.03, -0.04, 0.0], rtol=1e-6)
+    for f in ("q0", "q_star", "points_target"):  # the controller is not told where the base went
+        np.testing.assert_array_equal(getattr(moved, f), getattr(nominal, f))
+
+
+# ------------------------------------------------------------------ the runner end to end (linear test system)
+
+LINEAR = dataclasses.replace(E.REDUCED, tasks=("linear",), methods=("kinematic", "opspace"), seeds=2, trials=5,
+                             iterations=2)
+
+
+@pytest.fixture(scope="module")
+def linear_results():
+    lines = []
+    res = E.run_experiments(LINEAR, progress=lines.append)
+    return res, lines
+
+
+def test_runner_bookkeeping(linear_results, tmp_path):
+    res, lines = linear_results
+    cells = res["cells"]
+    assert [(c["table"], c["task"], c["method"]) for c in cells] == [("table1", "linear", "kinematic"),
+                                                                     ("table1", "linear", "opspace")]
+    for c in cells:
+        e = c["eval"]["0"]
+        assert c["seeds"] == [0, 1] and c["trials_per_seed"] == 5
+        assert [p["trials"] for p in e["per_seed"]] == [5, 5] and e["trials"] == 10
+        assert e["successes"] == sum(p["successes"] for p in e["per_seed"])
+        assert e["ci95"][0] <= e["success_rate"] <= e["ci95"][1]
+        assert c["wall_s"] >= c["eval_s"] > 0 and c["machine"] == res["machine"]["device_kind"]
+    kin, ours = cells
+    assert kin["iterations_run"] == [0, 0] and kin["history"] == [[], []]
+    assert all(1 <= n <= 2 for n in ours["iterations_run"])
+    for s in range(2):
+        h = ours["history"][s]
+        assert len(h) == ours["iterations_run"][s]
+        assert (ours["first_success"][s], ours["converged"][s]) == E.convergence(
+            [x["success"] for x in h], [x["cost"] for x in h], LINEAR.rel_cost_tol, LINEAR.window)
+    assert ours["history"][0][-1]["cost"] < ours["history"][0][0]["cost"]  # it trained
+    assert any("iteration 1" in ln for ln in lines)
+    # JSON round trip and the tables
+    E.write_results(res, tmp_path)
+    back = E.load_results(tmp_path / "results.json")
+    assert back["cells"][1]["eval"]["0"]["successes"] == ours["eval"]["0"]["successes"]
+    md = (tmp_path / "results.md").read_text()
+    assert "`linear` (test system)" in md and "paper 5/5" in md and "not run" in md
+    doc = E.results_document([("reduced", back, "note"), ("full GPU", None, "")], "observed X")
+    assert "## reduced" in doc and "## full GPU" in doc and "observed X" in doc
+
+
+def test_runner_resumes_finished_cells(linear_results):
+    res, _ = linear_results
+    lines = []
+    again = E.run_experiments(LINEAR, progress=lines.append, previous=json.loads(json.dumps(res)))
+    assert sum("done earlier, kept" in ln for ln in lines) == 2
+    assert [c["eval"]["0"]["successes"] for c in again["cells"]] == [c["eval"]["0"]["successes"] for c in res["cells"]]
+
+
+# ------------------------------------------------------------------ the reduced setting on peg (MJX)
+
+
+@pytest.mark.slow
+def test_reduced_peg_ours_beats_kinematics_only():
+    res = E.run_experiments(E.REDUCED, progress=print)
+    kin = next(c for c in res["cells"] if c["method"] == "kinematic")["eval"]["0"]
+    ours = next(c for c in res["cells"] if c["method"] == "opspace")["eval"]["0"]
+    assert kin["trials"] == ours["trials"] == E.REDUCED.seeds * E.REDUCED.trials
+    # a clear margin: the 95% intervals do not overlap
+    assert ours["ci95"][0] > kin["ci95"][1], (ours, kin)

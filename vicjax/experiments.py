@@ -1,0 +1,591 @@
+"""The paper's Table I and Table II in simulation: train every cell, evaluate, tabulate.
+
+Used by ``benchmarks/experiments.py`` (command line) and notebooks 03/04. Jobs come from
+``vicjax.jobs.build_job`` (the ``vicjax-train`` mapping of ``--task/--method/--policy``),
+confidence intervals from ``vicjax.run.proportion_ci`` (Wilson score, 95%).
+
+Protocol (Luo et al. 2019, Sec. V):
+
+- **Table I**: every (method, task) cell trains ``seeds`` seeds at once (``jax.vmap`` over
+  the batched ``TrainState``, one jit; ``--devices`` splits the seed axis with
+  ``vicjax.sharding.shard_seeds``) with the paper's budget: ``rollouts`` (4) samples per
+  iteration, at most ``iterations`` (10), a seed stops at convergence (its state is frozen
+  from then on, by masking). The Table I rows are iLQG rows, so the trained controller
+  is the local linear-Gaussian one (``policy="lg"``, ``MDGPSConfig.algorithm="traj_opt"``).
+  ``kinematic`` learns nothing (its plan is evaluated as is).
+- **Convergence** (``convergence``): iteration ``i`` (0-based) converges a seed when the
+  sample success rate was 100% at iterations ``i - window + 1 .. i`` and the mean sample
+  cost changed by less than ``rel_cost_tol`` (relative) between each consecutive pair of
+  them; ``iterations to convergence = i + 1``. ``iterations to first success`` = the
+  first iteration (1-based) with at least one successful training sample.
+- **Evaluation**: each trained controller runs ``trials`` randomised trials (the env's
+  trial variation: initial joints, grasp offset, hole position error, F/T noise) with its
+  mean action (``eps = 0``); one jit per cell, vmapped over seeds and trials. The rate is
+  pooled over seeds (``seeds * trials`` trials) with a Wilson 95% interval; per-seed
+  rates are kept too (seed-to-seed spread is not in the pooled interval).
+- **Table II**: task ``gear``, ``opspace``, trained with the base fixed (one condition) for
+  ``lg`` (iLQG), ``nn`` (our network) and ``nn-ft-first`` (the F/T first-layer ablation);
+  then the base plate is moved by 1, 2 and 5 cm in a random horizontal direction per
+  trial. **The controller is not told**: the moved condition keeps the trained start
+  ``q0``, the weak position loop's target ``q*`` and the cost target (``moved_condition``);
+  only the plate moves. Every policy sees the same trial keys and directions (paired).
+- **Beyond the paper**: the same, trained on ``beyond_conditions`` base positions at once
+  (``build_job(conditions=M)``: the nominal one and ``M - 1`` on a 2 cm circle), evaluated
+  at 5 and 10 cm.
+
+Example:
+  >>> settings = REDUCED
+  >>> results = run_experiments(settings, progress=print)
+  >>> print(results_markdown(results))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import math
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+TABLE1_METHODS = ("kinematic", "torque", "torque-ft", "opspace", "opspace-ft")
+TABLE1_TASKS = ("peg", "gear", "square", "mesh")
+TABLE2_POLICIES = ("lg", "nn", "nn-ft-first")
+METHOD_LABELS = {
+    "kinematic": "kinematics only (baseline 1)",
+    "torque": "iLQG, torque control (baseline 2)",
+    "torque-ft": "iLQG, torque, F/T-augmented state (baseline 3)",
+    "opspace": "ours: iLQG + operational-space force control",
+    "opspace-ft": "ours, F/T-augmented state",
+}
+POLICY_LABELS = {"lg": "iLQG controller", "nn": "our network (F/T at second-last layer)",
+                 "nn-ft-first": "F/T input to first layer"}
+# The paper's counts (successes, trials) on the real robot.
+PAPER_TABLE1 = {
+    "kinematic": [(0, 5)] * 4,
+    "torque": [(1, 5), (0, 5), (0, 5), (0, 5)],
+    "torque-ft": [(0, 5)] * 4,
+    "opspace": [(5, 5), (5, 5), (2, 5), (4, 5)],
+    "opspace-ft": [(5, 5), (5, 5), (3, 5), (3, 5)],
+}
+PAPER_TABLE2_OFFSETS = (0.01, 0.02, 0.05)
+PAPER_TABLE2 = {"lg": [(8, 10), (5, 10), (6, 10)], "nn": [(9, 10), (8, 10), (6, 10)],
+                "nn-ft-first": [(0, 10)] * 3}
+RESULTS_FORMAT = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """What to run (hashable; recorded in the results).
+
+    Attributes:
+      tasks, methods: the Table I grid.
+      table1_policy: the controller trained and evaluated for Table I (``lg``: iLQG).
+      seeds: seeds per cell (trained at once with vmap), seeds ``seed .. seed + seeds - 1``.
+      trials: evaluation trials per seed and setting.
+      iterations: the most iterations per seed.
+      rollouts: samples per iteration (paper: 4).
+      rel_cost_tol, window: the convergence rule (``convergence``).
+      table2: run Table II; table2_task: its task; table2_policies: its rows.
+      offsets: Table II base offsets (m).
+      beyond: run the multi-condition training; beyond_conditions: ``M``;
+      beyond_offsets: its evaluation offsets (m).
+      seed: first training seed; eval_seed: seed of the evaluation trials.
+      devices: shard the seed axis over this many devices (``None``: no sharding).
+    """
+
+    tasks: tuple[str, ...] = TABLE1_TASKS
+    methods: tuple[str, ...] = TABLE1_METHODS
+    table1_policy: str = "lg"
+    seeds: int = 3
+    trials: int = 100
+    iterations: int = 10
+    rollouts: int = 4
+    rel_cost_tol: float = 0.05
+    window: int = 2
+    table2: bool = True
+    table2_task: str = "gear"
+    table2_policies: tuple[str, ...] = TABLE2_POLICIES
+    offsets: tuple[float, ...] = PAPER_TABLE2_OFFSETS
+    beyond: bool = True
+    beyond_conditions: int = 5
+    beyond_offsets: tuple[float, ...] = (0.05, 0.10)
+    seed: int = 0
+    eval_seed: int = 1000
+    devices: int | None = None
+
+    def __post_init__(self):
+        from vicjax import jobs
+
+        for t in self.tasks + (self.table2_task,):
+            if t not in jobs.TASKS:
+                raise ValueError(f"unknown task {t!r} (known: {', '.join(jobs.TASKS)})")
+        for m in self.methods:
+            if m not in jobs.METHODS:
+                raise ValueError(f"unknown method {m!r} (known: {', '.join(jobs.METHODS)})")
+        for p in self.table2_policies + (self.table1_policy,):
+            if p not in jobs.POLICIES:
+                raise ValueError(f"unknown policy {p!r} (known: {', '.join(jobs.POLICIES)})")
+        if self.seeds < 1 or self.trials < 1 or self.iterations < 0 or self.rollouts < 2:
+            raise ValueError("need seeds >= 1, trials >= 1, iterations >= 0, rollouts >= 2; got "
+                             f"{self.seeds}, {self.trials}, {self.iterations}, {self.rollouts}")
+        if self.window < 1 or not self.rel_cost_tol >= 0:
+            raise ValueError(f"need window >= 1 and rel_cost_tol >= 0, got {self.window}, {self.rel_cost_tol}")
+        if any(o < 0 for o in self.offsets + self.beyond_offsets):
+            raise ValueError("offsets must be >= 0 metres")
+        if self.beyond_conditions < 2:
+            raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
+
+
+FULL = Settings()
+"""The paper's protocol with our statistics: 5 x 4 cells, 3 seeds, 100 trials, Table II, beyond."""
+
+REDUCED = Settings(tasks=("peg",), methods=("kinematic", "opspace"), seeds=2, trials=8, iterations=3,
+                   table2=False, beyond=False)
+"""The CI setting: one task, ours against kinematics only, 2 seeds, 8 trials, 3 iterations."""
+
+
+# ------------------------------------------------------------------------------ bookkeeping
+
+
+def convergence(success: Sequence[float], cost: Sequence[float], rel_cost_tol: float = 0.05,
+                window: int = 2) -> tuple[int | None, int | None]:
+    """Iterations to first success and to convergence of one seed's training history.
+
+    Args:
+      success: ``[I]`` sample success rate per iteration (0..1).
+      cost: ``[I]`` mean sample cost per iteration.
+      rel_cost_tol: relative cost change counted as "no change".
+      window: iterations in a row with 100% success (and, between each consecutive pair,
+        ``|c_i - c_{i-1}| <= rel_cost_tol |c_{i-1}|``).
+
+    Returns:
+      ``(first_success, converged)``, 1-based iteration counts, or ``None`` when not reached.
+    """
+    s = np.asarray(success, float).reshape(-1)
+    c = np.asarray(cost, float).reshape(-1)
+    if s.shape != c.shape:
+        raise ValueError(f"success and cost need the same length, got {s.shape} and {c.shape}")
+    hits = np.nonzero(s > 0)[0]
+    first = int(hits[0]) + 1 if hits.size else None
+    conv = None
+    for i in range(window - 1, s.size):
+        span = slice(i - window + 1, i + 1)
+        if not np.all(s[span] >= 1.0):
+            continue
+        ok = all(abs(c[j] - c[j - 1]) <= rel_cost_tol * abs(c[j - 1]) for j in range(i - window + 2, i + 1))
+        if ok:
+            conv = i + 1
+            break
+    return first, conv
+
+
+def pooled(per_seed: Sequence[dict]) -> dict:
+    """Pool per-seed ``{"successes", "trials"}`` into one rate with a Wilson 95% interval."""
+    from vicjax.run import proportion_ci
+
+    k = int(sum(r["successes"] for r in per_seed))
+    n = int(sum(r["trials"] for r in per_seed))
+    lo, hi = proportion_ci(k, n)
+    rates = [r["successes"] / r["trials"] for r in per_seed]
+    return {"successes": k, "trials": n, "success_rate": k / n, "ci95": [lo, hi], "ci_method": "wilson",
+            "seed_rates": rates}
+
+
+def machine() -> dict:
+    """The device and host this process runs on."""
+    d = jax.devices()[0]
+    return {"platform": d.platform, "device_kind": getattr(d, "device_kind", d.platform),
+            "devices": jax.device_count(), "host_cpus": os.cpu_count(), "python": platform.python_version(),
+            "jax": jax.__version__, "host": platform.node()}
+
+
+# ------------------------------------------------------------------------------ training
+
+
+def _seed_keys(seed: int, seeds: int):
+    # vicjax.run.train_loop's convention: seed keys key(seed + i); init key fold_in(., 2^32 - 1);
+    # iteration key fold_in(seed key, i). So a cell's seed s equals `vicjax-train --seed s`.
+    return jax.vmap(jax.random.key)(jnp.arange(seed, seed + seeds, dtype=jnp.uint32))
+
+
+@jax.jit
+def _freeze(done, old, new):
+    """Keep ``old`` where ``done [S]`` (converged seeds stop training)."""
+    def sel(o, n):
+        m = done.reshape(done.shape + (1,) * (n.ndim - 1))
+        return jnp.where(m, o, n)
+    return jax.tree.map(sel, old, new)
+
+
+def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None = None) -> dict:
+    """Train ``settings.seeds`` seeds of ``job`` at once, each until convergence or the budget.
+
+    Returns:
+      ``{"state": batched state [S, ...], "history": [S][I] {"cost", "success"},
+      "first_success": [S], "converged": [S], "iterations_run": [S], "train_s", "first_step_s"}``
+      (``first_step_s`` includes compilation).
+    """
+    from vicjax.run import iteration_key
+
+    # As vicjax.run.train_loop: asynchronous XLA:CPU dispatch intermittently deadlocked a
+    # train step here (a global setting; no effect on GPUs).
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    S = settings.seeds
+    seed_keys = _seed_keys(settings.seed, S)
+    init_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0xFFFFFFFF))(seed_keys)
+    if job.step is not None and settings.devices:
+        from vicjax import sharding
+
+        init, step = sharding.shard_seeds(job.init, job.step, sharding.make_mesh(settings.devices))
+    else:
+        init = jax.jit(jax.vmap(job.init))
+        step = jax.jit(jax.vmap(job.step)) if job.step is not None else None
+    t0 = time.perf_counter()
+    state = init(init_keys)
+    history = [[] for _ in range(S)]
+    first = [None] * S
+    conv = [None] * S
+    done = np.zeros(S, bool)
+    first_step_s = None
+    if step is not None:
+        for i in range(settings.iterations):
+            ti = time.perf_counter()
+            keys = jax.vmap(iteration_key, in_axes=(0, None))(seed_keys, i)
+            new, metrics = step(state, keys)
+            cost = np.asarray(metrics["cost_mean"], float)
+            succ = np.asarray(metrics["success_rate"], float)
+            state = _freeze(jnp.asarray(done), state, new) if done.any() else new
+            for s in range(S):
+                if done[s]:
+                    continue
+                history[s].append({"cost": float(cost[s]), "success": float(succ[s])})
+                f, c = convergence([h["success"] for h in history[s]], [h["cost"] for h in history[s]],
+                                   settings.rel_cost_tol, settings.window)
+                first[s], conv[s] = f, c
+                done[s] = c is not None
+            dt = time.perf_counter() - ti
+            first_step_s = dt if first_step_s is None else first_step_s
+            if progress:
+                progress(f"    iteration {i + 1}: cost {np.array2string(cost, precision=4)}, sample success "
+                         f"{np.array2string(succ, precision=2)}, {dt:.1f} s" + (" (incl. compile)" if i == 0 else ""))
+            if done.all():
+                break
+    jax.block_until_ready(state)
+    return {"state": state, "history": history, "first_success": first, "converged": conv,
+            "iterations_run": [len(h) for h in history], "train_s": time.perf_counter() - t0,
+            "first_step_s": first_step_s}
+
+
+# ------------------------------------------------------------------------------ evaluation
+
+
+def moved_condition(job, nominal, offset):
+    """The nominal condition with only the base plate moved by ``offset [3]`` (m).
+
+    The controller is not told: ``q0``, the position loop's ``q*`` and the target points stay
+    those of ``nominal`` (``vicjax.jobs.Job.eval_condition`` instead re-solves IK for the
+    moved plate, which hands the goal to the position loop). The linear test system has no
+    plate; there ``job.eval_condition`` (goal moved relative to the start) is used.
+    """
+    offset = np.asarray(offset, float)
+    if job.config["task"] == "linear":
+        return jnp.asarray(np.asarray(nominal) - offset, jnp.float32)
+    return nominal._replace(plate_offset=jnp.asarray(np.asarray(nominal.plate_offset) + offset, jnp.float32))
+
+
+def _seed(tree, s):
+    return jax.tree.map(lambda a: a[s], tree)
+
+
+def make_evaluator(job, state, which: str, trials: int):
+    """A compiled evaluator of one trained cell: ``evaluate(offset_m, seed) -> [S] successes``.
+
+    ``state`` carries a seed axis ``S``. All seeds and trials run in one jitted, vmapped call
+    (compiled once; every offset reuses it). Trial ``j`` of every seed and every policy uses
+    the same key and, with an offset, the same direction (from ``seed``).
+    """
+    S = jax.tree.leaves(state)[0].shape[0]
+    policy_fn, _ = job.policy(_seed(state, 0), which)
+    params = jax.tree.map(lambda *xs: jnp.stack(xs), *[job.policy(_seed(state, s), which)[1] for s in range(S)])
+    nominal = jax.tree.map(lambda a: a[0, 0], state.conditions)
+    env = job.env
+
+    @jax.jit
+    def run(p, keys, conds):
+        one = lambda pp, k, c: env.rollout(policy_fn, pp, k, 1, c, noise_scale=0.0).success[0]  # noqa: E731
+        return jax.vmap(lambda pp: jax.vmap(lambda k, c: one(pp, k, c))(keys, conds))(p)
+
+    def evaluate(offset_m: float, seed: int):
+        kdir, ktrial = jax.random.split(jax.random.key(seed))
+        angles = np.asarray(jax.random.uniform(kdir, (trials,), minval=0.0, maxval=2 * math.pi))
+        offs = offset_m * np.stack([np.cos(angles), np.sin(angles), np.zeros(trials)], 1)
+        conds = jax.tree.map(lambda *xs: jnp.stack(xs), *[moved_condition(job, nominal, o) for o in offs])
+        succ = np.asarray(run(params, jax.random.split(ktrial, trials), conds))  # [S, trials]
+        return succ.sum(1).astype(int)
+
+    return evaluate
+
+
+# ------------------------------------------------------------------------------ cells
+
+
+def _cell_record(kind, task, method, policy, settings, train, per_seed_eval, offsets, t_eval, conditions=1):
+    S = settings.seeds
+    rec = {"table": kind, "task": task, "method": method, "policy": policy, "conditions": conditions,
+           "seeds": list(range(settings.seed, settings.seed + S)), "trials_per_seed": settings.trials,
+           "first_success": train["first_success"], "converged": train["converged"],
+           "iterations_run": train["iterations_run"], "history": train["history"],
+           "train_s": train["train_s"], "first_step_s": train["first_step_s"], "eval_s": t_eval,
+           "eval": {}}
+    for off, succ in zip(offsets, per_seed_eval):
+        per = [{"seed": settings.seed + s, "successes": int(succ[s]), "trials": settings.trials} for s in range(S)]
+        rec["eval"][f"{off:g}"] = {"offset_m": off, **pooled(per), "per_seed": per}
+    rec["wall_s"] = rec["train_s"] + t_eval
+    return rec
+
+
+def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings, offsets: Sequence[float],
+             conditions: int = 1, progress: Callable[[str], None] | None = None, evaluate_policies=None) -> list[dict]:
+    """Train one cell (all seeds at once) and evaluate it at ``offsets`` (m).
+
+    ``evaluate_policies``: which controllers of the trained state to evaluate (default:
+    ``[policy]``; ``"lg"`` evaluates the local controller of condition 0, anything else the
+    network). Each Table II row is its own training run, as in the paper.
+
+    Returns:
+      one record per evaluated policy (see ``_cell_record``).
+    """
+    from vicjax import jobs
+
+    say = progress or (lambda s: None)
+    job = jobs.build_job(task=task, method=method, policy=policy, iterations=settings.iterations,
+                         rollouts=settings.rollouts, seed=settings.seed, seeds=settings.seeds, conditions=conditions)
+    say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
+        + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
+    train = train_seeds(job, settings, progress)
+    out = []
+    for which in (evaluate_policies or [policy]):
+        which_eval = "lg" if which == "lg" or method == "kinematic" else "nn"
+        t0 = time.perf_counter()
+        ev = make_evaluator(job, train["state"], which_eval, settings.trials)
+        results = [ev(off, settings.eval_seed) for off in offsets]
+        t_eval = time.perf_counter() - t0
+        rec = _cell_record(kind, task, method, which, settings, train, results, list(offsets), t_eval, conditions)
+        rates = ", ".join(f"{o * 100:g} cm: {rec['eval'][f'{o:g}']['successes']}/{rec['eval'][f'{o:g}']['trials']}"
+                          for o in offsets)
+        say(f"    -> {rates}; train {train['train_s']:.1f} s, eval {t_eval:.1f} s")
+        out.append(rec)
+    return out
+
+
+def cell_id(rec: dict) -> str:
+    return f"{rec['table']}:{rec['task']}:{rec['method']}:{rec['policy']}:{rec['conditions']}"
+
+
+def planned_cells(settings: Settings) -> list[tuple]:
+    """``(table, task, method, policy, conditions, offsets)`` of every cell ``settings`` runs, in order."""
+    cells = [("table1", t, m, "lg" if m == "kinematic" else settings.table1_policy, 1, (0.0,))
+             for t in settings.tasks for m in settings.methods]
+    if settings.table2:
+        cells += [("table2", settings.table2_task, "opspace", p, 1, settings.offsets) for p in settings.table2_policies]
+    if settings.beyond:
+        offs = (0.0,) + tuple(settings.offsets) + tuple(settings.beyond_offsets)
+        offs = tuple(dict.fromkeys(offs))
+        cells += [("beyond", settings.table2_task, "opspace", p, settings.beyond_conditions, offs)
+                  for p in ("lg", "nn")]
+    return cells
+
+
+def run_experiments(settings: Settings, progress: Callable[[str], None] | None = print,
+                    previous: dict | None = None, on_cell: Callable[[dict], None] | None = None) -> dict:
+    """Run every planned cell (skipping those already in ``previous`` with the same settings).
+
+    Args:
+      settings: what to run.
+      progress: called with progress lines.
+      previous: an earlier results dict (to resume a run cut off by a time limit).
+      on_cell: called with the results dict after every cell (write it to disk there).
+
+    Returns:
+      ``{"format", "settings", "machine", "started", "cells": [record, ...]}``.
+    """
+    say = progress or (lambda s: None)
+    settings_d = dataclasses.asdict(settings)
+    results = {"format": RESULTS_FORMAT, "settings": settings_d, "machine": machine(),
+               "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "cells": []}
+    done = {}
+    if previous and previous.get("settings") == json.loads(json.dumps(settings_d)):
+        done = {cell_id(c): c for c in previous.get("cells", [])}
+        results["started"] = previous.get("started", results["started"])
+    elif previous:
+        say("  (previous results were made with other settings: not reused)")
+    cells = planned_cells(settings)
+    t_all = time.perf_counter()
+    say(f"{len(cells)} cells on {results['machine']['device_kind']} ({results['machine']['platform']})")
+    for n, (table, task, method, policy, conds, offsets) in enumerate(cells, 1):
+        key = f"{table}:{task}:{method}:{policy}:{conds}"
+        if key in done:
+            results["cells"].append(done[key])
+            say(f"  [{n}/{len(cells)}] {key}: done earlier, kept")
+            continue
+        t0 = time.perf_counter()
+        say(f"[{n}/{len(cells)}] {key} ({time.perf_counter() - t_all:.0f} s so far)")
+        results["cells"] += run_cell(table, task, method, policy, settings, offsets, conds, progress)
+        results["cells"][-1]["cell_wall_s"] = time.perf_counter() - t0
+        results["cells"][-1]["machine"] = results["machine"]["device_kind"]
+        if on_cell:
+            on_cell(results)
+    results["total_s"] = time.perf_counter() - t_all
+    return results
+
+
+# ------------------------------------------------------------------------------ tables
+
+
+def _fmt_rate(e: dict | None) -> str:
+    if e is None:
+        return "not run"
+    lo, hi = e["ci95"]
+    return f"{100 * e['success_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] ({e['successes']}/{e['trials']})"
+
+
+def _fmt_iters(v: Sequence[int | None], budget: int) -> str:
+    return "/".join("-" if x is None else str(x) for x in v) if v else "-"
+
+
+def _find(results: dict, table: str, task: str, method: str, policy: str | None = None, conditions: int = 1):
+    for c in results["cells"]:
+        if (c["table"], c["task"], c["method"], c["conditions"]) == (table, task, method, conditions) and (
+                policy is None or c["policy"] == policy):
+            return c
+    return None
+
+
+def results_markdown(results: dict, title: str | None = None) -> str:
+    """Markdown tables of one results dict (Table I, Table II, beyond), paper numbers side by side."""
+    st, mach = results["settings"], results["machine"]
+    lines = []
+    if title:
+        lines += [f"### {title}", ""]
+    lines += [f"Machine: {mach['device_kind']} ({mach['platform']}, {mach['devices']} device(s), "
+              f"{mach['host_cpus']} host CPUs), JAX {mach['jax']}; started {results.get('started', '?')}; "
+              f"total {results.get('total_s', float('nan')):.0f} s.",
+              f"Settings: {st['seeds']} seeds x {st['trials']} mean-action trials per cell, <= {st['iterations']} "
+              f"iterations x {st['rollouts']} rollouts; convergence = 100% sample success and < "
+              f"{100 * st['rel_cost_tol']:g}% cost change over {st['window']} iterations. Rates are pooled over "
+              "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
+    tasks = list(TABLE1_TASKS) + [t for t in st["tasks"] if t not in TABLE1_TASKS]
+    lines += ["**Table I** (success rate [95% CI] (successes/trials); paper: real robot, 5 trials)", "",
+              "| method | " + " | ".join(f"task {i + 1} `{t}`" if t in TABLE1_TASKS else f"`{t}` (test system)"
+                                   for i, t in enumerate(tasks)) + " |",
+              "|---|" + "---|" * len(tasks)]
+    for m in TABLE1_METHODS:
+        row = []
+        for i, t in enumerate(tasks):
+            c = _find(results, "table1", t, m)
+            paper = "%d/%d" % PAPER_TABLE1[m][i] if t in TABLE1_TASKS else "-"
+            if c is None:
+                reason = "not in this run's settings" if (t not in st["tasks"] or m not in st["methods"]) else "not run (cut off)"
+                row.append(f"not run ({reason}); paper {paper}")
+            else:
+                e = c["eval"]["0"]
+                seeds = ", ".join(f"{100 * r:.0f}" for r in e["seed_rates"])
+                row.append(f"{_fmt_rate(e)}; seeds {seeds}%; paper {paper}")
+        lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(row) + " |")
+    lines += ["", "Iterations to first successful training sample / to convergence, per seed ('-': not reached "
+              f"within {st['iterations']}), training wall time (incl. compile) and evaluation time:", "",
+              "| method | task | first success | convergence | train s | eval s | cell s |", "|---|---|---|---|---|---|---|"]
+    for m in TABLE1_METHODS:
+        for t in tasks:
+            c = _find(results, "table1", t, m)
+            if c is None:
+                continue
+            if m == "kinematic":
+                lines.append(f"| {m} | {t} | (nothing learned) | - | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
+                             f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
+                continue
+            lines.append(f"| {m} | {t} | {_fmt_iters(c['first_success'], st['iterations'])} | "
+                         f"{_fmt_iters(c['converged'], st['iterations'])} | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
+                         f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
+    offs = st["offsets"]
+    lines += ["", f"**Table II** (task `{st['table2_task']}`, trained with the base fixed, base moved in a random "
+              "horizontal direction; the controller is not told)", "",
+              "| policy | " + " | ".join(f"{o * 100:g} cm" for o in offs) + " | first success | convergence | cell s |",
+              "|---|" + "---|" * (len(offs) + 3)]
+    for p in TABLE2_POLICIES:
+        c = _find(results, "table2", st["table2_task"], "opspace", p)
+        paper = PAPER_TABLE2[p]
+        cells = []
+        for j, o in enumerate(offs):
+            pp = "%d/%d" % paper[j] if j < len(paper) and abs(o - PAPER_TABLE2_OFFSETS[j]) < 1e-9 else "-"
+            e = None if c is None else c["eval"].get(f"{o:g}")
+            cells.append(("not run" + ("" if st["table2"] else " (table2 off in these settings)") if e is None
+                          else _fmt_rate(e)) + f"; paper {pp}")
+        tail = ("- | - | -" if c is None else f"{_fmt_iters(c['first_success'], 0)} | {_fmt_iters(c['converged'], 0)} | "
+                f"{c.get('cell_wall_s', c['wall_s']):.1f}")
+        lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(cells) + f" | {tail} |")
+    boffs = tuple(dict.fromkeys((0.0,) + tuple(offs) + tuple(st["beyond_offsets"])))
+    lines += ["", f"**Beyond the paper**: task `{st['table2_task']}`, trained on {st['beyond_conditions']} base "
+              "positions at once (nominal + a 2 cm circle)", "",
+              "| policy | " + " | ".join(f"{o * 100:g} cm" for o in boffs) + " | cell s |", "|---|" + "---|" * (len(boffs) + 1)]
+    for p in ("lg", "nn"):
+        c = _find(results, "beyond", st["table2_task"], "opspace", p, st["beyond_conditions"])
+        if c is None:
+            lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(
+                "not run" + ("" if st["beyond"] else " (beyond off in these settings)") for _ in boffs) + " | - |")
+            continue
+        lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(_fmt_rate(c["eval"].get(f"{o:g}")) for o in boffs)
+                     + f" | {c.get('cell_wall_s', c['wall_s']):.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(results: dict, out: str | os.PathLike) -> tuple[Path, Path]:
+    """Write ``out/results.json`` and ``out/results.md`` (atomic JSON)."""
+    from vicjax.run import to_jsonable, write_json_atomic
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    js = out / "results.json"
+    write_json_atomic(js, to_jsonable(results))
+    md = out / "results.md"
+    md.write_text(results_markdown(results))
+    return js, md
+
+
+def load_results(path: str | os.PathLike) -> dict:
+    """Read a ``results.json`` written by ``write_results``."""
+    with open(path) as f:
+        res = json.load(f)
+    if res.get("format") != RESULTS_FORMAT:
+        raise ValueError(f"{path}: not a vicjax experiments results file (format {res.get('format')!r})")
+    return res
+
+
+def results_document(sections: Sequence[tuple[str, dict | None, str]], discussion: str) -> str:
+    """The text of ``benchmarks/RESULTS.md``: each ``(title, results or None, note)`` section, then ``discussion``."""
+    lines = ["# Table I and Table II in simulation", "",
+             "Generated by `python benchmarks/experiments.py --results-md benchmarks/RESULTS.md --from ...` from the "
+             "runs' `results.json` (do not edit the tables by hand; the discussion comes from "
+             "`benchmarks/results_discussion.md`).", ""]
+    for title, res, note in sections:
+        lines += [f"## {title}", ""]
+        if note:
+            lines += [note, ""]
+        lines.append(results_markdown(res) if res is not None else "not run.\n")
+    lines += ["## Discussion", "", discussion.strip(), ""]
+    return "\n".join(lines)
+
+
+__all__ = ["FULL", "PAPER_TABLE1", "PAPER_TABLE2", "REDUCED", "Settings", "TABLE1_METHODS", "TABLE1_TASKS",
+           "TABLE2_POLICIES", "cell_id", "convergence", "load_results", "machine", "make_evaluator",
+           "moved_condition", "planned_cells", "pooled", "results_document", "results_markdown", "run_cell",
+           "run_experiments", "train_seeds", "write_results"]
