@@ -335,6 +335,13 @@ def eval_main(argv: list[str] | None = None) -> None:
         _fail("vicjax-eval", ValueError(f"--trials must be >= 1, got {args.trials}"))
     if args.base_offset < 0:
         _fail("vicjax-eval", ValueError(f"--base-offset must be >= 0 metres (use --direction), got {args.base_offset}"))
+    if args.video:
+        from vicjax import render
+
+        try:
+            render.select_gl_backend()  # before anything imports mujoco
+        except render.RenderError as e:
+            _fail("vicjax-eval", e)
     run, job, state, step = _load("vicjax-eval", args.dir)
     from vicjax import run as R
 
