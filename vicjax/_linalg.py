@@ -5,6 +5,8 @@ All functions are pure, jit/vmap friendly and batch over leading axes.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -102,3 +104,21 @@ def robust_cholesky(s: jax.Array) -> tuple[jax.Array, jax.Array]:
         return _pick(ok0, c0, _pick(ok1, c1, c2)), _pick(ok0, a0, _pick(ok1, a1, a2))
 
     return jax.lax.cond(jnp.all(ok0), lambda _: (c0, a0), level2, None)
+
+
+def full_precision(fn):
+    """Trace ``fn`` with ``jax.default_matmul_precision("highest")``.
+
+    On NVIDIA GPUs JAX's default float32 matmul precision is TF32 (10-bit mantissa),
+    which broke the float32 dynamics fit on an H100 (relative error 0.8 in ``Fm`` vs
+    the float64 reference, measured). Regression and Riccati recursions need full
+    float32 products; on the CPU this changes nothing. The context is applied at trace
+    time, so it holds inside an enclosing ``jax.jit``.
+    """
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapped

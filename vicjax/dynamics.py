@@ -86,7 +86,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vicjax._checks import check_finite, check_shape
-from vicjax._linalg import robust_cholesky, symmetrise
+from vicjax._linalg import full_precision, robust_cholesky, symmetrise
 from vicjax.gmm import GMM, _log_joint, gmm_unfitted, gmm_refit_core
 from vicjax.types import LinearGaussianDynamics
 
@@ -137,6 +137,7 @@ def _joint_stats(y: jax.Array) -> tuple[jax.Array, jax.Array]:
     return mean, symmetrise(emp)
 
 
+@full_precision
 def conditional_gaussian_core(
     inputs: jax.Array,
     outputs: jax.Array,
@@ -412,6 +413,7 @@ def dynamics_prior_init(
     )
 
 
+@full_precision
 def update_prior_core(
     prior: DynamicsPrior,
     buffer: TransitionBuffer,
@@ -497,6 +499,7 @@ def update_prior(
     )
 
 
+@full_precision
 def niw_prior_from_gmm(gmm: GMM, points: jax.Array, strength: float | jax.Array = 1.0) -> NIWPrior:
     """The reference's per-step NIW prior from a GMM, evaluated at each step's samples.
 
@@ -532,6 +535,7 @@ def niw_prior_from_gmm(gmm: GMM, points: jax.Array, strength: float | jax.Array 
     return NIWPrior(mu0, phi * m[:, None, None], m, n0)
 
 
+@full_precision
 def dynamics_niw_prior(prior: DynamicsPrior, x: jax.Array, u: jax.Array) -> NIWPrior:
     """Per-step NIW prior for the dynamics fit of ``x [N, T, dX]``, ``u [N, T, dU]``.
 
@@ -547,6 +551,7 @@ def dynamics_niw_prior(prior: DynamicsPrior, x: jax.Array, u: jax.Array) -> NIWP
     return NIWPrior(niw.mu0, niw.Phi * on, niw.m * on, niw.n0 * on)
 
 
+@full_precision
 def fit_dynamics_core(
     x: jax.Array,
     u: jax.Array,

@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vicjax._checks import check_finite, check_shape
-from vicjax._linalg import robust_cholesky, symmetrise
+from vicjax._linalg import full_precision, robust_cholesky, symmetrise
 
 
 class GMM(NamedTuple):
@@ -167,11 +167,13 @@ def _check_gmm_data(gmm: GMM, y, name: str = "data") -> None:
 
 
 @jax.jit
+@full_precision
 def _log_likelihood(gmm: GMM, y: jax.Array) -> jax.Array:
     return jax.nn.logsumexp(_log_joint(gmm, y), axis=1)
 
 
 @jax.jit
+@full_precision
 def _responsibilities(gmm: GMM, y: jax.Array) -> jax.Array:
     lj = _log_joint(gmm, y)
     return jnp.exp(lj - jax.nn.logsumexp(lj, axis=1, keepdims=True))
@@ -205,6 +207,7 @@ def gmm_responsibilities(gmm: GMM, data: jax.Array) -> jax.Array:
     return _responsibilities(gmm, data)
 
 
+@full_precision
 def gmm_mixture_moments(gmm: GMM, data: jax.Array, weights: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """Moments of the mixture re-weighted by the mean responsibilities of ``data``.
 
@@ -359,6 +362,7 @@ def _centred(data, weights):
     return w, centre, y
 
 
+@full_precision
 def gmm_refit_core(
     data: jax.Array,
     previous: GMM,
@@ -397,6 +401,7 @@ def gmm_refit_core(
     return _shift(gmm, centre)._replace(n_points=jnp.sum(w)), info
 
 
+@full_precision
 def gmm_fit_core(
     data: jax.Array,
     init: GMM | int,
