@@ -64,11 +64,14 @@ def test_planned_grid_of_full_and_reduced_settings():
     t1 = [c for c in cells if c[0] == "table1"]
     assert len(t1) == 20 and {(c[1], c[2]) for c in t1} == {(t, m) for t in E.TABLE1_TASKS for m in E.TABLE1_METHODS}
     assert all(c[3] == "lg" for c in t1)  # Table I rows are iLQG (local controller) rows
+    assert all(c[6] == (c[3],) for c in t1)
     t2 = [c for c in cells if c[0] == "table2"]
-    assert [c[3] for c in t2] == ["lg", "nn", "nn-ft-first"]
-    assert all(c[1] == "gear" and c[2] == "opspace" and c[4] == 1 and c[5] == (0.01, 0.02, 0.05) for c in t2)
+    # the iLQG row is the local controller the network was trained with: one nn run, two rows
+    assert [(c[3], c[6]) for c in t2] == [("nn", ("nn", "lg")), ("nn-ft-first", ("nn-ft-first",))]
+    assert all(c[1] == "gear" and c[2] == "opspace" and c[4] == 1 and c[5] == (0.0, 0.01, 0.02, 0.05) for c in t2)
     beyond = [c for c in cells if c[0] == "beyond"]
-    assert len(beyond) == 2 and all(c[4] == 5 and 0.05 in c[5] and 0.10 in c[5] for c in beyond)
+    assert len(beyond) == 1 and beyond[0][4] == 5 and beyond[0][6] == ("nn", "lg")
+    assert beyond[0][5] == (0.0, 0.01, 0.02, 0.05, 0.1)
     assert E.FULL.seeds >= 3 and E.FULL.trials >= 100 and E.FULL.iterations == 10 and E.FULL.rollouts == 4
     red = E.planned_cells(E.REDUCED)
     assert [(c[1], c[2]) for c in red] == [("peg", "kinematic"), ("peg", "opspace")]

@@ -392,16 +392,29 @@ def cell_id(rec: dict) -> str:
 
 
 def planned_cells(settings: Settings) -> list[tuple]:
-    """``(table, task, method, policy, conditions, offsets)`` of every cell ``settings`` runs, in order."""
-    cells = [("table1", t, m, "lg" if m == "kinematic" else settings.table1_policy, 1, (0.0,))
+    """Every training run ``settings`` makes, in order.
+
+    Returns:
+      ``(table, task, method, train_policy, conditions, offsets, eval_policies)`` tuples.
+      Table II's iLQG row is, as in the paper, the local controller the network was trained
+      with: the ``nn`` run is evaluated as ``nn`` and as ``lg`` (one training run, two rows).
+    """
+    cells = [("table1", t, m, "lg" if m == "kinematic" else settings.table1_policy, 1, (0.0,),
+              ("lg" if m == "kinematic" else settings.table1_policy,))
              for t in settings.tasks for m in settings.methods]
+    offs2 = tuple(dict.fromkeys((0.0,) + tuple(settings.offsets)))
     if settings.table2:
-        cells += [("table2", settings.table2_task, "opspace", p, 1, settings.offsets) for p in settings.table2_policies]
+        pols = settings.table2_policies
+        if "nn" in pols:
+            cells.append(("table2", settings.table2_task, "opspace", "nn", 1, offs2,
+                          tuple(p for p in ("nn", "lg") if p in pols)))
+        elif "lg" in pols:
+            cells.append(("table2", settings.table2_task, "opspace", "lg", 1, offs2, ("lg",)))
+        if "nn-ft-first" in pols:
+            cells.append(("table2", settings.table2_task, "opspace", "nn-ft-first", 1, offs2, ("nn-ft-first",)))
     if settings.beyond:
-        offs = (0.0,) + tuple(settings.offsets) + tuple(settings.beyond_offsets)
-        offs = tuple(dict.fromkeys(offs))
-        cells += [("beyond", settings.table2_task, "opspace", p, settings.beyond_conditions, offs)
-                  for p in ("lg", "nn")]
+        offs = tuple(dict.fromkeys(offs2 + tuple(settings.beyond_offsets)))
+        cells.append(("beyond", settings.table2_task, "opspace", "nn", settings.beyond_conditions, offs, ("nn", "lg")))
     return cells
 
 
@@ -422,26 +435,29 @@ def run_experiments(settings: Settings, progress: Callable[[str], None] | None =
     settings_d = dataclasses.asdict(settings)
     results = {"format": RESULTS_FORMAT, "settings": settings_d, "machine": machine(),
                "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "cells": []}
-    done = {}
+    done: dict[str, list] = {}
     if previous and previous.get("settings") == json.loads(json.dumps(settings_d)):
-        done = {cell_id(c): c for c in previous.get("cells", [])}
+        for c in previous.get("cells", []):
+            done.setdefault(c.get("group", cell_id(c)), []).append(c)
         results["started"] = previous.get("started", results["started"])
     elif previous:
         say("  (previous results were made with other settings: not reused)")
     cells = planned_cells(settings)
     t_all = time.perf_counter()
     say(f"{len(cells)} cells on {results['machine']['device_kind']} ({results['machine']['platform']})")
-    for n, (table, task, method, policy, conds, offsets) in enumerate(cells, 1):
+    for n, (table, task, method, policy, conds, offsets, evals) in enumerate(cells, 1):
         key = f"{table}:{task}:{method}:{policy}:{conds}"
         if key in done:
-            results["cells"].append(done[key])
+            results["cells"] += done[key]
             say(f"  [{n}/{len(cells)}] {key}: done earlier, kept")
             continue
         t0 = time.perf_counter()
         say(f"[{n}/{len(cells)}] {key} ({time.perf_counter() - t_all:.0f} s so far)")
-        results["cells"] += run_cell(table, task, method, policy, settings, offsets, conds, progress)
-        results["cells"][-1]["cell_wall_s"] = time.perf_counter() - t0
-        results["cells"][-1]["machine"] = results["machine"]["device_kind"]
+        recs = run_cell(table, task, method, policy, settings, offsets, conds, progress, list(evals))
+        for r in recs:
+            r.update(group=key, train_policy=policy, cell_wall_s=time.perf_counter() - t0,
+                     machine=results["machine"]["device_kind"])
+        results["cells"] += recs
         if on_cell:
             on_cell(results)
     results["total_s"] = time.perf_counter() - t_all
@@ -516,9 +532,9 @@ def results_markdown(results: dict, title: str | None = None) -> str:
             lines.append(f"| {m} | {t} | {_fmt_iters(c['first_success'], st['iterations'])} | "
                          f"{_fmt_iters(c['converged'], st['iterations'])} | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
                          f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
-    offs = st["offsets"]
+    offs = tuple(dict.fromkeys((0.0,) + tuple(st["offsets"])))
     lines += ["", f"**Table II** (task `{st['table2_task']}`, trained with the base fixed, base moved in a random "
-              "horizontal direction; the controller is not told)", "",
+              "horizontal direction; the controller is not told; 0 cm = the trained position; the iLQG row is the local controller the network was trained with)", "",
               "| policy | " + " | ".join(f"{o * 100:g} cm" for o in offs) + " | first success | convergence | cell s |",
               "|---|" + "---|" * (len(offs) + 3)]
     for p in TABLE2_POLICIES:
@@ -526,14 +542,14 @@ def results_markdown(results: dict, title: str | None = None) -> str:
         paper = PAPER_TABLE2[p]
         cells = []
         for j, o in enumerate(offs):
-            pp = "%d/%d" % paper[j] if j < len(paper) and abs(o - PAPER_TABLE2_OFFSETS[j]) < 1e-9 else "-"
+            pp = ("%d/%d" % paper[PAPER_TABLE2_OFFSETS.index(o)]) if o in PAPER_TABLE2_OFFSETS else "-"
             e = None if c is None else c["eval"].get(f"{o:g}")
             cells.append(("not run" + ("" if st["table2"] else " (table2 off in these settings)") if e is None
                           else _fmt_rate(e)) + f"; paper {pp}")
         tail = ("- | - | -" if c is None else f"{_fmt_iters(c['first_success'], 0)} | {_fmt_iters(c['converged'], 0)} | "
                 f"{c.get('cell_wall_s', c['wall_s']):.1f}")
         lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(cells) + f" | {tail} |")
-    boffs = tuple(dict.fromkeys((0.0,) + tuple(offs) + tuple(st["beyond_offsets"])))
+    boffs = tuple(dict.fromkeys(tuple(offs) + tuple(st["beyond_offsets"])))
     lines += ["", f"**Beyond the paper**: task `{st['table2_task']}`, trained on {st['beyond_conditions']} base "
               "positions at once (nominal + a 2 cm circle)", "",
               "| policy | " + " | ".join(f"{o * 100:g} cm" for o in boffs) + " | cell s |", "|---|" + "---|" * (len(boffs) + 1)]
