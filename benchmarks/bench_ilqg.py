@@ -15,8 +15,11 @@ Measured:
 3. The C-step: :func:`vicjax.ilqg.update` (batched candidates per round) vs the
    reference's sequential bisection :func:`vicjax.ilqg.update_bisection`: passes,
    sequential rounds and wall time, cold (eta_init = 1) and warm started.
+4. (GPU, or ``--all``) the C-step vmapped over 64 problems.
 
-Timings: median over repeated calls after ``block_until_ready``, compilation excluded
+``--all`` adds the slower variants (unroll 2/4/10/100, M=8); on a GPU the unroll 2/4/10
+variants run by default. Timings: median over interleaved (round-robin) calls after
+``block_until_ready``, compilation excluded
 (reported separately, from ``jit(...).lower(...).compile()``). The functions are timed as
 users call them in a hot loop: under ``jax.jit`` (argument validation happens at trace
 time only).
@@ -169,6 +172,29 @@ def variants(dtype, everything, quick, on_gpu, dU=6):
     return out
 
 
+def cstep_batch(res, tree, Bc, dU, kl_step, on_gpu, min_time):
+    """Table 4: the C-step vmapped over a batch of problems, reference bisection vs update."""
+    tb = batch_of(tree, Bc, jax.random.key(1))
+    kb = jnp.full((Bc,), kl_step, jnp.float32)
+    eb = jnp.ones((Bc,), jnp.float32)
+    print(f"## C-step for a batch of {Bc} problems (vmap), dU={dU}, float32, cold start\n")
+    print("| search | B | max rounds | time (ms) | per problem (ms) | compile (s) |")
+    print("|---|---|---|---|---|---|")
+    for name, fn in (
+        ("bisection (reference)", lambda d, c, r, k, e: ilqg.update_bisection(d, c, r, k, e)),
+        (f"update M={ilqg.default_num_candidates()} (default)", lambda d, c, r, k, e: ilqg.update_with_info(d, c, r, k, e)),
+    ):
+        f, t_c = compiled(jax.vmap(fn), *tb, kb, eb)
+        _, info = f(*tb, kb, eb)
+        t = round_robin({name: lambda f=f: jax.block_until_ready(f(*tb, kb, eb))},
+                        min_time=min_time if on_gpu else 0.0, min_reps=2)[name]
+        row = dict(search=name, B=Bc, max_rounds=int(jnp.max(info.rounds)), all_converged=bool(jnp.all(info.converged)),
+                   time_s=t, compile_s=t_c)
+        res.setdefault("cstep_batch", []).append(row)
+        print(f"| {name} | {Bc} | {row['max_rounds']} | {t * 1e3:.2f} | {t / Bc * 1e3:.3f} | {t_c:.2f} |")
+    print()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (T=20, dX=8), a few seconds")
@@ -279,7 +305,12 @@ def main(argv=None):
     print(f"## C-step (eta search), dU={dU}, float32, kl_step = 0.2 T = {kl_step:g}, tolerance 10%\n")
     print("| search | start | passes | sequential rounds | KL / target | time (ms) | compile (s) |")
     print("|---|---|---|---|---|---|---|")
-    Ms = (1, 4, 8, 32) if args.all else ((4,) if args.quick else (1, 4, 32))
+    if args.all:
+        Ms = (1, 4, 8, 32)
+    elif args.quick:
+        Ms = (ilqg.default_num_candidates(),)
+    else:
+        Ms = (1, 4, 32) if on_gpu else (1, 4)
     searches = [("bisection (reference)", None)] + [(f"update M={m}", m) for m in Ms]
     d, c, r = tree
     kls = jnp.asarray(kl_step, jnp.float32)
@@ -308,26 +339,12 @@ def main(argv=None):
               f"| {row['time_s'] * 1e3:.2f} | {row['compile_s']:.2f} |")
     print()
 
-    # 4. batched C-step -------------------------------------------------------------
+    # 4. batched C-step (GPU or --all: on the CPU its compile alone takes ~10 s) ----
     Bc = 8 if args.quick else 64
-    tb = batch_of(tree, Bc, jax.random.key(1))
-    kb = jnp.full((Bc,), kl_step, jnp.float32)
-    eb = jnp.ones((Bc,), jnp.float32)
-    print(f"## C-step for a batch of {Bc} problems (vmap), dU={dU}, float32, cold start\n")
-    print("| search | B | max rounds | time (ms) | per problem (ms) | compile (s) |")
-    print("|---|---|---|---|---|---|")
-    for name, fn in (
-        ("bisection (reference)", lambda d, c, r, k, e: ilqg.update_bisection(d, c, r, k, e)),
-        (f"update M={ilqg.default_num_candidates()} (default)", lambda d, c, r, k, e: ilqg.update_with_info(d, c, r, k, e)),
-    ):
-        f, t_c = compiled(jax.vmap(fn), *tb, kb, eb)
-        _, info = f(*tb, kb, eb)
-        t = round_robin({name: lambda f=f: jax.block_until_ready(f(*tb, kb, eb))},
-                        min_time=0.0 if not on_gpu else min_time, min_reps=2)[name]
-        row = dict(search=name, B=Bc, max_rounds=int(jnp.max(info.rounds)), all_converged=bool(jnp.all(info.converged)),
-                   time_s=t, compile_s=t_c)
-        res.setdefault("cstep_batch", []).append(row)
-        print(f"| {name} | {Bc} | {row['max_rounds']} | {t * 1e3:.2f} | {t / Bc * 1e3:.3f} | {t_c:.2f} |")
+    if not (on_gpu or args.all):
+        Bc = 0
+    if Bc:
+        cstep_batch(res, tree, Bc, dU, kl_step, on_gpu, min_time)
     print()
     print(f"auto backward method here: {res['auto_method']}; update's default candidates per round: "
           f"{ilqg.default_num_candidates()}")

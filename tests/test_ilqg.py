@@ -297,6 +297,21 @@ def test_update_float32_and_vmap():
     assert bool(jnp.all(ok_v))
 
 
+def test_auto_method_batched_and_differentiable(x64, problems64):
+    dyn, cost, ref = to_jax(problems64[0], np.float64)
+    etas = jnp.array([0.3, 3.0])
+    # only eta batched: the custom_vmap rule broadcasts the shared problem
+    pol_v, ok_v = jax.vmap(ilqg.backward_pass, in_axes=(None, None, None, 0))(dyn, cost, ref, etas)
+    assert bool(jnp.all(ok_v))
+    for i in range(2):
+        assert rel_err(pol_v.K[i], ilqg.backward_pass(dyn, cost, ref, etas[i], method="scan")[0].K) <= 1e-12
+    # autodiff goes through the one-problem variant: d sum(k) / d eta by central differences
+    f = lambda e: jnp.sum(ilqg.backward_pass(dyn, cost, ref, e)[0].k)  # noqa: E731
+    h = 1e-5
+    fd = (f(1.0 + h) - f(1.0 - h)) / (2 * h)
+    assert float(jax.grad(f)(1.0)) == pytest.approx(float(fd), rel=1e-6)
+
+
 def test_backward_pass_does_not_recompile_per_eta(x64, problems64):
     dyn, cost, ref = to_jax(problems64[0], np.float64)
     ilqg.backward_pass(dyn, cost, ref, 0.5)

@@ -58,7 +58,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
+from jax import custom_batching, lax
 from jax.scipy.linalg import cho_solve
 
 from vicjax._checks import check_finite, check_shape
@@ -355,23 +355,27 @@ METHODS = ("auto", "scan", "unrolled", "homogeneous", "fused")
 _MAX_FUSED_DU = 7
 
 
-def default_backward_method(dU: int, backend: str | None = None) -> tuple[str, int]:
+def default_backward_method(dU: int, backend: str | None = None, batched: bool = False) -> tuple[str, int]:
     """The backward-pass variant :func:`backward_pass` uses for ``method="auto"``.
 
-    ``"fused"`` (homogeneous coordinates, unrolled element-wise Cholesky) for
-    ``dU <= 7``, ``"homogeneous"`` (library Cholesky) otherwise, scan unroll 1: the
-    fastest measured on the CPU for one problem and for batches (``benchmarks/README.md``;
-    on a GPU it also avoids a solver-library call per step).
+    One problem: ``"fused"`` (homogeneous coordinates, unrolled element-wise Cholesky)
+    for ``dU <= 7``, ``"homogeneous"`` otherwise. Under ``jax.vmap`` on the CPU:
+    ``"scan"`` (XLA:CPU runs the library calls batched well, while the element-wise
+    Cholesky reads strided batch vectors: measured ~2x faster at B = 16..1024). Scan
+    unroll 1. From the measurements in ``benchmarks/README.md``; GPU choices pending
+    GPU measurements (the fused form avoids a solver-library call per step).
 
     Args:
       dU: action size.
-      backend: ``jax.default_backend()`` when ``None`` (reserved: the choice is the
-        same on every backend measured so far).
+      backend: ``jax.default_backend()`` when ``None``.
+      batched: the pass runs under ``jax.vmap`` (many problems at once).
 
     Returns:
       ``(method, unroll)``.
     """
-    del backend
+    backend = jax.default_backend() if backend is None else backend
+    if batched and backend == "cpu":
+        return "scan", 1
     if dU > _MAX_FUSED_DU:
         return "homogeneous", 1
     return "fused", 1
@@ -381,14 +385,50 @@ def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
     """Unvalidated backward pass; see :func:`backward_pass`."""
     dU = ref_policy.K.shape[-2]
     if method == "auto":
-        method, auto_unroll = default_backward_method(dU)
-        unroll = auto_unroll if unroll is None else unroll
+        return _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll)
     unroll = 1 if unroll is None else unroll
     if method in ("unrolled", "fused") and dU > _MAX_FUSED_DU:
         method = {"unrolled": "scan", "fused": "homogeneous"}[method]
     if method in ("homogeneous", "fused"):
         return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, method == "fused")
     return _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
+
+
+def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll):
+    """``method="auto"``: :func:`default_backward_method`, and under ``jax.vmap``
+    :func:`default_backward_method` with ``batched=True`` (a ``custom_vmap`` rule, so a
+    batch of problems takes the variant that is fastest batched on this backend)."""
+    dU = ref_policy.K.shape[-2]
+    dt = _dtype(cost.Cm)
+
+    @custom_batching.custom_vmap
+    def run(dynamics, cost, ref_policy, eta, omega):
+        method, auto_unroll = default_backward_method(dU)
+        return _backward(dynamics, cost, ref_policy, eta, omega, method, auto_unroll if unroll is None else unroll)
+
+    @run.def_vmap
+    def run_batched(axis_size, in_batched, dynamics, cost, ref_policy, eta, omega):
+        method, auto_unroll = default_backward_method(dU, batched=True)
+        u = auto_unroll if unroll is None else unroll
+        args = (dynamics, cost, ref_policy, eta, omega)
+        args = jax.tree.map(
+            lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), args, tuple(in_batched)
+        )
+        out = jax.vmap(lambda *a: _backward(*a, method, u))(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    # custom_vmap has no autodiff rule: differentiate through the one-problem variant.
+    @jax.custom_jvp
+    def run_differentiable(dynamics, cost, ref_policy, eta, omega):
+        return run(dynamics, cost, ref_policy, eta, omega)
+
+    @run_differentiable.defjvp
+    def _jvp(primals, tangents):
+        method, auto_unroll = default_backward_method(dU)
+        u = auto_unroll if unroll is None else unroll
+        return jax.jvp(lambda *a: _backward(*a, method, u), primals, tangents)
+
+    return run_differentiable(dynamics, cost, ref_policy, jnp.asarray(eta, dt), jnp.asarray(omega, dt))
 
 
 def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll):
