@@ -46,12 +46,12 @@ def _true_quadratic_cost(env, cost_cfg):
         return np.asarray(qc.Cm), np.asarray(qc.cv), np.asarray(cc)
 
 
-def lqr_reference(env, cost_cfg):
+def lqr_reference(env, cost_cfg, cond=None):
     """Finite-horizon LQR of the true system (float64): gains and an exact expected-cost evaluator."""
     A, B, W = env.linear_model()
     C, c, cc = _true_quadratic_cost(env, cost_cfg)
     dX, dU = env.dX, env.dU
-    x0 = np.asarray(env.x0_mean(env.default_condition()), np.float64)
+    x0 = np.asarray(env.x0_mean(env.default_condition() if cond is None else cond), np.float64)
     S0 = env.x0_cov()
     F = np.hstack([A, B])
     Vxx, vx = np.zeros((dX, dX)), np.zeros(dX)
@@ -260,15 +260,18 @@ def test_vmap_over_seeds_matches_single_runs(mdgps_run):
     assert np.asarray(batch.iteration).tolist() == [3, 3]
 
 
-def test_traj_opt_variant_reaches_lqr_optimum():
-    """iLQG alone (no network), through the same train step."""
+def test_traj_opt_variant_with_two_conditions_reaches_lqr_optimum():
+    """iLQG alone (no network), through the same train step, two initial conditions at once (vmap)."""
     cfg = MDGPSConfig(algorithm="traj_opt", **BASE)
-    init, step = make_train(cfg, ENV)
+    conds = jnp.array([[0.3, -0.2, 0.25], [-0.25, 0.3, 0.1]], jnp.float32)
+    init, step = make_train(cfg, ENV, conditions=conds)
     state = init(jax.random.key(0))
     for i in range(6):
         state, m = step(state, jax.random.key(i))
     assert state.policy is None and np.isnan(float(m["policy_loss"]))
-    K_opt, k_opt, expected_cost = lqr_reference(ENV, QUAD_COST)
-    opt = expected_cost(K_opt, k_opt)
-    lg_cost = expected_cost(np.asarray(state.local.K[0], np.float64), np.asarray(state.local.k[0], np.float64))
-    assert lg_cost <= 1.03 * opt, (lg_cost, opt)
+    assert m["kl_cond"].shape == (2,) and m["cost_samples"].shape == (8,)
+    for c in range(2):
+        K_opt, k_opt, expected_cost = lqr_reference(ENV, QUAD_COST, conds[c])
+        opt = expected_cost(K_opt, k_opt)
+        lg_cost = expected_cost(np.asarray(state.local.K[c], np.float64), np.asarray(state.local.k[c], np.float64))
+        assert lg_cost <= 1.03 * opt, (c, lg_cost, opt)
