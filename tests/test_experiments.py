@@ -14,6 +14,9 @@ import json
 import math
 import statistics
 from types import SimpleNamespace
+from typing import NamedTuple
+
+import jax
 
 import jax.numpy as jnp
 import numpy as np
@@ -92,6 +95,31 @@ def test_moved_condition_moves_only_the_plate():
     np.testing.assert_allclose(moved.plate_offset, [0.03, -0.04, 0.0], rtol=1e-6)
     for f in ("q0", "q_star", "points_target"):  # the controller is not told where the base went
         np.testing.assert_array_equal(getattr(moved, f), getattr(nominal, f))
+
+
+class _FakeState(NamedTuple):
+    conditions: jnp.ndarray  # [S, M, 3]
+
+
+class _FakeEnv:
+    """Success = a coin flip drawn from the trial key (ignores the policy): isolates the key bookkeeping."""
+
+    def rollout(self, policy_fn, params, key, n, cond, noise_scale=1.0):
+        assert n == 1 and noise_scale == 0.0
+        return SimpleNamespace(success=(jax.random.uniform(key, (1,)) < 0.5) & (policy_fn(params) > -1))
+
+
+def test_evaluator_trials_distinct_across_seeds_and_paired_across_policies():
+    S, trials = 4, 40
+    job = SimpleNamespace(config={"task": "linear"}, env=_FakeEnv(),
+                          policy=lambda st, which: ((lambda p: p), jnp.zeros(())))
+    state = _FakeState(jnp.zeros((S, 1, 3)))
+    ev = E.make_evaluator(job, state, "lg", trials)
+    a = ev(0.0, 1000)
+    assert a.shape == (S,) and np.all((0 <= a) & (a <= trials))
+    assert len(set(a.tolist())) > 1  # seeds see different trials (same plan, other outcomes)
+    np.testing.assert_array_equal(E.make_evaluator(job, state, "nn", trials)(0.0, 1000), a)  # paired
+    assert not np.array_equal(ev(0.0, 1001), a)
 
 
 # ------------------------------------------------------------------ the runner end to end (linear test system)

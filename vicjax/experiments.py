@@ -310,8 +310,10 @@ def make_evaluator(job, state, which: str, trials: int):
     """A compiled evaluator of one trained cell: ``evaluate(offset_m, seed) -> [S] successes``.
 
     ``state`` carries a seed axis ``S``. All seeds and trials run in one jitted, vmapped call
-    (compiled once; every offset reuses it). Trial ``j`` of every seed and every policy uses
-    the same key and, with an offset, the same direction (from ``seed``).
+    (compiled once; every offset reuses it). Trial ``j`` of seed ``s`` has its own key and,
+    with an offset, direction (from ``fold_in(key(seed), s)``): distinct across seeds (so the
+    ``S * trials`` pooled trials are distinct trials, also for a plan that ignores the seed),
+    the same for every policy and cell (paired comparisons).
     """
     S = jax.tree.leaves(state)[0].shape[0]
     policy_fn, _ = job.policy(_seed(state, 0), which)
@@ -322,14 +324,18 @@ def make_evaluator(job, state, which: str, trials: int):
     @jax.jit
     def run(p, keys, conds):
         one = lambda pp, k, c: env.rollout(policy_fn, pp, k, 1, c, noise_scale=0.0).success[0]  # noqa: E731
-        return jax.vmap(lambda pp: jax.vmap(lambda k, c: one(pp, k, c))(keys, conds))(p)
+        return jax.vmap(lambda pp, ks, cs: jax.vmap(lambda k, c: one(pp, k, c))(ks, cs))(p, keys, conds)
 
     def evaluate(offset_m: float, seed: int):
-        kdir, ktrial = jax.random.split(jax.random.key(seed))
-        angles = np.asarray(jax.random.uniform(kdir, (trials,), minval=0.0, maxval=2 * math.pi))
-        offs = offset_m * np.stack([np.cos(angles), np.sin(angles), np.zeros(trials)], 1)
-        conds = jax.tree.map(lambda *xs: jnp.stack(xs), *[moved_condition(job, nominal, o) for o in offs])
-        succ = np.asarray(run(params, jax.random.split(ktrial, trials), conds))  # [S, trials]
+        keys, conds = [], []
+        for s in range(S):
+            kdir, ktrial = jax.random.split(jax.random.fold_in(jax.random.key(seed), s))
+            angles = np.asarray(jax.random.uniform(kdir, (trials,), minval=0.0, maxval=2 * math.pi))
+            offs = offset_m * np.stack([np.cos(angles), np.sin(angles), np.zeros(trials)], 1)
+            conds.append(jax.tree.map(lambda *xs: jnp.stack(xs), *[moved_condition(job, nominal, o) for o in offs]))
+            keys.append(jax.random.split(ktrial, trials))
+        conds = jax.tree.map(lambda *xs: jnp.stack(xs), *conds)
+        succ = np.asarray(run(params, jnp.stack(keys), conds))  # [S, trials]
         return succ.sum(1).astype(int)
 
     return evaluate
