@@ -23,10 +23,16 @@ from vicjax import run as R
 JOB = ["--task", "linear", "--policy", "lg", "--iterations", "6", "--seed", "3", "--no-progress", "--no-plots"]
 
 
+# XLA:CPU's multi-threaded Eigen pool can deadlock on 2 cores (two batched LAPACK custom calls
+# each waiting for the other's pool thread; see the report in benchmarks/README.md, "Train
+# step"); single-threaded Eigen costs nothing at this size and keeps the subprocess runs reliable.
+SUBPROCESS_ENV = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()}
+
+
 def _cli(entry: str, args: list[str], **kw) -> subprocess.Popen:
     code = f"from vicjax.cli import {entry}; {entry}()"
     return subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, **kw)
+                            text=True, env=SUBPROCESS_ENV, **kw)
 
 
 def _run(entry: str, args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
@@ -191,14 +197,14 @@ def test_corrupt_checkpoint_is_a_clear_error(reference_run, tmp_path, capsys):
 def test_render_writes_mp4_or_says_why(reference_run, tmp_path):
     from vicjax import render
 
-    env = {**os.environ, "MUJOCO_GL": "no-such-backend"}
+    env = {**SUBPROCESS_ENV, "MUJOCO_GL": "no-such-backend"}
     p = subprocess.run([sys.executable, "-c", "from vicjax.cli import render_main; render_main()", str(reference_run)],
                        env=env, capture_output=True, text=True, timeout=120)
     assert p.returncode == 1 and "no OpenGL backend can render offscreen here" in p.stderr and "apt install" in p.stderr
     if not any(render.probe_gl_backend(b)[0] for b in render.GL_CANDIDATES):
         pytest.skip("no OpenGL backend on this machine (the clear error was checked)")
     out = tmp_path / "roll.mp4"
-    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    env = {k: v for k, v in SUBPROCESS_ENV.items() if k != "MUJOCO_GL"}
     p = subprocess.run([sys.executable, "-c", "from vicjax.cli import render_main; render_main()", str(reference_run),
                         "--output", str(out), "--width", "160", "--height", "120"],
                        env=env, capture_output=True, text=True, timeout=300)
