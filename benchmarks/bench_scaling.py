@@ -127,6 +127,14 @@ def table(rows) -> str:
     return "\n".join(out)
 
 
+def _lapack_deadlock_risk(counts) -> bool:
+    import jaxlib
+
+    version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+    return (jax.devices()[0].platform == "cpu" and max(counts) > 1 and version < (0, 11)
+            and len(os.sched_getaffinity(0)) <= 4)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="smallest sizes (checks that it runs)")
@@ -164,7 +172,11 @@ def main(argv=None):
                 rollout_task=rtask, train_task=a.train_task, counts=counts)
     print(f"# scaling on {info['device_kind']} x{len(devs)} (counts {counts}), jax {jax.__version__}")
     rows = bench_rollouts(make_task(rtask, T), counts, r_total, r_per, a.repeats)
-    if not a.skip_train:
+    if not a.skip_train and _lapack_deadlock_risk(counts):
+        print("# train grid skipped: jaxlib <= 0.10's CPU LAPACK kernels deadlock when several host devices run a "
+              "batched Cholesky at once on <= 4 cores (tests/test_sharding.py); rollouts only")
+        info["train_skipped"] = "jaxlib <= 0.10 CPU LAPACK ParallelBatchMap deadlock with host devices"
+    elif not a.skip_train:
         rows += bench_train(make_task(a.train_task, T), counts, t_seeds, t_per, a.repeats, sgd)
     print(table(rows))
     if a.out:

@@ -23,6 +23,12 @@ What is sharded, and where:
   key batch, split over the seed axis (the form ``vicjax.run.train_loop`` uses for
   ``--seeds``).
 
+Caveat (CPU only): with jaxlib <= 0.10, several host devices
+(``--xla_force_host_platform_device_count``) on a machine with few cores deadlock in
+jaxlib's batched LAPACK kernels (Cholesky splits its batch over the same thread pool the
+device programs run on, and every thread ends up waiting); the train step and MJX call
+Cholesky. GPUs are not affected; jaxlib 0.11.2 removed that code path.
+
 The C-step's batched eta candidates live inside one condition's C-step and are not
 sharded separately (a condition is the unit of work per device).
 

@@ -1,0 +1,151 @@
+"""Run by tests/test_sharding.py in a subprocess with 4 forced host devices.
+
+Computes the same things unsharded and sharded (``vicjax.sharding``) for the same seeds
+and prints one JSON object: for each check the largest difference per output relative to
+``max(1, max |unsharded|)`` (and the device count, the per-device shapes seen). The test holds the tolerances.
+
+    XLA_FLAGS=--xla_force_host_platform_device_count=4 python tests/_sharding_check.py \\
+        [--parts=rollout,seeds,train_lg,train_nn,peg]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+# OpenBLAS' own threads deadlock under XLA:CPU's concurrent LAPACK calls (several host
+# devices run their shards at once): one thread each (as vicjax.cli does).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import vicjax  # XLA flags merged before jax starts
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+vicjax.enable_compilation_cache()
+
+from vicjax import sharding as vs  # noqa: E402
+from vicjax.envs import LinearPointMass  # noqa: E402
+from vicjax.mdgps import MDGPSConfig, init_local_controller, lg_policy_fn, make_train  # noqa: E402
+from vicjax.policy import PolicyConfig  # noqa: E402
+
+
+def maxdiff(a, b) -> dict:
+    """Per leaf: ``max |a - b| / max(1, max |a|)`` (floats; NaN where they differ in NaN-ness) or the count of unequal entries."""
+    out = {}
+    flat_a = jax.tree_util.tree_flatten_with_path(a)[0]
+    flat_b = jax.tree.leaves(b)
+    for (path, x), y in zip(flat_a, flat_b):
+        x, y = np.asarray(x), np.asarray(y)
+        name = jax.tree_util.keystr(path)
+        if x.dtype == bool or np.issubdtype(x.dtype, np.integer):
+            out[name] = float(np.sum(x != y))
+        else:
+            x, y = x.astype(np.float64), y.astype(np.float64)
+            scale = max(1.0, float(np.max(np.abs(x), initial=0.0)))
+            out[name] = float(np.max(np.abs(x - y), initial=0.0)) / scale
+    return out
+
+
+def local_shape(arr) -> list[int]:
+    return list(arr.addressable_shards[0].data.shape)
+
+
+def data_of(state):
+    """A TrainState without its PRNG key (compared separately as key data)."""
+    return state._replace(key=jax.random.key_data(state.key))
+
+
+def _train_pair(init, step, mesh, iters=(1, 2)):
+    """Two iterations unsharded and with the condition axis sharded: (metrics diffs, state diffs, state)."""
+    s = init(jax.random.key(0))
+    ms = []
+    for i in iters:
+        s, m = step(s, jax.random.key(i))
+        ms.append(m)
+    s_init, s_step = vs.shard_train_step(init, step, mesh)
+    q = s_init(jax.random.key(0))
+    ns = []
+    for i in iters:
+        q, n = s_step(q, jax.random.key(i))
+        ns.append(n)
+    return maxdiff(ms, ns), maxdiff(data_of(s), data_of(q)), q
+
+
+SMALL = dict(em_iters=5, buffer_size=4, cstep_max_rounds=6, min_samples_per_cluster=10, max_clusters=4)
+
+
+def main(parts: set[str]) -> dict:
+    res: dict = {"devices": len(jax.devices())}
+    mesh = vs.make_mesh()
+    env = LinearPointMass(T=20, x0_std=0.05)
+    cond = env.default_condition()
+    M = 4
+    conds = jnp.asarray(env.start)[None] + jnp.linspace(-0.1, 0.1, M)[:, None]
+
+    if "rollout" in parts:
+        # 1. rollouts: sample axis sharded
+        lg = init_local_controller(env, cond, env.T, 1.0)
+        N = 8
+        plain = jax.jit(lambda p, k, c: env.rollout(lg_policy_fn, p, k, N, c))(lg, jax.random.key(3), cond)
+        sh = vs.shard_rollout(env, lg_policy_fn, N, mesh)(lg, jax.random.key(3), cond)
+        res["rollout"] = maxdiff(plain, sh)
+        res["rollout_local_shape"] = local_shape(sh.x)
+
+        # 2. rollouts of M conditions (condition axis sharded), one controller per condition
+        lgs = jax.vmap(lambda c: init_local_controller(env, c, env.T, 1.0))(conds)
+        keys = jax.random.split(jax.random.key(4), M)
+        plain = jax.jit(jax.vmap(lambda p, k, c: env.rollout(lg_policy_fn, p, k, 2, c)))(lgs, keys, conds)
+        sh = vs.shard_condition_rollouts(env, lg_policy_fn, 2, mesh, batched_params=True)(lgs, keys, conds)
+        res["cond_rollout"] = maxdiff(plain, sh)
+        res["cond_rollout_local_shape"] = local_shape(sh.x)
+
+    if "seeds" in parts:
+        # 3. seeds vmapped and sharded (iLQG alone: traj_opt), S = 4 seeds, one condition each
+        init_t, step_t = make_train(MDGPSConfig(algorithm="traj_opt", **SMALL), env)
+        S = 4
+        keys0 = jax.random.split(jax.random.key(10), S)
+        keys1 = jax.random.split(jax.random.key(11), S)
+        vs0 = jax.jit(jax.vmap(init_t))(keys0)
+        vs1, vm1 = jax.jit(jax.vmap(step_t))(vs0, keys1)
+        z_init, z_step = vs.shard_seeds(init_t, step_t, mesh)
+        zs1, zm1 = z_step(z_init(keys0), keys1)
+        res["seeds_metrics"] = maxdiff(vm1, zm1)
+        res["seeds_state"] = maxdiff(data_of(vs1), data_of(zs1))
+        res["seeds_local_K_shape"] = local_shape(zs1.local.K)
+
+    if "train_lg" in parts:
+        # 4. train steps, iLQG alone, M = 4 conditions sharded, two iterations
+        init, step = make_train(MDGPSConfig(algorithm="traj_opt", **SMALL), env, conds)
+        res["train_lg_metrics"], res["train_lg_state"], q = _train_pair(init, step, mesh)
+        res["train_lg_local_K_shape"] = local_shape(q.local.K)
+
+    if "train_nn" in parts:
+        # 5. train steps, MDGPS with a network (S-step over all conditions' samples), M = 4 sharded
+        cfg = MDGPSConfig(sgd_steps=30, batch_size=10, policy=PolicyConfig(hidden=(16, 16)), **SMALL)
+        init, step = make_train(cfg, env, conds)
+        res["train_nn_metrics"], res["train_nn_state"], q = _train_pair(init, step, mesh)
+        res["train_nn_local_K_shape"] = local_shape(q.local.K)
+
+    if "peg" in parts:
+        # 6. MJX peg rollouts, a short horizon, sample axis sharded
+        from vicjax.sim.env import make_env
+
+        penv = make_env(task="peg", T=5)
+        pc = penv.default_condition()
+        plg = init_local_controller(penv, pc, penv.T, 1.0)
+        plain = jax.jit(lambda p, k, c: penv.rollout(lg_policy_fn, p, k, 4, c))(plg, jax.random.key(5), pc)
+        sh = vs.shard_rollout(penv, lg_policy_fn, 4, mesh)(plg, jax.random.key(5), pc)
+        res["peg_rollout"] = maxdiff(plain, sh)
+        res["peg_local_shape"] = local_shape(sh.x)
+    return res
+
+
+if __name__ == "__main__":
+    parts = {"rollout", "seeds", "train_lg"}
+    for a in sys.argv[1:]:
+        if a.startswith("--parts="):
+            parts = set(a.split("=", 1)[1].split(","))
+    print("RESULT " + json.dumps(main(parts)))
