@@ -65,6 +65,7 @@ from vicjax._checks import check_finite, check_shape
 from vicjax.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, TrajectoryDistribution
 
 __all__ = [
+    "METHODS",
     "UpdateInfo",
     "augment_cost",
     "backward_pass",
@@ -878,7 +879,11 @@ def _search(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_e
     lmin = jnp.log(jnp.asarray(min_eta, dt))
     lmax = jnp.log(jnp.asarray(max_eta, dt))
     l0 = jnp.clip(jnp.log(jnp.asarray(eta_init, dt)), lmin, lmax)
-    evaluate = jax.vmap(lambda e: _evaluate(dynamics, cost, ref_policy, e, omega, method, unroll))
+    one = lambda e: _evaluate(dynamics, cost, ref_policy, e, omega, method, unroll)  # noqa: E731
+    if M == 1:  # no batch axis: keep the one-problem variant
+        evaluate = lambda es: jax.tree.map(lambda x: x[None], one(es[0]))  # noqa: E731
+    else:
+        evaluate = jax.vmap(one)
     inf = jnp.asarray(jnp.inf, dt)
     offs = _offsets(M - 1, dt)
     if M >= _GLOBAL_GRID_MIN:
