@@ -5,7 +5,7 @@ and prints one JSON object: for each check the largest difference per output rel
 ``max(1, max |unsharded|)`` (and the device count, the per-device shapes seen). The test holds the tolerances.
 
     XLA_FLAGS=--xla_force_host_platform_device_count=4 python tests/_sharding_check.py \\
-        [--parts=rollout,seeds,train_lg,train_nn,peg]
+        [--parts=rollout,toy,seeds,train_lg,train_nn,peg]
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from typing import NamedTuple
 
 # OpenBLAS' own threads deadlock under XLA:CPU's concurrent LAPACK calls (several host
 # devices run their shards at once): one thread each (as vicjax.cli does).
@@ -74,6 +75,44 @@ def _train_pair(init, step, mesh, iters=(1, 2)):
     return maxdiff(ms, ns), maxdiff(data_of(s), data_of(q)), q
 
 
+class ToyState(NamedTuple):
+    """A train state shaped like ``TrainState`` (condition-axis fields, replicated rest), no LAPACK."""
+
+    iteration: jax.Array
+    key: jax.Array
+    conditions: jax.Array  # [M, 3]
+    local: jax.Array  # [M, T, 3]
+    eta: jax.Array  # [M]
+    policy: dict  # replicated "network"
+
+
+def toy_train(M: int = 4, T: int = 6):
+    """``(init, step)`` of a toy loop with the train step's data flow: per-condition rollout-like noise, a
+    shared parameter fitted to all conditions (a cross-device mean when sharded), per-condition updates."""
+    conds = jnp.linspace(-1.0, 1.0, 3 * M).reshape(M, 3)
+
+    def init(key):
+        k1, k2 = jax.random.split(key)
+        return ToyState(jnp.zeros((), jnp.int32), k1, conds, jax.random.normal(k2, (M, T, 3)), jnp.ones(M),
+                        {"w": jnp.zeros((3, 3)), "b": jnp.zeros(3)})
+
+    @jax.jit
+    def step(s, key):
+        k_roll, k_next = jax.random.split(jax.random.fold_in(key, s.iteration))
+        x = s.local + s.conditions[:, None, :] + 0.1 * jax.random.normal(k_roll, s.local.shape)  # [M,T,3]
+        pred = x @ s.policy["w"] + s.policy["b"]
+        err = pred - jnp.tanh(x)
+        grad_w = jnp.einsum("mti,mtj->ij", x, err) / (M * T)
+        policy = {"w": s.policy["w"] - 0.5 * grad_w, "b": s.policy["b"] - 0.5 * jnp.mean(err, (0, 1))}
+        cost = jnp.sum(err ** 2, (1, 2))  # [M]
+        eta = s.eta * jnp.exp(-0.1 * cost / (1.0 + jnp.mean(cost)))
+        local = 0.9 * s.local + 0.1 * jnp.tanh(x)
+        new = ToyState(s.iteration + 1, k_next, s.conditions, local, eta, policy)
+        return new, {"cost_mean": jnp.mean(cost), "eta_cond": eta, "loss": jnp.mean(err ** 2)}
+
+    return init, step
+
+
 SMALL = dict(em_iters=5, buffer_size=4, cstep_max_rounds=6, min_samples_per_cluster=10, max_clusters=4)
 
 
@@ -101,6 +140,22 @@ def main(parts: set[str]) -> dict:
         sh = vs.shard_condition_rollouts(env, lg_policy_fn, 2, mesh, batched_params=True)(lgs, keys, conds)
         res["cond_rollout"] = maxdiff(plain, sh)
         res["cond_rollout_local_shape"] = local_shape(sh.x)
+
+    if "toy" in parts:
+        # 3a. the sharding wrappers on a train-step-shaped toy (no LAPACK): conditions, then seeds
+        init, step = toy_train()
+        res["toy_metrics"], res["toy_state"], q = _train_pair(init, step, mesh, iters=(1, 2, 3))
+        res["toy_local_shape"] = local_shape(q.local)
+        res["toy_policy_shape"] = local_shape(q.policy["w"])
+        S = 4
+        keys0 = jax.random.split(jax.random.key(20), S)
+        keys1 = jax.random.split(jax.random.key(21), S)
+        v1, vm = jax.jit(jax.vmap(step))(jax.jit(jax.vmap(init))(keys0), keys1)
+        z_init, z_step = vs.shard_seeds(init, step, mesh)
+        z1, zm = z_step(z_init(keys0), keys1)
+        res["toy_seeds_metrics"] = maxdiff(vm, zm)
+        res["toy_seeds_state"] = maxdiff(data_of(v1), data_of(z1))
+        res["toy_seeds_shape"] = local_shape(z1.policy["w"])
 
     if "seeds" in parts:
         # 3. seeds vmapped and sharded (iLQG alone: traj_opt), S = 4 seeds, one condition each
@@ -144,7 +199,7 @@ def main(parts: set[str]) -> dict:
 
 
 if __name__ == "__main__":
-    parts = {"rollout", "seeds", "train_lg"}
+    parts = {"rollout", "toy"}
     for a in sys.argv[1:]:
         if a.startswith("--parts="):
             parts = set(a.split("=", 1)[1].split(","))

@@ -124,7 +124,7 @@ needs_lapack_pool = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def check():
-    return _run_check("--parts=rollout")
+    return _run_check("--parts=rollout,toy")
 
 
 def _assert_close(diffs: dict, tol: float, what: str):
@@ -142,6 +142,18 @@ def test_rollouts_equal(check):
     # differences relative to max(1, |value|): 1e-6 is float32 rounding; success flags must match exactly
     _assert_close(check["rollout"], 1e-6, "rollout (samples sharded)")
     _assert_close(check["cond_rollout"], 1e-6, "rollout (conditions sharded)")
+
+
+def test_train_wrappers_on_a_toy_train_step(check):
+    """shard_train_step (conditions split, shared parameters replicated, cross-device means) and shard_seeds
+    on a loop with the train step's data flow but no LAPACK: equal to the unsharded run over 3 iterations."""
+    assert check["toy_local_shape"][0] == 1  # M = 4 conditions over 4 devices
+    assert check["toy_policy_shape"] == [3, 3]  # replicated
+    assert check["toy_seeds_shape"][0] == 1  # S = 4 seeds over 4 devices
+    _assert_close(check["toy_metrics"], 1e-5, "toy train metrics")
+    _assert_close(check["toy_state"], 1e-5, "toy train state")
+    _assert_close(check["toy_seeds_metrics"], 1e-6, "toy seed metrics")
+    _assert_close(check["toy_seeds_state"], 1e-6, "toy seed state")
 
 
 @pytest.fixture(scope="module")
