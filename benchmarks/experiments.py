@@ -91,7 +91,7 @@ def results_md(args) -> None:
 
     sections = []
     for src in args.sources:
-        title, _, path = src.partition("=")
+        title, _, path = src.rpartition("=")
         if not path:
             raise SystemExit(f"--from needs TITLE=PATH, got {src!r}")
         p = Path(path)

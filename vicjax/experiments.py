@@ -500,7 +500,8 @@ def results_markdown(results: dict, title: str | None = None) -> str:
         lines += [f"### {title}", ""]
     lines += [f"Machine: {mach['device_kind']} ({mach['platform']}, {mach['devices']} device(s), "
               f"{mach['host_cpus']} host CPUs), JAX {mach['jax']}; started {results.get('started', '?')}; "
-              f"total {results.get('total_s', float('nan')):.0f} s.",
+              + (f"total {results['total_s']:.0f} s." if "total_s" in results
+                 else "the run did not finish (cells written so far)."),
               f"Settings: {st['seeds']} seeds x {st['trials']} mean-action trials per cell, <= {st['iterations']} "
               f"iterations x {st['rollouts']} rollouts; convergence = 100% sample success and < "
               f"{100 * st['rel_cost_tol']:g}% cost change over {st['window']} iterations. Rates are pooled over "
@@ -516,7 +517,8 @@ def results_markdown(results: dict, title: str | None = None) -> str:
             c = _find(results, "table1", t, m)
             paper = "%d/%d" % PAPER_TABLE1[m][i] if t in TABLE1_TASKS else "-"
             if c is None:
-                reason = "not in this run's settings" if (t not in st["tasks"] or m not in st["methods"]) else "not run (cut off)"
+                reason = ("not in these settings" if (t not in st["tasks"] or m not in st["methods"])
+                          else "the run was cut off before this cell")
                 row.append(f"not run ({reason}); paper {paper}")
             else:
                 e = c["eval"]["0"]
