@@ -157,6 +157,39 @@ def main(parts: set[str]) -> dict:
         res["toy_seeds_state"] = maxdiff(data_of(v1), data_of(z1))
         res["toy_seeds_shape"] = local_shape(z1.policy["w"])
 
+        # 3b. the --devices path: mesh_for_batch and run.train_loop(mesh=...), checkpoints of sharded states
+        res["mesh_for_batch"] = {str(b): (m.devices.size if m is not None else 1)
+                                 for b in (1, 2, 3, 4, 6, 8) for m in [vs.mesh_for_batch(None, b)]}
+        try:
+            vs.mesh_for_batch(3, 4)
+            res["mesh_for_batch_error"] = None
+        except ValueError as e:
+            res["mesh_for_batch_error"] = str(e)
+        import tempfile
+
+        from vicjax import run as R
+
+        with tempfile.TemporaryDirectory() as tmp:
+            out = {}
+            for seeds in (None, 4):
+                for name, m in (("plain", None), ("sharded", mesh)):
+                    rd = R.prepare_run_dir(f"{tmp}/{name}-{seeds}", {"toy": 1, "seeds": seeds})
+                    out[name, seeds] = R.train_loop(rd, init, step, seed=3, iterations=2, seeds=seeds, mesh=m)
+                # resume a sharded run from its checkpoint for one more iteration
+                rd = R.prepare_run_dir(f"{tmp}/sharded-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
+                                       resume_may_change=("iterations",))
+                resumed = R.train_loop(rd, init, step, seed=3, iterations=3, seeds=seeds, resume=True, mesh=mesh)
+                rd = R.prepare_run_dir(f"{tmp}/plain-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
+                                       resume_may_change=("iterations",))
+                plain3 = R.train_loop(rd, init, step, seed=3, iterations=3, seeds=seeds, resume=True)
+                tag = "1" if seeds is None else "seeds"
+                res[f"loop_{tag}_rows"] = maxdiff([r["cost_mean"] for r in out["plain", seeds].rows],
+                                                  [r["cost_mean"] for r in out["sharded", seeds].rows])
+                res[f"loop_{tag}_state"] = maxdiff(data_of(out["plain", seeds].state),
+                                                   data_of(out["sharded", seeds].state))
+                res[f"loop_{tag}_resumed"] = maxdiff(data_of(plain3.state), data_of(resumed.state))
+                res[f"loop_{tag}_resumed_from"] = resumed.resumed_from
+
     if "seeds" in parts:
         # 3. seeds vmapped and sharded (iLQG alone: traj_opt), S = 4 seeds, one condition each
         init_t, step_t = make_train(MDGPSConfig(algorithm="traj_opt", **SMALL), env)

@@ -156,6 +156,27 @@ def test_train_wrappers_on_a_toy_train_step(check):
     _assert_close(check["toy_seeds_state"], 1e-6, "toy seed state")
 
 
+def test_devices_option_and_train_loop_mesh(check):
+    """--devices: the default takes the most devices that divide the batch; an explicit count must divide it;
+    run.train_loop(mesh=...) trains, checkpoints and resumes sharded states like unsharded ones."""
+    assert check["mesh_for_batch"] == {"1": 1, "2": 2, "3": 3, "4": 4, "6": 3, "8": 4}
+    assert "does not divide" in check["mesh_for_batch_error"]
+    for tag in ("1", "seeds"):
+        _assert_close(check[f"loop_{tag}_rows"], 1e-5, f"train_loop metrics ({tag})")
+        _assert_close(check[f"loop_{tag}_state"], 1e-5, f"train_loop state ({tag})")
+        _assert_close(check[f"loop_{tag}_resumed"], 1e-5, f"train_loop resumed state ({tag})")
+        assert check[f"loop_{tag}_resumed_from"] == 2
+
+
+def test_mesh_for_batch_one_device():
+    assert vs.mesh_for_batch(None, 4) is None or len(jax.devices()) > 1
+    assert vs.mesh_for_batch(1, 3) is None
+    with pytest.raises(ValueError):
+        vs.mesh_for_batch(len(jax.devices()) + 1, 4)
+    with pytest.raises(ValueError, match="batch"):
+        vs.mesh_for_batch(None, 0)
+
+
 @pytest.fixture(scope="module")
 def train_check():
     return _run_check("--parts=seeds,train_lg")
