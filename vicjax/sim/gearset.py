@@ -571,9 +571,10 @@ class TwistParams(NamedTuple):
       goal: ``[3]`` nominal goal entrance (world); axis: ``[3]`` goal axis (out of the goal).
       lat: ``[2, 3]`` the goal's x and y axes (world).
       R_goal: ``[3, 3]`` nominal tool orientation at the goal (world).
-      p_entry: ``[3]`` tcp at the entrance; w0 ``[6]``, K ``[6, 6]``, D ``[6, 6]``: the
-        weak-hybrid position loop's wrench model there (:func:`loop_model`,
-        :func:`loop_damping`), cancelled so that the policy's own impedance rules.
+      p_entry: ``[3]`` tcp at the entrance; w0 ``[6]``, K ``[6, 6]``: the weak-hybrid
+        position loop's rest wrench there and its pose derivative (:func:`loop_model`),
+        cancelled so that the policy's own impedance rules; D ``[6, 6]``: the loop's
+        translational damping (:func:`loop_damping`; kept, not cancelled).
       start_height, v_desc, hover: the axial reference starts ``start_height`` above the
         entrance, descends at ``v_desc`` (m/s) to ``hover`` above it, stays there until
         ``t_search`` (the arm settles), then goes on down to the seated depth.
@@ -632,7 +633,7 @@ STRATEGY = {
 
 def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search: bool = True,
                  start_height: float | None = None, v_desc: float = 0.015, hover: float = 0.002, settle: float = 0.5, press: float = 3.0,
-                 insert_force: float = 8.0, k_lat: float = 2000.0, d_lat: float = 0.0, k_ax: float = 1000.0,
+                 insert_force: float = 8.0, k_lat: float = 1000.0, d_lat: float = 0.0, k_ax: float = 1000.0,
                  d_ax: float = 0.0, yaw_amp: float = 0.0,
                  yaw_rate: float = 0.0, pitch: float = 0.0004, speed: float = 0.003, t_search: float | None = None,
                  insert_depth: float = 0.001, spiral: bool = False, twist: bool = False):
