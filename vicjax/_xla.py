@@ -11,6 +11,15 @@ wins). Set ``VICJAX_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` untouched.
 XLA aborts the process on an unknown flag, and jaxlib 0.11 no longer knows this one
 (seen on the GPU machine with jaxlib 0.11.2: ``Unknown flag in XLA_FLAGS``), so the flag
 is only added for the jaxlib releases known to accept it (:data:`FLAG_JAXLIB_MAX`).
+
+Two CPU hangs inside jaxlib 0.10's linear-algebra kernels were seen here (gdb):
+XLA's intra-op thread pool deadlocks when, on a machine with few cores, both its
+threads sit in batched Cholesky calls waiting on each other; and SciPy's OpenBLAS (which
+jaxlib's CPU LAPACK kernels call) deadlocks when called from several XLA threads. So on
+CPUs with at most :data:`SMALL_CPU_CORES` cores vicjax also adds
+``--xla_cpu_multi_thread_eigen=false`` (costs up to ~2x on a 2-core CPU), and it sets
+``OPENBLAS_NUM_THREADS=1`` unless the user set it (only effective if NumPy/SciPy were not
+loaded yet).
 """
 
 from __future__ import annotations
@@ -20,6 +29,17 @@ import sys
 import warnings
 
 CPU_FLAGS: dict[str, str] = {"--xla_cpu_use_fusion_emitters": "false"}
+
+#: Added on CPUs with at most SMALL_CPU_CORES cores (the thread-pool deadlock).
+SMALL_CPU_FLAGS: dict[str, str] = {"--xla_cpu_multi_thread_eigen": "false"}
+SMALL_CPU_CORES: int = 4
+
+
+def cpu_flags(cores: int | None = None) -> dict[str, str]:
+    """The flags vicjax adds for a machine with ``cores`` cores (default: this one)."""
+    if cores is None:
+        cores = os.cpu_count() or 1
+    return {**CPU_FLAGS, **(SMALL_CPU_FLAGS if cores <= SMALL_CPU_CORES else {})}
 
 #: Newest (major, minor) jaxlib release whose XLA accepts :data:`CPU_FLAGS`.
 FLAG_JAXLIB_MAX: tuple[int, int] = (0, 10)
@@ -74,9 +94,10 @@ def apply() -> None:
     """Merge vicjax's CPU flags into ``os.environ['XLA_FLAGS']`` (idempotent)."""
     if os.environ.get("VICJAX_KEEP_XLA_FLAGS", "") not in ("", "0"):
         return
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if not flags_supported():
         return
-    new = merged_xla_flags(os.environ.get("XLA_FLAGS"))
+    new = merged_xla_flags(os.environ.get("XLA_FLAGS"), cpu_flags())
     if new == os.environ.get("XLA_FLAGS", ""):
         return
     if _backends_started():
