@@ -11,7 +11,8 @@ Measured:
 1. Backward pass, one problem: the float64 NumPy reference loop (``tests/_ref_ilqg.py``,
    the reference GPS code's loop) vs each JAX variant (``method`` scan/fused,
    ``lax.scan`` unroll), float32 and float64.
-2. Batch scaling: ``jax.vmap`` over B independent problems, B = 1, 64, 1024 (GPU: 8192).
+2. Batch scaling: ``jax.vmap`` over B independent problems: GPU B = 1, 64, 1024, 8192;
+   CPU B = 1, 64 (1024 with ``--all`` or ``--batches 1 64 1024``).
 3. The C-step: :func:`vicjax.ilqg.update` (batched candidates per round) vs the
    reference's sequential bisection :func:`vicjax.ilqg.update_bisection`: passes,
    sequential rounds and wall time, cold (eta_init = 1) and warm started.
@@ -200,7 +201,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="small sizes (T=20, dX=8), a few seconds")
     ap.add_argument("--out", type=Path, default=None, help="write all figures to this JSON file")
     ap.add_argument("--all", action="store_true", help="also the slower variants (more unroll factors, M=8)")
-    ap.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default 1 64 1024, +8192 on GPU)")
+    ap.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default: CPU 1 64, GPU 1 64 1024 8192)")
     args = ap.parse_args(argv)
 
     dev = jax.devices()[0]
@@ -212,7 +213,9 @@ def main(argv=None):
     elif args.quick:
         batches = [1, 16]
     else:
-        batches = [1, 64, 1024] + ([8192] if on_gpu else [])
+        # B=1024 on the CPU is opt-in (--batches 1 64 1024 or --all): under heavy load on
+        # the shared 2-core machine its vmapped scan intermittently stalled (README).
+        batches = [1, 64, 1024, 8192] if on_gpu else ([1, 64, 1024] if args.all else [1, 64])
     min_time = 0.1 if args.quick else 0.3
     res = {
         "device": str(dev.device_kind),
