@@ -5,7 +5,7 @@ The same measurement as ``bench_rollout.py`` (its :func:`bench_mjx`: the full ba
 after a warm-up, best of ``--repeats``), for every task scene, next to ``peg``, with the
 numbers that set the cost of a step: geoms, explicit contact pairs, and the contact slots
 MJX evaluates every step (each candidate pair costs its full contact budget whether it
-touches or not: box-box 8 slots... see ``mjcf/README.md``).
+touches or not: box-box 4 slots, capsule-box 2).
 
     python benchmarks/bench_tasks.py --quick --out /tmp/tasks.json
     python benchmarks/bench_tasks.py --out tasks_gpu.json          # on the GPU
