@@ -260,7 +260,7 @@ def test_square_shaft_turns_at_contact(cases):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", GEARSET)
 def test_kinematics_only_baseline(name):
-    """The way-point baseline succeeds when the model is exact and fails with a 1 mm goal error."""
+    """The way-point baseline (IK way-points, stiff joint PD) seats the part when the model is exact."""
     env = make_env(name, control="joint_pd", T=100)
     cond = env.default_condition()
     pol, params = gearset.waypoint_baseline(env, cond)
