@@ -110,6 +110,7 @@ def main(argv=None) -> dict | None:
 
     from vicjax import experiments as E
 
+    vicjax.enable_compilation_cache()  # MJX train steps take minutes to compile on a CPU
     try:
         settings = settings_from(args)
     except ValueError as e:
