@@ -12,6 +12,10 @@ from vicjax import _xla
 
 _xla.apply()
 
+from vicjax import _lapack  # noqa: E402
+
+_lapack.apply()
+
 from vicjax._cache import enable_compilation_cache  # noqa: E402
 from vicjax.types import (  # noqa: E402
     LinearGaussianDynamics,
