@@ -85,6 +85,15 @@ def bench_native(env, batch: int, nstep: int, state: str, repeats: int) -> dict:
     return dict(batch=batch, state=state, threads=nthread, seconds=best, steps_per_s=batch * nstep / best)
 
 
+def batch_sizes(args, gpu: bool, cpu_default: list[int], gpu_default: list[int]) -> list[int]:
+    """Batch sizes from ``--batches``, else the ``--quick`` sizes, else the device's defaults."""
+    if args.batches:
+        return [int(b) for b in args.batches.split(",")]
+    if args.quick:
+        return [1024] if gpu else [2]
+    return gpu_default if gpu else cpu_default
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--task", default="peg")
@@ -97,12 +106,7 @@ def main(argv=None):
 
     dev = jax.devices()[0]
     gpu = dev.platform != "cpu"
-    if args.batches:
-        batches = [int(b) for b in args.batches.split(",")]
-    elif args.quick:
-        batches = [2] if not gpu else [1024]
-    else:
-        batches = [1, 4, 16] if not gpu else [1024, 16384]  # one compile per batch size
+    batches = batch_sizes(args, gpu, [1, 4, 16], [1024, 16384])  # one compile per batch size
     T = args.T or (4 if args.quick else 20)
     env = make_env(load_task(args.task), control="opspace", T=T)
 

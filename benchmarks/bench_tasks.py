@@ -63,12 +63,7 @@ def main(argv=None):
     br = _bench_rollout()
     dev = jax.devices()[0]
     gpu = dev.platform != "cpu"
-    if args.batches:
-        batches = [int(b) for b in args.batches.split(",")]
-    elif args.quick:
-        batches = [2] if not gpu else [1024]
-    else:
-        batches = [1, 4] if not gpu else [4096]
+    batches = br.batch_sizes(args, gpu, [1, 4], [4096])
     T = args.T or (4 if args.quick else 20)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
 
