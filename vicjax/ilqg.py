@@ -391,7 +391,8 @@ def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
     if method in ("unrolled", "fused") and dU > _MAX_FUSED_DU:
         method = {"unrolled": "scan", "fused": "homogeneous"}[method]
     if method in ("homogeneous", "fused"):
-        return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, method == "fused")
+        solver = "gj" if method == "fused" else "library"
+        return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver)
     return _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
 
 
@@ -494,6 +495,53 @@ def _cho_solve_unrolled(L, inv_d, B, n):
     return jnp.stack(x, axis=-2)
 
 
+def _gauss_jordan(A, Bm):
+    """``(A^-1 Bm, ok)`` for symmetric ``A [..., n, n]``, ``Bm [..., n, m]``, no pivoting.
+
+    ``n`` eliminations, each one element-wise update of the ``[n, n + m]`` block (a few
+    fused ops per step instead of a solver call or ``n (n + 1) / 2`` scalar pieces). The
+    pivots of symmetric Gaussian elimination are the ``D`` of ``A = L D L'``, so
+    ``ok`` (every pivot > 0) says exactly that ``A`` is positive definite, where
+    elimination without pivoting is as stable as a Cholesky factorisation. A
+    non-positive pivot is replaced by 1 (values stay finite; ``ok`` is False).
+    """
+    n = A.shape[-1]
+    M = jnp.concatenate([A, Bm], axis=-1)
+    ok = None
+    for j in range(n):
+        piv = M[..., j, j]
+        ok_j = piv > 0
+        ok = ok_j if ok is None else ok & ok_j
+        r = M[..., j, :] / jnp.where(ok_j, piv, jnp.ones_like(piv))[..., None]
+        M = M - M[..., :, j, None] * r[..., None, :]
+        M = M.at[..., j, :].set(r)
+    return M[..., n:], ok
+
+
+def _chol_columns(A):
+    """Lower Cholesky factor of symmetric ``A [..., n, n]`` by ``n`` column updates.
+
+    Right-looking: column ``j`` is ``A_j[:, j] / sqrt(A_j[j, j])`` (zero above ``j``),
+    then ``A_{j+1} = A_j - c c'``: ``n`` element-wise updates of the whole block.
+    Returns ``(L, ok)``; ``ok`` is False where a pivot was not positive (it is then
+    replaced by 1, values stay finite).
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+    cols = []
+    ok = None
+    for j in range(n):
+        d = A[..., j, j]
+        ok_j = d > 0
+        ok = ok_j if ok is None else ok & ok_j
+        c = A[..., :, j] / jnp.sqrt(jnp.where(ok_j, d, jnp.ones_like(d)))[..., None]
+        c = jnp.where(rows >= j, c, 0.0)
+        cols.append(c)
+        if j + 1 < n:
+            A = A - c[..., :, None] * c[..., None, :]
+    return jnp.stack(cols, axis=-1), ok
+
+
 def _homogeneous_cost(cost, dX):
     """``Cbar [T, dY+1, dY+1]``: ``1/2 ybar' Cbar ybar = 1/2 y' Cm y + y' cv`` for ``ybar = [x; 1; u]``."""
     Cm, cv = cost.Cm, cost.cv
@@ -523,7 +571,7 @@ def _homogeneous_kl_cost(ref_policy):
     return jnp.sum(M[:, :, :, None] * PM[:, :, None, :], axis=1)  # [T, n, n]
 
 
-def _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, unrolled):
+def _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver):
     """The same recursion in homogeneous coordinates ``ybar = [x; 1; u]``.
 
     With ``Vbar = [[Vxx, Vx], [Vx', *]]``, ``Fbar_t = [[A_t, fv_t, B_t], [0, 1, 0]]`` and
@@ -531,8 +579,10 @@ def _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, unroll
     holds ``Qtt`` and ``Qt`` at once, ``Kbar = -Quu^-1 Qbar_u,xbar = [K, k]`` and
     ``Vbar = Qbar_xbar,xbar + Qbar_xbar,u Kbar``: three small dots and one solve per
     step instead of eight. ``cov``, its Cholesky factor and the precision do not feed
-    back, so they are computed after the scan, vectorised over T. With ``unrolled``
-    the per-step Cholesky and substitutions are unrolled element-wise jnp (``dU <= 7``).
+    back, so they are computed after the scan, vectorised over T. The per-step solve
+    ``solver``: ``"library"`` (``jnp.linalg.cholesky`` + ``cho_solve``), ``"cholesky"``
+    (Cholesky and substitutions unrolled into scalar element-wise jnp) or ``"gj"``
+    (:func:`_gauss_jordan`, ``dU`` vector eliminations); the last two for ``dU <= 7``.
     """
     dX = dynamics.Fm.shape[-2]
     dU = ref_policy.K.shape[-2]
@@ -558,7 +608,10 @@ def _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, unroll
         Q = _sym(Q)
         Quu = Q[n1:, n1:]
         Qux = Q[n1:, :n1]
-        if unrolled:
+        if solver == "gj":
+            Kbar, ok = _gauss_jordan(Quu, Qux)
+            Kbar = -Kbar
+        elif solver == "cholesky":
             L, inv_d, ok = _chol_unrolled(Quu, dU)
             Kbar = -_cho_solve_unrolled(L, inv_d, Qux, dU)
         else:
@@ -573,13 +626,29 @@ def _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, unroll
         return Vnew, (Kbar, Quu, ok)
 
     _, (Kbar, Quu, ok) = lax.scan(step, jnp.zeros((n1, n1), dt), (Cbar, Fbar), reverse=True, unroll=unroll)
+    return _finish_policy(Kbar, Quu, ok, dX, solver)
+
+
+def _finish_policy(Kbar, Quu, ok, dX, solver):
+    """The controller from the recursion's ``Kbar [T, dU, dX+1] = [K, k]`` and ``Quu [T, dU, dU]``.
+
+    ``cov = Quu^-1`` and its Cholesky factor, vectorised over ``T``; a step whose ``ok``
+    is False, or with a non-finite value, gets ``K = 0, k = 0, cov = chol = inv_cov = I``.
+    Returns ``(policy, all(ok))``.
+    """
+    T, dU = Quu.shape[0], Quu.shape[-1]
+    dt = Quu.dtype
     finite = jnp.all(jnp.isfinite(Kbar), axis=(-2, -1)) & jnp.all(jnp.isfinite(Quu), axis=(-2, -1))
     ok = ok & finite
     Kbar = jnp.where(ok[:, None, None], Kbar, 0.0)
     eye = jnp.broadcast_to(jnp.eye(dU, dtype=dt), (T, dU, dU))
     okb = ok[:, None, None]
     Quu = jnp.where(okb, Quu, eye)
-    if unrolled:
+    if solver == "gj":
+        cov, _ = _gauss_jordan(Quu, eye)
+        cov = _sym(cov)
+        chol, ok_c = _chol_columns(cov)
+    elif solver == "cholesky":
         L, inv_d, _ = _chol_unrolled(Quu, dU)
         cov = _cho_solve_unrolled(L, inv_d, eye, dU)
         C, _, ok_c = _chol_unrolled(cov, dU)
