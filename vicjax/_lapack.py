@@ -1,28 +1,60 @@
-"""Work around a deadlock in jaxlib 0.10's CPU LAPACK kernels.
+"""Work around a deadlock in jaxlib 0.10's CPU LAPACK kernels, keeping LAPACK's speed.
 
-Seen here with gdb (jaxlib 0.10.2, 2-core x86-64): a batched Cholesky (``lapack_spotrf_ffi``)
-splits its batch over XLA:CPU's intra-op thread pool (``jax::ParallelBatchMap``) and
-blocks a pool thread until the pieces finish; when the thunk executor runs two such
-calls at once on a 2-thread pool, every thread waits and none works. The hang was
-deterministic in the linear MDGPS job (iteration 2) and appeared in MJX training runs
-(MJX's Newton solver uses ``cho_factor``). ``--xla_cpu_multi_thread_eigen=false`` and
-``OPENBLAS_NUM_THREADS=1`` do not prevent it.
+The deadlock (seen here with gdb; jaxlib 0.10.2, 2-core x86-64): a batched LAPACK call
+(``lapack_spotrf_ffi``, ``lapack_strsm_ffi``, ...) splits its batch over XLA:CPU's
+intra-op thread pool (``jax::ParallelBatchMap``) and blocks the pool thread it runs on
+until the pieces finish; when the thunk executor runs as many such calls at once as the
+pool has threads, every thread waits and none works. It hung the linear MDGPS job at
+iteration 2 every time (0/7 runs finished) and MJX training runs (MJX's Newton solver uses
+``cho_factor``). ``--xla_cpu_multi_thread_eigen=false`` and ``OPENBLAS_NUM_THREADS=1`` do
+not prevent it. Other projects report the same stall (``BlockingCounter::Wait`` under
+``ParallelBatchMap`` in ``lapack_dpotrf_ffi`` and ``gtsv``); jaxlib 0.11.1+ compiles this
+parallel path out of open-source builds.
 
-:func:`apply` makes JAX lower ``cholesky`` and ``triangular_solve`` on the CPU to XLA's own
-HLO ops (expanded by the compiler into loops, as on TPUs) instead of the LAPACK custom
-calls, for jaxlib <= 0.10. Results agree to float rounding (tests); the HLO Cholesky is
-slower on large batches of big matrices (~50x at [100, 70, 70] here), a price paid for not
-hanging. GPU lowerings are untouched. ``VICJAX_KEEP_LAPACK=1`` opts out.
+When does a kernel fan out? Read from the kernels' machine code (jaxlib 0.10.2,
+``jaxlib/cpu/_lapack.so``; ``CholeskyFactorization``, ``TriMatrixEquationSolver`` and
+``LuDecomposition`` all do the same): with ``B`` matrices of cost ``c`` each,
+``ParallelBatchMap`` runs the whole batch *inline on the calling thread* unless the pool
+has at least 2 threads and ``B * c >= 200000`` (:data:`PARALLEL_COST`), where ``c`` is
+``n^3 // 3`` for ``potrf``, ``m * n * k`` for ``trsm`` (``b`` of shape ``[m, n]``, ``k`` the
+triangle's order) and ``m * n * min(m, n)`` for ``getrf``. An inline call never waits on
+the pool, so it cannot take part in the deadlock.
+
+:func:`apply` (``import vicjax`` calls it) therefore re-registers the CPU lowerings of
+``cholesky``, ``triangular_solve`` and ``lu`` (and of ``eigh``, with chunks of one
+matrix, as its cost rule was not read): a batch whose total cost is below the threshold
+lowers to the original LAPACK call; a larger batch lowers to a ``while`` loop over chunks
+of at most ``(PARALLEL_COST - 1) // c`` matrices (at least one), each chunk the original
+LAPACK custom call, so every call runs inline. Results are LAPACK's, bit for bit per matrix
+(tests); a non-positive-definite matrix still gives a NaN factor (JAX's contract, which
+``vicjax.ilqg`` and ``vicjax._linalg.robust_cholesky`` test with ``isfinite``). Cost: the
+batch runs on one thread, ~1.4x the parallel LAPACK call on this 2-core machine at
+``[99, 70, 70]`` float32, against ~60-90x for XLA's HLO Cholesky (the previous
+workaround). GPU lowerings are untouched.
+
+Environment: ``VICJAX_KEEP_LAPACK=1`` leaves JAX's lowerings alone (deadlock-prone on
+jaxlib 0.10); ``VICJAX_CPU_LINALG=hlo`` selects the previous workaround (XLA's HLO
+``cholesky`` / ``triangular_solve`` ops, slow on big batches) instead of the chunked
+LAPACK loop (``VICJAX_CPU_LINALG=loop``, the default).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
+from typing import Callable
 
 from vicjax import _xla
 
-_applied = False
+#: A LAPACK kernel of jaxlib 0.10 fans its batch out over the pool when the batch's
+#: total cost (see the module docstring) reaches this (read from the machine code).
+PARALLEL_COST: int = 200_000
+
+MODES = ("loop", "hlo")
+
+_applied: str | None = None
+_originals: dict = {}
 
 
 def needed() -> bool:
@@ -32,26 +64,145 @@ def needed() -> bool:
     return _xla.flags_supported()
 
 
-def apply() -> bool:
-    """Register the HLO lowerings of cholesky / triangular_solve for the CPU; True if done."""
+def mode() -> str:
+    """The lowering :func:`apply` installs: ``"loop"`` (default) or ``"hlo"`` (``VICJAX_CPU_LINALG``)."""
+    m = os.environ.get("VICJAX_CPU_LINALG", "loop").strip().lower() or "loop"
+    if m not in MODES:
+        warnings.warn(f"VICJAX_CPU_LINALG: expected one of {MODES}, got {m!r}; using 'loop'", RuntimeWarning, stacklevel=2)
+        return "loop"
+    return m
+
+
+def chunk_size(cost_per_matrix: int) -> int:
+    """Most matrices of cost ``cost_per_matrix`` one LAPACK call may take and stay inline."""
+    return max(1, (PARALLEL_COST - 1) // max(int(cost_per_matrix), 1))
+
+
+# Per-matrix cost of each kernel, as jaxlib 0.10.2's ParallelBatchMap heuristic counts it.
+def _cholesky_cost(avals_in, params) -> int:
+    n = avals_in[0].shape[-1]
+    return n * n * n // 3
+
+
+def _trsm_cost(avals_in, params) -> int:
+    m, n = avals_in[1].shape[-2:]
+    k = m if params.get("left_side", False) else n
+    return m * n * k
+
+
+def _lu_cost(avals_in, params) -> int:
+    m, n = avals_in[0].shape[-2:]
+    return m * n * min(m, n)
+
+
+def _one_per_call(avals_in, params) -> int:
+    return PARALLEL_COST  # chunks of one matrix: always inline, whatever the kernel's rule
+
+
+def _batch_loop(prim, batch_shape, chunk: int, avals_out, params) -> Callable:
+    """A traceable function binding ``prim`` on chunks of ``chunk`` matrices in a while loop."""
+    import jax
+    import jax.numpy as jnp
+
+    nb = len(batch_shape)
+    total = math.prod(batch_shape)
+
+    def call(*xs):
+        out = prim.bind(*xs, **params)
+        return list(out) if prim.multiple_results else [out]
+
+    def fn(*args):
+        flat = [a.reshape((total,) + a.shape[nb:]) for a in args]
+        outs = [jnp.zeros((total,) + tuple(o.shape[nb:]), o.dtype) for o in avals_out]
+        n_full, rest = divmod(total, chunk)
+
+        def body(i, outs):
+            start = i * chunk
+            piece = call(*(jax.lax.dynamic_slice_in_dim(a, start, chunk) for a in flat))
+            return [jax.lax.dynamic_update_slice_in_dim(o, p, start, 0) for o, p in zip(outs, piece)]
+
+        if n_full == 1:
+            outs = body(0, outs)
+        elif n_full > 1:
+            outs = jax.lax.fori_loop(0, n_full, body, outs)
+        if rest:
+            start = n_full * chunk
+            piece = call(*(a[start:] for a in flat))
+            outs = [o.at[start:].set(p) for o, p in zip(outs, piece)]
+        outs = [o.reshape(tuple(batch_shape) + o.shape[1:]) for o in outs]
+        return outs if prim.multiple_results else outs[0]
+
+    return fn
+
+
+def _chunked_rule(prim, original, cost: Callable) -> Callable:
+    """CPU lowering rule: ``original`` for an inline-sized batch, else a loop of inline chunks."""
+    from jax._src.interpreters import mlir
+
+    def rule(ctx, *args, **params):
+        avals_in = ctx.avals_in
+        batch_shape = tuple(avals_in[0].shape[:-2])
+        chunk = chunk_size(cost(avals_in, params))
+        if math.prod(batch_shape) <= chunk or not all(isinstance(d, int) for d in batch_shape):
+            return original(ctx, *args, **params)
+        fn = _batch_loop(prim, batch_shape, chunk, ctx.avals_out, params)
+        return mlir.lower_fun(fn, multiple_results=prim.multiple_results)(ctx, *args)
+
+    return rule
+
+
+def _primitives():
+    """``[(primitive, per-matrix cost rule)]`` the loop lowering covers."""
+    from jax._src.lax import linalg as lax_linalg
+
+    return [
+        (lax_linalg.cholesky_p, _cholesky_cost),
+        (lax_linalg.triangular_solve_p, _trsm_cost),
+        (lax_linalg.lu_p, _lu_cost),
+        (lax_linalg.eigh_p, _one_per_call),
+    ]
+
+
+def _original_cpu_rule(prim):
+    """JAX's own CPU lowering rule of ``prim`` (remembered before the first re-registration)."""
+    from jax._src.interpreters import mlir
+
+    if prim not in _originals:
+        _originals[prim] = mlir._platform_specific_lowerings["cpu"][prim].rule
+    return _originals[prim]
+
+
+def apply() -> str | None:
+    """Register the deadlock-free CPU lowerings (see the module docstring).
+
+    Returns:
+      The mode installed (``"loop"`` or ``"hlo"``), or None when not needed / opted out
+      (or JAX's private lowering registry moved, with a warning).
+    """
     global _applied
-    if _applied or not needed():
+    if _applied is not None or not needed():
         return _applied
+    m = mode()
     try:
         from jax._src.interpreters import mlir
         from jax._src.lax import linalg as lax_linalg
 
-        mlir.register_lowering(lax_linalg.cholesky_p, lax_linalg._cholesky_lowering, platform="cpu")
-        mlir.register_lowering(
-            lax_linalg.triangular_solve_p, lax_linalg._triangular_solve_lowering, platform="cpu"
-        )
+        if m == "hlo":
+            mlir.register_lowering(lax_linalg.cholesky_p, lax_linalg._cholesky_lowering, platform="cpu")
+            mlir.register_lowering(
+                lax_linalg.triangular_solve_p, lax_linalg._triangular_solve_lowering, platform="cpu"
+            )
+        else:
+            rules = [(p, _chunked_rule(p, _original_cpu_rule(p), cost)) for p, cost in _primitives()]
+            for p, rule in rules:
+                mlir.register_lowering(p, rule, platform="cpu")
     except Exception as err:  # pragma: no cover - private JAX API moved
         warnings.warn(
-            f"vicjax could not route CPU Cholesky away from LAPACK ({err!r}); batched CPU "
-            "Cholesky calls may deadlock on machines with few cores.",
+            f"vicjax could not route CPU LAPACK calls around jaxlib's batch thread pool ({err!r}); "
+            "batched CPU Cholesky calls may deadlock on machines with few cores.",
             RuntimeWarning,
             stacklevel=2,
         )
-        return False
-    _applied = True
-    return True
+        return None
+    _applied = m
+    return m
