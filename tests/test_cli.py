@@ -64,7 +64,8 @@ def reference_run(tmp_path_factory):
         (cli.train_main, ["--task", "--method", "--policy", "--iterations", "--rollouts", "--seed", "--seeds",
                           "--conditions", "--out", "--resume", "--force", "kinematic", "opspace-ft", "nn-ft-first",
                           "peg", "gear", "square", "mesh"]),
-        (cli.eval_main, ["DIR", "--trials", "--base-offset", "--direction", "--policy", "--video", "success_rate"]),
+        (cli.eval_main, ["DIR", "--trials", "--base-offset", "--direction", "--tell-controller", "--policy",
+                         "--video", "success_rate", "controller is not told"]),
         (cli.render_main, ["DIR", "--policy", "--output", "MUJOCO_GL"]),
     ],
 )
@@ -163,6 +164,47 @@ def test_eval_prints_json_last(reference_run, capsys):
     with pytest.raises(SystemExit) as e:
         cli.eval_main([str(reference_run), "--policy", "nn"])
     assert e.value.code == 1 and "trained no network" in capsys.readouterr().err
+
+
+def test_eval_base_offset_does_not_tell_the_controller(reference_run, capsys):
+    """vicjax-eval --base-offset builds its conditions with Job.eval_condition, the Table II semantics."""
+    cli.eval_main([str(reference_run), "--trials", "4", "--base-offset", "0.02", "--direction", "0.5"])
+    res = _last_json(capsys.readouterr().out)
+    assert res["controller_told"] is False and res["base_offset_m"] == 0.02 and res["direction_rad"] == 0.5
+    cli.eval_main([str(reference_run), "--trials", "4", "--base-offset", "0.02", "--tell-controller"])
+    told = _last_json(capsys.readouterr().out)
+    assert told["controller_told"] is True
+    assert json.loads((reference_run / "eval-lg-2cm-told.json").read_text()) == told
+    assert json.loads((reference_run / "eval-lg-2cm.json").read_text())["controller_told"] is False
+
+
+def test_eval_condition_is_the_experiments_moved_condition():
+    """On a real MJX task (no compile: conditions only), the default moves only the plate (as
+    ``vicjax.experiments.moved_condition``, which the Table I/II runner uses); --tell-controller
+    re-solves IK for the moved plate."""
+    import jax
+    import numpy as np
+
+    from vicjax import experiments as E
+    from vicjax import jobs, sim
+
+    env = sim.make_env("peg", control="opspace", state="plain")
+    job = jobs.Job({"task": "peg"}, env, None, None, None, [])
+    nominal = env.default_condition()
+    state = jobs.KinematicState(None, jax.tree.map(lambda a: np.asarray(a)[None], nominal), None)  # M = 1
+    off = np.array([0.02, -0.01, 0.0])
+    moved = job.eval_condition(state, off)
+    np.testing.assert_allclose(moved.plate_offset, np.asarray(nominal.plate_offset) + off, atol=1e-7)
+    for f in ("q0", "q_star", "points_target"):  # the controller is not told where the plate went
+        np.testing.assert_array_equal(getattr(moved, f), getattr(nominal, f))
+    jax.tree.map(np.testing.assert_array_equal, moved, E.moved_condition(job, nominal, off))  # one function
+    told = job.eval_condition(state, off, tell_controller=True)
+    np.testing.assert_allclose(told.plate_offset, off, atol=1e-7)
+    assert np.max(np.abs(np.asarray(told.q_star) - np.asarray(nominal.q_star))) > 1e-3  # IK for the moved plate
+    assert np.max(np.abs(np.asarray(told.points_target) - np.asarray(nominal.points_target))) > 5e-3
+    jax.tree.map(np.testing.assert_array_equal, job.eval_condition(state, np.zeros(3)), nominal)
+    with pytest.raises(ValueError, match="shape"):
+        job.eval_condition(state, [0.01, 0.0])
 
 
 def test_kinematic_run_is_evaluable(tmp_path, capsys):

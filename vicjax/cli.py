@@ -92,7 +92,8 @@ class EvalArgs:
 
     The JSON object (also written to DIR/eval-<policy>-<offset>.json) has success_rate, successes,
     trials and a 95% confidence interval (Wilson score interval; per seed too when the run trained
-    several seeds).
+    several seeds). With --base-offset this is the paper's generalisation test (Table II): the base
+    plate moves and the controller is not told (--tell-controller: it is).
     """
 
     dir: tyro.conf.Positional[Path]
@@ -101,9 +102,14 @@ class EvalArgs:
     """Randomised trials (each draws its own initial joint, grasp and goal errors)."""
     base_offset: float = 0.0
     """Move the base plate (the goal) by this many metres in a horizontal direction (Table II: 0.01, 0.02,
-    0.05)."""
+    0.05). The controller is not told (the paper's generalisation test, as benchmarks/experiments.py does
+    it): the start, the position loop's target q* and the cost target stay the trained ones; only the
+    plate moves."""
     direction: Optional[float] = None
     """Direction of --base-offset in radians in the horizontal plane (default: random per trial)."""
+    tell_controller: bool = False
+    """Tell the controller where the moved plate is: re-solve IK for it, so the start, q* and the cost target
+    follow the plate (an easier test than Table II's; for comparison)."""
     policy: Optional[Literal["lg", "nn"]] = None
     """Evaluate the network (nn) or the local controller of condition 0 (lg). Default: nn where one was trained,
     else lg."""
@@ -128,9 +134,11 @@ class RenderArgs:
     policy: Optional[Literal["lg", "nn"]] = None
     """Policy to render (default: nn where one was trained, else lg)."""
     base_offset: float = 0.0
-    """Move the base plate by this many metres (see vicjax-eval)."""
+    """Move the base plate by this many metres; the controller is not told (see vicjax-eval)."""
     direction: float = 0.0
     """Direction of --base-offset in radians."""
+    tell_controller: bool = False
+    """Re-solve IK for the moved plate, so the controller knows where it is (see vicjax-eval)."""
     seed: int = 1000
     """PRNG seed of the rollout's randomisation."""
     output: Optional[Path] = None
@@ -302,8 +310,22 @@ def _load(prog: str, path: Path):
     return run, job, state, step
 
 
-def evaluate(job, state, *, trials: int, base_offset: float, direction: float | None, policy: str, seed: int) -> dict:
-    """Run ``trials`` mean-action trials of one single-seed ``state``; returns a success summary dict."""
+def evaluate(job, state, *, trials: int, base_offset: float, direction: float | None, policy: str, seed: int,
+             tell_controller: bool = False) -> dict:
+    """Run ``trials`` mean-action trials of one single-seed ``state``; returns a success summary dict.
+
+    Args:
+      job, state: the run's job and a trained state without a seed axis.
+      trials: number of randomised trials.
+      base_offset: plate displacement (m), in direction ``direction`` (radians) or, if ``None``, a random
+        horizontal direction per trial.
+      policy: ``"nn"`` or ``"lg"``.
+      seed: PRNG seed of the trials (directions and the env's trial randomisation).
+      tell_controller: see ``vicjax.jobs.Job.eval_condition`` (default: the controller is not told).
+
+    Returns:
+      ``vicjax.run.success_summary`` of the ``[trials]`` successes.
+    """
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -318,7 +340,7 @@ def evaluate(job, state, *, trials: int, base_offset: float, direction: float | 
     else:
         angles = np.full((trials,), float(direction))
     offsets = base_offset * np.stack([np.cos(angles), np.sin(angles), np.zeros(trials)], 1)
-    conds = jax.tree.map(lambda *xs: jnp.stack(xs), *[job.eval_condition(state, o) for o in offsets])
+    conds = jax.tree.map(lambda *xs: jnp.stack(xs), *[job.eval_condition(state, o, tell_controller) for o in offsets])
 
     @jax.jit
     def run_trials(p, keys, cs):
@@ -353,23 +375,26 @@ def eval_main(argv: list[str] | None = None) -> None:
     for s in range(seeds):
         st = _first_seed(state, 1) if seeds == 1 else __import__("jax").tree.map(lambda x, s=s: x[s], state)
         per_seed.append(evaluate(job, st, trials=args.trials, base_offset=args.base_offset, direction=args.direction,
-                                 policy=which, seed=args.seed + s))
+                                 policy=which, seed=args.seed + s, tell_controller=args.tell_controller))
     k = sum(r["successes"] for r in per_seed)
     n = sum(r["trials"] for r in per_seed)
     lo, hi = R.proportion_ci(k, n)
     result = {
         "success_rate": k / n, "successes": k, "trials": n, "ci95": [lo, hi], "ci_method": "wilson",
         "policy": which, "base_offset_m": args.base_offset, "direction_rad": args.direction,
+        "controller_told": args.tell_controller,
         "run": str(run.path), "iterations_trained": step, "task": job.config["task"],
         "method": job.config["method"], "eval_seed": args.seed,
     }
     if seeds > 1:
         result["per_seed"] = per_seed
-    output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm.json"
+    told = "-told" if args.tell_controller and args.base_offset > 0 else ""
+    output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm{told}.json"
     R.write_json_atomic(output, result)
     if args.video:
         path = _render(job, state if seeds == 1 else __import__("jax").tree.map(lambda x: x[0], state), which,
-                       args.base_offset, args.direction or 0.0, args.seed, run.path / f"rollout-{which}.mp4", 480, 360)
+                       args.base_offset, args.direction or 0.0, args.seed, run.path / f"rollout-{which}.mp4", 480, 360,
+                       args.tell_controller)
         print(f"video: {path}", file=sys.stderr)
     print(json.dumps(R.to_jsonable(result), sort_keys=True))
 
@@ -377,14 +402,14 @@ def eval_main(argv: list[str] | None = None) -> None:
 # --------------------------------------------------------------------------- vicjax-render
 
 
-def _render(job, state, which, base_offset, direction, seed, output, width, height) -> Path:
+def _render(job, state, which, base_offset, direction, seed, output, width, height, tell_controller=False) -> Path:
     import numpy as np
 
     from vicjax import render
 
     policy_fn, params = job.policy(state, which)
     offset = base_offset * np.array([math.cos(direction), math.sin(direction), 0.0])
-    model, qpos, fps = job.render_trajectory(policy_fn, params, seed, job.eval_condition(state, offset))
+    model, qpos, fps = job.render_trajectory(policy_fn, params, seed, job.eval_condition(state, offset, tell_controller))
     frames = render.render_frames(model, qpos, width=width, height=height)
     return render.write_mp4(frames, output, fps=fps)
 
@@ -404,7 +429,7 @@ def render_main(argv: list[str] | None = None) -> None:
         state = _first_seed(state, job.config["seeds"])
     try:
         path = _render(job, state, which, args.base_offset, args.direction, args.seed,
-                       args.output or run.path / f"rollout-{which}.mp4", args.width, args.height)
+                       args.output or run.path / f"rollout-{which}.mp4", args.width, args.height, args.tell_controller)
     except (render.RenderError, ValueError) as e:
         _fail("vicjax-render", e)
     print(f"vicjax-render: wrote {path} (MUJOCO_GL={backend})")

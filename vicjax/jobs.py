@@ -129,7 +129,12 @@ def _make_env(task: str, method: str):
 
 
 def _offset_condition(env, task: str, offset) -> Any:
-    """The condition with the base plate moved by ``offset [3]`` (m)."""
+    """A fresh condition for the base plate moved by ``offset [3]`` (m): the controller is told.
+
+    ``env.make_condition`` re-solves IK for the moved plate (start ``q0``, position-loop target
+    ``q*`` and cost target all follow it): the training conditions of ``conditions > 1`` and
+    ``Job.eval_condition(..., tell_controller=True)``.
+    """
     offset = np.asarray(offset, float)
     if task == "linear":
         # the goal sits at the origin: moving it by +offset is moving the start by -offset
@@ -233,12 +238,34 @@ class Job:
             return lg_policy_fn, jax.tree.map(lambda a: a[condition], state.local)
         raise ValueError(f"policy must be 'nn' or 'lg', got {which!r}")
 
-    def eval_condition(self, state, offset) -> Any:
-        """The nominal condition with the base plate moved by ``offset [3]`` (m) (host side)."""
+    def eval_condition(self, state, offset, tell_controller: bool = False) -> Any:
+        """The condition of an evaluation with the base plate moved by ``offset [3]`` (m) (host side).
+
+        Args:
+          state: a trained single-seed state; its condition 0 is the nominal (trained) one.
+          offset: ``[3]`` base-plate displacement in metres.
+          tell_controller: ``False`` (the default, the paper's Table II generalisation test):
+            only the plate moves; the start ``q0``, the position loop's target ``q*`` and the
+            cost target stay the trained ones (``vicjax.experiments.moved_condition``, the one
+            function the Table I/II runner uses too). ``True``: a fresh condition for the
+            moved plate (``env.make_condition(plate_offset)``: IK re-solved, so the position
+            loop is handed the moved goal, an easier test). The linear test system has no
+            plate: either way its goal moves by ``offset`` relative to the start.
+
+        Returns:
+          the condition pytree (one condition, no batch axis).
+        """
         offset = np.asarray(offset, float)
+        nominal = jax.tree.map(lambda a: a[0], state.conditions)
+        if offset.shape != (3,):
+            raise ValueError(f"offset must have shape (3,), got {offset.shape}")
         if not np.any(offset):
-            return jax.tree.map(lambda a: a[0], state.conditions)
-        return _offset_condition(self.env, self.config["task"], offset)
+            return nominal
+        if tell_controller:
+            return _offset_condition(self.env, self.config["task"], offset)
+        from vicjax.experiments import moved_condition
+
+        return moved_condition(self, nominal, offset)
 
     def render_trajectory(self, policy_fn, params, seed: int, cond):
         """``(mj_model, qpos [F, nq], fps)`` of one mean-action rollout, for ``vicjax.render``."""
