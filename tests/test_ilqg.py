@@ -57,7 +57,7 @@ def check_against_reference(p, eta, omega, dtype, tol, method):
 
 
 # every backward-pass variant against the reference; the two main ones on every shape
-METHOD_SHAPES = [(m, s) for m in ("scan", "fused") for s in SHAPES] + [
+METHOD_SHAPES = [(m, s) for m in ("scan", "fused", "parallel") for s in SHAPES] + [
     ("unrolled", SHAPES[1]),
     ("homogeneous", SHAPES[1]),
     ("fused", (4, 3, 8)),  # dU > 7: falls back to the library Cholesky
@@ -73,13 +73,79 @@ def test_matches_reference_float64(x64, shape, method):
             check_against_reference(p, eta, omega, np.float64, 1e-9, method)
 
 
-@pytest.mark.parametrize("method", ["scan", "fused"])
+@pytest.mark.parametrize("method", ["scan", "fused", "parallel"])
 def test_matches_reference_float32(method):
     rng = np.random.default_rng(7)
     for shape in SHAPES:
         p = R.random_problem(rng, *shape)
         for eta, omega in [(0.5, 0.0), (3.0, 0.5)]:
             check_against_reference(p, eta, omega, np.float32, 1e-3, method)
+
+
+@pytest.mark.parametrize("dtype,tol", [(np.float64, 1e-9), (np.float32, 1e-4)])
+def test_parallel_forward_states_match_reference(dtype, tol):
+    """The associative-scan forward pass (the C-step's KL where the backward pass is parallel)."""
+    with jax.enable_x64(dtype == np.float64):
+        rng = np.random.default_rng(21)
+        f = jax.jit(ilqg._forward_states_parallel)
+        for T in (1, 2, 11):
+            p = R.random_problem(rng, T, 4, 2)
+            r, mu, sigma, _, _ = reference_solution(p, 0.5, 0.0)
+            dyn, _, _ = to_jax(p, dtype)
+            pol = ilqg.make_policy(*(np.asarray(r[k], dtype) for k in ("K", "k", "cov")))
+            mx, Sx = f(jax.tree.map(jnp.asarray, dyn), pol)
+            assert mx.dtype == dtype
+            assert rel_err(mx, mu[:, :4]) <= tol
+            assert rel_err(Sx, sigma[:, :4, :4]) <= tol
+
+
+def indefinite_cuu_problem(dtype, t=2):
+    """Cuu indefinite at one inner step, where Quu = Cuu + B' Vxx B is still PD: the
+    sequential recursion succeeds, the parallel elimination of u_t cannot (it needs Cuu PD)."""
+    rng = np.random.default_rng(9)
+    p = R.random_problem(rng, 6, 4, 2)
+    p["Fm"][t, :, 4:] *= 6.0
+    p["Cm"][t, 4:, 4:] = np.diag([-0.05, 0.2])
+    p["Cm"][t, :4, 4:] = 0.0
+    p["Cm"][t, 4:, :4] = 0.0
+    return p, to_jax(p, dtype)
+
+
+@pytest.mark.parametrize("dtype,tol", [(np.float64, 1e-9), (np.float32, 1e-3)])
+def test_parallel_falls_back_where_cuu_is_not_pd(dtype, tol):
+    with jax.enable_x64(dtype == np.float64):
+        p, (dyn, cost, ref) = indefinite_cuu_problem(dtype)
+        eta = 1e-3
+        r = reference_solution(p, eta, 0.0)[0]  # the reference succeeds (Quu PD everywhere)
+        raw = jax.jit(ilqg._backward_parallel_raw)(dyn, cost, ref, eta, 0.0)
+        assert not bool(raw[2])  # some Cuu not PD: the parallel result is not used
+        policy, ok = ilqg.backward_pass(dyn, cost, ref, eta, method="parallel")
+        assert bool(ok)
+        for field in LinearGaussianPolicy._fields:
+            assert rel_err(getattr(policy, field), r[field]) <= tol, field
+
+
+def test_auto_accelerator_rules(monkeypatch):
+    """On accelerators: parallel for small batches, fused for large ones; a batch in which
+    one problem's Cuu is not PD runs the fused pass for all (one decision per batch)."""
+    assert ilqg.default_backward_method(6, "gpu") == ("parallel", 1)
+    assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=32) == ("parallel", 1)
+    assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=8192) == ("fused", 1)
+    assert ilqg.default_backward_method(8, "gpu", batched=True, batch_size=8192) == ("homogeneous", 1)
+    assert ilqg.default_backward_method(6, "cpu", batched=True, batch_size=8) == ("fused", 1)
+    trees = [to_jax(R.random_problem(np.random.default_rng(s), 6, 4, 2), np.float32) for s in (3, 4)]
+    trees.append(indefinite_cuu_problem(np.float32)[1])
+    etas = jnp.full((2,), 1e-3, jnp.float32)
+    expected = [ilqg.backward_pass(*tr, 1e-3, method="scan") for tr in trees]
+    monkeypatch.setattr(ilqg.jax, "default_backend", lambda: "gpu")  # trace the accelerator rule
+    # (a fresh jit, not backward_pass's cached one: the patched trace must not be reused)
+    f = jax.jit(jax.vmap(lambda d, c, r, e: ilqg._backward(d, c, r, e, 0.0, "auto", None)))
+    for sel in ([0, 1], [0, 2]):  # the same shapes: one compile
+        batched = jax.tree.map(lambda *xs: jnp.stack(xs), *[trees[i] for i in sel])
+        pol, ok = f(*batched, etas)
+        assert bool(jnp.all(ok))
+        for j, i in enumerate(sel):
+            assert rel_err(pol.K[j], expected[i][0].K) <= 1e-3
 
 
 def test_kl_cost_terms_is_negative_log_density(x64):

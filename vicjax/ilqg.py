@@ -61,6 +61,7 @@ import numpy as np
 from jax import custom_batching, lax
 from jax.scipy.linalg import cho_solve
 
+from vicjax import _riccati
 from vicjax._checks import check_finite, check_shape
 from vicjax.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, TrajectoryDistribution
 
@@ -352,34 +353,51 @@ def _step_solve_fused(Quu, Qux, Qu):
 
 
 _STEP_SOLVERS = {"scan": _step_solve_library, "unrolled": _step_solve_fused}
-METHODS = ("auto", "scan", "unrolled", "homogeneous", "fused")
+METHODS = ("auto", "scan", "unrolled", "homogeneous", "fused", "parallel")
 _MAX_FUSED_DU = 7
 
 
-def default_backward_method(dU: int, backend: str | None = None, batched: bool = False) -> tuple[str, int]:
+# method="auto" on accelerators, by batch size: (largest batch, method, unroll), first
+# match wins. Predictions until the GPU run of benchmarks/bench_ilqg.py (which prints
+# the measured fastest variant per batch size, "auto table" line, to paste here): the
+# parallel-in-time pass has O(log T) depth (latency-bound small batches), the fused
+# sequential pass ~6x fewer flops (throughput-bound large batches).
+_ACCEL_AUTO = ((128, "parallel", 1), (None, "fused", 1))
+
+
+def default_backward_method(
+    dU: int, backend: str | None = None, batched: bool = False, batch_size: int | None = None
+) -> tuple[str, int]:
     """The backward-pass variant :func:`backward_pass` uses for ``method="auto"``.
 
-    One problem: ``"fused"`` (homogeneous coordinates, unrolled element-wise Cholesky)
-    for ``dU <= 7``, ``"homogeneous"`` otherwise. Under ``jax.vmap`` on the CPU:
-    ``"scan"`` (XLA:CPU runs the library calls batched well, while the element-wise
-    Cholesky reads strided batch vectors: measured ~2x faster at B = 16..1024). Scan
-    unroll 1. From the measurements in ``benchmarks/README.md``; GPU choices pending
-    GPU measurements (the fused form avoids a solver-library call per step).
+    CPU: ``"fused"`` (homogeneous coordinates, ``dU`` vector Gauss-Jordan eliminations
+    per step) for ``dU <= 7``, ``"homogeneous"`` otherwise; under ``jax.vmap`` the same
+    variant runs problem after problem (``lax.map``: XLA:CPU's batched small dots were
+    measured 1.5-3x slower per problem than one problem at a time). Accelerators: by
+    batch size (``1`` when not batched), ``"parallel"`` (associative scan, ``O(log T)``
+    depth) for small batches and ``"fused"`` for large ones (``_ACCEL_AUTO``; see
+    ``benchmarks/README.md``). ``"parallel"`` falls back to ``"fused"`` by itself where
+    some per-step ``Cuu`` is not positive definite.
 
     Args:
       dU: action size.
       backend: ``jax.default_backend()`` when ``None``.
       batched: the pass runs under ``jax.vmap`` (many problems at once).
+      batch_size: the batch size when batched (``None``: unknown, taken as large).
 
     Returns:
       ``(method, unroll)``.
     """
     backend = jax.default_backend() if backend is None else backend
-    if batched and backend == "cpu":
-        return "scan", 1
-    if dU > _MAX_FUSED_DU:
-        return "homogeneous", 1
-    return "fused", 1
+    if backend == "cpu":
+        return ("homogeneous", 1) if dU > _MAX_FUSED_DU else ("fused", 1)
+    size = 1 if not batched else batch_size
+    for max_b, method, unroll in _ACCEL_AUTO:
+        if max_b is None or (size is not None and size <= max_b):
+            if method == "fused" and dU > _MAX_FUSED_DU:
+                method = "homogeneous"
+            return method, unroll
+    return ("homogeneous", 1) if dU > _MAX_FUSED_DU else ("fused", 1)
 
 
 def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
@@ -393,6 +411,8 @@ def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
     if method in ("homogeneous", "fused"):
         solver = "gj" if method == "fused" else "library"
         return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver)
+    if method == "parallel":
+        return _backward_parallel(dynamics, cost, ref_policy, eta, omega, unroll)
     return _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
 
 
@@ -410,14 +430,7 @@ def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll):
 
     @run.def_vmap
     def run_batched(axis_size, in_batched, dynamics, cost, ref_policy, eta, omega):
-        method, auto_unroll = default_backward_method(dU, batched=True)
-        u = auto_unroll if unroll is None else unroll
-        args = (dynamics, cost, ref_policy, eta, omega)
-        args = jax.tree.map(
-            lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), args, tuple(in_batched)
-        )
-        out = jax.vmap(lambda *a: _backward(*a, method, u))(*args)
-        return out, jax.tree.map(lambda _: True, out)
+        return _run_batched(axis_size, in_batched, (dynamics, cost, ref_policy, eta, omega), dU, unroll)
 
     # custom_vmap has no autodiff rule: differentiate through the one-problem variant.
     @jax.custom_jvp
@@ -431,6 +444,30 @@ def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll):
         return jax.jvp(lambda *a: _backward(*a, method, u), primals, tangents)
 
     return run_differentiable(dynamics, cost, ref_policy, jnp.asarray(eta, dt), jnp.asarray(omega, dt))
+
+
+def _run_batched(axis_size, in_batched, args, dU, unroll):
+    """``method="auto"``'s ``vmap`` rule: the batched variant for this backend and batch size."""
+    backend = jax.default_backend()
+    method, auto_unroll = default_backward_method(dU, backend, batched=True, batch_size=axis_size)
+    u = auto_unroll if unroll is None else unroll
+    args = jax.tree.map(
+        lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), args, tuple(in_batched)
+    )
+    if backend == "cpu":
+        out = lax.map(lambda a: _backward(*a, method, u), args)
+    elif method == "parallel":
+        # one decision for the whole batch: the parallel pass where every problem's
+        # Cuu is positive definite, else the fused sequential pass for all
+        policy, ok, ok_cuu = jax.vmap(_backward_parallel_raw)(*args)
+        out = lax.cond(
+            jnp.all(ok_cuu),
+            lambda: (policy, ok),
+            lambda: jax.vmap(lambda *a: _backward(*a, "fused", u))(*args),
+        )
+    else:
+        out = jax.vmap(lambda *a: _backward(*a, method, u))(*args)
+    return out, jax.tree.map(lambda _: True, out)
 
 
 def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll):
@@ -670,6 +707,49 @@ def _finish_policy(Kbar, Quu, ok, dX, solver):
     return policy, jnp.all(ok)
 
 
+def _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega):
+    """The parallel-in-time pass (:mod:`vicjax._riccati`): ``(policy, ok, ok_cuu)``.
+
+    Value functions of all steps by an associative scan, then ``Q_t``, the gains and
+    covariances for all ``t`` at once (vectorised over ``T``). ``ok_cuu`` is False when
+    some per-step ``Cuu`` of the augmented cost is not positive definite: the result
+    is then meaningless and the caller must use a sequential variant.
+    """
+    dX = dynamics.Fm.shape[-2]
+    dU = ref_policy.K.shape[-2]
+    fcost = augment_cost(cost, ref_policy, eta, omega)
+    dt = fcost.Cm.dtype
+    T = fcost.Cm.shape[0]
+    last = (jnp.arange(T) < T - 1).astype(dt)  # the last transition never enters (V_T = 0)
+    Fm = jnp.where(last[:, None, None] > 0, dynamics.Fm.astype(dt), 0.0)
+    fv = jnp.where(last[:, None] > 0, dynamics.fv.astype(dt), 0.0)
+    A, Bm = Fm[:, :, :dX], Fm[:, :, dX:]
+    Vxx, Vx, ok_cuu = _riccati.value_functions(fcost.Cm, fcost.cv, A, Bm, fv, _gauss_jordan)
+    # V_{t+1} for step t (V_T = 0)
+    S = jnp.concatenate([Vxx[1:], jnp.zeros((1, dX, dX), dt)])
+    s = jnp.concatenate([Vx[1:], jnp.zeros((1, dX), dt)])
+    Qtt = _sym(fcost.Cm + _mm(jnp.swapaxes(Fm, -1, -2), _mm(S, Fm)))
+    Qt = fcost.cv + jnp.einsum("tji,tj->ti", Fm, s + jnp.einsum("tij,tj->ti", S, fv, precision=_HI), precision=_HI)
+    Quu = Qtt[:, dX:, dX:]
+    X, ok = _gauss_jordan(Quu, jnp.concatenate([Qtt[:, dX:, :dX], Qt[:, dX:, None]], axis=-1))
+    policy, ok = _finish_policy(-X, Quu, ok, dX, "gj")
+    del dU
+    return policy, ok & ok_cuu, ok_cuu
+
+
+def _backward_parallel(dynamics, cost, ref_policy, eta, omega, unroll):
+    """``method="parallel"``: :func:`_backward_parallel_raw`, or where some per-step
+    ``Cuu`` is not positive definite, the sequential ``"fused"`` pass (``lax.cond``;
+    under a plain ``jax.vmap`` both branches run, ``method="auto"``'s batching rule
+    decides once per batch)."""
+    policy, ok, ok_cuu = _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega)
+    return lax.cond(
+        ok_cuu,
+        lambda: (policy, ok),
+        lambda: _backward(dynamics, cost, ref_policy, eta, omega, "fused", unroll),
+    )
+
+
 @functools.partial(jax.jit, static_argnames=("method", "unroll"))
 def _backward_jit(dynamics, cost, ref_policy, eta, omega, method, unroll):
     return _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
@@ -762,6 +842,44 @@ def _forward_states(dynamics, policy):
 
     init = (dynamics.x0_mean.astype(dt), dynamics.x0_cov.astype(dt))
     _, (mx, Sx) = lax.scan(step, init, (Acl, BcB, off))
+    return mx, Sx
+
+
+def _forward_states_parallel(dynamics, policy):
+    """:func:`_forward_states` as an associative scan (``O(log T)`` depth).
+
+    Step ``t`` maps the state marginal ``(m, S)`` to ``(Acl m + off, Acl S Acl' + BcB)``;
+    such affine maps compose associatively (``(Acl_2 Acl_1, Acl_2 off_1 + off_2,
+    Acl_2 BcB_1 Acl_2' + BcB_2)``). The first step's map is applied to ``x0`` up front
+    (a constant map), so the prefix compositions are the marginals themselves.
+    """
+    dt = _dtype(dynamics.Fm, policy.K)
+    dX = policy.K.shape[-1]
+    T = policy.K.shape[0]
+    keep = (jnp.arange(T) < T - 1)[:, None, None]
+    Fm = jnp.where(keep, dynamics.Fm.astype(dt), 0.0)
+    A, Bm = Fm[:, :, :dX], Fm[:, :, dX:]
+    Acl = A + _mm(Bm, policy.K)
+    BcB = _mm(_mm(Bm, policy.cov), jnp.swapaxes(Bm, -1, -2)) + jnp.where(keep, dynamics.cov.astype(dt), 0.0)
+    off = jnp.einsum("tij,tj->ti", Bm, policy.k, precision=_HI) + jnp.where(keep[:, :, 0], dynamics.fv.astype(dt), 0.0)
+    m0 = dynamics.x0_mean.astype(dt)
+    S0 = dynamics.x0_cov.astype(dt)
+    off = off.at[0].add(_mm(Acl[0], m0))
+    BcB = BcB.at[0].add(_mm(_mm(Acl[0], S0), Acl[0].T))
+    Acl = Acl.at[0].set(0.0)
+
+    def compose(first, second):
+        A1, o1, S1 = first
+        A2, o2, S2 = second
+        return (
+            _mm(A2, A1),
+            jnp.einsum("...ij,...j->...i", A2, o1, precision=_HI) + o2,
+            _sym(_mm(_mm(A2, S1), jnp.swapaxes(A2, -1, -2))) + S2,
+        )
+
+    _, mx, Sx = lax.associative_scan(compose, (Acl, off, BcB))
+    mx = jnp.concatenate([m0[None], mx[:-1]])
+    Sx = jnp.concatenate([S0[None], Sx[:-1]])
     return mx, Sx
 
 
@@ -910,9 +1028,10 @@ class UpdateInfo(NamedTuple):
     ok: jax.Array
 
 
-def _evaluate(dynamics, cost, ref_policy, eta, omega, method, unroll):
+def _evaluate(dynamics, cost, ref_policy, eta, omega, method, unroll, parallel_forward=False):
     policy, ok = _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
-    kl = jnp.sum(_kl_states(policy, ref_policy, *_forward_states(dynamics, policy)))
+    forward = _forward_states_parallel if parallel_forward else _forward_states
+    kl = jnp.sum(_kl_states(policy, ref_policy, *forward(dynamics, policy)))
     kl = jnp.where(ok & jnp.isfinite(kl), kl, jnp.inf)
     return policy, ok, kl
 
@@ -948,7 +1067,12 @@ def _search(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_e
     lmin = jnp.log(jnp.asarray(min_eta, dt))
     lmax = jnp.log(jnp.asarray(max_eta, dt))
     l0 = jnp.clip(jnp.log(jnp.asarray(eta_init, dt)), lmin, lmax)
-    one = lambda e: _evaluate(dynamics, cost, ref_policy, e, omega, method, unroll)  # noqa: E731
+    # the forward pass (for the KL) in the same form as the backward pass: parallel in
+    # time where the backward pass is
+    dU = ref_policy.K.shape[-2]
+    resolved = default_backward_method(dU, batched=M > 1, batch_size=M)[0] if method == "auto" else method
+    par_fwd = resolved == "parallel"
+    one = lambda e: _evaluate(dynamics, cost, ref_policy, e, omega, method, unroll, par_fwd)  # noqa: E731
     if M == 1:  # no batch axis: keep the one-problem variant
         evaluate = lambda es: jax.tree.map(lambda x: x[None], one(es[0]))  # noqa: E731
     else:
