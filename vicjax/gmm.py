@@ -136,19 +136,47 @@ def gmm_unfitted(num_clusters: int, dim: int, dtype=None) -> GMM:
 # --------------------------------------------------------------------------- densities
 
 
+#: Points per block of the E-step (``_log_component_densities``) are chosen so that a
+#: block's ``[points, K * D]`` Mahalanobis intermediate holds about this many numbers:
+#: small enough to stay in cache (one unblocked pass over 9 900 points, K = 20, D = 70 ran
+#: 2-5x slower on the CPU, measured), large enough for an efficient GEMM.
+E_STEP_BLOCK_ELEMS: int = 1 << 19
+
+
+def _e_step_block(n: int, k: int, d: int) -> int:
+    """Points per E-step block (all ``n`` when they fit one block)."""
+    return int(min(n, max(64, E_STEP_BLOCK_ELEMS // max(k * d, 1))))
+
+
 def _log_component_densities(means: jax.Array, chols: jax.Array, y: jax.Array) -> jax.Array:
     """``[N, K]`` ``log N(y_n | mu_k, L_k L_k^T)``; ``means [K,D]``, ``chols [K,D,D]``, ``y [N,D]``."""
-    d = y.shape[-1]
-    diff = jnp.swapaxes(y[None, :, :] - means[:, None, :], -1, -2)  # [K, D, N]
-    # z = L_k^{-1} (y - mu_k). The inverse *factor* L_k^{-1} (one [K, D, D] triangular
-    # solve against I; the "precision Cholesky" of scikit-learn's GaussianMixture) is then
-    # applied as a batched matmul: the same flops as a triangular solve with N right-hand
-    # sides, but GEMM, which XLA runs 4-20x faster on the CPU (measured, K=20, D=70, N=1980).
+    n, d = y.shape
+    k = means.shape[0]
+    # z_nk = L_k^{-1} (y_n - mu_k) = W_k y'_n - b_k with the inverse *factors* W_k = L_k^{-1}
+    # (one [K, D, D] triangular solve against I; the "precision Cholesky" of scikit-learn's
+    # GaussianMixture), y' = y - c and b_k = W_k (mu_k - c). All K clusters are one GEMM
+    # [N, D] @ [D, K D] (XLA runs GEMMs 4-20x faster than N-column triangular solves on the
+    # CPU), taken over blocks of points so the [N, K D] intermediate stays in cache. The
+    # shift c (the mean of the cluster means) keeps W y' and b of the size of z, so that
+    # float32 loses nothing to cancellation when the data sit far from the origin.
     eye = jnp.broadcast_to(jnp.eye(d, dtype=y.dtype), chols.shape)
-    chol_inv = jax.lax.linalg.triangular_solve(chols, eye, left_side=True, lower=True)
-    z = chol_inv @ diff
+    chol_inv = jax.lax.linalg.triangular_solve(chols, eye, left_side=True, lower=True)  # [K, D, D]
+    centre = jnp.mean(means, axis=0)
+    b = jnp.einsum("kij,kj->ki", chol_inv, means - centre)  # [K, D]
+    w = chol_inv.reshape(k * d, d).T  # [D, K D]: column k D + i is row i of W_k
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chols, axis1=-2, axis2=-1)), axis=-1)  # [K]
-    return (-0.5 * (jnp.sum(z * z, axis=1) + logdet[:, None] + d * math.log(2.0 * math.pi))).T
+    const = logdet + d * math.log(2.0 * math.pi)
+
+    def block(yb):  # [c, D] -> [c, K]
+        z = ((yb - centre) @ w).reshape(yb.shape[0], k, d) - b
+        return -0.5 * (jnp.sum(z * z, axis=-1) + const)
+
+    c = _e_step_block(n, k, d)
+    if c >= n:
+        return block(y)
+    nb = -(-n // c)
+    yb = jnp.concatenate([y, jnp.broadcast_to(centre, (nb * c - n, d))]).reshape(nb, c, d)
+    return jax.lax.map(block, yb).reshape(nb * c, k)[:n]
 
 
 def _log_joint(gmm: GMM, y: jax.Array) -> jax.Array:
