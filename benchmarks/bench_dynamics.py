@@ -73,6 +73,12 @@ from vicjax.dynamics import (
 
 EM_ITERS = 20
 
+# One jitted function of each kind for all sizes (a new jax.jit per size would recompile
+# identical shapes: N = 4 and N = 20 share the buffer M = 20).
+_FRESH = jax.jit(lambda p, b, k: update_prior_core(p, b, k, max_iters=EM_ITERS, tol=0.0))
+_WARM = jax.jit(lambda p, b, k: update_prior_core(p, b, k))
+_FIT = jax.jit(fit_dynamics_core)
+
 # ----------------------------------------------------------- NumPy reference (gps code)
 
 
@@ -226,13 +232,12 @@ def bench_one(N, T, dX, dU, reps, ref_reps, key):
     buf = buffer_add(buffer_init(M, T, dX, dU), bx.astype(np.float32), bu.astype(np.float32))
     prior0 = dynamics_prior_init(buf)
     K = prior0.gmm.means.shape[0]
-    fresh = jax.jit(lambda p, b, k: update_prior_core(p, b, k, max_iters=EM_ITERS, tol=0.0))
-    warm = jax.jit(lambda p, b, k: update_prior_core(p, b, k))
-    fit = jax.jit(fit_dynamics_core)
+    fresh, warm, fit = _FRESH, _WARM, _FIT  # shared: N = 4 and 20 (same buffer shapes) compile the refits once
     xj, uj = jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)
+    wall0 = time.perf_counter()
 
     t0 = time.perf_counter()
-    fresh_c = fresh.lower(prior0, buf, key).compile()
+    fresh_c = fresh.lower(prior0, buf, key).compile()  # a cache hit when N = 20 follows N = 4
     c_fresh = time.perf_counter() - t0
     prior = warm(prior0, buf, key)  # a converged prior (also compiles `warm`)
     t0 = time.perf_counter()
@@ -268,7 +273,7 @@ def bench_one(N, T, dX, dU, reps, ref_reps, key):
         p64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, prior)
         # Re-factor the covariances in float64, as the reference does on every evaluation.
         p64 = p64._replace(gmm=p64.gmm._replace(chols=jnp.linalg.cholesky(p64.gmm.covs)))
-        Fm64 = np.asarray(jax.jit(fit_dynamics_core)(jnp.asarray(x), jnp.asarray(u), p64).Fm)
+        Fm64 = np.asarray(_FIT(jnp.asarray(x), jnp.asarray(u), p64).Fm)
     fm_err64 = float(np.max(np.abs(Fm64[:-1] - Fm_ref[:-1])) / np.max(np.abs(Fm_ref[:-1])))
     fm_lit = float(np.max(np.abs(Fm64[:-1] - Fm_lit[:-1])) / np.max(np.abs(Fm_lit[:-1])))
     return {
@@ -277,7 +282,7 @@ def bench_one(N, T, dX, dU, reps, ref_reps, key):
         "refit_jax_s": t_fresh, "refit_ref_s": t_ref_em, "refit_speedup": t_ref_em / t_fresh,
         "em_iters": EM_ITERS, "warm_refit_jax_s": t_warm, "warm_refit_iters": warm_iters,
         "compile_fit_s": c_fit, "compile_refit_s": c_fresh, "fit_rel_diff_vs_ref": fm_err, "fit_rel_diff_vs_ref_float64": fm_err64,
-        "fit_rel_diff_float64_vs_literal_ref_reg": fm_lit,
+        "fit_rel_diff_float64_vs_literal_ref_reg": fm_lit, "wall_s": time.perf_counter() - wall0,
     }
 
 
@@ -294,7 +299,9 @@ def main():
     reps, ref_reps = (6, 2) if args.quick else (9, 3)
     dev = jax.devices()[0]
     key = jax.random.key(0)
+    wall0 = time.perf_counter()
     rows = [bench_one(N, T, dX, dU, reps, ref_reps, key) for N in Ns]
+    wall = time.perf_counter() - wall0
     device = f"{dev.platform}: {dev.device_kind}"
     print(f"\nDynamics fit with GMM prior, T={T}, dX={dX}, dU={dU}, D={2 * dX + dU}; device {device}; "
           f"JAX float32 vs NumPy reference float64 ({os.environ.get('OPENBLAS_NUM_THREADS', 'default')} BLAS "
@@ -312,12 +319,14 @@ def main():
           f"float64 {max(r['fit_rel_diff_vs_ref_float64'] for r in rows):.1e} (reference with a diagonal ridge); "
           f"float64 vs the reference's literal rank-one 'ridge': "
           f"{max(r['fit_rel_diff_float64_vs_literal_ref_reg'] for r in rows):.1e}")
+    per_n = ", ".join(f"N={r['N']}: {r['wall_s']:.0f} s" for r in rows)
+    print(f"wall time {wall:.0f} s ({per_n}; compiles included)")
     if args.out:
         meta = {
             "device": device, "jax": jax.__version__, "numpy": np.__version__, "python": platform.python_version(),
             "machine": platform.machine(), "cpu_count": os.cpu_count(), "quick": args.quick,
             "ref_blas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
-            "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+            "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None, "wall_s": wall,
         }
         with open(args.out, "w") as f:
             json.dump({"meta": meta, "rows": rows}, f, indent=1)
