@@ -1,7 +1,8 @@
 """Benchmark of the iLQG C-step (vicjax.ilqg): backward pass and eta search.
 
 Prints markdown tables; ``--out FILE.json`` also writes every figure with the device
-name and versions. Runs on whatever ``jax.devices()[0]`` is.
+name and versions. Runs on whatever ``jax.devices()[0]`` is; one full-size run on a GPU
+produces every figure of issue #8's backward-pass / C-step targets.
 
     python benchmarks/bench_ilqg.py            # full size (T=100, dX=32, dU=6 and 7)
     python benchmarks/bench_ilqg.py --quick    # small and fast
@@ -9,21 +10,24 @@ name and versions. Runs on whatever ``jax.devices()[0]`` is.
 
 Measured:
 1. Backward pass, one problem: the float64 NumPy reference loop (``tests/_ref_ilqg.py``,
-   the reference GPS code's loop) vs each JAX variant (``method`` scan/fused,
-   ``lax.scan`` unroll), float32 and float64.
+   the reference GPS code's loop) vs each JAX variant (``method`` scan / homogeneous /
+   fused / parallel / auto, the previous scalar-Cholesky fused form, ``lax.scan``
+   unroll), float32 and float64, each with its largest relative error against the
+   float64 reference.
 2. Batch scaling: ``jax.vmap`` over B independent problems: GPU B = 1, 64, 1024, 8192;
-   CPU B = 1, 64 (1024 with ``--all`` or ``--batches 1 64 1024``).
-3. The C-step: :func:`vicjax.ilqg.update` (batched candidates per round) vs the
+   CPU B = 1, 64 (1024 with ``--all`` or ``--batches 1 64 1024``). Ends with the
+   fastest variant per batch size (the ``_ACCEL_AUTO`` table of ``vicjax.ilqg``).
+3. The C-step: :func:`vicjax.ilqg.update` (M candidates per round, vmapped) vs the
    reference's sequential bisection :func:`vicjax.ilqg.update_bisection`: passes,
-   sequential rounds and wall time, cold (eta_init = 1) and warm started.
+   sequential rounds, wall time, and wall time over one backward pass (issue #8:
+   <= 2x), cold (eta_init = 1) and warm started.
 4. (GPU, or ``--all``) the C-step vmapped over 64 problems.
 
-``--all`` adds the slower variants (unroll 2/4/10/100, M=8); on a GPU the unroll 2/4/10
-variants run by default. Timings: median over interleaved (round-robin) calls after
-``block_until_ready``, compilation excluded
-(reported separately, from ``jit(...).lower(...).compile()``). The functions are timed as
-users call them in a hot loop: under ``jax.jit`` (argument validation happens at trace
-time only).
+``--all`` adds the slower variants. Timings: median over interleaved (round-robin)
+calls after ``block_until_ready``, compilation excluded (reported separately, from
+``jit(...).lower(...).compile()``). The functions are timed as users call them in a hot
+loop: under ``jax.jit`` (argument validation happens at trace time only). A variant that
+fails to compile or run (e.g. out of memory) is reported as failed; the run goes on.
 """
 
 from __future__ import annotations
@@ -161,16 +165,55 @@ def numpy_backward_times(p, eta=1.0, reps=5):
     return out
 
 
+# (label, method, unroll); method "fused-cholesky" is the fused form as it was before the
+# Gauss-Jordan solve (scalar-unrolled Cholesky per step), kept for the record.
 def variants(dtype, everything, quick, on_gpu, dU=6):
-    """(method, unroll) pairs timed for the single-problem table."""
-    if quick or dtype == np.float64 or (dU != 6 and not everything):
-        return [("scan", 1), ("fused", 1)]
-    out = [("scan", 1), ("homogeneous", 1), ("fused", 1)]
-    if on_gpu or everything:
-        out += [("unrolled", 1), ("fused", 2), ("fused", 4), ("fused", 10), ("scan", 10)]
+    """(label, method, unroll) triples timed for the single-problem table.
+
+    Trimmed so that a full GPU run (about 40 compiles) stays within a few minutes; the
+    variants dropped here (homogeneous, unrolled, scan unroll 10, float64 scan) were
+    measured before (``benchmarks/README.md``) and come back with ``--all``.
+    """
+    base = [("fused", "fused", 1), ("parallel", "parallel", 1)]
+    if quick:
+        return [("scan", "scan", 1)] + base
     if everything:
-        out += [("fused", 100)]
-    return out
+        out = [("scan", "scan", 1), ("homogeneous", "homogeneous", 1), ("fused-cholesky (before)", "fused-cholesky", 1),
+               ("unrolled", "unrolled", 1)] + base + [("fused", "fused", 4), ("fused", "fused", 10),
+                                                      ("fused", "fused", 100), ("scan", "scan", 10), ("auto", "auto", None)]
+        return out if (dtype == np.float32 and dU == 6) else [("scan", "scan", 1)] + base
+    if dtype == np.float64 or dU != 6:
+        return base if on_gpu else [("scan", "scan", 1)] + base
+    out = [("scan", "scan", 1), ("fused-cholesky (before)", "fused-cholesky", 1)] + base
+    out += [("fused", "fused", 10)] if on_gpu else [("homogeneous", "homogeneous", 1)]
+    return out + [("auto", "auto", None)]
+
+
+def backward_fn(method, unroll):
+    """A jittable ``(dyn, cost, ref, eta) -> (policy, ok)`` for one variant."""
+    if method == "fused-cholesky":
+        return lambda d, c, r, e: ilqg._backward_homogeneous(d, c, r, e, 0.0, unroll, "cholesky")
+    return lambda d, c, r, e: ilqg.backward_pass(d, c, r, e, method=method, unroll=unroll)
+
+
+def max_rel_err(policy, ref):
+    """Largest relative error over the policy's leaves against the float64 reference dict."""
+    errs = []
+    for f in ("K", "k", "cov", "chol", "inv_cov"):
+        a = np.asarray(getattr(policy, f), np.float64)
+        b = ref[f]
+        errs.append(float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300)))
+    return max(errs)
+
+
+def try_compiled(fn, *args):
+    """:func:`compiled`, or ``(None, error string)`` if compiling or a first call fails."""
+    try:
+        f, t_c = compiled(fn, *args)
+        jax.block_until_ready(f(*args))
+        return f, t_c
+    except Exception as err:  # noqa: BLE001 - e.g. out of memory at a large batch
+        return None, f"{type(err).__name__}: {str(err).splitlines()[0][:120]}"
 
 
 def cstep_batch(res, tree, Bc, dU, kl_step, on_gpu, min_time):
@@ -232,32 +275,50 @@ def main(argv=None):
         "cstep": [],
     }
     print(f"# iLQG benchmark: {dev.device_kind} ({dev.platform}), JAX {jax.__version__}, T={T}, dX={dX}\n")
+    t_start = time.perf_counter()
+
+    def checkpoint(section):
+        """Elapsed time so far; the JSON is rewritten after every section (a run cut off
+        by a time limit keeps what it measured)."""
+        res.setdefault("elapsed_s", {})[section] = time.perf_counter() - t_start
+        print(f"[{section} done at {res['elapsed_s'][section]:.0f} s]\n")
+        if args.out is not None:
+            args.out.write_text(json.dumps(res, indent=2))
+
 
     # 1. single problem ------------------------------------------------------------
     print("## Backward pass, one problem\n")
-    print("| dU | implementation | dtype | time (ms) | speed-up vs NumPy | compile (s) |")
-    print("|---|---|---|---|---|---|")
+    print("| dU | implementation | dtype | time (ms) | speed-up vs NumPy | max rel. err vs f64 ref | compile (s) |")
+    print("|---|---|---|---|---|---|---|")
+    best_single = {}
     for dU in dUs:
         p = problem(T, dX, dU)
         rchol = np.stack([np.linalg.cholesky(S) for S in p["rcov"]])
         ref_args = (p["Fm"], p["fv"], p["Cm"], p["cv"], p["rK"], p["rk"], rchol, 1.0)
         fCm, fcv = R.compute_costs(p["Cm"], p["cv"], p["rK"], p["rk"], rchol, 1.0)
+        ref_sol = R.backward(*ref_args)
         thunks = {
             ("NumPy reference loop (GPS-style, scipy)", "float64"): lambda: R.backward(*ref_args),
             ("NumPy lean loop (one solve per step)", "float64"): lambda: numpy_lean_backward(
                 p["Fm"], p["fv"], fCm, fcv, dX),
         }
-        compile_s = {}
-        for dtype in (np.float32, np.float64):
+        compile_s, errs = {}, {}
+        for dtype in (np.float32, np.float64) if (dU == 6 or not on_gpu or args.all) else (np.float32,):
             x64 = dtype == np.float64
             with jax.enable_x64(x64):
                 tree = to_jax(p, dtype)
                 eta = jnp.asarray(1.0, dtype)
-                for method, unroll in variants(dtype, args.all, args.quick, on_gpu, dU):
-                    fn = lambda d, c, r, e, m=method, u=unroll: ilqg.backward_pass(d, c, r, e, method=m, unroll=u)  # noqa: E731
-                    f, t_c = compiled(fn, *tree, eta)
-                    key = (f"jax {method} unroll={unroll}", np.dtype(dtype).name)
+                for label, method, unroll in variants(dtype, args.all, args.quick, on_gpu, dU):
+                    if method == "auto":
+                        label = f"auto (= {ilqg.default_backward_method(dU)[0]})"
+                    key = (f"jax {label} unroll={unroll if unroll is not None else 'default'}", np.dtype(dtype).name)
+                    f, t_c = try_compiled(backward_fn(method, unroll), *tree, eta)
+                    if f is None:
+                        print(f"| {dU} | {key[0]} | {key[1]} | failed: {t_c} | | | |")
+                        res["single"].append(dict(dU=dU, impl=key[0], dtype=key[1], error=t_c))
+                        continue
                     compile_s[key] = t_c
+                    errs[key] = max_rel_err(f(*tree, eta)[0], ref_sol)
 
                     def thunk(f=f, tree=tree, eta=eta, x64=x64):
                         with jax.enable_x64(x64):
@@ -268,10 +329,21 @@ def main(argv=None):
         t_np = times[("NumPy reference loop (GPS-style, scipy)", "float64")]
         for (name, dtn), t in times.items():
             t_c = compile_s.get((name, dtn))
-            res["single"].append(dict(dU=dU, impl=name, dtype=dtn, time_s=t, compile_s=t_c))
+            err = errs.get((name, dtn))
+            res["single"].append(dict(dU=dU, impl=name, dtype=dtn, time_s=t, compile_s=t_c, max_rel_err=err))
             cs = "-" if t_c is None else f"{t_c:.2f}"
-            print(f"| {dU} | {name} | {dtn} | {t * 1e3:.3f} | {t_np / t:.1f}x | {cs} |")
+            es = "-" if err is None else f"{err:.1e}"
+            print(f"| {dU} | {name} | {dtn} | {t * 1e3:.3f} | {t_np / t:.1f}x | {es} | {cs} |")
+            if name.startswith("jax") and dtn == "float32":
+                best_single.setdefault(dU, (t, name))
+                best_single[dU] = min(best_single[dU], (t, name))
+    res["best_single"] = {str(k): dict(time_s=v[0], impl=v[1]) for k, v in best_single.items()}
     print()
+    for k, (t, name) in best_single.items():
+        print(f"fastest one-problem backward pass, dU={k}, float32: {name}, {t * 1e3:.3f} ms")
+    print()
+
+    checkpoint("single")
 
     # 2. batch scaling (float32) -----------------------------------------------------
     dU = dUs[0]
@@ -280,19 +352,30 @@ def main(argv=None):
     print(f"## Backward pass, batch of B problems (vmap), dU={dU}, float32\n")
     print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
     print("|---|---|---|---|---|")
-    batch_variants = [("scan", 1), ("homogeneous", 1), ("fused", 1)]
-    if on_gpu or args.all:
-        batch_variants += [("fused", 10)]
+    if on_gpu and not args.all:  # scan / homogeneous batches were measured before (README)
+        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1), ("auto", "auto", None)]
+    else:
+        batch_variants = [("scan", "scan", 1), ("fused", "fused", 1), ("parallel", "parallel", 1), ("auto", "auto", None)]
     if args.all:
-        batch_variants += [("unrolled", 1)]
+        batch_variants += [("homogeneous", "homogeneous", 1), ("fused", "fused", 4),
+                           ("fused-cholesky (before)", "fused-cholesky", 1), ("unrolled", "unrolled", 1)]
+    best_batch = {}
     for B in batches:
         tb = batch_of(tree, B, jax.random.key(B))
         eta = jnp.ones((B,), jnp.float32)
         thunks, compile_s = {}, {}
-        for method, unroll in batch_variants:
-            fn = jax.vmap(lambda d, c, r, e, m=method, u=unroll: ilqg.backward_pass(d, c, r, e, method=m, unroll=u))
-            f, t_c = compiled(fn, *tb, eta)
-            name = f"jax {method} unroll={unroll}"
+        for label, method, unroll in batch_variants:
+            if method == "parallel" and B > 1024:
+                continue  # ~6x the flops of the sequential pass and T-wide temporaries: not for big batches
+            if method == "auto":
+                label = f"auto (= {ilqg.default_backward_method(dU, batched=True, batch_size=B)[0]}"
+                label += ", lax.map)" if (not on_gpu and B > 1) else ")"
+            name = f"jax {label} unroll={unroll if unroll is not None else 'default'}"
+            f, t_c = try_compiled(jax.vmap(backward_fn(method, unroll)), *tb, eta)
+            if f is None:
+                print(f"| {name} | {B} | failed: {t_c} | | |")
+                res["batch"].append(dict(dU=dU, impl=name, B=B, error=t_c))
+                continue
             compile_s[name] = t_c
             thunks[name] = lambda f=f, tb=tb, eta=eta: jax.block_until_ready(f(*tb, eta))
         slow = not on_gpu and B >= 512
@@ -300,32 +383,54 @@ def main(argv=None):
         for name, t in times.items():
             res["batch"].append(dict(dU=dU, impl=name, B=B, time_s=t, compile_s=compile_s[name]))
             print(f"| {name} | {B} | {t * 1e3:.3f} | {t / B * 1e6:.1f} | {compile_s[name]:.2f} |")
+            if "auto" not in name:
+                best_batch[B] = min(best_batch.get(B, (np.inf, "")), (t, name))
         del tb, thunks
     print()
+    res["best_batch"] = {str(B): dict(time_s=t, impl=n) for B, (t, n) in best_batch.items()}
+    for B, (t, n) in best_batch.items():
+        print(f"fastest batched variant at B={B}: {n}, {t * 1e3:.3f} ms")
+    print("auto table (largest B, method) from these measurements: "
+          + ", ".join(f"({B}, {n.split()[1]!r})" for B, (t, n) in sorted(best_batch.items())))
+    print()
+
+    checkpoint("batch")
 
     # 3. C-step ---------------------------------------------------------------------
     kl_step = 0.2 * T  # base_kl_step 0.2, step_mult 1 (the reference's default)
+    t_bw = best_single.get(dU, (np.nan, ""))[0]
     print(f"## C-step (eta search), dU={dU}, float32, kl_step = 0.2 T = {kl_step:g}, tolerance 10%\n")
-    print("| search | start | passes | sequential rounds | KL / target | time (ms) | compile (s) |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"(x one pass: wall time over the fastest one-problem backward pass above, {t_bw * 1e3:.3f} ms)\n")
+    print("| search | start | passes | sequential rounds | KL / target | time (ms) | x one pass | compile (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    M_def = ilqg.default_num_candidates()
     if args.all:
-        Ms = (1, 4, 8, 32)
+        Ms = [(1, "auto"), (4, "auto"), (8, "auto"), (32, "auto"), (32, "fused"), (128, "auto")]
     elif args.quick:
-        Ms = (ilqg.default_num_candidates(),)
+        Ms = [(M_def, "auto")]
     else:
-        Ms = (1, 4, 32) if on_gpu else (1, 4)
-    searches = [("bisection (reference)", None)] + [(f"update M={m}", m) for m in Ms]
+        Ms = [(1, "auto"), (4, "auto"), (32, "auto"), (32, "fused"), (128, "auto")] if on_gpu else [(1, "auto"), (4, "auto")]
+    searches = [("bisection (reference)", None, None)] + [
+        (f"update M={m}{'' if meth == 'auto' else ' ' + meth}{' (default)' if m == M_def and meth == 'auto' else ''}", m, meth)
+        for m, meth in Ms
+    ]
     d, c, r = tree
     kls = jnp.asarray(kl_step, jnp.float32)
     eta_star = float(ilqg.update_bisection(d, c, r, kls, 1.0)[1].eta)
     rows = []
     fns = {}
-    for name, M in searches:
+    for name, M, meth in searches:
         if M is None:
             fn = lambda d, c, r, k, e: ilqg.update_bisection(d, c, r, k, e)  # noqa: E731
         else:
-            fn = lambda d, c, r, k, e, M=M: ilqg.update_with_info(d, c, r, k, e, num_candidates=M)  # noqa: E731
-        fns[name] = compiled(fn, d, c, r, kls, jnp.asarray(1.0, jnp.float32))
+            fn = lambda d, c, r, k, e, M=M, meth=meth: ilqg.update_with_info(  # noqa: E731
+                d, c, r, k, e, num_candidates=M, method=meth)
+        f, t_c = try_compiled(fn, d, c, r, kls, jnp.asarray(1.0, jnp.float32))
+        if f is None:
+            print(f"| {name} | - | failed: {t_c} | | | | | |")
+            res["cstep"].append(dict(search=name, error=t_c))
+            continue
+        fns[name] = (f, t_c)
     for start, e0 in (("cold (eta_init=1)", 1.0), ("warm (eta_init=2 eta*)", 2.0 * eta_star)):
         e0 = jnp.asarray(e0, jnp.float32)
         thunks = {name: (lambda f=f: jax.block_until_ready(f(d, c, r, kls, e0))) for name, (f, _) in fns.items()}
@@ -334,13 +439,16 @@ def main(argv=None):
             _, info = f(d, c, r, kls, e0)
             rows.append(dict(search=name, start=start, passes=int(info.passes), rounds=int(info.rounds),
                              kl=float(info.kl), kl_step=kl_step, eta=float(info.eta),
-                             converged=bool(info.converged), time_s=times[name], compile_s=t_c))
+                             converged=bool(info.converged), time_s=times[name], compile_s=t_c,
+                             x_one_pass=times[name] / t_bw))
     rows.sort(key=lambda r: r["start"])
     for row in rows:
         res["cstep"].append(row)
         print(f"| {row['search']} | {row['start']} | {row['passes']} | {row['rounds']} | {row['kl'] / kl_step:.3f} "
-              f"| {row['time_s'] * 1e3:.2f} | {row['compile_s']:.2f} |")
+              f"| {row['time_s'] * 1e3:.2f} | {row['x_one_pass']:.2f} | {row['compile_s']:.2f} |")
     print()
+
+    checkpoint("cstep")
 
     # 4. batched C-step (GPU or --all: on the CPU its compile alone takes ~10 s) ----
     Bc = 8 if args.quick else 64
@@ -351,6 +459,7 @@ def main(argv=None):
     print()
     print(f"auto backward method here: {res['auto_method']}; update's default candidates per round: "
           f"{ilqg.default_num_candidates()}")
+    checkpoint("total")
     if args.out is not None:
         args.out.write_text(json.dumps(res, indent=2))
         print(f"wrote {args.out}")

@@ -99,6 +99,17 @@ def test_parallel_forward_states_match_reference(dtype, tol):
             assert rel_err(Sx, sigma[:, :4, :4]) <= tol
 
 
+def test_solve_pivoted_needs_and_does_row_swaps(x64):
+    from vicjax import _riccati
+
+    rng = np.random.default_rng(22)
+    A = rng.standard_normal((3, 5, 5))
+    A[:, 0, 0] = 0.0  # elimination without pivoting would divide by zero
+    Bm = rng.standard_normal((3, 5, 2))
+    X = jax.jit(_riccati.solve_pivoted)(A, Bm)
+    np.testing.assert_allclose(X, np.linalg.solve(A, Bm), rtol=1e-10, atol=1e-12)
+
+
 def indefinite_cuu_problem(dtype, t=2):
     """Cuu indefinite at one inner step, where Quu = Cuu + B' Vxx B is still PD: the
     sequential recursion succeeds, the parallel elimination of u_t cannot (it needs Cuu PD)."""

@@ -63,32 +63,40 @@ def solve_pivoted(A: jax.Array, Bm: jax.Array) -> jax.Array:
     """``A^-1 Bm`` by Gauss-Jordan elimination with partial pivoting, in element-wise jnp.
 
     ``A [..., n, n]``, ``Bm [..., n, k]`` -> ``[..., n, k]``. ``n`` vectorised
-    eliminations; used on the CPU, where JAX's LU is a LAPACK call (``vicjax._lapack``:
-    jaxlib 0.10's batched CPU LAPACK kernels can deadlock on few cores).
+    eliminations in a ``lax.fori_loop`` (small programs); used on the CPU, where JAX's LU
+    is a LAPACK call (``vicjax._lapack``: jaxlib 0.10's batched CPU LAPACK kernels can
+    deadlock on few cores).
     """
     n = A.shape[-1]
     M = jnp.concatenate([A, Bm], axis=-1)
     rows = jnp.arange(n)
-    for j in range(n):
-        col = jnp.where(rows >= j, jnp.abs(M[..., :, j]), -1.0)
-        p = jnp.argmax(col, axis=-1)  # pivot row (>= j)
-        onehot = (rows == p[..., None]).astype(M.dtype)  # [..., n]
-        row_p = jnp.sum(onehot[..., :, None] * M, axis=-2)  # [..., n + k]
-        row_j = M[..., j, :]
+
+    def eliminate(j, M):
+        colj = jnp.take(M, j, axis=-1)  # [..., n]
+        p = jnp.argmax(jnp.where(rows >= j, jnp.abs(colj), -1.0), axis=-1)  # pivot row (>= j)
+        onehot_p = (rows == p[..., None]).astype(M.dtype)  # [..., n]
+        onehot_j = (rows == j).astype(M.dtype)
+        row_p = jnp.sum(onehot_p[..., :, None] * M, axis=-2)  # [..., n + k]
+        row_j = jnp.sum(onehot_j[:, None] * M, axis=-2)
         # swap rows j and p
-        M = M + onehot[..., :, None] * (row_j - row_p)[..., None, :]
-        M = M.at[..., j, :].set(row_p)
-        piv = row_p[..., j]
+        M = M + (onehot_p - onehot_j)[..., :, None] * (row_j - row_p)[..., None, :]
+        piv = jnp.take(row_p, j, axis=-1)
         piv = jnp.where(piv == 0, jnp.ones_like(piv), piv)
         r = row_p / piv[..., None]
-        M = M - M[..., :, j, None] * r[..., None, :]
-        M = M.at[..., j, :].set(r)
+        colj = jnp.take(M, j, axis=-1)
+        M = M - (colj - onehot_j)[..., :, None] * r[..., None, :]  # row j becomes r
+        return M
+
+    M = lax.fori_loop(0, n, eliminate, M)
     return M[..., n:]
 
 
 def _solve(A, Bm):
-    """General dense solve: LU (cuSOLVER/cuBLAS) on accelerators, :func:`solve_pivoted` on CPU."""
-    return lax.platform_dependent(A, Bm, cpu=solve_pivoted, default=jnp.linalg.solve)
+    """General dense solve: LU (cuSOLVER/cuBLAS) on accelerators, :func:`solve_pivoted` on
+    the CPU (chosen at trace time by the default backend: only one branch is compiled)."""
+    if jax.default_backend() == "cpu":
+        return solve_pivoted(A, Bm)
+    return jnp.linalg.solve(A, Bm)
 
 
 def combine(later, earlier):

@@ -454,7 +454,9 @@ def _run_batched(axis_size, in_batched, args, dU, unroll):
     args = jax.tree.map(
         lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), args, tuple(in_batched)
     )
-    if backend == "cpu":
+    if axis_size == 1:  # a batch of one: the one-problem program
+        out = jax.tree.map(lambda x: x[None], _backward(*jax.tree.map(lambda x: x[0], args), method, u))
+    elif backend == "cpu":
         out = lax.map(lambda a: _backward(*a, method, u), args)
     elif method == "parallel":
         # one decision for the whole batch: the parallel pass where every problem's
