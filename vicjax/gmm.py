@@ -324,6 +324,33 @@ def _init(y, w, key, num_clusters: int, num_active, cov_floor: float) -> GMM:
     return GMM(log_weights, means, covs, chols, jnp.sum(w))
 
 
+def _weighted_scatter(y: jax.Array, wn: jax.Array, means: jax.Array) -> jax.Array:
+    """``[K, D, D]`` ``sum_n wn_nk (y_n - mu_k)(y_n - mu_k)^T``; ``y [N, D]``, ``wn [N, K]``, ``means [K, D]``.
+
+    The centred scatter as batched GEMMs in ``[K, N, D]`` layout (2x faster on the CPU than
+    the ``[N, K, D]`` einsum), accumulated over blocks of points like the E-step so that
+    the ``[K, block, D]`` operand stays in cache (~3x faster at 9 900 points, measured).
+    """
+    n, d = y.shape
+    k = means.shape[0]
+
+    def scatter(yb, wb):  # [c, D], [c, K] -> [K, D, D]
+        a = jnp.sqrt(wb.T)[:, :, None] * (yb[None, :, :] - means[:, None, :])  # [K, c, D]
+        return jnp.swapaxes(a, -1, -2) @ a
+
+    c = _e_step_block(n, k, d)
+    if c >= n:
+        return scatter(y, wn)
+    nb = -(-n // c)
+    pad = nb * c - n  # padded points get zero weight
+    yb = jnp.concatenate([y, jnp.zeros((pad, d), y.dtype)]).reshape(nb, c, d)
+    wb = jnp.concatenate([wn, jnp.zeros((pad, k), wn.dtype)]).reshape(nb, c, k)
+    acc, _ = jax.lax.scan(
+        lambda acc, xs: (acc + scatter(*xs), None), jnp.zeros((k, d, d), y.dtype), (yb, wb)
+    )
+    return acc
+
+
 def _m_step(y, w, log_r, active, cov_floor: float, reboot_threshold: float) -> GMM:
     """M-step from log responsibilities ``log_r [N, K]`` (``-inf`` for unused)."""
     n_k_log = jax.nn.logsumexp(log_r, b=w[:, None], axis=0)  # [K]
@@ -337,10 +364,7 @@ def _m_step(y, w, log_r, active, cov_floor: float, reboot_threshold: float) -> G
     uniform = (w / jnp.sum(w))[:, None]
     wn = jnp.where(reboot[None, :], uniform, wn)
     means = wn.T @ y  # [K, D]
-    # Weighted centred scatter as a batched GEMM in [K, N, D] layout (2x faster on the CPU
-    # than the [N, K, D] einsum).
-    a = jnp.sqrt(wn.T)[:, :, None] * (y[None, :, :] - means[:, None, :])  # [K, N, D]
-    covs = jnp.swapaxes(a, -1, -2) @ a
+    covs = _weighted_scatter(y, wn, means)
     covs, chols = _finalise_covs(covs, cov_floor)
     return GMM(log_weights, means, covs, chols, jnp.sum(w))
 
