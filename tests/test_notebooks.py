@@ -91,3 +91,17 @@ def test_small_setting_numbers_are_labelled(stem):
         tables = [t for t in outputs if "| " in t and "paper" in t]
         assert tables and all("SMALL SETTING" in t for t in tables), "a small-setting table without its label"
         assert "not the paper's" in text
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebooks_use_the_persistent_compile_cache(path):
+    """nbmake kernels do not load tests/conftest.py: each notebook turns the cache on itself
+    (``vicjax.enable_compilation_cache()``, directly or through ``cli.train_main``), which reads
+    ``$VICJAX_CACHE_DIR`` from the kernel's environment (inherited from pytest: ``.ci/run`` sets it)."""
+    code = "\n".join(_src(c) for c in _load(path)["cells"] if c["cell_type"] == "code")
+    first_jax_work = min(i for i in (code.find("cli.train_main("), code.find("jax.jit"), code.find("@jax.jit"),
+                                     code.find("run_experiments(")) if i >= 0)
+    enables = [i for i in (code.find("vicjax.enable_compilation_cache()"), code.find("cli.train_main(")) if i >= 0]
+    assert enables, f"{path.name}: never enables the persistent compile cache"
+    enable = min(enables)
+    assert enable <= first_jax_work, f"{path.name}: compiles before enabling the persistent cache"
