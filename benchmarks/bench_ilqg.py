@@ -356,6 +356,8 @@ def main(argv=None):
         batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1), ("auto", "auto", None)]
     else:
         batch_variants = [("scan", "scan", 1), ("fused", "fused", 1), ("parallel", "parallel", 1), ("auto", "auto", None)]
+        if not on_gpu:  # one problem after another (lax.map) instead of vmap
+            batch_variants.insert(2, ("fused, lax.map over the batch", "fused-map", 1))
     if args.all:
         batch_variants += [("homogeneous", "homogeneous", 1), ("fused", "fused", 4),
                            ("fused-cholesky (before)", "fused-cholesky", 1), ("unrolled", "unrolled", 1)]
@@ -369,9 +371,13 @@ def main(argv=None):
                 continue  # ~6x the flops of the sequential pass and T-wide temporaries: not for big batches
             if method == "auto":
                 label = f"auto (= {ilqg.default_backward_method(dU, batched=True, batch_size=B)[0]}"
-                label += ", lax.map)" if (not on_gpu and B > 1) else ")"
+                label += ")"
             name = f"jax {label} unroll={unroll if unroll is not None else 'default'}"
-            f, t_c = try_compiled(jax.vmap(backward_fn(method, unroll)), *tb, eta)
+            if method == "fused-map":
+                fn = lambda *a: jax.lax.map(lambda x: backward_fn("fused", 1)(*x), a)  # noqa: E731
+            else:
+                fn = jax.vmap(backward_fn(method, unroll))
+            f, t_c = try_compiled(fn, *tb, eta)
             if f is None:
                 print(f"| {name} | {B} | failed: {t_c} | | |")
                 res["batch"].append(dict(dU=dU, impl=name, B=B, error=t_c))

@@ -143,7 +143,8 @@ def test_auto_accelerator_rules(monkeypatch):
     assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=32) == ("parallel", 1)
     assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=8192) == ("fused", 1)
     assert ilqg.default_backward_method(8, "gpu", batched=True, batch_size=8192) == ("homogeneous", 1)
-    assert ilqg.default_backward_method(6, "cpu", batched=True, batch_size=8) == ("fused", 1)
+    assert ilqg.default_backward_method(6, "cpu", batched=True, batch_size=8) == ("scan", 1)
+    assert ilqg.default_backward_method(6, "cpu") == ("fused", 1)
     trees = [to_jax(R.random_problem(np.random.default_rng(s), 6, 4, 2), np.float32) for s in (3, 4)]
     trees.append(indefinite_cuu_problem(np.float32)[1])
     etas = jnp.full((2,), 1e-3, jnp.float32)

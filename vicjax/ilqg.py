@@ -371,9 +371,14 @@ def default_backward_method(
     """The backward-pass variant :func:`backward_pass` uses for ``method="auto"``.
 
     CPU: ``"fused"`` (homogeneous coordinates, ``dU`` vector Gauss-Jordan eliminations
-    per step) for ``dU <= 7``, ``"homogeneous"`` otherwise; under ``jax.vmap`` the same
-    variant runs problem after problem (``lax.map``: XLA:CPU's batched small dots were
-    measured 1.5-3x slower per problem than one problem at a time). Accelerators: by
+    per step) for ``dU <= 7``, ``"homogeneous"`` otherwise; under ``jax.vmap``
+    ``"scan"``, as before this variant set existed: MDGPS runs vmap the C-step over
+    conditions, and their outcome after a dozen iterations depends on which of the
+    eta candidates within the 10% KL tolerance is accepted, which rounding-level
+    differences between variants change (measured on the linear MDGPS test problem:
+    iteration 0 identical, then diverging trajectories, both valid), so batched CPU
+    results are kept bit-identical to earlier versions. (A ``lax.map`` of ``"fused"``
+    was faster per problem at full size, ``benchmarks/README.md``.) Accelerators: by
     batch size (``1`` when not batched), ``"parallel"`` (associative scan, ``O(log T)``
     depth) for small batches and ``"fused"`` for large ones (``_ACCEL_AUTO``; see
     ``benchmarks/README.md``). ``"parallel"`` falls back to ``"fused"`` by itself where
@@ -390,6 +395,8 @@ def default_backward_method(
     """
     backend = jax.default_backend() if backend is None else backend
     if backend == "cpu":
+        if batched:
+            return "scan", 1
         return ("homogeneous", 1) if dU > _MAX_FUSED_DU else ("fused", 1)
     size = 1 if not batched else batch_size
     for max_b, method, unroll in _ACCEL_AUTO:
@@ -454,10 +461,8 @@ def _run_batched(axis_size, in_batched, args, dU, unroll):
     args = jax.tree.map(
         lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), args, tuple(in_batched)
     )
-    if axis_size == 1:  # a batch of one: the one-problem program
+    if backend != "cpu" and axis_size == 1:  # a batch of one: the one-problem program
         out = jax.tree.map(lambda x: x[None], _backward(*jax.tree.map(lambda x: x[0], args), method, u))
-    elif backend == "cpu":
-        out = lax.map(lambda a: _backward(*a, method, u), args)
     elif method == "parallel":
         # one decision for the whole batch: the parallel pass where every problem's
         # Cuu is positive definite, else the fused sequential pass for all
