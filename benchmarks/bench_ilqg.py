@@ -179,13 +179,13 @@ def variants(dtype, everything, quick, on_gpu, dU=6):
         return [("scan", "scan", 1)] + base
     if everything:
         out = [("scan", "scan", 1), ("homogeneous", "homogeneous", 1), ("fused-cholesky (before)", "fused-cholesky", 1),
-               ("unrolled", "unrolled", 1)] + base + [("fused", "fused", 4), ("fused", "fused", 10),
+               ("unrolled", "unrolled", 1)] + base + [("fused", "fused", 4), ("fused", "fused", 10), ("pallas", "pallas", 1),
                                                       ("fused", "fused", 100), ("scan", "scan", 10), ("auto", "auto", None)]
         return out if (dtype == np.float32 and dU == 6) else [("scan", "scan", 1)] + base
     if dtype == np.float64 or dU != 6:
         return base if on_gpu else [("scan", "scan", 1)] + base
     out = [("scan", "scan", 1), ("fused-cholesky (before)", "fused-cholesky", 1)] + base
-    out += [("fused", "fused", 10)] if on_gpu else [("homogeneous", "homogeneous", 1)]
+    out += [("fused", "fused", 10), ("pallas", "pallas", 1)] if on_gpu else [("homogeneous", "homogeneous", 1)]
     return out + [("auto", "auto", None)]
 
 
@@ -353,7 +353,8 @@ def main(argv=None):
     print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
     print("|---|---|---|---|---|")
     if on_gpu and not args.all:  # scan / homogeneous batches were measured before (README)
-        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1), ("auto", "auto", None)]
+        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1),
+                          ("pallas", "pallas", 1), ("auto", "auto", None)]
     else:
         batch_variants = [("scan", "scan", 1), ("fused", "fused", 1), ("parallel", "parallel", 1), ("auto", "auto", None)]
         if not on_gpu:  # one problem after another (lax.map) instead of vmap

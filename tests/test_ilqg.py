@@ -99,6 +99,27 @@ def test_parallel_forward_states_match_reference(dtype, tol):
             assert rel_err(Sx, sigma[:, :4, :4]) <= tol
 
 
+def test_pallas_kernel_matches_reference_interpret_mode():
+    """The one-kernel pass (Pallas, interpret mode here; compiled by Triton on GPUs)."""
+    rng = np.random.default_rng(23)
+    p = R.random_problem(rng, 6, 4, 2)
+    r = reference_solution(p, 0.5, 0.3)[0]
+    dyn, cost, ref = to_jax(p, np.float32)
+    f = jax.jit(jax.vmap(lambda d, c, rr, e: ilqg._backward(d, c, rr, e, 0.3, "pallas", 1)))
+    p2 = R.random_problem(rng, 6, 4, 2)
+    r2 = reference_solution(p2, 2.0, 0.3)[0]
+    batched = jax.tree.map(lambda *xs: jnp.stack(xs), (dyn, cost, ref), to_jax(p2, np.float32))
+    pol, ok = f(*batched, jnp.array([0.5, 2.0], jnp.float32))
+    assert bool(jnp.all(ok))
+    for i, ri in enumerate((r, r2)):
+        for field in LinearGaussianPolicy._fields:
+            assert rel_err(getattr(pol, field)[i], ri[field]) <= 1e-3, field
+    with jax.enable_x64(True):  # float64 problems take the fused pass (the kernel is float32)
+        d64, c64, r64 = to_jax(p, np.float64)
+        pol64, ok64 = ilqg.backward_pass(d64, c64, r64, 0.5, 0.3, method="pallas")
+        assert pol64.K.dtype == np.float64 and rel_err(pol64.K, r["K"]) <= 1e-9
+
+
 def test_solve_pivoted_needs_and_does_row_swaps(x64):
     from vicjax import _riccati
 

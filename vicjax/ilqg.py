@@ -353,7 +353,7 @@ def _step_solve_fused(Quu, Qux, Qu):
 
 
 _STEP_SOLVERS = {"scan": _step_solve_library, "unrolled": _step_solve_fused}
-METHODS = ("auto", "scan", "unrolled", "homogeneous", "fused", "parallel")
+METHODS = ("auto", "scan", "unrolled", "homogeneous", "fused", "parallel", "pallas")
 _MAX_FUSED_DU = 7
 
 
@@ -420,6 +420,10 @@ def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
         return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver)
     if method == "parallel":
         return _backward_parallel(dynamics, cost, ref_policy, eta, omega, unroll)
+    if method == "pallas":
+        if _dtype(cost.Cm) != jnp.float32:  # the kernel computes in float32
+            return _backward(dynamics, cost, ref_policy, eta, omega, "fused", unroll)
+        return _backward_pallas(dynamics, cost, ref_policy, eta, omega)
     return _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
 
 
@@ -742,6 +746,23 @@ def _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega):
     policy, ok = _finish_policy(-X, Quu, ok, dX, "gj")
     del dU
     return policy, ok & ok_cuu, ok_cuu
+
+
+def _backward_pallas(dynamics, cost, ref_policy, eta, omega):
+    """``method="pallas"``: the sequential recursion in one Pallas kernel per problem
+    (:mod:`vicjax._riccati_pallas`; float32; interpret mode on the CPU)."""
+    from vicjax import _riccati_pallas
+
+    dX = dynamics.Fm.shape[-2]
+    dU = ref_policy.K.shape[-2]
+    fcost = augment_cost(cost, ref_policy, eta, omega)
+    dt = fcost.Cm.dtype
+    T = fcost.Cm.shape[0]
+    keep = (jnp.arange(T) < T - 1)[:, None]
+    Fm = jnp.where(keep[:, :, None], dynamics.Fm.astype(dt), 0.0)
+    fv = jnp.where(keep, dynamics.fv.astype(dt), 0.0)
+    Kbar, Quu, ok = _riccati_pallas.backward_kernel(fcost.Cm, fcost.cv, Fm, fv, dX, dU)
+    return _finish_policy(Kbar.astype(dt), Quu.astype(dt), ok, dX, "gj")
 
 
 def _backward_parallel(dynamics, cost, ref_policy, eta, omega, unroll):
