@@ -209,19 +209,27 @@ def lg_rollouts(rng, n, T, dX, dU):
 
 
 def best_time(f, reps, min_time=0.2):
-    """Minimum wall time (s) over ``reps`` blocked calls (at least ``min_time`` in all).
+    """``(wall, cpu)``: minimum wall and process-CPU time (s) over ``reps`` blocked calls
+    (at least ``min_time`` in all).
 
     The minimum, not the median: on a shared CPU, other processes' load inflates some
     calls by 10-100x (XLA:CPU's thread pool waits for time slices); the minimum is the
-    figure least affected, for JAX and the NumPy reference alike.
+    figure least affected, for JAX and the NumPy reference alike. The CPU time (all
+    threads of this process) excludes the time spent waiting for a core, so on a loaded
+    machine it is the steadier measure of the work each side does.
     """
-    times = []
+    walls, cpus = [], []
     start = time.perf_counter()
-    while len(times) < reps or (time.perf_counter() - start < min_time and len(times) < 50):
-        t0 = time.perf_counter()
+    while len(walls) < reps or (time.perf_counter() - start < min_time and len(walls) < 50):
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(f())
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return min(walls), min(cpus)
+
+
+def _min2(a, b):
+    return min(a[0], b[0]), min(a[1], b[1])
 
 
 def bench_one(N, T, dX, dU, reps, ref_reps, key):
@@ -254,14 +262,15 @@ def bench_one(N, T, dX, dU, reps, ref_reps, key):
 
     # Interleaved rounds (JAX, then the reference), minimum of each: bursts of load from
     # other processes hit both sides alike.
-    t_fit = t_ref_fit = t_fresh = t_ref_em = t_warm = float("inf")
+    inf = (float("inf"), float("inf"))
+    t_fit = t_ref_fit = t_fresh = t_ref_em = t_warm = inf
     for r in range(ref_reps):
-        t_fit = min(t_fit, best_time(lambda: fit_c(xj, uj, prior), max(1, reps // ref_reps), 0.05))
-        t_ref_fit = min(t_ref_fit, best_time(lambda: ref_fit(x, u, ref_gmm), 1, 0.0))
-        t_fresh = min(t_fresh, best_time(lambda: fresh_c(prior0, buf, key), 1, 0.0))
-        t_warm = min(t_warm, best_time(lambda: warm(prior, buf, key), 1, 0.0))
+        t_fit = _min2(t_fit, best_time(lambda: fit_c(xj, uj, prior), max(1, reps // ref_reps), 0.05))
+        t_ref_fit = _min2(t_ref_fit, best_time(lambda: ref_fit(x, u, ref_gmm), 1, 0.0))
+        t_fresh = _min2(t_fresh, best_time(lambda: fresh_c(prior0, buf, key), 1, 0.0))
+        t_warm = _min2(t_warm, best_time(lambda: warm(prior, buf, key), 1, 0.0))
         if r < em_reps:
-            t_ref_em = min(t_ref_em, best_time(lambda: em.update(pts, K, EM_ITERS, np.random.default_rng(0)), 1, 0.0))
+            t_ref_em = _min2(t_ref_em, best_time(lambda: em.update(pts, K, EM_ITERS, np.random.default_rng(0)), 1, 0.0))
     warm_iters = int(warm(prior, buf, key).em_iters)
 
     # Sanity: the JAX fit agrees with the reference fit on the same GMM (float32 vs float64).
@@ -278,9 +287,11 @@ def bench_one(N, T, dX, dU, reps, ref_reps, key):
     fm_lit = float(np.max(np.abs(Fm64[:-1] - Fm_lit[:-1])) / np.max(np.abs(Fm_lit[:-1])))
     return {
         "N": N, "T": T, "dX": dX, "dU": dU, "M": M, "K": int(K), "D": 2 * dX + dU, "points": M * (T - 1),
-        "fit_jax_s": t_fit, "fit_ref_s": t_ref_fit, "fit_speedup": t_ref_fit / t_fit,
-        "refit_jax_s": t_fresh, "refit_ref_s": t_ref_em, "refit_speedup": t_ref_em / t_fresh,
-        "em_iters": EM_ITERS, "warm_refit_jax_s": t_warm, "warm_refit_iters": warm_iters,
+        "fit_jax_s": t_fit[0], "fit_ref_s": t_ref_fit[0], "fit_speedup": t_ref_fit[0] / t_fit[0],
+        "refit_jax_s": t_fresh[0], "refit_ref_s": t_ref_em[0], "refit_speedup": t_ref_em[0] / t_fresh[0],
+        "fit_jax_cpu_s": t_fit[1], "fit_ref_cpu_s": t_ref_fit[1], "fit_cpu_speedup": t_ref_fit[1] / t_fit[1],
+        "refit_jax_cpu_s": t_fresh[1], "refit_ref_cpu_s": t_ref_em[1], "refit_cpu_speedup": t_ref_em[1] / t_fresh[1],
+        "em_iters": EM_ITERS, "warm_refit_jax_s": t_warm[0], "warm_refit_jax_cpu_s": t_warm[1], "warm_refit_iters": warm_iters,
         "compile_fit_s": c_fit, "compile_refit_s": c_fresh, "fit_rel_diff_vs_ref": fm_err, "fit_rel_diff_vs_ref_float64": fm_err64,
         "fit_rel_diff_float64_vs_literal_ref_reg": fm_lit, "wall_s": time.perf_counter() - wall0,
     }
@@ -319,6 +330,14 @@ def main():
           f"float64 {max(r['fit_rel_diff_vs_ref_float64'] for r in rows):.1e} (reference with a diagonal ridge); "
           f"float64 vs the reference's literal rank-one 'ridge': "
           f"{max(r['fit_rel_diff_float64_vs_literal_ref_reg'] for r in rows):.1e}")
+    if dev.platform == "cpu":
+        print("\nProcess CPU time (all threads; excludes waiting for a core on a loaded machine), best of the same calls:\n")
+        print("| N | fit_dynamics JAX | reference loop | speed-up | GMM refit JAX | reference EM | speed-up |")
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['N']} | {r['fit_jax_cpu_s'] * 1e3:.1f} ms | {r['fit_ref_cpu_s'] * 1e3:.0f} ms "
+                  f"| {r['fit_cpu_speedup']:.0f}x | {r['refit_jax_cpu_s'] * 1e3:.0f} ms | {r['refit_ref_cpu_s'] * 1e3:.0f} ms "
+                  f"| {r['refit_cpu_speedup']:.1f}x |")
     per_n = ", ".join(f"N={r['N']}: {r['wall_s']:.0f} s" for r in rows)
     print(f"wall time {wall:.0f} s ({per_n}; compiles included)")
     if args.out:

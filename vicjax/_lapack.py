@@ -28,9 +28,12 @@ of at most ``(PARALLEL_COST - 1) // c`` matrices (at least one), each chunk the 
 LAPACK custom call, so every call runs inline. Results are LAPACK's, bit for bit per matrix
 (tests); a non-positive-definite matrix still gives a NaN factor (JAX's contract, which
 ``vicjax.ilqg`` and ``vicjax._linalg.robust_cholesky`` test with ``isfinite``). Cost: the
-batch runs on one thread, ~1.4x the parallel LAPACK call on this 2-core machine at
-``[99, 70, 70]`` float32, against ~60-90x for XLA's HLO Cholesky (the previous
-workaround). GPU lowerings are untouched.
+batch runs on one thread. Measured on this 2-core machine, Cholesky of ``[100, 70, 70]``
+float32: batched LAPACK 1.2-1.5 ms, this loop 2.0 ms, XLA's HLO Cholesky (the previous
+workaround) 116-119 ms; ``[100, 70, 70] \ [100, 70, 70]`` triangular solve: 3.3 / 3.5 /
+5.5 ms. The dynamics fit (``vicjax.dynamics``, 99 joint 70 x 70 covariances) went from
+~125 ms under the HLO workaround back to ~9 ms (CPU time, N = 4). GPU lowerings are
+untouched.
 
 Environment: ``VICJAX_KEEP_LAPACK=1`` leaves JAX's lowerings alone (deadlock-prone on
 jaxlib 0.10); ``VICJAX_CPU_LINALG=hlo`` selects the previous workaround (XLA's HLO
