@@ -366,7 +366,7 @@ def main(argv=None):
     for B in batches:
         tb = batch_of(tree, B, jax.random.key(B))
         eta = jnp.ones((B,), jnp.float32)
-        thunks, compile_s = {}, {}
+        thunks, compile_s, methods = {}, {}, {}
         for label, method, unroll in batch_variants:
             if method == "parallel" and B > 1024:
                 continue  # ~6x the flops of the sequential pass and T-wide temporaries: not for big batches
@@ -384,6 +384,7 @@ def main(argv=None):
                 res["batch"].append(dict(dU=dU, impl=name, B=B, error=t_c))
                 continue
             compile_s[name] = t_c
+            methods[name] = method
             thunks[name] = lambda f=f, tb=tb, eta=eta: jax.block_until_ready(f(*tb, eta))
         slow = not on_gpu and B >= 512
         times = round_robin(thunks, min_time=0.0 if slow else min_time / 2, min_reps=1 if slow else 2)
@@ -391,14 +392,14 @@ def main(argv=None):
             res["batch"].append(dict(dU=dU, impl=name, B=B, time_s=t, compile_s=compile_s[name]))
             print(f"| {name} | {B} | {t * 1e3:.3f} | {t / B * 1e6:.1f} | {compile_s[name]:.2f} |")
             if "auto" not in name:
-                best_batch[B] = min(best_batch.get(B, (np.inf, "")), (t, name))
+                best_batch[B] = min(best_batch.get(B, (np.inf, "", "")), (t, name, methods[name]))
         del tb, thunks
     print()
-    res["best_batch"] = {str(B): dict(time_s=t, impl=n) for B, (t, n) in best_batch.items()}
-    for B, (t, n) in best_batch.items():
+    res["best_batch"] = {str(B): dict(time_s=t, impl=n, method=m) for B, (t, n, m) in best_batch.items()}
+    for B, (t, n, m) in best_batch.items():
         print(f"fastest batched variant at B={B}: {n}, {t * 1e3:.3f} ms")
     print("auto table (largest B, method) from these measurements: "
-          + ", ".join(f"({B}, {n.split()[1]!r})" for B, (t, n) in sorted(best_batch.items())))
+          + ", ".join(f"({B}, {m!r})" for B, (t, n, m) in sorted(best_batch.items())))
     print()
 
     checkpoint("batch")

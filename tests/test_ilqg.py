@@ -155,6 +155,14 @@ def test_parallel_falls_back_where_cuu_is_not_pd(dtype, tol):
         assert bool(ok)
         for field in LinearGaussianPolicy._fields:
             assert rel_err(getattr(policy, field), r[field]) <= tol, field
+        # under vmap one decision for the batch: here the fallback, for both problems
+        p2 = R.random_problem(np.random.default_rng(10), 6, 4, 2)
+        r2 = reference_solution(p2, eta, 0.0)[0]
+        batched = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), (dyn, cost, ref), to_jax(p2, dtype))
+        pol_v, ok_v = jax.vmap(lambda d, c, rr: ilqg.backward_pass(d, c, rr, eta, method="parallel"))(*batched)
+        assert bool(jnp.all(ok_v))
+        for i, ri in enumerate((r, r2)):
+            assert rel_err(pol_v.K[i], ri["K"]) <= tol
 
 
 def test_auto_accelerator_rules(monkeypatch):

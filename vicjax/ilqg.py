@@ -16,7 +16,9 @@ where ``-log p_ref(u|x) = 1/2 y' PKLm y + y' PKLv + const`` (:func:`kl_cost_term
 solution is one Riccati sweep, :func:`backward_pass`. :func:`forward_pass` propagates
 the Gaussian state-action marginals, :func:`kl_divergence` and :func:`expected_cost`
 evaluate them, and :func:`update` searches ``eta`` so the KL constraint holds (the dual
-problem), all inside one ``jax.jit`` program. :func:`update_bisection` is the reference
+problem), all inside one ``jax.jit`` program. The backward pass comes in several
+equivalent variants (``method=``: sequential scans, a parallel-in-time associative
+scan, a one-kernel Pallas form); ``"auto"`` picks one by backend and batch size. :func:`update_bisection` is the reference
 implementation's sequential log-space bisection, kept for comparison.
 
 Shapes: ``T`` steps, ``dX`` state, ``dU`` action, ``dY = dX + dU``. Every function is
@@ -419,7 +421,7 @@ def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
         solver = "gj" if method == "fused" else "library"
         return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver)
     if method == "parallel":
-        return _backward_parallel(dynamics, cost, ref_policy, eta, omega, unroll)
+        return _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed="parallel")
     if method == "pallas":
         if _dtype(cost.Cm) != jnp.float32:  # the kernel computes in float32
             return _backward(dynamics, cost, ref_policy, eta, omega, "fused", unroll)
@@ -427,21 +429,32 @@ def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
     return _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
 
 
-def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll):
+def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed=None):
     """``method="auto"``: :func:`default_backward_method`, and under ``jax.vmap``
     :func:`default_backward_method` with ``batched=True`` (a ``custom_vmap`` rule, so a
-    batch of problems takes the variant that is fastest batched on this backend)."""
+    batch of problems takes the variant that is fastest batched on this backend).
+    ``fixed="parallel"``: ``method="parallel"`` with the same batching rule (its
+    positive-definiteness fallback decided once per batch, not per problem)."""
     dU = ref_policy.K.shape[-2]
     dt = _dtype(cost.Cm)
 
+    def choose(**kw):
+        return (fixed, 1) if fixed is not None else default_backward_method(dU, **kw)
+
+    def one(*a):
+        method, auto_unroll = choose()
+        u = auto_unroll if unroll is None else unroll
+        if method == "parallel":
+            return _backward_parallel(*a, u)
+        return _backward(*a, method, u)
+
     @custom_batching.custom_vmap
     def run(dynamics, cost, ref_policy, eta, omega):
-        method, auto_unroll = default_backward_method(dU)
-        return _backward(dynamics, cost, ref_policy, eta, omega, method, auto_unroll if unroll is None else unroll)
+        return one(dynamics, cost, ref_policy, eta, omega)
 
     @run.def_vmap
     def run_batched(axis_size, in_batched, dynamics, cost, ref_policy, eta, omega):
-        return _run_batched(axis_size, in_batched, (dynamics, cost, ref_policy, eta, omega), dU, unroll)
+        return _run_batched(axis_size, in_batched, (dynamics, cost, ref_policy, eta, omega), dU, unroll, choose)
 
     # custom_vmap has no autodiff rule: differentiate through the one-problem variant.
     @jax.custom_jvp
@@ -450,23 +463,23 @@ def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll):
 
     @run_differentiable.defjvp
     def _jvp(primals, tangents):
-        method, auto_unroll = default_backward_method(dU)
-        u = auto_unroll if unroll is None else unroll
-        return jax.jvp(lambda *a: _backward(*a, method, u), primals, tangents)
+        return jax.jvp(one, primals, tangents)
 
     return run_differentiable(dynamics, cost, ref_policy, jnp.asarray(eta, dt), jnp.asarray(omega, dt))
 
 
-def _run_batched(axis_size, in_batched, args, dU, unroll):
-    """``method="auto"``'s ``vmap`` rule: the batched variant for this backend and batch size."""
+def _run_batched(axis_size, in_batched, args, dU, unroll, choose):
+    """The ``vmap`` rule of :func:`_backward_auto`: the batched variant for this backend and batch size."""
     backend = jax.default_backend()
-    method, auto_unroll = default_backward_method(dU, backend, batched=True, batch_size=axis_size)
+    method, auto_unroll = choose(backend=backend, batched=True, batch_size=axis_size)
     u = auto_unroll if unroll is None else unroll
     args = jax.tree.map(
         lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), args, tuple(in_batched)
     )
-    if backend != "cpu" and axis_size == 1:  # a batch of one: the one-problem program
-        out = jax.tree.map(lambda x: x[None], _backward(*jax.tree.map(lambda x: x[0], args), method, u))
+    if (backend != "cpu" or method == "parallel") and axis_size == 1:  # a batch of one: the one-problem program
+        a0 = jax.tree.map(lambda x: x[0], args)
+        one = _backward_parallel(*a0, u) if method == "parallel" else _backward(*a0, method, u)
+        out = jax.tree.map(lambda x: x[None], one)
     elif method == "parallel":
         # one decision for the whole batch: the parallel pass where every problem's
         # Cuu is positive definite, else the fused sequential pass for all
@@ -818,9 +831,15 @@ def backward_pass(
         element-wise jnp (``dU <= 7``); ``"homogeneous"``: the recursion in
         homogeneous coordinates ``[x; 1; u]`` (three dots and one solve per step,
         covariances after the scan), library Cholesky; ``"fused"``: homogeneous with
-        the unrolled Cholesky (``dU <= 7``; larger ``dU`` falls back to
-        ``"homogeneous"``, ``"unrolled"`` to ``"scan"``); ``"auto"``:
-        :func:`default_backward_method`. All agree to rounding.
+        ``Quu`` solved by ``dU`` vector Gauss-Jordan eliminations, no solver call
+        (``dU <= 7``; larger ``dU`` falls back to ``"homogeneous"``, ``"unrolled"``
+        to ``"scan"``); ``"parallel"``: parallel in time, the value functions by an
+        associative scan of depth ``O(log T)`` (:mod:`vicjax._riccati`; needs every
+        per-step ``Cuu`` positive definite, else it runs ``"fused"``); ``"pallas"``:
+        the sequential recursion in one Pallas kernel per problem
+        (:mod:`vicjax._riccati_pallas`; float32, float64 inputs run ``"fused"``; GPU,
+        interpret mode elsewhere); ``"auto"``: :func:`default_backward_method` (by
+        backend, and under ``vmap`` by batch size). All agree to rounding.
       unroll: ``lax.scan`` unroll factor (``None``: the method's default).
 
     Returns:
