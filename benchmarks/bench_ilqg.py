@@ -245,7 +245,10 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=None, help="write all figures to this JSON file")
     ap.add_argument("--all", action="store_true", help="also the slower variants (more unroll factors, M=8)")
     ap.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default: CPU 1 64, GPU 1 64 1024 8192)")
+    ap.add_argument("--sections", default="single,batch,cstep,cstep_batch",
+                    help="comma-separated subset of single,batch,cstep,cstep_batch (default: all)")
     args = ap.parse_args(argv)
+    sections = set(args.sections.split(","))
 
     dev = jax.devices()[0]
     on_gpu = dev.platform == "gpu"
@@ -287,10 +290,39 @@ def main(argv=None):
 
 
     # 1. single problem ------------------------------------------------------------
+    best_single = {}
+    if "single" in sections:
+        single_section(res, args, T, dX, dUs, on_gpu, min_time, best_single)
+        checkpoint("single")
+    dU = dUs[0]
+    p = problem(T, dX, dU)
+    tree = to_jax(p, np.float32)
+    if "batch" in sections:
+        batch_section(res, args, tree, dU, batches, on_gpu, min_time)
+        checkpoint("batch")
+    if "cstep" in sections:
+        cstep_section(res, args, tree, T, dU, on_gpu, min_time, best_single)
+        checkpoint("cstep")
+    # 4. batched C-step (GPU or --all: on the CPU its compile alone takes ~10 s) ----
+    Bc = 8 if args.quick else 64
+    if not (on_gpu or args.all) or "cstep_batch" not in sections:
+        Bc = 0
+    if Bc:
+        cstep_batch(res, tree, Bc, dU, 0.2 * T, on_gpu, min_time)
+    print()
+    print(f"auto backward method here: {res['auto_method']}; update's default candidates per round: "
+          f"{ilqg.default_num_candidates()}")
+    checkpoint("total")
+    if args.out is not None:
+        print(f"wrote {args.out}")
+    return res
+
+
+def single_section(res, args, T, dX, dUs, on_gpu, min_time, best_single):
+    """Table 1: one problem, every variant, vs the NumPy loops (fills ``best_single``)."""
     print("## Backward pass, one problem\n")
     print("| dU | implementation | dtype | time (ms) | speed-up vs NumPy | max rel. err vs f64 ref | compile (s) |")
     print("|---|---|---|---|---|---|---|")
-    best_single = {}
     for dU in dUs:
         p = problem(T, dX, dU)
         rchol = np.stack([np.linalg.cholesky(S) for S in p["rcov"]])
@@ -343,12 +375,9 @@ def main(argv=None):
         print(f"fastest one-problem backward pass, dU={k}, float32: {name}, {t * 1e3:.3f} ms")
     print()
 
-    checkpoint("single")
 
-    # 2. batch scaling (float32) -----------------------------------------------------
-    dU = dUs[0]
-    p = problem(T, dX, dU)
-    tree = to_jax(p, np.float32)
+def batch_section(res, args, tree, dU, batches, on_gpu, min_time):
+    """Table 2: vmap over B problems, per variant; the fastest per batch size."""
     print(f"## Backward pass, batch of B problems (vmap), dU={dU}, float32\n")
     print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
     print("|---|---|---|---|---|")
@@ -402,9 +431,9 @@ def main(argv=None):
           + ", ".join(f"({B}, {m!r})" for B, (t, n, m) in sorted(best_batch.items())))
     print()
 
-    checkpoint("batch")
 
-    # 3. C-step ---------------------------------------------------------------------
+def cstep_section(res, args, tree, T, dU, on_gpu, min_time, best_single):
+    """Table 3: the C-step, update with M candidates per round vs the reference bisection."""
     kl_step = 0.2 * T  # base_kl_step 0.2, step_mult 1 (the reference's default)
     t_bw = best_single.get(dU, (np.nan, ""))[0]
     print(f"## C-step (eta search), dU={dU}, float32, kl_step = 0.2 T = {kl_step:g}, tolerance 10%\n")
@@ -455,23 +484,6 @@ def main(argv=None):
         print(f"| {row['search']} | {row['start']} | {row['passes']} | {row['rounds']} | {row['kl'] / kl_step:.3f} "
               f"| {row['time_s'] * 1e3:.2f} | {row['x_one_pass']:.2f} | {row['compile_s']:.2f} |")
     print()
-
-    checkpoint("cstep")
-
-    # 4. batched C-step (GPU or --all: on the CPU its compile alone takes ~10 s) ----
-    Bc = 8 if args.quick else 64
-    if not (on_gpu or args.all):
-        Bc = 0
-    if Bc:
-        cstep_batch(res, tree, Bc, dU, kl_step, on_gpu, min_time)
-    print()
-    print(f"auto backward method here: {res['auto_method']}; update's default candidates per round: "
-          f"{ilqg.default_num_candidates()}")
-    checkpoint("total")
-    if args.out is not None:
-        args.out.write_text(json.dumps(res, indent=2))
-        print(f"wrote {args.out}")
-    return res
 
 
 if __name__ == "__main__":
