@@ -112,7 +112,7 @@ def test_cholesky_and_triangular_solves_match_numpy_float64(x64, shape, n):
 def test_big_batch_is_a_loop_of_unbatched_calls(x64):
     s = _spd(np.random.default_rng(0), (99,), 70)
     calls = _lapack_calls(jnp.linalg.cholesky, s)
-    assert calls == [("lapack_dpotrf_ffi", [(1, 70, 70)])]  # inside a while loop
+    assert calls == [("lapack_dpotrf_ffi", [(70, 70)])]  # one matrix per call, inside a while loop
     small = _lapack_calls(jnp.linalg.cholesky, s[:1])
     assert small == [("lapack_dpotrf_ffi", [(1, 70, 70)])]
 
@@ -149,7 +149,7 @@ def test_lu_solve_and_eigh_on_looped_batches(x64):
     w, v = jax.jit(jnp.linalg.eigh)(s)
     np.testing.assert_allclose(np.asarray(w), np.linalg.eigvalsh(s), rtol=1e-11, atol=1e-12)
     np.testing.assert_allclose(np.asarray(v @ (w[..., None] * jnp.swapaxes(v, -1, -2))), s, atol=1e-11)
-    assert all(shapes[0][0] == 1 for _, shapes in _lapack_calls(jnp.linalg.eigh, s))
+    assert all(len(shapes[0]) == 2 for _, shapes in _lapack_calls(jnp.linalg.eigh, s))  # one matrix per call
 
 
 def test_vmap_and_gradient_through_the_looped_cholesky(x64):
@@ -176,9 +176,9 @@ def test_modes_by_environment():
         "import re, vicjax, jax, jax.numpy as jnp\n"
         "from vicjax import _lapack\n"
         "t = jax.jit(jnp.linalg.cholesky).lower(jnp.ones((99, 70, 70))).compile().as_text()\n"
-        "m = re.search(r'lapack_spotrf_ffi\", operand_layout_constraints=.f32.(\\d+),', t)\n"
+        "m = re.search(r'lapack_spotrf_ffi\", operand_layout_constraints=.f32.([0-9,]+)', t)\n"
         "print(_lapack._applied, m.group(1) if m else 'none')\n"
     )
     assert _run({"VICJAX_CPU_LINALG": "hlo"}, code).split() == ["hlo", "none"]  # XLA's HLO Cholesky
-    assert _run({"VICJAX_KEEP_LAPACK": "1"}, code).split() == ["None", "99"]  # the deadlock-prone call
-    assert _run({}, code).split() == ["loop", "1"]
+    assert _run({"VICJAX_KEEP_LAPACK": "1"}, code).split() == ["None", "99,70,70"]  # the deadlock-prone call
+    assert _run({}, code).split() == ["loop", "70,70"]  # one unbatched matrix per call

@@ -25,12 +25,12 @@ the pool, so it cannot take part in the deadlock.
 matrix, as its cost rule was not read): a batch whose total cost is below the threshold
 lowers to the original LAPACK call; a larger batch lowers to a ``while`` loop over chunks
 of at most ``(PARALLEL_COST - 1) // c`` matrices (at least one), each chunk the original
-LAPACK custom call, so every call runs inline. Results are LAPACK's, bit for bit per matrix
-(tests); a non-positive-definite matrix still gives a NaN factor (JAX's contract, which
+LAPACK custom call, so every call runs inline. Results are LAPACK's (the same kernel per matrix
+and tests vs NumPy); a non-positive-definite matrix still gives a NaN factor (JAX's contract, which
 ``vicjax.ilqg`` and ``vicjax._linalg.robust_cholesky`` test with ``isfinite``). Cost: the
 batch runs on one thread. Measured on this 2-core machine, Cholesky of ``[100, 70, 70]``
 float32: batched LAPACK 1.2-1.5 ms, this loop 2.0 ms, XLA's HLO Cholesky (the previous
-workaround) 116-119 ms; ``[100, 70, 70] \ [100, 70, 70]`` triangular solve: 3.3 / 3.5 /
+workaround) 116-119 ms; triangular solves with ``[100, 70, 70]`` on both sides: 3.3 / 3.5 /
 5.5 ms. The dynamics fit (``vicjax.dynamics``, 99 joint 70 x 70 covariances) went from
 ~125 ms under the HLO workaround back to ~9 ms (CPU time, N = 4). GPU lowerings are
 untouched.
@@ -116,22 +116,22 @@ def _batch_loop(prim, batch_shape, chunk: int, avals_out, params) -> Callable:
 
     def fn(*args):
         flat = [a.reshape((total,) + a.shape[nb:]) for a in args]
-        outs = [jnp.zeros((total,) + tuple(o.shape[nb:]), o.dtype) for o in avals_out]
         n_full, rest = divmod(total, chunk)
-
-        def body(i, outs):
-            start = i * chunk
-            piece = call(*(jax.lax.dynamic_slice_in_dim(a, start, chunk) for a in flat))
-            return [jax.lax.dynamic_update_slice_in_dim(o, p, start, 0) for o, p in zip(outs, piece)]
-
-        if n_full == 1:
-            outs = body(0, outs)
-        elif n_full > 1:
-            outs = jax.lax.fori_loop(0, n_full, body, outs)
+        pieces = []
+        if n_full:
+            # lax.map (a scan) over chunks; chunks of one are passed unbatched, [n, n] rather
+            # than [1, n, n] (~25% faster at 99 x [70, 70], measured).
+            if chunk == 1:
+                head = [a[:n_full] for a in flat]
+            else:
+                head = [a[: n_full * chunk].reshape((n_full, chunk) + a.shape[1:]) for a in flat]
+            mapped = jax.lax.map(lambda xs: call(*xs), head)
+            if chunk > 1:
+                mapped = [m.reshape((n_full * chunk,) + m.shape[2:]) for m in mapped]
+            pieces.append(mapped)
         if rest:
-            start = n_full * chunk
-            piece = call(*(a[start:] for a in flat))
-            outs = [o.at[start:].set(p) for o, p in zip(outs, piece)]
+            pieces.append(call(*(a[n_full * chunk :] for a in flat)))
+        outs = [ps[0] if len(ps) == 1 else jnp.concatenate(ps) for ps in zip(*pieces)]
         outs = [o.reshape(tuple(batch_shape) + o.shape[1:]) for o in outs]
         return outs if prim.multiple_results else outs[0]
 
