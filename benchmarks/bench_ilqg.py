@@ -179,13 +179,13 @@ def variants(dtype, everything, quick, on_gpu, dU=6):
         return [("scan", "scan", 1)] + base
     if everything:
         out = [("scan", "scan", 1), ("homogeneous", "homogeneous", 1), ("fused-cholesky (before)", "fused-cholesky", 1),
-               ("unrolled", "unrolled", 1)] + base + [("fused", "fused", 4), ("fused", "fused", 10), ("pallas", "pallas", 1),
+               ("unrolled", "unrolled", 1)] + base + [("fused", "fused", 4), ("fused", "fused", 10),
                                                       ("fused", "fused", 100), ("scan", "scan", 10), ("auto", "auto", None)]
         return out if (dtype == np.float32 and dU == 6) else [("scan", "scan", 1)] + base
     if dtype == np.float64 or dU != 6:
         return base if on_gpu else [("scan", "scan", 1)] + base
     out = [("scan", "scan", 1), ("fused-cholesky (before)", "fused-cholesky", 1)] + base
-    out += [("fused", "fused", 10), ("pallas", "pallas", 1)] if on_gpu else [("homogeneous", "homogeneous", 1)]
+    out += [("fused", "fused", 10)] if on_gpu else [("homogeneous", "homogeneous", 1)]
     return out + [("auto", "auto", None)]
 
 
@@ -245,8 +245,9 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=None, help="write all figures to this JSON file")
     ap.add_argument("--all", action="store_true", help="also the slower variants (more unroll factors, M=8)")
     ap.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default: CPU 1 64, GPU 1 64 1024 8192)")
-    ap.add_argument("--sections", default="single,batch,cstep,cstep_batch",
-                    help="comma-separated subset of single,batch,cstep,cstep_batch (default: all)")
+    ap.add_argument("--sections", default="single,batch,cstep,cstep_batch,pallas",
+                    help="comma-separated subset of single,batch,cstep,cstep_batch,pallas (default: all; "
+                         "pallas and cstep_batch run on GPUs or with --all)")
     args = ap.parse_args(argv)
     sections = set(args.sections.split(","))
 
@@ -309,6 +310,10 @@ def main(argv=None):
         Bc = 0
     if Bc:
         cstep_batch(res, tree, Bc, dU, 0.2 * T, on_gpu, min_time)
+    # 5. the Pallas kernel, last: a kernel fault cannot take the other figures with it --
+    if "pallas" in sections and (on_gpu or args.all):
+        pallas_section(res, tree, dU, batches, min_time)
+        checkpoint("pallas")
     print()
     print(f"auto backward method here: {res['auto_method']}; update's default candidates per round: "
           f"{ilqg.default_num_candidates()}")
@@ -316,6 +321,46 @@ def main(argv=None):
     if args.out is not None:
         print(f"wrote {args.out}")
     return res
+
+
+def pallas_section(res, tree, dU, batches, min_time):
+    """Table 5: ``method="pallas"`` (one kernel per problem) next to ``fused`` in the same
+    process, one problem and batches (float32), with the error against the float64 reference."""
+    print(f"## Pallas one-kernel backward pass vs fused, dU={dU}, float32\n")
+    print("| implementation | B | time (ms) | per problem (us) | max rel. err vs f64 ref | compile (s) |")
+    print("|---|---|---|---|---|---|")
+    p = problem(tree[1].Cm.shape[0], tree[0].Fm.shape[1], dU)
+    rchol = np.stack([np.linalg.cholesky(S) for S in p["rcov"]])
+    ref_sol = R.backward(p["Fm"], p["fv"], p["Cm"], p["cv"], p["rK"], p["rk"], rchol, 1.0)
+    res["pallas"] = []
+    for B in [None] + list(batches):
+        if B is None:
+            args_ = (*tree, jnp.float32(1.0))
+            fns = {m: backward_fn(m, 1) for m in ("fused", "pallas")}
+        else:
+            args_ = (*batch_of(tree, B, jax.random.key(B)), jnp.ones((B,), jnp.float32))
+            fns = {m: jax.vmap(backward_fn(m, 1)) for m in ("fused", "pallas")}
+        thunks, info = {}, {}
+        for m, fn in fns.items():
+            f, t_c = try_compiled(fn, *args_)
+            if f is None:
+                print(f"| {m} | {B or 1} | failed: {t_c} | | | |")
+                res["pallas"].append(dict(impl=m, B=B, error=t_c))
+                continue
+            pol = f(*args_)[0]
+            err = max_rel_err(pol, ref_sol) if B is None else None
+            info[m] = (t_c, err)
+            thunks[m] = lambda f=f: jax.block_until_ready(f(*args_))
+        if not thunks:
+            break
+        times = round_robin(thunks, min_time=min_time / 2, min_reps=2)
+        for m, t in times.items():
+            t_c, err = info[m]
+            res["pallas"].append(dict(impl=m, B=B, time_s=t, compile_s=t_c, max_rel_err=err))
+            es = "-" if err is None else f"{err:.1e}"
+            print(f"| {m}{' (unbatched)' if B is None else ''} | {B or 1} | {t * 1e3:.3f} | {t / (B or 1) * 1e6:.1f} "
+                  f"| {es} | {t_c:.2f} |")
+    print()
 
 
 def single_section(res, args, T, dX, dUs, on_gpu, min_time, best_single):
@@ -382,8 +427,7 @@ def batch_section(res, args, tree, dU, batches, on_gpu, min_time):
     print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
     print("|---|---|---|---|---|")
     if on_gpu and not args.all:  # scan / homogeneous batches were measured before (README)
-        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1),
-                          ("pallas", "pallas", 1), ("auto", "auto", None)]
+        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1), ("auto", "auto", None)]
     else:
         batch_variants = [("scan", "scan", 1), ("fused", "fused", 1), ("parallel", "parallel", 1), ("auto", "auto", None)]
         if not on_gpu:  # one problem after another (lax.map) instead of vmap
