@@ -37,7 +37,7 @@ def _run(benchmark, f, *args):
     benchmark(lambda: jax.block_until_ready(f(*args)))
 
 
-@pytest.mark.parametrize("method", ["scan", "fused"])
+@pytest.mark.parametrize("method", ["scan", "fused", "parallel"])
 def test_backward_pass_single(benchmark, problem, method):
     _, tree = problem
     f = jax.jit(lambda d, c, r, e: ilqg.backward_pass(d, c, r, e, method=method))

@@ -187,6 +187,15 @@ def test_auto_accelerator_rules(monkeypatch):
         assert bool(jnp.all(ok))
         for j, i in enumerate(sel):
             assert rel_err(pol.K[j], expected[i][0].K) <= 1e-3
+    # vmap of vmap (problems around eta candidates, as MDGPS around the C-step): one
+    # decision for the whole nested batch (here the fallback, problem 2's Cuu)
+    g = jax.jit(jax.vmap(jax.vmap(lambda d, c, r, e: ilqg._backward(d, c, r, e, 0.0, "auto", None),
+                                  in_axes=(None, None, None, 0))))
+    batched = jax.tree.map(lambda *xs: jnp.stack(xs), *[trees[i] for i in (0, 2)])
+    pol, ok = g(*batched, jnp.array([[1e-3, 1e-3]] * 2, jnp.float32))
+    assert pol.K.shape == (2, 2, 6, 2, 4) and bool(jnp.all(ok))
+    for j, i in enumerate((0, 2)):
+        assert rel_err(pol.K[j, 1], expected[i][0].K) <= 1e-3
 
 
 def test_kl_cost_terms_is_negative_log_density(x64):

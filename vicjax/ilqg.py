@@ -481,17 +481,44 @@ def _run_batched(axis_size, in_batched, args, dU, unroll, choose):
         one = _backward_parallel(*a0, u) if method == "parallel" else _backward(*a0, method, u)
         out = jax.tree.map(lambda x: x[None], one)
     elif method == "parallel":
-        # one decision for the whole batch: the parallel pass where every problem's
-        # Cuu is positive definite, else the fused sequential pass for all
-        policy, ok, ok_cuu = jax.vmap(_backward_parallel_raw)(*args)
-        out = lax.cond(
-            jnp.all(ok_cuu),
-            lambda: (policy, ok),
-            lambda: jax.vmap(lambda *a: _backward(*a, "fused", u))(*args),
-        )
+        out = _parallel_batched(args, u)
     else:
         out = jax.vmap(lambda *a: _backward(*a, method, u))(*args)
     return out, jax.tree.map(lambda _: True, out)
+
+
+def _parallel_batched(args, unroll):
+    """``method="parallel"`` on a batch (every leaf of ``args`` with a leading batch axis).
+
+    One decision for the whole batch: the parallel pass where every problem's ``Cuu`` is
+    positive definite, else the fused sequential pass for all (a ``lax.cond`` with an
+    unbatched predicate, so only one branch runs). Its own ``custom_vmap`` rule merges a
+    further batch axis into the first (``vmap`` of ``vmap``, e.g. MDGPS conditions around
+    the C-step's eta candidates), so nesting keeps one decision and one branch too.
+    """
+
+    @custom_batching.custom_vmap
+    def run(*args):
+        policy, ok, ok_cuu = jax.vmap(_backward_parallel_raw)(*args)
+        return lax.cond(
+            jnp.all(ok_cuu),
+            lambda: (policy, ok),
+            lambda: jax.vmap(lambda *a: _backward(*a, "fused", unroll))(*args),
+        )
+
+    @run.def_vmap
+    def run_nested(axis_size, in_batched, *args):
+        first, first_batched = jax.tree.leaves(args)[0], jax.tree.leaves(in_batched)[0]
+        n_inner = first.shape[1 if first_batched else 0]
+        args = jax.tree.map(
+            lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), args, tuple(in_batched)
+        )
+        merged = jax.tree.map(lambda x: x.reshape((axis_size * n_inner,) + x.shape[2:]), args)
+        out = _parallel_batched(merged, unroll)
+        out = jax.tree.map(lambda x: x.reshape((axis_size, n_inner) + x.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return run(*args)
 
 
 def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll):
@@ -740,7 +767,6 @@ def _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega):
     is then meaningless and the caller must use a sequential variant.
     """
     dX = dynamics.Fm.shape[-2]
-    dU = ref_policy.K.shape[-2]
     fcost = augment_cost(cost, ref_policy, eta, omega)
     dt = fcost.Cm.dtype
     T = fcost.Cm.shape[0]
@@ -757,7 +783,6 @@ def _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega):
     Quu = Qtt[:, dX:, dX:]
     X, ok = _gauss_jordan(Quu, jnp.concatenate([Qtt[:, dX:, :dX], Qt[:, dX:, None]], axis=-1))
     policy, ok = _finish_policy(-X, Quu, ok, dX, "gj")
-    del dU
     return policy, ok & ok_cuu, ok_cuu
 
 
