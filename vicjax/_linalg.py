@@ -67,7 +67,12 @@ def gershgorin_shift(s: jax.Array) -> jax.Array:
     return s + shift[..., None, None] * jnp.eye(d, dtype=s.dtype)
 
 
-def robust_cholesky(s: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _cholesky(a: jax.Array) -> jax.Array:
+    """Lower factor of an exactly symmetric ``a`` (no second symmetrisation pass)."""
+    return jax.lax.linalg.cholesky(a, symmetrize_input=False)
+
+
+def robust_cholesky(s: jax.Array, *, symmetric: bool = False) -> tuple[jax.Array, jax.Array]:
     """Lower Cholesky factor of a batch of symmetric PSD matrices, PD guaranteed.
 
     ``s: [..., D, D]``. A cascade, each level run only if some matrix of the batch
@@ -82,23 +87,26 @@ def robust_cholesky(s: jax.Array) -> tuple[jax.Array, jax.Array]:
     3. after a Gershgorin shift (``gershgorin_shift``), for anything else (non-finite
        entries are zeroed first).
 
+    ``symmetric=True`` promises that ``s`` is exactly symmetric already (the caller
+    symmetrised it) and skips the symmetrisation pass (~0.2 ms at [99, 70, 70] on the CPU).
+
     Returns:
       ``(chol [..., D, D], matrix [..., D, D])``: the factor and the (possibly
       regularised) matrix it factors, ``chol @ chol^T == matrix`` up to rounding.
     """
     d = s.shape[-1]
     tiny = float(jnp.finfo(s.dtype).tiny) ** 0.5
-    a0 = symmetrise(s) + tiny * jnp.eye(d, dtype=s.dtype)
-    c0 = jnp.linalg.cholesky(a0)
+    a0 = (s if symmetric else symmetrise(s)) + tiny * jnp.eye(d, dtype=s.dtype)
+    c0 = _cholesky(a0)
     ok0 = _all_finite(c0)
 
     def level3(a1):
         a2 = gershgorin_shift(add_jitter(jnp.where(jnp.isfinite(a1), a1, 0.0)))
-        return jnp.linalg.cholesky(a2), a2
+        return _cholesky(a2), a2
 
     def level2(_):
         a1 = add_jitter(a0)
-        c1 = jnp.linalg.cholesky(a1)
+        c1 = _cholesky(a1)
         ok1 = _all_finite(c1)
         c2, a2 = jax.lax.cond(jnp.all(ok1), lambda a: (c1, a1), level3, a1)
         return _pick(ok0, c0, _pick(ok1, c1, c2)), _pick(ok0, a0, _pick(ok1, a1, a2))

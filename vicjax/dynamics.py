@@ -160,7 +160,7 @@ def conditional_gaussian_core(
     ridge = jnp.broadcast_to(jnp.asarray(ridge, sigma.dtype), (t,))
     sel = jnp.concatenate([jnp.ones(d_in, sigma.dtype), jnp.zeros(d_out, sigma.dtype)])
     sigma = sigma + ridge[:, None, None] * jnp.diag(sel)
-    chol, _ = robust_cholesky(sigma)
+    chol, _ = robust_cholesky(sigma, symmetric=True)  # symmetrised above; the ridge keeps it so
     l_ii = chol[:, :d_in, :d_in]
     l_oi = chol[:, d_in:, :d_in]
     l_oo = chol[:, d_in:, d_in:]
@@ -588,7 +588,7 @@ def fit_dynamics_core(
         phi0 = jnp.diag(prior.x0_var) * m0
         dm = x0_mean - prior.x0_mean
         x0_cov = (n * v + phi0 + (n * m0 / (n + m0)) * jnp.outer(dm, dm)) / (n + n0)
-    x0_chol, x0_cov = robust_cholesky(symmetrise(x0_cov))
+    x0_chol, x0_cov = robust_cholesky(symmetrise(x0_cov), symmetric=True)
     del x0_chol
     return LinearGaussianDynamics(pad(fit.F), pad(fit.f), pad(fit.cov), x0_mean, x0_cov)
 

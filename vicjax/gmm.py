@@ -278,7 +278,7 @@ def _weighted_moments(y: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]
 
 def _finalise_covs(covs: jax.Array, cov_floor: float) -> tuple[jax.Array, jax.Array]:
     d = covs.shape[-1]
-    chols, covs = robust_cholesky(symmetrise(covs) + cov_floor * jnp.eye(d, dtype=covs.dtype))
+    chols, covs = robust_cholesky(symmetrise(covs) + cov_floor * jnp.eye(d, dtype=covs.dtype), symmetric=True)
     return covs, chols
 
 
