@@ -185,8 +185,8 @@ def variants(dtype, everything, quick, on_gpu, dU=6):
     if dtype == np.float64 or dU != 6:
         return base if on_gpu else [("scan", "scan", 1)] + base
     out = [("scan", "scan", 1), ("fused-cholesky (before)", "fused-cholesky", 1)] + base
-    out += [("fused", "fused", 10)] if on_gpu else [("homogeneous", "homogeneous", 1)]
-    return out + [("auto", "auto", None)]
+    # on a GPU "auto" is one of the rows (JSON "auto_method"): no extra compile
+    return out + ([("fused", "fused", 10)] if on_gpu else [("homogeneous", "homogeneous", 1), ("auto", "auto", None)])
 
 
 def backward_fn(method, unroll):
@@ -274,6 +274,7 @@ def main(argv=None):
         "dX": dX,
         "quick": args.quick,
         "auto_method": {dU: ilqg.default_backward_method(dU) for dU in dUs},
+        "auto_method_batched": {B: ilqg.default_backward_method(6, batched=True, batch_size=B) for B in (1, 64, 1024, 8192)},
         "single": [],
         "batch": [],
         "cstep": [],
@@ -424,10 +425,13 @@ def single_section(res, args, T, dX, dUs, on_gpu, min_time, best_single):
 def batch_section(res, args, tree, dU, batches, on_gpu, min_time):
     """Table 2: vmap over B problems, per variant; the fastest per batch size."""
     print(f"## Backward pass, batch of B problems (vmap), dU={dU}, float32\n")
+    print("(auto: " + ", ".join(f"B={B} -> {ilqg.default_backward_method(dU, batched=True, batch_size=B)[0]}"
+                                for B in batches) + ")\n")
     print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
     print("|---|---|---|---|---|")
     if on_gpu and not args.all:  # scan / homogeneous batches were measured before (README)
-        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1), ("auto", "auto", None)]
+        # "auto" is the parallel row up to B=128 and the fused row above (_ACCEL_AUTO)
+        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1)]
     else:
         batch_variants = [("scan", "scan", 1), ("fused", "fused", 1), ("parallel", "parallel", 1), ("auto", "auto", None)]
         if not on_gpu:  # one problem after another (lax.map) instead of vmap
@@ -490,7 +494,7 @@ def cstep_section(res, args, tree, T, dU, on_gpu, min_time, best_single):
     elif args.quick:
         Ms = [(M_def, "auto")]
     else:
-        Ms = [(1, "auto"), (4, "auto"), (32, "auto"), (32, "fused"), (128, "auto")] if on_gpu else [(1, "auto"), (4, "auto")]
+        Ms = [(1, "auto"), (32, "auto"), (32, "fused"), (128, "auto")] if on_gpu else [(1, "auto"), (4, "auto")]
     searches = [("bisection (reference)", None, None)] + [
         (f"update M={m}{'' if meth == 'auto' else ' ' + meth}{' (default)' if m == M_def and meth == 'auto' else ''}", m, meth)
         for m, meth in Ms
