@@ -144,7 +144,13 @@ E_STEP_BLOCK_ELEMS: int = 1 << 19
 
 
 def _e_step_block(n: int, k: int, d: int) -> int:
-    """Points per E-step block (all ``n`` when they fit one block)."""
+    """Points per E-step / M-step block (all ``n`` when they fit one block, or off the CPU).
+
+    Blocking is a CPU cache measure; on a GPU (JAX's default backend at trace time) one
+    block of all points keeps a single large GEMM instead of a sequential loop.
+    """
+    if jax.default_backend() != "cpu":
+        return int(n)
     return int(min(n, max(64, E_STEP_BLOCK_ELEMS // max(k * d, 1))))
 
 
