@@ -44,10 +44,17 @@ def _bench_rollout():
 
 
 def scene_stats(task) -> dict:
-    """Geoms, explicit pairs, DOFs and the number of MJX contact slots of a task's model."""
+    """Geoms, explicit pairs, DOFs, the MJX contact slots of a task's model (every pair's
+    collision-function budget, computed every step) and the contacts that get constraint
+    rows (fewer when the model sets the ``max_contact_points`` numeric) and the rows."""
+    from mujoco.mjx._src import collision_driver
+
     m = task.mj_model
     d = mjx.make_data(task.model)
-    return dict(ngeom=int(m.ngeom), npair=int(m.npair), nv=int(m.nv), contact_slots=int(d._impl.contact.dist.size))
+    slots = sum(collision_driver._COLLISION_FUNC[k.types].ncon * len(v)
+                for k, v in collision_driver._geom_groups(m).items())
+    return dict(ngeom=int(m.ngeom), npair=int(m.npair), nv=int(m.nv), contact_slots=int(slots),
+                constraint_contacts=int(d._impl.contact.dist.size), nefc=int(d._impl.efc_J.shape[0]))
 
 
 def main(argv=None):
@@ -79,12 +86,13 @@ def main(argv=None):
                   f"{stats['npair']} pairs, {stats['contact_slots']} contact slots)", flush=True)
 
     base = {r["batch"]: r["steps_per_s"] for r in rows if r["task"] == "peg"}
-    lines = ["| task | geoms | pairs | contact slots | batch | physics steps/s | cost per step vs peg | compile (s) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| task | geoms | pairs | contact slots | contacts with rows | constraint rows | batch | physics steps/s | "
+             "cost per step vs peg | compile (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rel = base[r["batch"]] / r["steps_per_s"] if r["batch"] in base else float("nan")
         r["cost_vs_peg"] = rel
-        lines.append(f"| {r['task']} | {r['ngeom']} | {r['npair']} | {r['contact_slots']} | {r['batch']} | "
+        lines.append(f"| {r['task']} | {r['ngeom']} | {r['npair']} | {r['contact_slots']} | "
+                     f"{r['constraint_contacts']} | {r['nefc']} | {r['batch']} | "
                      f"{r['steps_per_s']:.0f} | {rel:.2f}x | {r['compile_s']:.1f} |")
     table = "\n".join(lines)
     print()

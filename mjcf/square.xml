@@ -2,6 +2,7 @@
      `python -m vicjax.sim.build` to regenerate. Dimensions: mjcf/README.md. -->
 <mujoco model="vicjax_square">
   <compiler angle="radian" autolimits="true"/>
+  <custom><numeric name="max_contact_points" data="64"/></custom>
   <option timestep="0.002" integrator="implicitfast" solver="Newton" iterations="6"
           ls_iterations="8" cone="pyramidal" >
     <flag warmstart="enable"/>

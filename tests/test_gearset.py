@@ -251,9 +251,47 @@ def test_square_shaft_turns_at_contact(cases):
     env, s, info = cases
     if env.task.spec.name != "square":
         pytest.skip("square only")
-    # the free-turning shaft is dragged along by the gear's contact in every case
-    hinge = np.asarray(info.final_qpos[..., 7])
+    # the free-turning shaft is dragged along by the gear's contact (nominal cases: the
+    # shaft starts at its nominal angle, hinge 0; the randomised ones start elsewhere)
+    hinge = np.asarray(info.final_qpos[:2, ..., 7])
     assert np.abs(hinge).max() > 1e-3
+
+
+def test_work_angles_randomised():
+    """The square shaft's and the mating gear's start angles are drawn per trial,
+    U(-r, r) deg off nominal (r = the task's work_angle_range_deg: the shaft's faces /
+    the tooth phase are unknown), from the trial key, and nominal_variation turns it off;
+    the drawn angle is the hinge's start angle in the simulation (square: the shaft's
+    faces then stand shaft_yaw_deg + angle off the socket's nominal orientation)."""
+    keys = jax.random.split(jax.random.key(3), 256)
+    for name, period in (("square", 90.0), ("mesh", 360.0 / gearset.MESH["teeth"])):
+        env = make_env(name, T=1)
+        r = env.task.spec.work_angle_range_deg
+        assert r == pytest.approx(period / 2)  # any orientation modulo the part's symmetry
+        assert len(env.task.work_qpos_adr) == 1 and env.task.work_qpos_adr[0] >= 7
+        var = env.default_variation()
+        a = np.degrees(np.asarray(jax.vmap(lambda k: env.work_angles(k, var))(keys)))[:, 0]
+        assert np.abs(a).max() <= r + 1e-4 and a.min() < -0.8 * r and a.max() > 0.8 * r
+        assert abs(a.mean()) < 0.15 * r and np.std(a) == pytest.approx(r / math.sqrt(3), rel=0.15)
+        np.testing.assert_array_equal(np.asarray(env.work_angles(keys[0], var)), np.asarray(env.work_angles(keys[0], var)))
+        np.testing.assert_array_equal(np.asarray(env.work_angles(keys[0], env.nominal_variation())), 0.0)
+    for name in ("peg", "gear"):
+        env = make_env(name, T=1)
+        assert env.task.work_qpos_adr == () and env.work_angles(keys[0], env.default_variation()).shape == (0,)
+    # the angle reaches the simulation: MJX start data vs the native MuJoCo shaft pose
+    env = make_env("square", T=1)
+    cond = env.default_condition()
+    ang = jnp.asarray([0.3], jnp.float32)
+    d = jax.jit(lambda q, w: env._initial_data(env.task.model, q, w))(cond.q0, ang)
+    m = env.task.mj_model
+    dn = mujoco.MjData(m)
+    dn.qpos[:7] = np.asarray(cond.q0, float)
+    dn.qpos[7] = 0.3
+    mujoco.mj_kinematics(m, dn)
+    body = m.body("sq_shaft").id
+    np.testing.assert_allclose(np.asarray(d.xmat[body]).reshape(3, 3), dn.xmat[body].reshape(3, 3), atol=1e-6)
+    yaw = math.degrees(math.atan2(dn.xmat[body][3], dn.xmat[body][0]))
+    assert yaw == pytest.approx(gearset.SQUARE["shaft_yaw_deg"] + math.degrees(0.3), abs=1e-3)
 
 
 # ------------------------------------------------------------------------ slow ---

@@ -234,8 +234,18 @@ def ring_of_boxes(prefix: str, apothem: float, thickness: float, z0: float, z1: 
 
 
 def scene_xml(model_name: str, part: HeldPart, world: list[str], pairs: list[tuple[str, str]], *,
-              timestep: float, contact: dict, extra_option: str = "") -> str:
-    """Wrap arm, work pieces and explicit contact pairs into a complete ``<mujoco>`` model."""
+              timestep: float, contact: dict, extra_option: str = "", iterations: int = 6,
+              ls_iterations: int = 8, max_contact_points: int | None = None) -> str:
+    """Wrap arm, work pieces and explicit contact pairs into a complete ``<mujoco>`` model.
+
+    ``iterations`` / ``ls_iterations``: Newton solver and line-search iterations.
+    ``max_contact_points``: MJX custom numeric: each step only the ``max_contact_points``
+    most-penetrating contacts (of all the pairs' contact slots) get constraint rows (MJX
+    takes a top-k on the contact distance); exact while no more contacts than that
+    penetrate at once (contacts at positive distance carry no force). ``None``: all slots.
+    """
+    custom = ("" if max_contact_points is None else
+              f'  <custom><numeric name="max_contact_points" data="{int(max_contact_points)}"/></custom>\n')
     pair_lines = [
         f'<pair geom1="{a}" geom2="{b}" condim="3" friction="{_f(contact["friction"])}" '
         f'solref="{_f(contact["solref"])}" solimp="{_f(contact["solimp"])}"/>'
@@ -251,8 +261,8 @@ def scene_xml(model_name: str, part: HeldPart, world: list[str], pairs: list[tup
      `python -m vicjax.sim.build` to regenerate. Dimensions: mjcf/README.md. -->
 <mujoco model="{model_name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep}" integrator="implicitfast" solver="Newton" iterations="6"
-          ls_iterations="8" cone="pyramidal" {extra_option}>
+{custom}  <option timestep="{timestep}" integrator="implicitfast" solver="Newton" iterations="{iterations}"
+          ls_iterations="{ls_iterations}" cone="pyramidal" {extra_option}>
     <flag warmstart="enable"/>
   </option>
   <visual><global offwidth="640" offheight="480"/></visual>
@@ -296,6 +306,13 @@ PEG = dict(
     friction=(0.3, 0.3, 0.005),
     solref=(0.004, 1.0),
     solimp=(0.95, 0.99, 0.0005, 0.5, 2.0),
+    # Newton solver iterations / line-search iterations (3 / 4 is faster in MJX but lets an
+    # impact penetrate 1.3 mm, against 0.2 mm at 6 / 8: mjcf/README.md), and MJX speed:
+    # constraint rows for only the 32 most-penetrating of the 102 contact slots (at most 10
+    # penetrate at once in the scripted rollouts: exact).
+    iterations=6,
+    ls_iterations=8,
+    max_contact_points=32,
 )
 
 
@@ -334,7 +351,9 @@ def peg_xml(p: dict = PEG) -> str:
     # The tip (spokes) meets the bore's rim, walls and bottom; the shank only the walls.
     pairs = [(a, b) for a in spokes for b in ["plate_top"] + bore] + [("peg_shank", b) for b in bore]
     contact = dict(friction=p["friction"], solref=p["solref"], solimp=p["solimp"])
-    return scene_xml("vicjax_peg", part, world, pairs, timestep=p["timestep"], contact=contact)
+    return scene_xml("vicjax_peg", part, world, pairs, timestep=p["timestep"], contact=contact,
+                     iterations=p["iterations"], ls_iterations=p["ls_iterations"],
+                     max_contact_points=p["max_contact_points"])
 
 
 SCENES = {"peg": peg_xml}

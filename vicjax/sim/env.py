@@ -26,8 +26,9 @@ torque law evaluated at every substep with the held action.
 Trial variation (all from the rollout key, per sample): initial joint offsets
 ``N(0, q0_std)``; grasp offset of the part in the gripper ``N(0, grasp_pos_std)`` (x, y,
 z) and ``N(0, grasp_rot_std_deg)`` (about x, y, z); the goal's true position off
-nominal ``N(0, goal_offset_std)`` in x, y; F/T noise; the policy's ``eps ~ N(0, I)``
-scaled by ``noise_scale``. The grasp offset and goal error are applied by vmapping over
+nominal ``N(0, goal_offset_std)`` in x, y; the work piece's hinge angles (``square``:
+the shaft, ``mesh``: the mating gear) ``U(-work_angle_range_deg, +work_angle_range_deg)``
+off nominal; F/T noise; the policy's ``eps ~ N(0, I)`` scaled by ``noise_scale``. The grasp offset and goal error are applied by vmapping over
 per-sample copies of ``model.body_pos`` / ``model.body_quat``.
 """
 
@@ -83,6 +84,9 @@ class Variation(NamedTuple):
       grasp_rot_std_deg: grasp rotation offset std (deg).
       q0_std: initial joint angle offset std (rad).
       ft_noise: multiplies the F/T noise std (1 = the paper's).
+      work_angle_deg: half-width (deg) of the uniform random start angle of the work
+        piece's hinges around nominal (the task's ``work_angle_range_deg`` by default; 0 in
+        scenes without such hinges, and when omitted).
     """
 
     goal_offset_std: jax.Array
@@ -90,6 +94,7 @@ class Variation(NamedTuple):
     grasp_rot_std_deg: jax.Array
     q0_std: jax.Array
     ft_noise: jax.Array
+    work_angle_deg: jax.Array = 0.0
 
 
 class RolloutInfo(NamedTuple):
@@ -349,9 +354,11 @@ class MJXEnv:
         return jnp.concatenate([raw[:3] + R.T @ mg, raw[3:] + R.T @ jnp.cross(lever, mg)])
 
     # ---- simulation ----
-    def _initial_data(self, model: mjx.Model, q0: jax.Array) -> mjx.Data:
+    def _initial_data(self, model: mjx.Model, q0: jax.Array, work_q: jax.Array | None = None) -> mjx.Data:
         d = mjx.make_data(model)
         qpos = d.qpos.at[jnp.array(self.task.qpos_adr)].set(q0.astype(d.qpos.dtype))
+        if work_q is not None and self.task.work_qpos_adr:
+            qpos = qpos.at[jnp.array(self.task.work_qpos_adr)].add(work_q.astype(d.qpos.dtype))
         # Position-dependent quantities only (what observe() and the controllers read);
         # mjx.step runs the full forward pass itself.
         return mjx.com_pos(model, mjx.kinematics(model, d.replace(qpos=qpos)))
@@ -360,14 +367,25 @@ class MJXEnv:
         """The task spec's randomisation scales (F/T noise at the paper's level)."""
         s = self.task.spec
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
-        return Variation(f(s.goal_offset_std), f(s.grasp_pos_std), f(s.grasp_rot_std_deg), f(s.q0_std), f(1.0))
+        return Variation(f(s.goal_offset_std), f(s.grasp_pos_std), f(s.grasp_rot_std_deg), f(s.q0_std), f(1.0),
+                         f(s.work_angle_range_deg))
 
     def nominal_variation(self) -> Variation:
-        """No randomisation at all (nominal start, exact goal, perfect grasp, no F/T noise)."""
-        return Variation(*[jnp.zeros((), jnp.float32)] * 5)
+        """No randomisation at all (nominal start, exact goal, perfect grasp, no F/T noise,
+        work-piece hinges at their nominal angles)."""
+        return Variation(*[jnp.zeros((), jnp.float32)] * 6)
+
+    def work_angles(self, key: jax.Array, s: Variation) -> jax.Array:
+        """``[len(task.work_qpos_adr)]`` random start angles (rad, off nominal) of the work
+        piece's hinges for the trial ``key``: ``U(-1, 1) * work_angle_deg``. Drawn from
+        ``fold_in(key, 1)``, so the other draws of a trial do not depend on it."""
+        n = len(self.task.work_qpos_adr)
+        u = jax.random.uniform(jax.random.fold_in(key, 1), (n,), jnp.float32, -1.0, 1.0)
+        return jnp.deg2rad(jnp.asarray(s.work_angle_deg, jnp.float32)) * u
 
     def _trial_model(self, key: jax.Array, cond: Condition, s: Variation) -> tuple[mjx.Model, jax.Array]:
-        """Per-trial model (goal error, grasp offset) and initial joint angles."""
+        """Per-trial model (goal error, grasp offset) and initial joint angles (the work
+        hinges' angles: :meth:`work_angles` of the same key)."""
         m = self.task.model
         kg, kp, kr, kq = jax.random.split(key, 4)
         goal_err = jnp.concatenate([s.goal_offset_std * jax.random.normal(kg, (2,)), jnp.zeros(1)])
@@ -398,7 +416,7 @@ class MJXEnv:
     def _single(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale, var: Variation):
         k_model, k_sense, k_eps = jax.random.split(key, 3)
         model, q0 = self._trial_model(k_model, cond, var)
-        d = self._initial_data(model, q0)
+        d = self._initial_data(model, q0, self.work_angles(k_model, var))
         alpha = self.dt_control / (self.ft_filter_tau + self.dt_control)
         std = jnp.asarray(self.ft_noise_std, jnp.float32) * var.ft_noise
         sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std

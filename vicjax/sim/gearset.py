@@ -10,11 +10,13 @@ only) with another held part and other work pieces on the plate:
 - :func:`square_xml` — Task 3 ``square``: the small gear with an 8 mm square bore (four
   boxes) onto an 8 mm square shaft standing on a hinge with friction loss and damping:
   the shaft turns freely at contact, and stands 20 degrees off the gear's nominal
-  orientation, so the gear must be turned into line with the shaft's faces.
+  orientation (plus, per trial, ``U(-45, 45)`` degrees: ``TaskSpec.work_angle_range_deg``),
+  so the gear must be turned into line with the shaft's faces.
 - :func:`mesh_xml` — Task 4 ``mesh``: a 20-tooth gear (an 8-box bore on a round 10 mm
   shaft, box teeth) going down next to an already mounted 20-tooth mating gear (on a
   hinge with friction), whose teeth must fall into the mating gear's gaps; the mating
-  gear stands 0.4 tooth pitch out of mesh. Only tooth pairs that can touch within the
+  gear stands 0.4 tooth pitch out of mesh (plus, per trial, ``U(-9, 9)`` degrees, half a
+  pitch each way: the tooth phase is unknown). Only tooth pairs that can touch within the
   search range are contact pairs (:func:`prune_tooth_pairs`).
 
 All pieces are boxes and capsules (box-box and capsule-box: MJX-supported, no meshes).
@@ -72,6 +74,7 @@ SQUARE = dict(
     shaft_height=0.015,
     chamfer=0.0005,  # 45-degree chamfer on the shaft's top edges
     shaft_yaw_deg=20.0,  # the shaft's faces off the gear's nominal orientation
+    angle_range_deg=45.0,  # per trial the shaft starts U(-45, 45) deg off that: any orientation (mod 90)
     shaft_mass=0.05,
     hinge_frictionloss=0.02,  # N m: holds against light contact friction, not heavy
     hinge_damping=0.002,  # N m s / rad
@@ -100,6 +103,7 @@ MESH = dict(
     mate_armature=1e-4,
     mate_mass=0.06,
     mate_phase=0.4,  # mating gear out of mesh by this fraction of a tooth pitch
+    angle_range_deg=9.0,  # per trial the mating gear starts U(-9, 9) deg off that: any tooth phase
     search_range=0.6,  # +- pitches of held-gear yaw the pair pruning allows for
     grip_length=0.018,
     mass=0.06,
@@ -159,11 +163,19 @@ def chamfered_shaft(radius: float, height: float, chamfer: float, prefix: str = 
 SHAFT_GEOMS = tuple(f"shaft_tip{i}" for i in range(4)) + ("shaft_shank",)
 
 
+# Constraint rows for only this many of the most-penetrating contact slots (MJX numeric
+# max_contact_points; slots: gear 160, square 112, mesh 212). At most 36 penetrate at once
+# in the scripted rollouts (seated: 16 on the seat + the bore on the shaft), so it is exact.
+MAX_CONTACT_POINTS = 64
+
+
 def _scene(model_name: str, part: HeldPart, world: list[str], pairs: list[tuple[str, str]]) -> str:
     """:func:`vicjax.sim.build.scene_xml` with the peg scene's physics and contact settings,
     the work pieces placed *after* the arm in the world body, so that the arm's joints keep
     ids 0..6 and qpos/dof addresses 0..6 (as in ``peg``) when a work piece has a joint."""
-    xml = scene_xml(model_name, part, [], pairs, timestep=PEG["timestep"], contact=_CONTACT)
+    xml = scene_xml(model_name, part, [], pairs, timestep=PEG["timestep"], contact=_CONTACT,
+                    iterations=PEG["iterations"], ls_iterations=PEG["ls_iterations"],
+                    max_contact_points=MAX_CONTACT_POINTS)
     marker = "  </worldbody>"
     if xml.count(marker) != 1:
         raise RuntimeError("unexpected scene_xml output: no unique </worldbody>")
@@ -428,10 +440,12 @@ GEARSET_TASKS = {
         success_depth=GEAR["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=1.0)),
     "square": register_task(TaskSpec(
         name="square", file="square.xml", start_height=0.02, goal_depth=SQUARE["shaft_height"],
-        success_depth=SQUARE["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0)),
+        success_depth=SQUARE["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,
+        work_angle_range_deg=SQUARE["angle_range_deg"])),
     "mesh": register_task(TaskSpec(
         name="mesh", file="mesh.xml", start_height=0.02, goal_depth=MESH["shaft_height"],
-        success_depth=MESH["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0)),
+        success_depth=MESH["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,
+        work_angle_range_deg=MESH["angle_range_deg"])),
 }
 
 

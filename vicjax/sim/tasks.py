@@ -44,6 +44,10 @@ class TaskSpec:
       grasp_pos_std: std (m) of the part's position in the gripper (x, y, z).
       grasp_rot_std_deg: std (deg) of the part's orientation in the gripper (about x, y, z).
       q0_std: std (rad) of the initial joint angles around the condition's ``q0``.
+      work_angle_range_deg: the work piece's hinges (the ``square`` task's shaft, the
+        ``mesh`` task's mating gear) start at their nominal angle plus ``U(-r, r)``
+        degrees, per trial and per hinge: the shaft's faces / the mating gear's tooth phase
+        are unknown to the policy (no effect on a scene without work-piece hinges).
       rest_posture: joint angles the IK null-space pulls towards (Sawyer's neutral pose).
     """
 
@@ -60,6 +64,7 @@ class TaskSpec:
     grasp_pos_std: float = 0.0002
     grasp_rot_std_deg: float = 0.2
     q0_std: float = 0.0005
+    work_angle_range_deg: float = 0.0
     rest_posture: tuple = (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, 3.3161)
 
 
@@ -124,6 +129,8 @@ class Task:
       ft_body, held_body, work_body: body ids.
       ft_adr: address of the 6 F/T readings in ``sensordata`` (force 3, torque 3).
       torque_limit: ``[7]`` tuple (N m).
+      work_qpos_adr: qpos addresses of the work piece's hinges (every hinge that is not an
+        arm joint; ``()`` in ``peg`` / ``gear``), randomised by ``work_angle_range_deg``.
     """
 
     spec: TaskSpec
@@ -141,6 +148,7 @@ class Task:
     work_body: int
     ft_adr: int
     torque_limit: tuple
+    work_qpos_adr: tuple = ()
 
 
 def task_from_model(spec: TaskSpec, mj_model: mujoco.MjModel) -> Task:
@@ -170,6 +178,8 @@ def task_from_model(spec: TaskSpec, mj_model: mujoco.MjModel) -> Task:
     for j in jids:
         rng = mj_model.jnt_actfrcrange[j]
         act_lim.append(float(rng[1]))
+    work = tuple(int(mj_model.jnt_qposadr[j]) for j in range(mj_model.njnt)
+                 if j not in jids and mj_model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE)
     try:
         model = mjx.put_model(mj_model)
     except NotImplementedError as e:
@@ -190,6 +200,7 @@ def task_from_model(spec: TaskSpec, mj_model: mujoco.MjModel) -> Task:
         work_body=_id(mujoco.mjtObj.mjOBJ_BODY, spec.work_body),
         ft_adr=ft_adr,
         torque_limit=tuple(act_lim),
+        work_qpos_adr=work,
     )
 
 

@@ -1,0 +1,150 @@
+"""Success rates of the scripted strategies under trial randomisation, with Wilson intervals.
+
+For every task, ``--trials`` rollouts (T = 100 control steps, 5 s) of
+
+- ``force``: the scripted force-based strategy of an ``opspace`` env (``peg``:
+  :func:`vicjax.sim.scripted.spiral_search`; ``gear``/``square``/``mesh``:
+  :func:`vicjax.sim.gearset.task_strategy`), mean action;
+- ``kinematic``: the kinematics-only baseline of a ``joint_pd`` env (``peg``:
+  :func:`vicjax.sim.scripted.kinematic_baseline`; the others:
+  :func:`vicjax.sim.gearset.waypoint_baseline`),
+
+under three randomisation settings (traced :class:`vicjax.sim.Variation` scales, so one
+compile per task and controller): ``nominal`` (none), ``default-fixed-angle`` (the task's
+default goal / grasp / joint / F/T randomisation, work-piece hinges at their nominal
+angles: the setting before the ``square`` shaft's and ``mesh`` mating gear's start angles
+were randomised), ``default`` (also the hinges' start angles, ``U(+-45 deg)`` for the
+square shaft, ``U(+-9 deg)`` = any tooth phase for the mating gear). Success is the
+environment's rule (``Samples.success``). Each rate comes with its 95% Wilson score
+interval.
+
+    python benchmarks/bench_mjx_success.py --quick --out /tmp/s.json     # CPU: 4 trials
+    python benchmarks/bench_mjx_success.py --trials 64 --out succ.json   # GPU
+
+Device-agnostic (``jax.devices()[0]``). Defaults: 8 trials per setting on the CPU, 256 on
+a GPU; ``--quick``: 4 trials, ``square`` and ``mesh``, the ``force`` strategy only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import vicjax  # noqa: F401  (XLA flags before jax starts)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vicjax.sim import gearset, load_task, scripted
+from vicjax.sim.env import make_env
+
+TASK_NAMES = ("peg", "gear", "square", "mesh")
+
+
+def wilson(k: int, n: int, z: float = 1.959963985) -> tuple[float, float]:
+    """95% Wilson score interval ``(lo, hi)`` of a binomial rate ``k / n``."""
+    if n <= 0:
+        raise ValueError("n must be positive")
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def strategy(task, kind: str):
+    """``(env, policy_fn, params)`` of the ``force`` or ``kinematic`` strategy for ``task``."""
+    name = task.spec.name
+    if kind == "force":
+        env = make_env(task, control="opspace", T=100)
+        pol, p = scripted.spiral_search(env) if name == "peg" else gearset.task_strategy(env)
+    else:
+        env = make_env(task, control="joint_pd", T=100)
+        pol, p = scripted.kinematic_baseline(env) if name == "peg" else gearset.waypoint_baseline(env)
+    return env, pol, p
+
+
+def settings(env) -> dict:
+    nom, dflt = env.nominal_variation(), env.default_variation()
+    out = {"nominal": nom, "default-fixed-angle": dflt._replace(work_angle_deg=jnp.float32(0.0)), "default": dflt}
+    if not env.task.work_qpos_adr:  # no work-piece hinge: the two default settings are the same
+        del out["default-fixed-angle"]
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", default=None, help="comma-separated task names")
+    ap.add_argument("--kinds", default=None, help="force,kinematic")
+    ap.add_argument("--trials", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", type=str, default=None)
+    args = ap.parse_args(argv)
+    dev = jax.devices()[0]
+    gpu = dev.platform != "cpu"
+    n = args.trials or (4 if args.quick else (256 if gpu else 8))
+    tasks = args.tasks.split(",") if args.tasks else (["square", "mesh"] if args.quick else list(TASK_NAMES))
+    kinds = args.kinds.split(",") if args.kinds else (["force"] if args.quick else ["force", "kinematic"])
+
+    # compile every (task, strategy) program first, concurrently (XLA compiles outside the GIL)
+    progs = {}
+    for name in tasks:
+        task = load_task(name)
+        for kind in kinds:
+            env, pol, p = strategy(task, kind)
+            cond = env.default_condition()
+            fn = jax.jit(lambda k, v, env=env, pol=pol, p=p, cond=cond: env.rollout_info(pol, p, k, n, cond, 0.0, v))
+            progs[name, kind] = (env, fn)
+    t0 = time.perf_counter()
+    workers = max(1, min((os.cpu_count() or 1) - 2, len(progs)))
+    with cf.ThreadPoolExecutor(max_workers=workers) as pool:
+        futs = {k: pool.submit(lambda env=env, fn=fn: fn.lower(jax.random.key(0), env.default_variation()).compile())
+                for k, (env, fn) in progs.items()}
+        exes = {k: f.result() for k, f in futs.items()}
+    print(f"compiled {len(exes)} rollout programs in {time.perf_counter() - t0:.0f} s ({workers} threads)", flush=True)
+
+    rows = []
+    for (name, kind), (env, _) in progs.items():
+        exe = exes[name, kind]
+        t0 = time.perf_counter()
+        for i, (sname, var) in enumerate(settings(env).items()):
+            key = jax.random.fold_in(jax.random.key(args.seed), i)
+            s, info = jax.block_until_ready(exe(key, var))
+            ok = np.asarray(s.success)
+            k = int(ok.sum())
+            lo, hi = wilson(k, n)
+            depth = -np.asarray(info.tip_local)[:, -1, 2]
+            row = dict(task=name, strategy=kind, setting=sname, trials=n, successes=k, rate=k / n,
+                       wilson_lo=lo, wilson_hi=hi, depth_mm_median=1e3 * float(np.median(depth)),
+                       finite=bool(np.all(np.isfinite(np.asarray(s.x)))))
+            if env.task.work_qpos_adr:  # where the work piece's hinge ended (deg off nominal)
+                fin = np.degrees(np.asarray(info.final_qpos)[:, list(env.task.work_qpos_adr)])
+                row["work_angle_final_deg_absmax"] = float(np.abs(fin).max())
+            rows.append(row)
+            print(f"{name:6s} {kind:9s} {sname:19s} {k:3d}/{n:<3d} = {k / n:.2f}  [{lo:.2f}, {hi:.2f}]  "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    lines = ["| task | strategy | randomisation | successes / trials | rate | 95% Wilson interval |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['task']} | {r['strategy']} | {r['setting']} | {r['successes']} / {r['trials']} | "
+                     f"{r['rate']:.2f} | [{r['wilson_lo']:.2f}, {r['wilson_hi']:.2f}] |")
+    table = "\n".join(lines)
+    print()
+    print(f"device: {dev.device_kind}; seed {args.seed}")
+    print(table)
+    if args.out:
+        Path(args.out).write_text(json.dumps(dict(device=str(dev.device_kind), jax=jax.__version__, seed=args.seed,
+                                                  rows=rows, table=table), indent=1))
+        print("wrote", args.out)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
