@@ -165,6 +165,21 @@ def test_parallel_falls_back_where_cuu_is_not_pd(dtype, tol):
             assert rel_err(pol_v.K[i], ri["K"]) <= tol
 
 
+def test_parallel_falls_back_on_explosive_dynamics_float32():
+    """Products of explosive transitions make the float32 scan inaccurate (its value
+    functions fail the recursion's identity): the sequential pass is used instead."""
+    p = R.random_problem(np.random.default_rng(5), 20, 4, 2)
+    p["Fm"][:, :, :4] *= 5.0
+    r = reference_solution(p, 0.5, 0.0)[0]
+    dyn, cost, ref = to_jax(p, np.float32)
+    raw = jax.jit(ilqg._backward_parallel_raw)(dyn, cost, ref, 0.5, 0.0)
+    assert not bool(raw[2]) and rel_err(raw[0].K, r["K"]) > 1e-2  # inaccurate, and detected
+    policy, ok = ilqg.backward_pass(dyn, cost, ref, 0.5, method="parallel")
+    fused, _ = ilqg.backward_pass(dyn, cost, ref, 0.5, method="fused")
+    assert bool(ok) and rel_err(policy.K, r["K"]) <= 1e-3
+    np.testing.assert_array_equal(np.asarray(policy.K), np.asarray(fused.K))
+
+
 def test_auto_accelerator_rules(monkeypatch):
     """On accelerators: parallel for small batches, fused for large ones; a batch in which
     one problem's Cuu is not PD runs the fused pass for all (one decision per batch)."""

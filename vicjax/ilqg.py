@@ -762,9 +762,14 @@ def _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega):
     """The parallel-in-time pass (:mod:`vicjax._riccati`): ``(policy, ok, ok_cuu)``.
 
     Value functions of all steps by an associative scan, then ``Q_t``, the gains and
-    covariances for all ``t`` at once (vectorised over ``T``). ``ok_cuu`` is False when
-    some per-step ``Cuu`` of the augmented cost is not positive definite: the result
-    is then meaningless and the caller must use a sequential variant.
+    covariances for all ``t`` at once (vectorised over ``T``). ``ok_cuu`` ("usable") is
+    False when some per-step ``Cuu`` of the augmented cost is not positive definite, or
+    when the scan's value functions fail the sequential recursion's own identity
+    ``Vxx_t = sym(Qxx_t + Qxu_t K_t)``, ``Vx_t = Qx_t + Qxu_t k_t`` (``Q_t`` built from
+    ``V_{t+1}``) by more than ``sqrt(eps)`` relative (e.g. products of unstable
+    transitions overflowing or losing precision in float32), or when some ``Quu`` is not
+    PD: the result is then not used and the caller runs a sequential variant. Measured
+    residuals on well-posed problems: ~1e-7 (float32), ~1e-16 (float64).
     """
     dX = dynamics.Fm.shape[-2]
     fcost = augment_cost(cost, ref_policy, eta, omega)
@@ -782,8 +787,20 @@ def _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega):
     Qt = fcost.cv + jnp.einsum("tji,tj->ti", Fm, s + jnp.einsum("tij,tj->ti", S, fv, precision=_HI), precision=_HI)
     Quu = Qtt[:, dX:, dX:]
     X, ok = _gauss_jordan(Quu, jnp.concatenate([Qtt[:, dX:, :dX], Qt[:, dX:, None]], axis=-1))
+    # consistency with the sequential recursion, per step (where Quu is PD)
+    Qxu = Qtt[:, :dX, dX:]
+    Vpred = _sym(Qtt[:, :dX, :dX] - _mm(Qxu, X[:, :, :dX]))
+    vpred = Qt[:, :dX] - jnp.einsum("tij,tj->ti", Qxu, X[:, :, dX], precision=_HI)
+    err = jnp.max(jnp.abs(Vpred - Vxx), axis=(-2, -1)) + jnp.max(jnp.abs(vpred - Vx), axis=-1)
+    size = jnp.max(jnp.abs(Vxx), axis=(-2, -1)) + jnp.max(jnp.abs(Vx), axis=-1)
+    floor = 1e-6 * jnp.max(size) + jnp.finfo(dt).tiny
+    consistent = jnp.all(err <= jnp.sqrt(jnp.finfo(dt).eps) * (size + floor))
+    # a non-PD Quu is left to the sequential pass too: it may be an artefact of an
+    # inaccurate scan (seen with explosive dynamics in float32), and the sequential
+    # variants' failure semantics (restart from V = 0) are then kept exactly
+    usable = ok_cuu & consistent & jnp.all(ok) & jnp.all(jnp.isfinite(Vxx)) & jnp.all(jnp.isfinite(Vx))
     policy, ok = _finish_policy(-X, Quu, ok, dX, "gj")
-    return policy, ok & ok_cuu, ok_cuu
+    return policy, ok & usable, usable
 
 
 def _backward_pallas(dynamics, cost, ref_policy, eta, omega):
