@@ -22,6 +22,7 @@ from vicjax.mdgps import (
     lg_policy_fn,
     linearise_policy,
     make_train,
+    select_reference,
     network_policy_fn,
     s_step,
     s_step_data,
@@ -113,6 +114,14 @@ def test_initial_local_controller_is_pd_about_the_start():
     lg = init_local_controller(Bare(), None, 5, init_var=0.5)
     assert float(jnp.abs(lg.K).max()) == 0 and float(jnp.abs(lg.k).max()) == 0
     np.testing.assert_allclose(np.asarray(lg.chol[0]), np.sqrt(0.5) * np.eye(2), rtol=1e-6)
+    # per-action scales (newtons vs newton-metres): cov = init_var diag(std^2), chol and precision consistent
+    lg = init_local_controller(Bare(), None, 5, init_var=0.5, action_std=(0.1, 0.02))
+    var = 0.5 * np.array([0.1, 0.02]) ** 2
+    np.testing.assert_allclose(np.asarray(lg.cov[3]), np.diag(var), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(lg.chol[3] @ lg.chol[3].T), np.diag(var), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(lg.inv_cov[3]), np.diag(1 / var), rtol=1e-5)
+    with pytest.raises(ValueError, match="action_std"):
+        init_local_controller(Bare(), None, 5, init_var=0.5, action_std=(0.1, 0.2, 0.3))
 
 
 def test_iteration0_policy_fit():
@@ -176,6 +185,31 @@ def test_c_step_non_pd_recovery():
     assert float(eta) == 2.0
 
 
+def test_c_step_rejects_a_search_that_ends_outside_the_trust_region():
+    dyn, cost, ref = _indefinite_problem(neg=1.0)  # a PD problem
+    prev = ref._replace(k=ref.k + 0.3)
+    # one round from a tiny eta: the search stops with KL far above the bound
+    local, eta, info, ok = jax.jit(c_step, static_argnums=(6,))(dyn, cost, ref, prev, jnp.float32(1e-3), jnp.float32(1e-6), 1)
+    assert float(info.kl) > 3 * 1e-3 and bool(info.ok)
+    assert not bool(ok)
+    np.testing.assert_array_equal(np.asarray(local.k), np.asarray(prev.k))
+    assert float(eta) == pytest.approx(1e-6)
+    # the same search with enough rounds converges and is accepted
+    local, eta, info, ok = jax.jit(c_step)(dyn, cost, ref, prev, jnp.float32(1e-3), jnp.float32(1e-6))
+    assert bool(ok) and float(info.kl) <= 1.1e-3 * 1.0001
+
+
+def test_select_reference_falls_back_on_a_bad_linearisation():
+    dyn, cost, ref = _indefinite_problem(neg=1.0)
+    prev = ref._replace(k=ref.k + 0.3)
+    for ref_cost, prev_cost, expect in [(1.0, 1.0, False), (1.49, 1.0, False), (1.51, 1.0, True),
+                                        (np.nan, 1.0, True), (np.inf, 1.0, True), (-2.0, -1.0, False)]:
+        chosen, c, fb = select_reference(ref, prev, jnp.float32(ref_cost), jnp.float32(prev_cost), 1.5)
+        assert bool(fb) == expect, (ref_cost, prev_cost)
+        np.testing.assert_array_equal(np.asarray(chosen.k), np.asarray((prev if expect else ref).k))
+        assert float(c) == pytest.approx(prev_cost if expect else ref_cost, nan_ok=True)
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="algorithm"):
         MDGPSConfig(algorithm="badmm")
@@ -185,6 +219,10 @@ def test_config_validation():
         MDGPSConfig(init_step_mult=5.0)
     with pytest.raises(ValueError, match="conditions"):
         make_train(MDGPSConfig(), ENV, conditions=jnp.zeros(3))
+    with pytest.raises(ValueError, match="init_action_std"):
+        MDGPSConfig(init_action_std=(1.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="ref_fallback_ratio"):
+        MDGPSConfig(ref_fallback_ratio=1.0)
 
 
 # ------------------------------------------------------------------ the train step
@@ -210,6 +248,7 @@ def test_train_step_compiles_once(mdgps_run):
     assert [int(r["iteration"]) for r in rows[:3]] == [0, 1, 2]
     for r in rows:
         assert bool(r["cstep_ok"])
+        assert 0 <= int(r["ref_fallback"]) <= 1
         for k in ("cost_mean", "kl", "eta", "step_mult", "policy_loss", "success_rate"):
             assert np.isfinite(r[k]), k
         assert r["cost_samples"].shape == (4,)

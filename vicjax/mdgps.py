@@ -103,6 +103,9 @@ class MDGPSConfig:
         clip (reference MDGPS example: [0.5, 3]; the library: [0.01, 10]).
       init_eta: first eta probe of the C-step (warm-started afterwards).
       init_var: initial local controller variance (reference ~1).
+      init_action_std: ``None`` or ``dU`` per-action scales ``s``: the initial controller's
+        covariance is ``init_var * diag(s^2)`` (the reference's ``init_gains`` role: the
+        exploration noise in the action's own units, e.g. newtons vs newton-metres).
       cost: the cost (``vicjax.cost.CostConfig``).
       policy: the network (``vicjax.policy.PolicyConfig``).
       sgd_steps: Adam steps per S-step (reference: a few thousand).
@@ -114,6 +117,13 @@ class MDGPSConfig:
       em_iters: EM iterations per prior refit (at most).
       policy_prior_strength: strength of the Jacobian prior of the policy linearisation.
       cstep_max_rounds: rounds of the C-step's eta search.
+      ref_fallback_ratio: MDGPS safeguard (not in the reference): where the linearised
+        network's Laplace cost under the new dynamics exceeds this multiple of the previous
+        local controller's (a linearisation that extrapolates badly off the samples makes the
+        C-step's KL ball around it useless: the cost blew up by 10^3 in one iteration on
+        ``peg``), that condition's C-step is taken against the previous local controller
+        instead (a trajectory-optimisation step) and the step multiplier is left unchanged;
+        ``metrics["ref_fallback"]`` counts it. ``inf`` disables the safeguard.
     """
 
     algorithm: Algorithm = "mdgps"
@@ -124,6 +134,7 @@ class MDGPSConfig:
     max_step_mult: float = 3.0
     init_eta: float = 1.0
     init_var: float = 1.0
+    init_action_std: tuple[float, ...] | None = None
     cost: CostConfig = dataclasses.field(default_factory=CostConfig)
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     sgd_steps: int = 3000
@@ -137,6 +148,7 @@ class MDGPSConfig:
     policy_prior_strength: float = 1.0
     policy_prior: Literal["jacobian", "pooled", "none"] = "pooled"
     cstep_max_rounds: int = 12
+    ref_fallback_ratio: float = 2.0
 
     def __post_init__(self):
         if self.algorithm not in ("mdgps", "traj_opt"):
@@ -153,6 +165,10 @@ class MDGPSConfig:
                      "cstep_max_rounds"):
             if getattr(self, name) < 1:
                 raise ValueError(f"MDGPSConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.init_action_std is not None and not all(float(v) > 0 for v in self.init_action_std):
+            raise ValueError(f"MDGPSConfig.init_action_std must be positive, got {self.init_action_std}")
+        if not self.ref_fallback_ratio > 1:
+            raise ValueError(f"MDGPSConfig.ref_fallback_ratio must be > 1 (inf disables it), got {self.ref_fallback_ratio}")
         if self.policy_prior_strength < 0:
             raise ValueError(f"MDGPSConfig.policy_prior_strength must be >= 0, got {self.policy_prior_strength}")
 
@@ -209,11 +225,12 @@ def network_policy_fn(config: MDGPSConfig, env) -> Callable:
     return make_policy_fn(config.policy, env.dU)
 
 
-def init_local_controller(env, cond, T: int, init_var: float) -> LinearGaussianPolicy:
-    """The reference's initial controller for one condition: ``u = K0 (x - x0) + u0``, cov ``init_var I``.
+def init_local_controller(env, cond, T: int, init_var: float, action_std=None) -> LinearGaussianPolicy:
+    """The reference's initial controller for one condition: ``u = K0 (x - x0) + u0``, cov ``init_var S^2``.
 
     ``(K0 [dU, dX], u0 [dU]) = env.init_controller(cond)`` if the environment has it, else
-    zero gains and zero action. ``x0 = env.x0_mean(cond)``.
+    zero gains and zero action. ``x0 = env.x0_mean(cond)``. ``S = diag(action_std)``
+    (``[dU]``, default ones).
 
     Returns:
       ``LinearGaussianPolicy`` with leaves ``[T, ...]``.
@@ -225,10 +242,16 @@ def init_local_controller(env, cond, T: int, init_var: float) -> LinearGaussianP
         K0, u0 = jnp.asarray(K0, dtype), jnp.asarray(u0, dtype)
     else:
         K0, u0 = jnp.zeros((env.dU, env.dX), dtype), jnp.zeros((env.dU,), dtype)
+    std = jnp.ones((env.dU,), dtype) if action_std is None else jnp.asarray(action_std, dtype)
+    if std.shape != (env.dU,):
+        raise ValueError(f"action_std needs {env.dU} entries (one per action), got shape {tuple(std.shape)}")
+    var = init_var * std**2
     K = jnp.broadcast_to(K0, (T, env.dU, env.dX))
     k = jnp.broadcast_to(u0 - K0 @ x0, (T, env.dU))
-    eye = jnp.broadcast_to(jnp.eye(env.dU, dtype=dtype), (T, env.dU, env.dU))
-    return LinearGaussianPolicy(K, k, init_var * eye, np.sqrt(init_var) * eye, eye / init_var)
+    cov = jnp.broadcast_to(jnp.diag(var), (T, env.dU, env.dU))
+    chol = jnp.broadcast_to(jnp.diag(jnp.sqrt(var)), (T, env.dU, env.dU))
+    inv = jnp.broadcast_to(jnp.diag(1.0 / var), (T, env.dU, env.dU))
+    return LinearGaussianPolicy(K, k, cov, chol, inv)
 
 
 def make_lg_policy(K, k, cov) -> LinearGaussianPolicy:
@@ -260,21 +283,41 @@ def step_size(step_mult, prev_obj, pred_obj, actual_obj, min_step_mult: float, m
                                  min_step_mult=min_step_mult, max_step_mult=max_step_mult)
 
 
-def c_step(dynamics, cost, ref_policy, prev_local, kl_step, eta, max_rounds: int = 12):
+def c_step(dynamics, cost, ref_policy, prev_local, kl_step, eta, max_rounds: int = 12, max_kl_ratio: float = 3.0):
     """KL-constrained iLQG with a safe fallback (one condition; vmap over conditions).
 
     Calls ``vicjax.ilqg.update_with_info`` (which already raises eta past non-PD ``Quu``).
-    If it reports no positive-definite controller, or any leaf is non-finite, the
-    previous controller ``prev_local`` and ``eta`` are kept and ``ok`` is False.
+    If it reports no positive-definite controller, any leaf is non-finite, or the
+    controller's KL exceeds ``max_kl_ratio * kl_step`` (an eta search that did not get
+    near the bound), the previous controller ``prev_local`` and ``eta`` are kept and
+    ``ok`` is False.
 
     Returns:
       ``(local, eta, info, ok)``.
     """
     new, info = ilqg.update_with_info(dynamics, cost, ref_policy, kl_step, eta, max_rounds=max_rounds)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(new)]))
-    ok = info.ok & finite & jnp.isfinite(info.kl)
+    # a search that ended far outside the trust region (seen on peg: KL 2.5e5 for a bound of 50)
+    # is no step at all: keep the previous controller
+    ok = info.ok & finite & jnp.isfinite(info.kl) & (info.kl <= max_kl_ratio * kl_step)
     local = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, prev_local)
     return local, jnp.where(ok, info.eta, eta), info, ok
+
+
+def select_reference(ref: LinearGaussianPolicy, prev_local: LinearGaussianPolicy, ref_cost, prev_cost, ratio: float):
+    """The C-step's reference for one condition (``MDGPSConfig.ref_fallback_ratio``).
+
+    Args:
+      ref: the linearised network ``[T, ...]``; prev_local: the previous local controller.
+      ref_cost, prev_cost: their Laplace costs ``[]`` under the current dynamics and cost.
+      ratio: fall back where ``ref_cost > ratio * |prev_cost|`` or ``ref_cost`` is not finite.
+
+    Returns:
+      ``(reference, its cost, fell_back [] bool)``.
+    """
+    fallback = ~(ref_cost <= ratio * jnp.abs(prev_cost))  # NaN counts as worse
+    chosen = jax.tree.map(lambda r, p: jnp.where(fallback, p, r), ref, prev_local)
+    return chosen, jnp.where(fallback, prev_cost, ref_cost), fallback
 
 
 def policy_prior(jac, x, mu, strength, var_floor: float = 1e-6) -> NIWPrior:
@@ -442,7 +485,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
       the samples), ``cost_samples [M*N]``, ``success_rate``, ``kl`` / ``eta`` /
       ``step_mult`` / ``kl_step`` (means over conditions) and ``kl_cond``, ``eta_cond``,
       ``step_mult_cond`` ``[M]``, ``cstep_ok`` (all conditions' C-steps found a PD
-      controller), ``policy_loss`` (S-step loss after training; NaN for traj_opt),
+      controller), ``ref_fallback`` (conditions whose C-step used the previous local
+      controller as reference, ``MDGPSConfig.ref_fallback_ratio``), ``policy_loss`` (S-step loss after training; NaN for traj_opt),
       ``predicted_cost``, ``expected_cost`` (Laplace, means over conditions).
 
     Raises:
@@ -467,7 +511,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
 
     def init_fn(key) -> TrainState:
         k_state, k_net = jax.random.split(key)
-        local = jax.vmap(lambda c: init_local_controller(env, c, T, config.init_var))(conds)
+        local = jax.vmap(lambda c: init_local_controller(env, c, T, config.init_var, config.init_action_std))(conds)
         dtype = local.K.dtype
         buffer0 = dyn_lib.buffer_init(config.buffer_size, T, dX, dU, dtype)
         prior0 = dyn_lib.dynamics_prior_init(buffer0, max_clusters=config.max_clusters,
@@ -476,6 +520,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         tile = lambda a: jnp.broadcast_to(a, (M,) + jnp.shape(a))  # noqa: E731
         if mdgps:
             policy = init_policy(config.policy, k_net, dX, dU, config.init_var)
+            if config.init_action_std is not None:
+                policy = policy._replace(var=config.init_var * jnp.asarray(config.init_action_std, policy.var.dtype) ** 2)
             policy = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, policy)
             opt_state = optimizer.init(policy.net)
         else:
@@ -542,6 +588,14 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         new_mult = step_size(state.step_mult, state.prev_obj, state.pred_obj, actual,
                              config.min_step_mult, config.max_step_mult)
         step_mult = jnp.where(first, state.step_mult, new_mult)
+        if mdgps:
+            # safeguard: a linearisation far worse than the previous local controller under the same model
+            prev_cost = jax.vmap(laplace_cost)(state.local, dynamics, qcost, cc)
+            ref, actual, fallback = jax.vmap(lambda r, p, rc, pc: select_reference(r, p, rc, pc, config.ref_fallback_ratio))(
+                ref, state.local, actual, prev_cost)
+            step_mult = jnp.where(fallback, state.step_mult, step_mult)
+        else:
+            fallback = jnp.zeros((M,), bool)
 
         # 7. C-step
         kl_step = config.base_kl_step * step_mult * T
@@ -575,6 +629,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             "eta_cond": eta,
             "step_mult_cond": step_mult,
             "cstep_ok": jnp.all(ok),
+            "ref_fallback": jnp.sum(fallback.astype(jnp.int32)),
             "policy_loss": loss,
             "expected_cost": jnp.mean(actual),
             "predicted_cost": jnp.mean(predicted),
@@ -598,5 +653,6 @@ __all__ = [
     "policy_prior",
     "s_step",
     "s_step_data",
+    "select_reference",
     "step_size",
 ]
