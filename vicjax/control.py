@@ -70,6 +70,15 @@ class WeakHybridGains:
     The environments use :func:`default_gains` (inertia-scaled, 5 rad/s): a position
     loop 16x softer than the kinematics-only baseline's; ``S1 = S2 = I``, no null-space
     term. The class defaults are the same gains rounded for the Sawyer-like arm.
+
+    ``task_kp`` (``[6]``, N/m and N m/rad; empty: off) replaces the diagonal stiffness
+    ``K_qp = diag(kp)`` by the joint-space matrix ``K_qp(q) = J^T diag(task_kp) J +
+    null_kp (I - J^+ J)``: the same loop on ``q - q*``, shaped so that its end-effector
+    stiffness is diagonal. With diagonal joint gains, this arm's end-effector compliance
+    couples axes (``C = J K_qp^-1 J^T``: 1.1 mm of lateral slide per mm the tip is held
+    back vertically at the peg goal), so a part resting on a surface with ``q*`` below it is
+    pushed sideways (measured: 7 mm off the bore axis with zero wrench). Damping stays
+    ``diag(kd)``.
     """
 
     kp: tuple = (70.0, 60.0, 42.0, 44.0, 14.0, 14.0, 12.5)
@@ -77,7 +86,9 @@ class WeakHybridGains:
     s1: tuple = (1.0,) * 7
     s2: tuple = (1.0,) * 7
     kn: tuple = (0.0,) * 7
-    damping: float = 1e-4  # Tikhonov damping of the pseudo-inverse (only used when kn != 0)
+    damping: float = 1e-4  # Tikhonov damping of the pseudo-inverse (only used when kn != 0 or task_kp)
+    task_kp: tuple = ()
+    null_kp: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -171,7 +182,17 @@ def weak_hybrid_torque(data: mjx.Data, action: jax.Array, q_star: jax.Array, arm
     q, qd = arm_state(data, arm)
     J = tip_jacobian(data, arm)
     kp, kd = jnp.asarray(gains.kp), jnp.asarray(gains.kd)
-    tau = jnp.asarray(gains.s1) * (-kp * (q - q_star) - kd * qd) + jnp.asarray(gains.s2) * (J.T @ action)
+    dq = q - q_star
+    if gains.task_kp:
+        # K_qp(q) dq = J^T diag(task_kp) J dq + null_kp (dq - J^+ J dq), J^+ = J^T (J J^T + lambda I)^-1
+        Jdq = J @ dq
+        stiff = J.T @ (jnp.asarray(gains.task_kp, J.dtype) * Jdq)
+        if gains.null_kp:
+            JJt = J @ J.T + gains.damping * jnp.eye(6, dtype=J.dtype)
+            stiff = stiff + gains.null_kp * (dq - J.T @ jnp.linalg.solve(JJt, Jdq))
+    else:
+        stiff = kp * dq
+    tau = jnp.asarray(gains.s1) * (-stiff - kd * qd) + jnp.asarray(gains.s2) * (J.T @ action)
     if any(k != 0.0 for k in gains.kn):
         # I - J^T (J^T)^+, with (J^T)^+ = (J J^T + lambda I)^-1 J.
         JJt = J @ J.T + gains.damping * jnp.eye(6, dtype=J.dtype)
