@@ -292,9 +292,10 @@ def moved_condition(job, nominal, offset):
     """The nominal condition with only the base plate moved by ``offset [3]`` (m).
 
     The controller is not told: ``q0``, the position loop's ``q*`` and the target points stay
-    those of ``nominal`` (``vicjax.jobs.Job.eval_condition`` instead re-solves IK for the
-    moved plate, which hands the goal to the position loop). The linear test system has no
-    plate; there ``job.eval_condition`` (goal moved relative to the start) is used.
+    those of ``nominal``; ``vicjax-eval --base-offset`` uses this function too
+    (``vicjax.jobs.Job.eval_condition``; its ``tell_controller=True`` re-solves IK for the
+    moved plate instead, which hands the goal to the position loop). The linear test system
+    has no plate; there the start moves relative to the goal.
     """
     offset = np.asarray(offset, float)
     if job.config["task"] == "linear":
