@@ -384,7 +384,8 @@ def default_backward_method(
     batch size (``1`` when not batched), ``"parallel"`` (associative scan, ``O(log T)``
     depth) for small batches and ``"fused"`` for large ones (``_ACCEL_AUTO``; see
     ``benchmarks/README.md``). ``"parallel"`` falls back to ``"fused"`` by itself where
-    some per-step ``Cuu`` is not positive definite.
+    some per-step ``Cuu`` or ``Quu`` is not positive definite or its value functions
+    fail the recursion's identity (:func:`_backward_parallel_raw`).
 
     Args:
       dU: action size.
@@ -821,10 +822,9 @@ def _backward_pallas(dynamics, cost, ref_policy, eta, omega):
 
 
 def _backward_parallel(dynamics, cost, ref_policy, eta, omega, unroll):
-    """``method="parallel"``: :func:`_backward_parallel_raw`, or where some per-step
-    ``Cuu`` is not positive definite, the sequential ``"fused"`` pass (``lax.cond``;
-    under a plain ``jax.vmap`` both branches run, ``method="auto"``'s batching rule
-    decides once per batch)."""
+    """One problem, ``method="parallel"``: :func:`_backward_parallel_raw`, or where its
+    result is not usable, the sequential ``"fused"`` pass (``lax.cond``; batches go
+    through :func:`_parallel_batched`, one decision per batch)."""
     policy, ok, ok_cuu = _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega)
     return lax.cond(
         ok_cuu,
