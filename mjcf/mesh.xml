@@ -172,17 +172,23 @@
     <pair geom1="mbore4" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="mbore6" geom2="plate_top" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth0" geom2="mtooth0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="tooth0" geom2="mtooth1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="tooth0" geom2="mtooth17" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth0" geom2="mtooth18" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth0" geom2="mtooth19" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="tooth1" geom2="mtooth0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth1" geom2="mtooth17" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth1" geom2="mtooth18" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth1" geom2="mtooth19" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth2" geom2="mtooth17" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth2" geom2="mtooth18" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="tooth2" geom2="mtooth19" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth18" geom2="mtooth0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth18" geom2="mtooth1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="tooth18" geom2="mtooth19" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth19" geom2="mtooth0" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth19" geom2="mtooth1" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
+    <pair geom1="tooth19" geom2="mtooth18" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
     <pair geom1="tooth19" geom2="mtooth19" condim="3" friction="0.3 0.3 0.005" solref="0.004 1" solimp="0.95 0.99 0.0005 0.5 2"/>
   </contact>
   <actuator>

@@ -104,7 +104,8 @@ MESH = dict(
     mate_mass=0.06,
     mate_phase=0.4,  # mating gear out of mesh by this fraction of a tooth pitch
     angle_range_deg=9.0,  # per trial the mating gear starts U(-9, 9) deg off that: any tooth phase
-    search_range=0.6,  # +- pitches of held-gear yaw the pair pruning allows for
+    search_range=1.0,  # +- pitches of either gear's yaw the pair pruning allows for (held twist +-15 deg
+    # = 0.83 pitch; the mating gear: random start +-0.5 pitch, turned up to 0.9 pitch at contact)
     grip_length=0.018,
     mass=0.06,
 )
