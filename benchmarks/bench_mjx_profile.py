@@ -5,12 +5,14 @@ Two measurements in ONE process:
 1. **Variants.** The whole environment rollout of ``bench_rollout.py`` (``opspace``
    weak-hybrid controller at every 2 ms substep, F/T sensing and filter, trial
    randomisation, the scripted spiral policy; ``jax.vmap`` over the batch inside one
-   ``jax.jit``), for the shipped model (``baseline``) and for copies of it with other
-   solver / contact settings (:data:`VARIANTS`), each at its batch sizes. Every
+   ``jax.jit``), for the scenes' earlier settings (``baseline``), the shipped files
+   (``shipped``) and other solver / contact settings (:data:`VARIANTS`), each at its batch
+   sizes. Every
    executable is compiled first, all of them concurrently in a thread pool (XLA compiles
    outside the GIL, so on a many-core host the compiles overlap), then timed one after
    the other (best of ``--repeats`` after a warm-up). The condition is an argument of the
-   compiled rollout, so each executable is timed from two starts: ``free`` (the task's
+   compiled rollout, so one executable is timed from two starts (``free`` only for
+   ``baseline`` and ``shipped``): ``free`` (the task's
    start, 30 mm / 20 mm above the goal: the first second is free-space motion, the
    setting of ``bench_rollout.py``) and ``contact`` (the tip 0.5 mm above the goal's
    entrance, pressing and searching from t = 0: contact in every step). Each row also
