@@ -45,6 +45,11 @@ def maxdiff(a, b) -> dict:
             out[name] = float(np.sum(x != y))
         else:
             x, y = x.astype(np.float64), y.astype(np.float64)
+            nan_x, nan_y = np.isnan(x), np.isnan(y)
+            if np.any(nan_x != nan_y):
+                out[name] = float("nan")  # NaN in one run only: fails every tolerance
+                continue
+            x, y = np.where(nan_x, 0.0, x), np.where(nan_y, 0.0, y)  # NaN in both (e.g. traj_opt's policy_loss): equal
             scale = max(1.0, float(np.max(np.abs(x), initial=0.0)))
             out[name] = float(np.max(np.abs(x - y), initial=0.0)) / scale
     return out
