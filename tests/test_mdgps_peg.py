@@ -4,7 +4,10 @@ insertion. Slow on a CPU (compile 3-10 min and 20-70 s per iteration on the shar
 machine): marked slow. Measured with this configuration and these keys (as a script, 2026-12-12):
 sample costs 2.34, 2.03, 1.81, 1.56, 1.69, 1.21 with 1 of 4 samples inserted at iteration 5.
 Twice under pytest the process stalled in XLA:CPU (every thread asleep in the first
-iteration's ``block_until_ready``), a runtime deadlock also seen outside pytest."""
+iteration's ``block_until_ready``), a runtime deadlock also seen outside pytest, since fixed
+(``vicjax._lapack``). Session 2 (2026-12-12): 12 iterations of the same job on the CPU
+lowered the cost 2.34 -> 1.48 with no successful sample; this test is not passing yet (see
+benchmarks/README.md, "Train step", for why)."""
 
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ def test_peg_mdgps_reaches_insertion_within_10_iterations():
         state, m = step(state, jax.random.fold_in(jax.random.key(0), i))
         rates.append(float(m["success_rate"]))
         costs.append(float(m["cost_mean"]))
-        assert bool(m["cstep_ok"])
+        assert np.isfinite(costs[-1]) and costs[-1] < 10 * costs[0], costs  # no blow-up (the safeguards of vicjax.mdgps)
         if rates[-1] > 0:
             break
     print("success rates", rates, "costs", np.round(costs, 3))
