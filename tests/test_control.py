@@ -63,18 +63,21 @@ def test_weak_hybrid_matches_reference(setup):
 
 
 def test_task_space_stiffness_matches_reference(setup):
-    """task_kp: K_qp = J^T diag(task_kp) J + null_kp (I - J^+ J), float64 NumPy transcription; the loop's
-    static tip stiffness J^+T K_qp J^+ is diag(task_kp) (no axis coupling), unlike diagonal joint gains."""
+    """task_kp: K_qp = J^T diag(task_kp) J (with the null-space term kn for the redundancy: K_qp + kn (I - J^+ J)),
+    float64 NumPy transcription; the loop's static tip stiffness J^+T K_qp J^+ is diag(task_kp) (no axis
+    coupling), unlike diagonal joint gains."""
     task, arm, data, q, qd, J, _ = setup
     kc = (450.0, 280.0, 320.0, 110.0, 70.0, 11.0)
-    gains = ctl.WeakHybridGains(task_kp=kc, null_kp=30.0, s1=(1.0, 0.5, 1.0, 0.8, 1.0, 1.0, 0.3))
+    gains = ctl.WeakHybridGains(task_kp=kc, kn=(30.0,) * 7, s1=(1.0, 0.5, 1.0, 0.8, 1.0, 1.0, 0.3))
     q_star = q + np.linspace(-0.02, 0.03, 7)
     F = np.array([1.5, -2.0, -4.0, 0.1, -0.05, 0.02])
     got = np.asarray(ctl.weak_hybrid_torque(data, jnp.asarray(F, jnp.float32), jnp.asarray(q_star, jnp.float32), arm,
                                             gains))
     Jp = J.T @ np.linalg.inv(J @ J.T + gains.damping * np.eye(6))  # J^+ (damped)
-    K = J.T @ np.diag(kc) @ J + 30.0 * (np.eye(7) - Jp @ J)
-    ref = np.asarray(gains.s1) * (-K @ (q - q_star) - np.asarray(gains.kd) * qd) + J.T @ F
+    N = 30.0 * (np.eye(7) - Jp @ J)
+    K = J.T @ np.diag(kc) @ J + N
+    ref = np.asarray(gains.s1) * (-J.T @ np.diag(kc) @ J @ (q - q_star) - np.asarray(gains.kd) * qd) + J.T @ F
+    ref = ref - N @ (q - q_star)
     lim = np.asarray(task.torque_limit)
     np.testing.assert_allclose(got, np.clip(ref, -lim, lim), rtol=1e-4, atol=2e-3)
     # the tip stiffness of the loop: diagonal task_kp here; strongly coupled with the diagonal joint gains

@@ -72,9 +72,10 @@ class WeakHybridGains:
     term. The class defaults are the same gains rounded for the Sawyer-like arm.
 
     ``task_kp`` (``[6]``, N/m and N m/rad; empty: off) replaces the diagonal stiffness
-    ``K_qp = diag(kp)`` by the joint-space matrix ``K_qp(q) = J^T diag(task_kp) J +
-    null_kp (I - J^+ J)``: the same loop on ``q - q*``, shaped so that its end-effector
-    stiffness is diagonal. With diagonal joint gains, this arm's end-effector compliance
+    ``K_qp = diag(kp)`` by the joint-space matrix ``K_qp(q) = J^T diag(task_kp) J``
+    (:func:`loop_stiffness_torque`): the same loop on ``q - q*``, shaped so that its
+    end-effector stiffness is diagonal. It leaves the arm's redundancy without stiffness:
+    pair it with the null-space term ``kn``. With diagonal joint gains, this arm's end-effector compliance
     couples axes (``C = J K_qp^-1 J^T``: 1.1 mm of lateral slide per mm the tip is held
     back vertically at the peg goal), so a part resting on a surface with ``q*`` below it is
     pushed sideways (measured: 7 mm off the bore axis with zero wrench). Damping stays
@@ -86,9 +87,8 @@ class WeakHybridGains:
     s1: tuple = (1.0,) * 7
     s2: tuple = (1.0,) * 7
     kn: tuple = (0.0,) * 7
-    damping: float = 1e-4  # Tikhonov damping of the pseudo-inverse (only used when kn != 0 or task_kp)
+    damping: float = 1e-4  # Tikhonov damping of the pseudo-inverse (only used when kn != 0)
     task_kp: tuple = ()
-    null_kp: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -163,6 +163,22 @@ def _clip(tau: jax.Array, arm: ArmIndex) -> jax.Array:
     return jnp.clip(tau, -lim, lim)
 
 
+def loop_stiffness_torque(gains: WeakHybridGains, J, dq, xp=jnp):
+    """``K_qp dq [7]``: the stiffness part of the weak position loop (before ``S1``).
+
+    ``diag(kp) dq``, or ``J^T diag(task_kp) J dq`` where ``gains.task_kp`` is set.
+
+    Args:
+      gains: the loop's gains; J: ``[6, 7]`` tool Jacobian at the current ``q``;
+      dq: ``[7]`` ``q - q*``.
+      xp: array namespace: ``jax.numpy`` in the controller, ``numpy`` for the host-side
+        (float64) models of the loop in ``vicjax.sim.scripted`` / ``vicjax.sim.gearset``.
+    """
+    if gains.task_kp:
+        return J.T @ (xp.asarray(gains.task_kp, dtype=J.dtype) * (J @ dq))
+    return xp.asarray(gains.kp) * dq
+
+
 def weak_hybrid_torque(data: mjx.Data, action: jax.Array, q_star: jax.Array, arm: ArmIndex,
                        gains: WeakHybridGains = WeakHybridGains()) -> jax.Array:
     """Eq. (weak_hybrid): joint command for the desired tool wrench ``action``.
@@ -181,18 +197,8 @@ def weak_hybrid_torque(data: mjx.Data, action: jax.Array, q_star: jax.Array, arm
     """
     q, qd = arm_state(data, arm)
     J = tip_jacobian(data, arm)
-    kp, kd = jnp.asarray(gains.kp), jnp.asarray(gains.kd)
-    dq = q - q_star
-    if gains.task_kp:
-        # K_qp(q) dq = J^T diag(task_kp) J dq + null_kp (dq - J^+ J dq), J^+ = J^T (J J^T + lambda I)^-1
-        Jdq = J @ dq
-        stiff = J.T @ (jnp.asarray(gains.task_kp, J.dtype) * Jdq)
-        if gains.null_kp:
-            JJt = J @ J.T + gains.damping * jnp.eye(6, dtype=J.dtype)
-            stiff = stiff + gains.null_kp * (dq - J.T @ jnp.linalg.solve(JJt, Jdq))
-    else:
-        stiff = kp * dq
-    tau = jnp.asarray(gains.s1) * (-stiff - kd * qd) + jnp.asarray(gains.s2) * (J.T @ action)
+    stiff = loop_stiffness_torque(gains, J, q - q_star)
+    tau = jnp.asarray(gains.s1) * (-stiff - jnp.asarray(gains.kd) * qd) + jnp.asarray(gains.s2) * (J.T @ action)
     if any(k != 0.0 for k in gains.kn):
         # I - J^T (J^T)^+, with (J^T)^+ = (J J^T + lambda I)^-1 J.
         JJt = J @ J.T + gains.damping * jnp.eye(6, dtype=J.dtype)
@@ -258,6 +264,7 @@ __all__ = [
     "inertia_scaled_gains",
     "gravity_torque",
     "joint_pd",
+    "loop_stiffness_torque",
     "point_jacobian",
     "tip_jacobian",
     "torque_control",

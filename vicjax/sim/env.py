@@ -184,6 +184,17 @@ def joint_inertia_diag(task: Task, q=None) -> np.ndarray:
     return np.diag(M)[list(task.dof_adr)]
 
 
+def host_tcp_jacobian(task: Task, q) -> np.ndarray:
+    """``J [6, 7]``: the tool-centre point's Jacobian ``[v; omega]`` (world) at arm angles ``q [7]`` (native MuJoCo, float64)."""
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[list(task.qpos_adr)] = q
+    mujoco.mj_forward(m, d)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, task.tcp_site)
+    return np.concatenate([jp, jr])[:, list(task.dof_adr)]
+
+
 def _host_site(task: Task, site: int, plate_offset) -> tuple[np.ndarray, np.ndarray]:
     """World pose of a site of the (possibly offset) work body, native MuJoCo."""
     m = task.mj_model

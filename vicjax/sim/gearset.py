@@ -516,26 +516,16 @@ def _equilibrium_q(env, cond, pos: np.ndarray, rot: np.ndarray, iters: int = 100
     return q
 
 
-def _arm_jacobian(env, q: np.ndarray) -> np.ndarray:
-    import mujoco
-
-    task = env.task
-    m = task.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[list(task.qpos_adr)] = q
-    mujoco.mj_forward(m, d)
-    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    mujoco.mj_jacSite(m, d, jp, jr, task.tcp_site)
-    return np.concatenate([jp, jr])[:, list(task.dof_adr)]
-
-
 def loop_wrench(env, cond, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
     """``[6]`` wrench (world, at the tcp) of the weak-hybrid position loop at rest at the tool
     pose ``(pos, rot)``: ``(J^T)^+ (-S1 Kp (q - q*))`` at the loop's equilibrium joint angles
     for that pose (:func:`_equilibrium_q`; host, float64)."""
+    from vicjax.control import loop_stiffness_torque
+    from vicjax.sim.env import host_tcp_jacobian
+
     q = _equilibrium_q(env, cond, pos, rot)
-    J = _arm_jacobian(env, q)
-    tau = -np.asarray(env.gains.kp) * np.asarray(env.gains.s1) * (q - np.asarray(cond.q_star, float))
+    J = host_tcp_jacobian(env.task, q)
+    tau = -np.asarray(env.gains.s1) * loop_stiffness_torque(env.gains, J, q - np.asarray(cond.q_star, float), xp=np)
     return np.linalg.lstsq(J.T, tau, rcond=None)[0]
 
 
@@ -543,8 +533,10 @@ def loop_damping(env, cond, height: float = 0.0) -> np.ndarray:
     """``[6, 6]`` Cartesian damping of the loop's ``-S1 Kd qd`` at the pose ``height`` above the
     entrance, ``D = (J^T)^+ S1 Kd J^+`` (wrench ``-D [v; omega]``), translational block only
     (the rotational rows and columns are zero)."""
+    from vicjax.sim.env import host_tcp_jacobian
+
     pe, Re = tool_pose(env, cond, height)
-    J = _arm_jacobian(env, _equilibrium_q(env, cond, pe, Re))
+    J = host_tcp_jacobian(env.task, _equilibrium_q(env, cond, pe, Re))
     Jp = np.linalg.pinv(J)
     D = Jp.T @ np.diag(np.asarray(env.gains.kd) * np.asarray(env.gains.s1)) @ Jp
     # Only the translational block: cancelling the wrist's rotational damping with a 20 Hz

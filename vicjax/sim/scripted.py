@@ -21,10 +21,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
-from vicjax.sim.env import TOOL_IN_GOAL, Condition, MJXEnv, _host_site, ik
+from vicjax.control import loop_stiffness_torque
+from vicjax.sim.env import TOOL_IN_GOAL, Condition, MJXEnv, _host_site, host_tcp_jacobian, ik
 
 
 class SpiralParams(NamedTuple):
@@ -76,14 +76,8 @@ def position_loop_wrench(env: MJXEnv, cond: Condition, depth: float = 0.0) -> np
     gp, gR = _host_site(task, task.goal_site, np.asarray(cond.plate_offset, float))
     R = gR @ TOOL_IN_GOAL
     q = ik(task, gp - depth * gR[:, 2], R, q_init=np.asarray(cond.q_star, float))
-    m = task.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[list(task.qpos_adr)] = q
-    mujoco.mj_forward(m, d)
-    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    mujoco.mj_jacSite(m, d, jp, jr, task.tcp_site)
-    J = np.concatenate([jp, jr])[:, list(task.dof_adr)]
-    tau = -np.asarray(env.gains.kp) * np.asarray(env.gains.s1) * (q - np.asarray(cond.q_star, float))
+    J = host_tcp_jacobian(task, q)
+    tau = -np.asarray(env.gains.s1) * loop_stiffness_torque(env.gains, J, q - np.asarray(cond.q_star, float), xp=np)
     return np.linalg.lstsq(J.T, tau, rcond=None)[0]
 
 
