@@ -519,9 +519,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
                                              strength=config.prior_strength)
         tile = lambda a: jnp.broadcast_to(a, (M,) + jnp.shape(a))  # noqa: E731
         if mdgps:
-            policy = init_policy(config.policy, k_net, dX, dU, config.init_var)
-            if config.init_action_std is not None:
-                policy = policy._replace(var=config.init_var * jnp.asarray(config.init_action_std, policy.var.dtype) ** 2)
+            # the Gaussian head starts with the initial controllers' (diagonal) variance
+            policy = init_policy(config.policy, k_net, dX, dU, jnp.diagonal(local.cov[0, 0]))
             policy = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, policy)
             opt_state = optimizer.init(policy.net)
         else:

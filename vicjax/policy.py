@@ -97,8 +97,8 @@ def make_net(config: PolicyConfig, dU: int) -> PolicyNet:
     return PolicyNet(hidden=tuple(config.hidden), dU=dU, ft_input=config.ft_input)
 
 
-def init_policy(config: PolicyConfig, key: jax.Array, dX: int, dU: int, init_var: float = 1.0) -> PolicyParams:
-    """Fresh parameters: Flax default initialisation, identity standardisation, var ``init_var``."""
+def init_policy(config: PolicyConfig, key: jax.Array, dX: int, dU: int, init_var=1.0) -> PolicyParams:
+    """Fresh parameters: Flax default initialisation, identity standardisation, var ``init_var`` (scalar or ``[dU]``)."""
     net = make_net(config, dU)
     variables = net.init(key, jnp.zeros((dX,)), jnp.zeros((6,)))
     return PolicyParams(
