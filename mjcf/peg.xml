@@ -64,9 +64,9 @@
                           <body name="held" pos="0 0 0.16" gravcomp="1">
                             <inertial pos="0 0 -0.03" mass="0.03" diaginertia="9e-06 9e-06 3e-07"/>
                             <site name="part_tip" pos="0 0 0" size="0.003" group="3"/>
-                            <geom name="peg_spoke0" type="capsule" fromto="-0.0048 -0 -0.0002 0.0048 0 -0.0002" size="0.0002" rgba=".8 .7 .2 1"/>
-                            <geom name="peg_spoke1" type="capsule" fromto="-0.0024 -0.00415692194 -0.0002 0.0024 0.00415692194 -0.0002" size="0.0002" rgba=".8 .7 .2 1"/>
-                            <geom name="peg_spoke2" type="capsule" fromto="0.0024 -0.00415692194 -0.0002 -0.0024 0.00415692194 -0.0002" size="0.0002" rgba=".8 .7 .2 1"/>
+                            <geom name="peg_spoke0" type="capsule" fromto="-0.00455 -0 -0.0002 0.00455 0 -0.0002" size="0.0002" rgba=".8 .7 .2 1"/>
+                            <geom name="peg_spoke1" type="capsule" fromto="-0.002275 -0.00394041559 -0.0002 0.002275 0.00394041559 -0.0002" size="0.0002" rgba=".8 .7 .2 1"/>
+                            <geom name="peg_spoke2" type="capsule" fromto="0.002275 -0.00394041559 -0.0002 -0.002275 0.00394041559 -0.0002" size="0.0002" rgba=".8 .7 .2 1"/>
                             <geom name="peg_shank" type="capsule" fromto="0 0 -0.005 0 0 -0.06" size="0.005" rgba=".8 .7 .2 1"/>
                           </body>
                         </body>

@@ -186,7 +186,9 @@ def test_no_nan_no_penetration(env, cases):
     # never through the hole's bottom; inside the bore never further off-axis than the clearance
     assert depth.max() < env.task.spec.goal_depth + 2e-4
     lateral = np.linalg.norm(tip[..., :2], axis=-1)
-    inside = (depth > 1e-3) & (lateral < build.PEG["radius"])  # in the bore (not on the plate beside it)
+    # in the bore (not on the plate beside it), below the tip's edge break: the shank's round
+    # edge meets the rim up to ~3.4 mm deep while the tip face is already inside
+    inside = (depth > 4e-3) & (lateral < build.PEG["radius"])
     assert lateral[inside].max() < build.PEG["clearance"] / 2 + 1e-4
 
 
@@ -303,12 +305,15 @@ def test_augmented_and_torque_variants(task):
 @pytest.mark.slow
 def test_kinematics_only_baseline(task):
     """Kinematics only (joint way-points + stiff PD, no learning) tracks its way-points down
-    to the goal's face but, with no compliance and no search, does not get a chamfer-free
-    peg into a 0.2 mm-clearance hole that is a few tenths of a mm off (default variation)."""
+    to the goal's face but, with no compliance and no search, does not get the peg (0.2 mm
+    clearance, 0.25 mm edge break) into a hole whose true position is off by a 1 mm
+    calibration error (std per axis). With the default 0.3 mm it succeeds in ~3 of 4 trials:
+    a blind insertion is caught by the edge break whenever the hole is within ~0.5 mm."""
     kin = make_env(task, control="joint_pd", T=100)
     pol, params = scripted.kinematic_baseline(kin)
     cond = kin.default_condition()
-    s, info = jax.jit(lambda k: kin.rollout_info(pol, params, k, 4, cond, 0.0))(jax.random.key(1))
+    var = kin.default_variation()._replace(goal_offset_std=jnp.float32(1e-3))
+    s, info = jax.jit(lambda k: kin.rollout_info(pol, params, k, 4, cond, 0.0, var))(jax.random.key(1))
     assert np.all(np.isfinite(np.asarray(s.x)))
     depth = -np.asarray(info.tip_local)[:, -1, 2]
     assert np.all(depth > -0.5e-3)  # reached the face (or went in)

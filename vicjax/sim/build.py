@@ -9,7 +9,7 @@ boxes is error-prone, so the geometry lives here, as functions the other tasks r
   ``held`` body that carries the held part's collision geoms (rigidly welded: no joint).
 - :func:`ring_of_boxes` — a bore (hole) or an outer ring as ``n`` boxes around an axis.
 - :func:`spoke_peg` — a round peg from capsules: the shank and a flat tip of horizontal
-  capsule spokes (no rounded end that would act as a chamfer).
+  capsule spokes (chamfer-free, or with a small edge break).
 - :func:`scene_xml` — ``<mujoco>`` wrapper with the physics options and explicit
   contact ``<pair>``s (every geom has ``contype = conaffinity = 0``; only listed pairs
   collide, so the collision cost is exactly the listed pairs).
@@ -155,21 +155,23 @@ def arm_xml(part: HeldPart) -> str:
 
 
 def spoke_peg(radius: float, length: float, n_spokes: int = 3, spoke_radius: float = 0.0002,
-              prefix: str = "peg", **attrs) -> list[str]:
-    """A round, chamfer-free peg of ``radius`` and ``length``, capsules only.
+              prefix: str = "peg", edge_break: float = 0.0, **attrs) -> list[str]:
+    """A round peg of ``radius`` and ``length`` with a flat tip, capsules only.
 
     The body origin is the tip centre; the peg extends along -z (towards the gripper).
     Geoms: ``{prefix}_spoke0..`` — ``n_spokes`` horizontal capsules of radius
     ``spoke_radius`` through the axis (ends every ``180 / n_spokes`` degrees, reaching
-    exactly ``radius``), their undersides forming the flat tip face at z = 0;
+    ``radius - edge_break``), their undersides forming the flat tip face at z = 0;
     ``{prefix}_shank`` — a capsule of ``radius`` whose lower hemisphere ends on the tip
-    plane. Resting on a rim, the spoke ends catch it whenever the peg is more than about
-    0.12 mm (3 spokes, 10 mm peg, 0.1 mm radial clearance) off the bore axis, so the
-    shank's round end never acts as a chamfer; only the spokes' end caps round the tip's
-    edge (by ``spoke_radius``). Capsule-box pairs are ~5x cheaper in MJX than box-box.
+    plane. With ``edge_break = 0``, resting on a rim, the spoke ends catch it whenever the
+    peg is more than about 0.12 mm (3 spokes, 10 mm peg, 0.1 mm radial clearance) off the
+    bore axis, so the shank's round end never acts as a chamfer; only the spokes' end caps
+    round the tip's edge (by ``spoke_radius``). With ``edge_break > 0`` the face stops that far short of
+    ``radius`` and the shank's round end becomes a broken edge (a lead-in ``edge_break``
+    wide radially). Capsule-box pairs are ~5x cheaper in MJX than box-box.
     """
     rho = spoke_radius
-    half = radius - rho
+    half = radius - edge_break - rho
     extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
     out = []
     for i in range(n_spokes):
@@ -300,6 +302,10 @@ PEG = dict(
     n_boxes=12,
     n_spokes=3,
     spoke_radius=0.0002,
+    # the tip face stops 0.25 mm short of the peg's radius: a machinist's edge break
+    # (the shank's round end is the broken edge). It widens the capture window of a
+    # straight-down insertion from ~0.12 mm to ~0.5 mm (1 mm off still jams: mjcf/README.md).
+    edge_break=0.00025,
     plate_size=(0.08, 0.08, 0.005),  # half sizes of the base plate box
     plate_pos=(0.55, 0.16, TABLE_Z + 0.005),  # nominal base plate centre (world)
     timestep=0.002,
@@ -333,7 +339,8 @@ def peg_xml(p: dict = PEG) -> str:
     depth = p["hole_depth"]
     peg_col = dict(rgba=".8 .7 .2 1")
     part = HeldPart(
-        geoms=spoke_peg(r, p["length"], n_spokes=p["n_spokes"], spoke_radius=p["spoke_radius"], **peg_col),
+        geoms=spoke_peg(r, p["length"], n_spokes=p["n_spokes"], spoke_radius=p["spoke_radius"],
+                        edge_break=p.get("edge_break", 0.0), **peg_col),
         grip_length=p["length"],
         mass=p["mass"],
     )
