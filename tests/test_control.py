@@ -131,6 +131,30 @@ def test_inertia_scaled_gains():
     assert kp == (50.0, 25.0) and kd == (10.0, 5.0)
 
 
+def test_default_gains_task_space_loop():
+    mass = [2.0, 1.5, 1.0, 1.0, 0.5, 0.5, 0.5]
+    plain = ctl.default_gains("opspace", mass)
+    assert plain.task_kp == () and all(k == 0.0 for k in plain.kn)
+    kc = (3000.0, 3000.0, 316.0, 400.0, 400.0, 10.8)
+    g = ctl.default_gains("opspace", mass, task_kp=kc, kn=30.0)
+    assert g.task_kp == kc and g.kn == (30.0,) * 7 and g.kd == plain.kd  # damping unchanged
+    with pytest.raises(ValueError, match="task_kp"):
+        ctl.default_gains("opspace", mass, task_kp=(1.0, 2.0))
+    with pytest.raises(ValueError, match="task_kp"):
+        ctl.default_gains("opspace", mass, task_kp=(1.0, -2.0, 1, 1, 1, 1))
+    with pytest.raises(ValueError, match="kn"):
+        ctl.default_gains("opspace", mass, task_kp=kc, kn=-1.0)
+
+
+def test_peg_env_uses_its_task_space_loop():
+    from vicjax.sim import make_env
+    from vicjax.sim.tasks import PEG_LOOP_TASK_KP
+
+    g = make_env("peg", T=1).gains
+    assert g.task_kp == PEG_LOOP_TASK_KP and g.kn == (30.0,) * 7
+    assert make_env("gear", T=1).gains.task_kp == ()  # the gear set's other tasks: the diagonal loop
+
+
 @pytest.mark.parametrize("control,bad", [("opspace", (7,)), ("torque", (6,)), ("joint_pd", (7, 1))])
 def test_wrong_action_shape(setup, control, bad):
     task, arm, data, *_ = setup

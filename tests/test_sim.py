@@ -5,7 +5,8 @@ fixtures: a 60-step ``mjx.step`` scan (model tests) and ONE batched rollout prog
 ``opspace`` environment (T = 100, 5 s), vmapped over four cases x two samples:
 
 0. the scripted press/spiral/insert strategy from the nominal start, no randomisation;
-1. a straight-down insertion 1 mm off the hole, no randomisation;
+1. a straight-down insertion onto the nominal hole while the true hole is 1 mm off (the
+   controller is not told), no randomisation;
 2. pressing with a commanded 10 N on the base plate's flat face (boss moved 3 cm away),
    default randomisation (F/T noise included);
 3. the scripted strategy under the default randomisation.
@@ -139,13 +140,15 @@ def _stack(trees):
 def cases(env):
     cond = env.default_condition()
     pol, spiral = scripted.spiral_search(env, cond)
-    _, straight = scripted.spiral_search(env, cond, offset=(0.001, 0.0), spiral=False)
+    # straight down onto the nominal hole while the true hole is 1 mm off (not told to the controller)
+    _, straight = scripted.spiral_search(env, cond, spiral=False)
+    off_1mm = cond._replace(plate_offset=cond.plate_offset + jnp.array([0.001, 0.0, 0.0], jnp.float32))
     press = spiral._replace(f_ff=jnp.zeros(6), press=jnp.float32(10.0), insert_force=jnp.float32(10.0),
                             k_lat=jnp.float32(0.0), spiral=jnp.float32(0.0), t_search=jnp.float32(0.0))
     flat = cond._replace(plate_offset=jnp.array([0.03, 0.0, 0.0], jnp.float32))  # boss 3 cm away
     nominal, default = env.nominal_variation(), env.default_variation()
     params = _stack([spiral, straight, press, spiral])
-    conds = _stack([cond, cond, flat, cond])
+    conds = _stack([cond, off_1mm, flat, cond])
     var = _stack([nominal, nominal, default, default])
 
     @jax.jit
@@ -228,7 +231,9 @@ def test_press_reads_commanded_force(env, cases):
     bound = _friction_bound(env, np.asarray(env.default_condition().q_star))
     assert np.all(np.abs(fz - 10.0) < bound[2] + 0.3), (fz, bound)
     assert np.all(np.abs(fz - 10.0) < 1.5)
-    assert np.abs(ft[..., :2].mean(axis=1)).max() < 1.5  # lateral forces small (noise std 2 N)
+    # lateral forces small (noise std 2 N; peg's 3 kN/m lateral loop, linearised at q - q* =
+    # 20 mm of blocked depth, adds up to ~2 N: 1.5-1.8 N measured)
+    assert np.abs(ft[..., :2].mean(axis=1)).max() < 2.5
 
 
 def test_scripted_under_randomisation(cases):

@@ -110,16 +110,25 @@ def inertia_scaled_gains(mass_diag, omega: float, zeta: float = 1.0) -> tuple[tu
     return tuple(m * omega**2 for m in md), tuple(2 * zeta * m * omega for m in md)
 
 
-def default_gains(control: str, mass_diag):
+def default_gains(control: str, mass_diag, task_kp: tuple = (), kn: float = 0.0):
     """Default gains of ``control``: weak hybrid at omega = 5 rad/s, joint PD at 20 rad/s.
 
     Args:
       control: ``"opspace"`` | ``"torque"`` | ``"joint_pd"``.
       mass_diag: ``[7]`` joint-space inertia diagonal at a representative posture.
+      task_kp: ``opspace`` only: ``[6]`` task-space loop stiffness replacing the diagonal
+        joint stiffness (:attr:`WeakHybridGains.task_kp`; empty: off); damping stays the
+        5 rad/s joint damping.
+      kn: ``opspace`` only: null-space stiffness on every joint (with ``task_kp``).
     """
     if control == "opspace":
         kp, kd = inertia_scaled_gains(mass_diag, 5.0)
-        return WeakHybridGains(kp=kp, kd=kd)
+        task_kp = tuple(float(v) for v in task_kp)
+        if task_kp and (len(task_kp) != 6 or not all(v > 0 for v in task_kp)):
+            raise ValueError(f"task_kp must be 6 positive stiffnesses (or empty), got {task_kp}")
+        if kn < 0:
+            raise ValueError(f"kn must be >= 0, got {kn}")
+        return WeakHybridGains(kp=kp, kd=kd, task_kp=task_kp, kn=(float(kn),) * 7)
     if control == "joint_pd":
         kp, kd = inertia_scaled_gains(mass_diag, 20.0)
         return JointPDGains(kp=kp, kd=kd)

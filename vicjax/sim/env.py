@@ -254,7 +254,9 @@ class MJXEnv:
         if self.T < 1:
             raise ValueError(f"T must be >= 1, got {self.T}")
         if self.gains is None:
-            object.__setattr__(self, "gains", ctl.default_gains(self.control, joint_inertia_diag(self.task)))
+            spec = self.task.spec
+            object.__setattr__(self, "gains", ctl.default_gains(self.control, joint_inertia_diag(self.task),
+                                                                task_kp=spec.loop_task_kp, kn=spec.loop_kn))
 
     # ---- sizes and indices ----
     @property

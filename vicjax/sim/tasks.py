@@ -49,6 +49,10 @@ class TaskSpec:
         degrees, per trial and per hinge: the shaft's faces / the mating gear's tooth phase
         are unknown to the policy (no effect on a scene without work-piece hinges).
       rest_posture: joint angles the IK null-space pulls towards (Sawyer's neutral pose).
+      loop_task_kp: the ``opspace`` controller's weak position loop as a task-space
+        stiffness ``[6]`` (N/m for world x, y, z; N m/rad about them), i.e.
+        :attr:`vicjax.control.WeakHybridGains.task_kp`; empty: the diagonal joint loop.
+      loop_kn: the null-space stiffness (N m/rad, every joint) that goes with ``loop_task_kp``.
     """
 
     name: str
@@ -66,6 +70,8 @@ class TaskSpec:
     q0_std: float = 0.0005
     work_angle_range_deg: float = 0.0
     rest_posture: tuple = (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, 3.3161)
+    loop_task_kp: tuple = ()
+    loop_kn: float = 0.0
 
 
 TASKS: dict[str, TaskSpec] = {}
@@ -77,7 +83,11 @@ def register_task(spec: TaskSpec) -> TaskSpec:
     return spec
 
 
-register_task(TaskSpec(name="peg", file="peg.xml"))
+# peg: the weak loop stiff across the bore axis (3 kN/m) and in tilt (400 N m/rad), soft along
+# it (316 N/m, the diagonal loop's) and in twist: it lands the peg within the edge break's
+# ~0.5 mm window and presses it in gently (benchmarks/README.md, "Train step", session 3).
+PEG_LOOP_TASK_KP = (3000.0, 3000.0, 316.0, 400.0, 400.0, 10.8)
+register_task(TaskSpec(name="peg", file="peg.xml", loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0))
 
 
 def mjcf_dir() -> Path:
