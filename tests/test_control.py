@@ -155,6 +155,21 @@ def test_peg_env_uses_its_task_space_loop():
     assert make_env("gear", T=1).gains.task_kp == ()  # the gear set's other tasks: the diagonal loop
 
 
+def test_initial_exploration_noise_is_the_environments():
+    from vicjax.mdgps import init_local_controller
+    from vicjax.sim import make_env
+
+    env = make_env("peg", T=3)
+    assert env.action_std == (0.3, 0.3, 0.3, 0.03, 0.03, 0.03)
+    assert make_env("peg", control="torque", T=1).action_std == (0.3,) * 7
+    assert make_env("peg", control="joint_pd", T=1).action_std is None
+    lg = init_local_controller(env, env.default_condition(), 3, 2.0)  # action_std None: the env's
+    np.testing.assert_allclose(np.diagonal(np.asarray(lg.cov), axis1=1, axis2=2),
+                               2.0 * np.square(env.action_std)[None].repeat(3, 0), rtol=1e-6)
+    lg1 = init_local_controller(env, env.default_condition(), 3, 1.0, action_std=(1.0,) * 6)  # explicit: the reference's
+    np.testing.assert_allclose(np.asarray(lg1.cov[0]), np.eye(6), atol=1e-7)
+
+
 @pytest.mark.parametrize("control,bad", [("opspace", (7,)), ("torque", (6,)), ("joint_pd", (7, 1))])
 def test_wrong_action_shape(setup, control, bad):
     task, arm, data, *_ = setup

@@ -142,22 +142,13 @@ def _offset_condition(env, task: str, offset) -> Any:
     return env.make_condition(plate_offset=offset)
 
 
-# Initial exploration noise (std per action) of the MJX tasks' local controllers: the
-# reference's unit variance is 1 N / 1 N m of wrench noise, which moves the tip 20-30 mm on
-# the compliant loop; 0.3 N and 0.03 N m keep the samples within a few mm of each other.
-# Torque control gets 0.3 N m on every joint (that force at about the arm's reach).
-INIT_ACTION_STD = {"opspace": (0.3, 0.3, 0.3, 0.03, 0.03, 0.03), "torque": (0.3,) * 7}
-
-
-def _mdgps_config(task: str, policy: str, rollouts: int, method: str = "opspace"):
+def _mdgps_config(task: str, policy: str, rollouts: int):
     from vicjax.mdgps import MDGPSConfig
     from vicjax.policy import PolicyConfig
 
     kw = {}
     if task == "linear":  # the test system: small S-steps and dynamics prior, seconds per run
         kw = dict(sgd_steps=200, em_iters=20, max_clusters=4)
-    else:
-        kw = dict(init_action_std=INIT_ACTION_STD.get(METHODS[method][0]))
     return MDGPSConfig(
         algorithm="traj_opt" if policy == "lg" else "mdgps",
         num_samples=rollouts,
@@ -373,7 +364,7 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
         return Job(to_jsonable(config), env, init, None, None, _action_labels(env, method, task))
     from vicjax.mdgps import make_train
 
-    mcfg = _mdgps_config(task, policy, rollouts, method)
+    mcfg = _mdgps_config(task, policy, rollouts)
     init, step = make_train(mcfg, env, conds)
     config = {**choices, "resolved": {"env": _env_record(env), "mdgps": mcfg, "condition_offsets": _offsets(conditions)}}
     return Job(to_jsonable(config), env, init, step, mcfg, _action_labels(env, method, task))

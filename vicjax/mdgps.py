@@ -106,6 +106,8 @@ class MDGPSConfig:
       init_action_std: ``None`` or ``dU`` per-action scales ``s``: the initial controller's
         covariance is ``init_var * diag(s^2)`` (the reference's ``init_gains`` role: the
         exploration noise in the action's own units, e.g. newtons vs newton-metres).
+        ``None``: the environment's ``action_std`` (MJX ``opspace``: 0.3 N, 0.03 N m), or
+        ones (the reference's unit variance) for an environment without one.
       cost: the cost (``vicjax.cost.CostConfig``).
       policy: the network (``vicjax.policy.PolicyConfig``).
       sgd_steps: Adam steps per S-step (reference: a few thousand).
@@ -230,7 +232,7 @@ def init_local_controller(env, cond, T: int, init_var: float, action_std=None) -
 
     ``(K0 [dU, dX], u0 [dU]) = env.init_controller(cond)`` if the environment has it, else
     zero gains and zero action. ``x0 = env.x0_mean(cond)``. ``S = diag(action_std)``
-    (``[dU]``, default ones).
+    (``[dU]``; default: the environment's ``action_std`` where it has one, else ones).
 
     Returns:
       ``LinearGaussianPolicy`` with leaves ``[T, ...]``.
@@ -242,6 +244,8 @@ def init_local_controller(env, cond, T: int, init_var: float, action_std=None) -
         K0, u0 = jnp.asarray(K0, dtype), jnp.asarray(u0, dtype)
     else:
         K0, u0 = jnp.zeros((env.dU, env.dX), dtype), jnp.zeros((env.dU,), dtype)
+    if action_std is None:
+        action_std = getattr(env, "action_std", None)
     std = jnp.ones((env.dU,), dtype) if action_std is None else jnp.asarray(action_std, dtype)
     if std.shape != (env.dU,):
         raise ValueError(f"action_std needs {env.dU} entries (one per action), got shape {tuple(std.shape)}")

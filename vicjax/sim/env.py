@@ -268,6 +268,17 @@ class MJXEnv:
         return ctl.ACTION_DIM[self.control]
 
     @property
+    def action_std(self) -> tuple | None:
+        """Initial exploration noise per action ``[dU]`` (std), the scale of
+        :func:`vicjax.mdgps.init_local_controller` when ``MDGPSConfig.init_action_std`` is None.
+
+        ``opspace``: 0.3 N and 0.03 N m (the reference's unit variance, 1 N / 1 N m of wrench
+        noise, moves the tip 20-30 mm on the compliant loop); ``torque``: 0.3 N m per joint
+        (that force at about the arm's reach); ``joint_pd``: None (nothing is learned).
+        """
+        return {"opspace": (0.3,) * 3 + (0.03,) * 3, "torque": (0.3,) * 7}.get(self.control)
+
+    @property
     def n_substeps(self) -> int:
         return int(round(self.dt_control / float(self.task.mj_model.opt.timestep)))
 
