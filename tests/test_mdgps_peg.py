@@ -1,13 +1,14 @@
 """MDGPS on the MJX ``peg`` task with the paper's settings (4 rollouts per iteration, T = 100
-at 20 Hz, at most 10 iterations): training from the default start reaches a successful
-insertion. Slow on a CPU (compile 3-10 min and 20-70 s per iteration on the shared 2-core
-machine): marked slow. Measured with this configuration and these keys (as a script, 2026-12-12):
-sample costs 2.34, 2.03, 1.81, 1.56, 1.69, 1.21 with 1 of 4 samples inserted at iteration 5.
-Twice under pytest the process stalled in XLA:CPU (every thread asleep in the first
-iteration's ``block_until_ready``), a runtime deadlock also seen outside pytest, since fixed
-(``vicjax._lapack``). Session 2 (2026-12-12): 12 iterations of the same job on the CPU
-lowered the cost 2.34 -> 1.48 with no successful sample; this test is not passing yet (see
-benchmarks/README.md, "Train step", for why)."""
+at 20 Hz, 10 iterations): training from the default start inserts the peg, and the trained
+local controllers insert it with their mean action in most randomised trials. Slow on a CPU
+(compile ~70 s, 5-13 s per iteration on the 2-core machine): marked slow.
+
+History: sessions 1-2 (chamfer-free peg, diagonal joint loop, unit exploration variance):
+the cost fell 2.34 -> 1.48 in 12 iterations with at most 1 of 4 samples inserted. Session 3
+(2026-12-12; 0.25 mm edge break, the peg's task-space loop ``TaskSpec.loop_task_kp``,
+``MJXEnv.action_std``): sample success 0.25-0.75 per iteration; the default job's final
+local controllers inserted 38 of 50 evaluation trials (mean action), the network 21 of 50.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from vicjax.mdgps import MDGPSConfig, make_train
+from vicjax.mdgps import MDGPSConfig, lg_policy_fn, make_train
 
 pytestmark = pytest.mark.slow
 
@@ -34,8 +35,12 @@ def test_peg_mdgps_reaches_insertion_within_10_iterations():
         rates.append(float(m["success_rate"]))
         costs.append(float(m["cost_mean"]))
         assert np.isfinite(costs[-1]) and costs[-1] < 10 * costs[0], costs  # no blow-up (the safeguards of vicjax.mdgps)
-        if rates[-1] > 0:
-            break
     print("success rates", rates, "costs", np.round(costs, 3))
-    assert max(rates) > 0, (rates, costs)
-    assert costs[-1] < costs[0]
+    assert max(rates[1:]) > 0, (rates, costs)  # inserted after learning (iteration 0 is the initial controller)
+    # the trained local controller, mean action, 16 randomised trials (38/50 measured on the default job)
+    lg = jax.tree.map(lambda a: a[0], state.local)
+    cond = jax.tree.map(lambda a: a[0], state.conditions)
+    s = jax.jit(lambda k: env.rollout(lg_policy_fn, lg, k, 16, cond, noise_scale=0.0))(jax.random.key(7))
+    rate = float(np.mean(np.asarray(s.success)))
+    print("local controller, mean action:", rate)
+    assert rate >= 0.5, rate
