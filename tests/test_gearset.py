@@ -1,8 +1,8 @@
 """Tasks 2-4 of the gear set (``gear``, ``square``, ``mesh``): models, feasibility, baselines.
 
 CPU cost is dominated by ONE MJX compile per task: a batched rollout program of the
-``opspace`` environment (T = 100, 5 s) vmapped over four cases (one rollout each, own
-keys), shared by the tests through a module fixture:
+``opspace`` environment (T = 100, 5 s) vmapped over four cases (``square`` and ``mesh``:
+six; one rollout each, own keys), shared by the tests through a module fixture:
 
 0. the scripted press / search / insert strategy (:func:`vicjax.sim.gearset.task_strategy`)
    from the nominal start, no randomisation;
@@ -10,8 +10,9 @@ keys), shared by the tests through a module fixture:
    (the compliant gear tilts into the 0.3-0.8 mm lead-in from up to ~1.5 mm off),
    ``square`` with the socket in its nominal orientation (the shaft stands 20 deg off),
    ``mesh`` with the teeth in their nominal orientation (0.4 pitch out of mesh);
-2, 3. the scripted strategy under the task's default randomisation (goal error, grasp
-   offset, joint offsets, F/T noise).
+2, 3 (square, mesh: 2-5). the scripted strategy under the task's default randomisation
+   (goal error, grasp offset, joint offsets, F/T noise and, for ``square`` / ``mesh``, the
+   work piece's start angle, unknown to the strategy: its yaw sweep searches it).
 
 The kinematics-only way-point baseline is checked on the host (IK reaches every way-point);
 its MJX rollouts are behind ``slow``.
@@ -197,6 +198,10 @@ def test_bad_input():
 
 # -------------------------------------------------------------------- feasibility ---
 _MISS = {"gear": dict(search=False, offset=(0.0, 0.0025)), "square": dict(search=False), "mesh": dict(search=False)}
+# randomised rollouts of the strategy per task (cases 2..); square / mesh: four, so that
+# their yaw search meets several unknown start angles (the fixture's keys draw the square
+# shaft 13-42 deg and the mating gear 2.6-8.5 deg off nominal)
+N_RANDOMISED = {"square": 4, "mesh": 4}
 
 
 @pytest.fixture(scope="module", params=GEARSET)
@@ -207,9 +212,10 @@ def cases(request):
     pol, strat = gearset.task_strategy(env, cond)
     _, miss = gearset.task_strategy(env, cond, **_MISS[name])
     nominal, default = env.nominal_variation(), env.default_variation()
-    params = _stack([strat, miss, strat, strat])
-    var = _stack([nominal, nominal, default, default])
-    keys = jax.random.split(jax.random.key(7), 4)
+    n_rand = N_RANDOMISED.get(name, 2)
+    params = _stack([strat, miss] + [strat] * n_rand)
+    var = _stack([nominal, nominal] + [default] * n_rand)
+    keys = jax.random.split(jax.random.key(7), 2 + n_rand)
 
     @jax.jit
     def run(params, var, keys):
@@ -245,6 +251,32 @@ def test_insertion_without_search_fails(cases):
     name = env.task.spec.name
     stuck = {"gear": 1e-3, "square": 1e-3, "mesh": gearset.MESH["shaft_height"] - gearset.MESH["thickness"] + 1e-3}
     assert np.asarray(-info.tip_local[1, :, :, 2]).max() < stuck[name]
+
+
+def test_search_finds_unknown_work_angle(cases):
+    """Under the default randomisation (the work piece's start angle unknown to the policy,
+    and goal / grasp / joint / F/T errors) the yaw sweep still seats the part: mesh in
+    at least 3 of the 4 randomised cases (measured 15/16, 14/16 and 16/16 in three 16-trial
+    CPU runs, benchmarks/README.md), square in at least half (measured 14/16 and 9/16: the
+    shaft dragged round by a socket caught past alignment, and goal errors beyond the
+    0.5 mm chamfers, still defeat it). The cases' start angles are far from nominal, so the
+    fixed-angle strategy's answer would not do."""
+    env, s, info = cases
+    name = env.task.spec.name
+    if name not in ("square", "mesh"):
+        pytest.skip("square / mesh only")
+    ok = np.asarray(s.success[2:]).ravel()
+    r = env.task.spec.work_angle_range_deg
+    var = env.default_variation()
+    keys = jax.random.split(jax.random.key(7), 2 + N_RANDOMISED[name])[2:]
+    start = np.degrees([float(env.work_angles(jax.random.split(jax.random.split(k, 1)[0], 3)[0], var)[0])
+                        for k in keys])
+    assert np.abs(start).max() > 0.6 * r  # the sweep meets angles the nominal answer misses
+    need = len(ok) - 1 if name == "mesh" else len(ok) // 2
+    assert ok.sum() >= need, (ok, np.round(start, 1))
+    # the seated ones are seated to the task's depth
+    depth = -np.asarray(info.tip_local[2:, :, -1, 2]).ravel()
+    assert np.all(depth[ok] >= env.task.spec.success_depth)
 
 
 def test_square_shaft_turns_at_contact(cases):

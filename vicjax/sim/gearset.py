@@ -104,8 +104,11 @@ MESH = dict(
     mate_mass=0.06,
     mate_phase=0.4,  # mating gear out of mesh by this fraction of a tooth pitch
     angle_range_deg=9.0,  # per trial the mating gear starts U(-9, 9) deg off that: any tooth phase
-    search_range=1.0,  # +- pitches of either gear's yaw the pair pruning allows for (held twist +-15 deg
-    # = 0.83 pitch; the mating gear: random start +-0.5 pitch, turned up to 0.9 pitch at contact)
+    search_range=1.0,  # +- pitches of either gear's yaw the pair pruning allows for (held twist: a +-25 deg
+    # reference turns the part about +-17 deg = 0.94 pitch; the mating gear: random start +-0.5
+    # pitch, ended up to 20.7 deg = 1.15 pitch off nominal in 16-trial runs: up to 2.7 deg past
+    # this range, more than the pruning's 0.5 mm margin (1.4 deg at the pitch circle), so a
+    # tooth pair may be missing there; widening it means regenerating mesh.xml)
     grip_length=0.018,
     mass=0.06,
 )
@@ -588,8 +591,20 @@ class TwistParams(NamedTuple):
       press, insert_force: axial force cap before / after the part has dropped in (N).
       k_lat, d_lat, k_ax, d_ax: translational stiffness (N/m) and damping (N s/m).
       offset: ``[2]`` lateral aim off the nominal goal (goal x/y, m).
-      yaw0: yaw aim about the goal axis (rad); yaw_amp, yaw_rate: twist search
-        ``yaw0 + yaw_amp sin(yaw_rate (t - t_search) / yaw_amp)`` (rad, rad/s).
+      yaw0: yaw aim about the goal axis (rad); yaw_amp, yaw_rate: twist search, a
+        triangle wave of amplitude ``yaw_amp`` about ``yaw0`` at the angular speed
+        ``yaw_rate`` (rad, rad/s): during the approach the yaw reference ramps from
+        ``yaw0`` to ``yaw0 - yaw_amp`` (reached at ``t_ramp`` <= ``t_search``), from
+        ``t_search`` on it sweeps up to ``yaw0 + yaw_amp`` and back, and so on. The
+        policy is not told the work piece's angle: every sweep passes every orientation
+        within ``yaw0 -+ yaw_amp``.
+      yaw_phase: where the triangle wave starts at ``t_search``, in quarter periods: 0 at
+        its low end (the approach ramps the reference there), 1 at ``yaw0`` going up (no
+        ramp), 2 at the top, 3 at ``yaw0`` going down.
+      t_ramp: time (s) the approach's yaw ramp ends (see ``yaw_amp``).
+      release_depth: depth (m) past the entrance at which the yaw is released to the fit
+        (the yaw reference becomes the current yaw: the faces or teeth that have caught
+        the part turn it, or the free-turning work piece, into line).
       pitch, speed: spiral search pitch (m/turn) and speed along it (m/s).
       t_search: time (s) the search starts; insert_depth: depth (m) past the entrance that
         counts as "dropped in" (then lateral and yaw stiffness are released).
@@ -618,6 +633,9 @@ class TwistParams(NamedTuple):
     yaw0: object
     yaw_amp: object
     yaw_rate: object
+    yaw_phase: object
+    t_ramp: object
+    release_depth: object
     pitch: object
     speed: object
     t_search: object
@@ -627,14 +645,28 @@ class TwistParams(NamedTuple):
     goal_depth: object
 
 
-# Per-task defaults of the strategy (see mjcf/README.md for the reasoning).
+# Per-task defaults of the strategy (see mjcf/README.md for the reasoning). The square and
+# mesh sweeps search the work piece's unknown start angle (U(-45, 45) deg / any tooth
+# phase per trial): the yaw lags the loop's rest orientation by ~0.4 s (the wrist's
+# damping against the loop's stiffness), so the reference's amplitude exceeds the half
+# period (45 deg / 9 deg) the sweep has to cover (measured: +-55 deg at 30 deg/s turns the
+# part +-40 deg; +-25 deg at 40 deg/s about +-17 deg). Faster approach (30 mm/s, 0.2 s
+# settle) leaves time for a full sweep of the 5 s episode.
 STRATEGY = {
     "gear": dict(press=4.0, insert_force=8.0, spiral=True, twist=False, pitch=0.0004, speed=0.003),
-    "square": dict(press=3.0, insert_force=8.0, spiral=False, twist=True, yaw_amp=math.radians(45.0),
-                   yaw_rate=math.radians(40.0)),
-    # the bore slides onto the shaft first; "in" is when the teeth have meshed
-    "mesh": dict(press=3.0, insert_force=8.0, spiral=False, twist=True, yaw_amp=math.radians(15.0),
-                 yaw_rate=math.radians(20.0), insert_depth=MESH["shaft_height"] - MESH["thickness"] + 0.001),
+    # square: the lateral gain holds the socket over the shaft against the misaligned
+    # contact, which tips the socket over a corner of the shaft (1-1.5 mm off with 1000
+    # N/m); 0.35 mm past the entrance (the socket in the chamfers, 0.5 mm) the yaw is
+    # released and the push rises, so the chamfers can turn the shaft into line (nominal
+    # start: 16/16 seated with it, 0/16 without: caught past the faces, the socket dragged
+    # the shaft round at 3 N)
+    "square": dict(press=3.0, insert_force=8.0, spiral=False, twist=True, yaw_amp=math.radians(55.0),
+                   yaw_rate=math.radians(30.0), v_desc=0.03, settle=0.2, k_lat=3000.0, d_lat=40.0,
+                   insert_depth=0.00035, release_depth=0.00035),
+    # mesh: the bore slides onto the shaft first; "in" is when the teeth have meshed
+    "mesh": dict(press=3.0, insert_force=8.0, spiral=False, twist=True, yaw_amp=math.radians(25.0),
+                 yaw_rate=math.radians(40.0), v_desc=0.03, settle=0.2,
+                 insert_depth=MESH["shaft_height"] - MESH["thickness"] + 0.001),
 }
 
 
@@ -643,7 +675,9 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
                  insert_force: float = 8.0, k_lat: float = 1000.0, d_lat: float = 0.0, k_ax: float = 1000.0,
                  d_ax: float = 0.0, yaw_amp: float = 0.0,
                  yaw_rate: float = 0.0, pitch: float = 0.0004, speed: float = 0.003, t_search: float | None = None,
-                 insert_depth: float = 0.001, spiral: bool = False, twist: bool = False):
+                 insert_depth: float = 0.001, release_depth: float | None = None, yaw_phase: float = 0.0,
+                 spiral: bool = False,
+                 twist: bool = False):
     """``(policy_fn, params)`` of the press / search / insert strategy for an ``opspace`` env.
 
     A Cartesian impedance about a reference pose, in the 6-D wrench action. Translation:
@@ -656,10 +690,15 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
     capped at ``press`` (so on contact it presses lightly) and, once the tip is
     ``insert_depth`` past the entrance, at ``insert_force``. Searches while not yet in: a
     lateral Archimedean spiral around ``offset`` (``spiral``) and/or a twist about the goal
-    axis around ``yaw0`` (``twist``); once in, the lateral and yaw stiffness are released
-    and the fit guides the part. Memoryless in ``(x, t)``: it runs inside the batched
-    rollout. ``search=False`` turns both searches off (a straight insertion at
-    ``offset``/``yaw0``).
+    axis, a triangle-wave yaw sweep ``yaw0 -+ yaw_amp`` (``twist``; the reference ramps to
+    ``yaw0 - yaw_amp`` during the approach, so the first sweep after ``t_search`` crosses
+    the whole range); once the tip is ``release_depth`` past the entrance (the part has
+    dropped into the chamfers / between the teeth: the axial position has advanced) the
+    yaw is released to the fit, once ``insert_depth`` past it the lateral stiffness too,
+    and the push rises to ``insert_force``. The work piece's angle is not an input: the
+    sweep is a search, ended by the measured depth. Memoryless in ``(x, t)``: it runs
+    inside the batched rollout. ``search=False`` turns both searches off (a straight
+    insertion at ``offset``/``yaw0``, yaw held).
 
     Args:
       env: an ``opspace`` :class:`vicjax.sim.env.MJXEnv`.
@@ -671,7 +710,8 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
       ``(policy_fn, params)``: ``policy_fn(params, x [dX], ft [6], t, eps) -> [6]``.
 
     Raises:
-      ValueError: ``env`` is not ``opspace``, or a non-positive force / speed.
+      ValueError: ``env`` is not ``opspace``, a non-positive force / speed, a negative
+        ``yaw_amp`` / ``yaw_rate``, or a twist with ``yaw_amp > 0`` and ``yaw_rate = 0``.
     """
     import jax.numpy as jnp
 
@@ -679,6 +719,8 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
         raise ValueError(f"twist_search needs an 'opspace' environment, got control={env.control!r}")
     if press <= 0 or insert_force <= 0 or v_desc <= 0:
         raise ValueError("press, insert_force and v_desc must be positive")
+    if yaw_amp < 0 or yaw_rate < 0 or (twist and search and yaw_amp > 0 and yaw_rate == 0):
+        raise ValueError(f"yaw_amp and yaw_rate must be >= 0 (yaw_rate > 0 for a twist), got {yaw_amp}, {yaw_rate}")
     cond = env.default_condition() if cond is None else cond
     spec = env.task.spec
     h0 = spec.start_height if start_height is None else start_height
@@ -686,13 +728,15 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
     pe, Re = tool_pose(env, cond, 0.0)
     w0, K = loop_model(env, cond)
     ts = ((h0 - hover) / v_desc + settle) if t_search is None else t_search
+    t_ramp = min(yaw_amp / yaw_rate, ts) if yaw_rate > 0 else ts
+    release = insert_depth if release_depth is None else release_depth
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     params = TwistParams(
         goal=f32(gp), axis=f32(gR[:, 2]), lat=f32(gR[:, :2].T), R_goal=f32(Re), p_entry=f32(pe), w0=f32(w0),
         K=f32(K), D=f32(loop_damping(env, cond)), start_height=f32(h0), v_desc=f32(v_desc), hover=f32(hover), press=f32(press),
         insert_force=f32(insert_force), k_lat=f32(k_lat), d_lat=f32(d_lat), k_ax=f32(k_ax), d_ax=f32(d_ax),
         offset=f32(offset), yaw0=f32(yaw0), yaw_amp=f32(max(yaw_amp, 1e-6)),
-        yaw_rate=f32(yaw_rate), pitch=f32(pitch), speed=f32(speed), t_search=f32(ts),
+        yaw_rate=f32(yaw_rate), yaw_phase=f32(yaw_phase), t_ramp=f32(max(t_ramp, 1e-6)), release_depth=f32(release), pitch=f32(pitch), speed=f32(speed), t_search=f32(ts),
         insert_depth=f32(insert_depth), spiral=f32(1.0 if (spiral and search) else 0.0),
         twist=f32(1.0 if (twist and search) else 0.0), goal_depth=f32(spec.goal_depth),
     )
@@ -756,10 +800,16 @@ def make_twist_policy(dt_control: float):
         f_ax = jnp.maximum(p.k_ax * (h_ref - height) - p.d_ax * ax_vel, -cap)
         # orientation: no sampled feedback (the wrist is light and heavily armatured); the
         # loop's rest orientation is moved to the nominal one turned by the yaw reference
-        # (twist search; once in, the current yaw, i.e. yaw left to the fit)
-        yaw_ref = p.yaw0 + p.twist * p.yaw_amp * jnp.sin(p.yaw_rate * tau / p.yaw_amp)
+        # (twist search: ramp to the low end during the approach, then a triangle wave
+        # over yaw0 -+ yaw_amp; once dropped in, the current yaw, i.e. yaw left to the fit)
+        u = p.yaw_rate * tau / p.yaw_amp + p.yaw_phase  # amplitudes swept since the low end (period 4)
+        pre = time < p.t_search
+        w_start = 1.0 - jnp.abs(jnp.mod(p.yaw_phase, 4.0) - 2.0)
+        wave = jnp.where(pre, w_start * jnp.minimum(time / p.t_ramp, 1.0), 1.0 - jnp.abs(jnp.mod(u, 4.0) - 2.0))
+        yaw_ref = p.yaw0 + p.twist * p.yaw_amp * wave
         yaw_now = -(_rotvec_err(ex, ey, ez, p.R_goal) @ p.axis)
-        yaw = jnp.where(inside, yaw_now, yaw_ref)
+        released = -height > p.release_depth
+        yaw = jnp.where(released, yaw_now, yaw_ref)
         force = p.lat.T @ f_lat + f_ax * p.axis
         # cancel the position loop at (current position, reference orientation)
         dev = jnp.concatenate([p0 - p.p_entry, yaw * p.axis])
