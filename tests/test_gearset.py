@@ -192,6 +192,10 @@ def test_bad_input():
         gearset.waypoint_baseline(env)
     with pytest.raises(ValueError, match="positive"):
         gearset.twist_search(env, press=0.0)
+    with pytest.raises(ValueError, match="yaw_rate"):
+        gearset.twist_search(env, twist=True, yaw_amp=0.5, yaw_rate=0.0)
+    with pytest.raises(ValueError, match="yaw_amp"):
+        gearset.twist_search(env, twist=True, yaw_amp=-0.1, yaw_rate=0.5)
     with pytest.raises(ValueError, match="increase"):
         gearset.waypoint_targets(make_env("gear", control="joint_pd", T=10), waypoints=((0.0, 0.0, 1.0), (0.0, 0.0, 0.5)))
 
