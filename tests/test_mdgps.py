@@ -24,11 +24,12 @@ from vicjax.mdgps import (
     make_train,
     select_reference,
     network_policy_fn,
+    replay_add,
     s_step,
     s_step_data,
     step_size,
 )
-from vicjax.policy import PolicyConfig, fit_standardisation, init_policy, make_net, policy_mean
+from vicjax.policy import PolicyConfig, fit_standardisation, init_policy, kl_loss, make_net, policy_mean
 from vicjax.types import LinearGaussianDynamics, QuadraticCost
 
 T = 30
@@ -151,6 +152,89 @@ def test_iteration0_policy_fit():
     assert float(jnp.sqrt(jnp.mean((u_lin - u_lg) ** 2))) < 0.05 * scale
     # the linearised covariance is the network's variance plus a small residual
     np.testing.assert_allclose(np.asarray(jnp.diagonal(lin.cov, axis1=-2, axis2=-1)), 1.0, atol=0.05)
+
+
+def _kl_loss_f64(mu, u, prec, w=None, decay=0.0):
+    r = np.asarray(u, np.float64) - np.asarray(mu, np.float64)
+    q = np.einsum("bi,bij,bj->b", r, np.asarray(prec, np.float64), r)
+    w = np.ones(len(q)) if w is None else np.asarray(w, np.float64)
+    keep = w > 0
+    return 0.5 * np.sum(w[keep] * q[keep]) / np.sum(w) + decay
+
+
+def _decay_f64(params, wd):
+    leaves = jax.tree_util.tree_flatten_with_path(params.net)[0]
+    return 0.5 * wd * sum(np.sum(np.asarray(l, np.float64) ** 2) for p, l in leaves if "kernel" in jax.tree_util.keystr(p))
+
+
+def test_kl_loss_row_weights_match_float64():
+    """kl_loss(weights): sum_b w_b r'Pr / (2 sum w) + decay; zero-weight rows ignored even if they hold NaN."""
+    rng = np.random.default_rng(3)
+    cfg = PolicyConfig(hidden=(8,))
+    net = make_net(cfg, 2)
+    params = init_policy(cfg, jax.random.key(0), 5, 2)
+    x, ft = rng.normal(size=(7, 5)).astype(np.float32), rng.normal(size=(7, 6)).astype(np.float32)
+    u = rng.normal(size=(7, 2)).astype(np.float32)
+    L = rng.normal(size=(7, 2, 2))
+    prec = (L @ np.swapaxes(L, -1, -2) + 0.1 * np.eye(2)).astype(np.float32)
+    w = np.array([1.0, 0.5, 2.0, 0.0, 1.0, 0.0, 3.0], np.float32)
+    mu = policy_mean(net, params, x, ft)
+    dec = _decay_f64(params, 1e-2)
+    u_bad = u.copy()
+    u_bad[3] = np.nan  # a zero-weight row
+    got = float(kl_loss(net, params, x, ft, u_bad, prec, 1e-2, weights=w))
+    np.testing.assert_allclose(got, _kl_loss_f64(mu, u, prec, w, dec), rtol=1e-5)
+    np.testing.assert_allclose(float(kl_loss(net, params, x, ft, u, prec, 1e-2, weights=np.ones(7, np.float32))),
+                               float(kl_loss(net, params, x, ft, u, prec, 1e-2)), rtol=1e-6)
+    np.testing.assert_allclose(float(kl_loss(net, params, x, ft, u, prec)), _kl_loss_f64(mu, u, prec), rtol=1e-5)
+
+
+def test_replay_ring_buffer():
+    """Slot i % R holds iteration i; min(i + 1, R) slots are valid; rows per condition as s_step_data orders them."""
+    R, M, N, Tn = 3, 2, 2, 4
+    ring = (jnp.zeros((R, M, N, Tn, 5)), jnp.zeros((R, M, N, Tn, 6)))
+    add = jax.jit(replay_add)
+    for i in range(5):
+        # value = 100 i + 10 m + n: which iteration, condition and sample a row came from
+        x = 100.0 * i + 10.0 * jnp.arange(M)[:, None, None, None] + jnp.arange(N)[None, :, None, None]
+        x = jnp.broadcast_to(x, (M, N, Tn, 5))
+        ring, x_all, ft_all, valid = add(ring, x, jnp.broadcast_to(x[..., :1], (M, N, Tn, 6)), jnp.int32(i))
+        slots = [[0, 0, 0], [0, 1, 0], [0, 1, 2], [3, 1, 2], [3, 4, 2]][i]
+        written = [r < min(i + 1, R) for r in range(R)]
+        expect = np.array([[100.0 * slots[r] + 10 * m + n if written[r] else 0.0 for r in range(R) for n in range(N)]
+                           for m in range(M)])  # [M, R N]
+        assert x_all.shape == (M, R * N, Tn, 5) and ft_all.shape == (M, R * N, Tn, 6)
+        np.testing.assert_array_equal(np.asarray(x_all[:, :, 0, 0]), expect)
+        np.testing.assert_array_equal(np.asarray(ft_all[:, :, 3, 5]), expect)
+        np.testing.assert_array_equal(np.asarray(valid).reshape(M, R * N, Tn)[:, :, 0],
+                                      np.broadcast_to(np.repeat(written, N), (M, R * N)))
+
+
+def test_s_step_trains_on_valid_rows_only():
+    """Rows marked invalid (here NaN garbage) never enter a minibatch, the variance or the loss."""
+    cond = ENV.default_condition()
+    lg = init_local_controller(ENV, cond, T, init_var=1.0)
+    lg = lg._replace(cov=lg.cov * 0.25, inv_cov=lg.inv_cov * 4.0)  # var 0.25: not the init value
+    samples = ENV.rollout(lg_policy_fn, lg, jax.random.key(0), 4, cond)
+    cfg = PolicyConfig(hidden=(16,))
+    net = make_net(cfg, ENV.dU)
+    params = init_policy(cfg, jax.random.key(1), ENV.dX, ENV.dU, init_var=3.0)
+    params = fit_standardisation(params, samples.x.reshape(-1, ENV.dX), samples.ft.reshape(-1, 6))
+    stack = lambda tree: jax.tree.map(lambda a: a[None], tree)  # noqa: E731
+    data = s_step_data(stack(lg), stack(samples))  # B = 4 * 30 = 120 rows
+    garbage = tuple(jnp.full((50,) + a.shape[1:], jnp.nan) for a in data)
+    # valid rows interleaved with the garbage, as in a ring buffer that is not full yet
+    padded = tuple(jnp.concatenate([g[:20], d, g[20:]]) for d, g in zip(data, garbage))
+    valid = jnp.concatenate([jnp.zeros(20, bool), jnp.ones(120, bool), jnp.zeros(30, bool)])
+    opt = optax.adam(1e-3)
+    fit = jax.jit(lambda p, o, d, v, k: s_step(net, opt, p, o, d, k, 300, 25, 1e-4, v))
+    new, _, loss = fit(params, opt.init(params.net), padded, valid, jax.random.key(2))
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(new.net))
+    np.testing.assert_allclose(np.asarray(new.var), 0.25, rtol=1e-5)
+    mu = policy_mean(net, new, data[0], data[1])
+    np.testing.assert_allclose(float(loss), _kl_loss_f64(mu, data[2], data[3], None, _decay_f64(new, 1e-4)), rtol=1e-4)
+    # it learned: the loss fell well below the untrained network's
+    assert float(loss) < 0.5 * _kl_loss_f64(policy_mean(net, params, data[0], data[1]), data[2], data[3])
 
 
 def _indefinite_problem(T=6, dX=3, dU=2, neg=-5.0):

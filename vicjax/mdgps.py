@@ -15,7 +15,8 @@ then trains the force-aware network by MDGPS (Montgomery & Levine 2016). One cal
                       (traj_opt: p_ref = the previous local controller)
     6. step size      Laplace rule: new_mult = pred / (2 max(1e-4, pred - act))
     7. C-step         KL(p || p_ref) <= base_kl_step * step_mult * T   (vicjax.ilqg)
-    8. S-step         Adam on the precision-weighted KL loss, minibatches in lax.scan
+    8. S-step         Adam on the precision-weighted KL loss, minibatches in lax.scan, on the
+                      last ``sstep_replay`` iterations' sample states with the new controllers' targets
 
 All of it is one ``jax.jit`` program (no host round trips; ``lax.cond`` for the
 iteration-0 step), compiled once for a given configuration and environment, and
@@ -111,6 +112,16 @@ class MDGPSConfig:
       cost: the cost (``vicjax.cost.CostConfig``).
       policy: the network (``vicjax.policy.PolicyConfig``).
       sgd_steps: Adam steps per S-step (reference: a few thousand).
+      sstep_replay: iterations of samples the S-step trains on: the current iteration's
+        and the ``sstep_replay - 1`` previous ones' states (a ring buffer in
+        ``TrainState.replay``), all with the new local controllers' targets
+        ``K_t x + k_t`` and precisions (the previous controllers' own targets were tried:
+        the lag slowed MDGPS on the linear test system to 9% above the LQR optimum in 12
+        iterations). ``1`` is the reference (current samples only); the default 10 keeps
+        every iteration of the default 10-iteration job. Not in the reference: with
+        4 rollouts of a 32-D state per iteration, the current samples alone leave the
+        network's feedback off the samples unconstrained (on ``peg`` ~1 in 5 of its
+        mean-action trials went unstable; see benchmarks/README.md, "Train step — session 3").
       batch_size: S-step minibatch (reference 25).
       learning_rate: Adam learning rate (reference 1e-3).
       buffer_size: rollouts per condition kept for the dynamics prior (reference ~20).
@@ -140,6 +151,7 @@ class MDGPSConfig:
     cost: CostConfig = dataclasses.field(default_factory=CostConfig)
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     sgd_steps: int = 3000
+    sstep_replay: int = 10
     batch_size: int = 25
     learning_rate: float = 1e-3
     buffer_size: int = 20
@@ -163,7 +175,7 @@ class MDGPSConfig:
                 raise ValueError(f"MDGPSConfig.{name} must be > 0, got {getattr(self, name)}")
         if not self.min_step_mult <= self.init_step_mult <= self.max_step_mult:
             raise ValueError("MDGPSConfig: need min_step_mult <= init_step_mult <= max_step_mult")
-        for name in ("sgd_steps", "batch_size", "buffer_size", "max_clusters", "min_samples_per_cluster", "em_iters",
+        for name in ("sgd_steps", "sstep_replay", "batch_size", "buffer_size", "max_clusters", "min_samples_per_cluster", "em_iters",
                      "cstep_max_rounds"):
             if getattr(self, name) < 1:
                 raise ValueError(f"MDGPSConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -197,6 +209,9 @@ class TrainState(NamedTuple):
       dyn_prior: ``DynamicsPrior`` per condition.
       policy: ``PolicyParams`` of the network (``None`` for ``traj_opt``).
       opt_state: Adam state of the network (``None`` for ``traj_opt``).
+      replay: the S-step's ring buffer ``(x [R, M, N, T, dX], ft [R, M, N, T, 6])`` of the
+        last ``R = MDGPSConfig.sstep_replay`` iterations' samples (slot ``i % R`` holds
+        iteration ``i``; ``vicjax.mdgps.replay_add``); ``None`` for ``R = 1`` and ``traj_opt``.
     """
 
     iteration: jax.Array
@@ -211,6 +226,7 @@ class TrainState(NamedTuple):
     dyn_prior: DynamicsPrior
     policy: PolicyParams | None
     opt_state: Any
+    replay: Any = None
 
 
 # ------------------------------------------------------------------------------ controllers
@@ -413,7 +429,8 @@ def s_step_data(local: LinearGaussianPolicy, samples: Samples):
     return flat(samples.x), flat(samples.ft), flat(u_tgt), flat(prec)
 
 
-def s_step(net, optimizer, params: PolicyParams, opt_state, data, key, steps: int, batch_size: int, weight_decay: float):
+def s_step(net, optimizer, params: PolicyParams, opt_state, data, key, steps: int, batch_size: int, weight_decay: float,
+           valid=None):
     """Train the network on ``data = (x, ft, u_target, prec)`` (all ``[B, ...]``).
 
     As the reference: one shuffle, then ``steps`` Adam steps cycling through
@@ -421,14 +438,29 @@ def s_step(net, optimizer, params: PolicyParams, opt_state, data, key, steps: in
     ``vicjax.policy.kl_loss``. Then the Gaussian head's variance:
     ``var_j = 1 / mean_b(prec_b,jj)``.
 
+    Args:
+      valid: optional ``[B]`` bool, which rows are data (the others are ignored: the
+        shuffle puts them last and the minibatches cycle over the first
+        ``max(1, floor(n_valid / batch_size))`` only; the variance and the returned loss
+        are means over the valid rows). ``None``: all rows.
+
     Returns:
       ``(params, opt_state, loss)`` with ``loss`` the full-data loss after training.
     """
     x, ft, u_tgt, prec = data
     B = x.shape[0]
     bs = min(batch_size, B)
-    nb = B // bs
-    batches = jax.random.permutation(key, B)[: nb * bs].reshape(nb, bs)
+    if valid is None:
+        order = jax.random.permutation(key, B)
+        nb = B // bs
+        w = None
+    else:
+        # a random order of the valid rows first, the invalid ones after them
+        score = jnp.where(valid, jax.random.uniform(key, (B,)), 2.0)
+        order = jnp.argsort(score)
+        nb = jnp.maximum(jnp.sum(valid.astype(jnp.int32)) // bs, 1)
+        w = valid.astype(x.dtype)
+    batches = order[: (B // bs) * bs].reshape(B // bs, bs)
 
     def loss_fn(net_params, idx):
         return kl_loss(net, params._replace(net=net_params), x[idx], ft[idx], u_tgt[idx], prec[idx], weight_decay)
@@ -440,9 +472,31 @@ def s_step(net, optimizer, params: PolicyParams, opt_state, data, key, steps: in
         return (optax.apply_updates(p, updates), o), loss
 
     (net_params, opt_state), _ = lax.scan(body, (params.net, opt_state), jnp.arange(steps))
-    params = params._replace(net=net_params, var=1.0 / jnp.mean(jnp.diagonal(prec, axis1=-2, axis2=-1), 0))
-    loss = kl_loss(net, params, x, ft, u_tgt, prec, weight_decay)
+    diag = jnp.diagonal(prec, axis1=-2, axis2=-1)
+    mean_diag = jnp.mean(diag, 0) if w is None else jnp.sum(jnp.where(valid[:, None], diag, 0.0), 0) / jnp.sum(w)
+    params = params._replace(net=net_params, var=1.0 / mean_diag)
+    loss = kl_loss(net, params, x, ft, u_tgt, prec, weight_decay, weights=w)
     return params, opt_state, loss
+
+
+def replay_add(replay, x, ft, iteration):
+    """Write one iteration's sample states into the ring ``replay = (x [R, M, N, T, dX], ft [R, M, N, T, 6])``.
+
+    Args:
+      x: ``[M, N, T, dX]``, ft: ``[M, N, T, 6]`` the iteration's samples; iteration: ``[]`` int.
+
+    Returns:
+      ``(replay, x_all [M, R N, T, dX], ft_all [M, R N, T, 6], valid [M R N T])``: the ring
+      with slot ``iteration % R`` overwritten, its rows per condition, and which rows hold
+      samples (``min(iteration + 1, R)`` slots), in the row order of ``s_step_data``.
+    """
+    R = replay[0].shape[0]
+    M, N, T = x.shape[:3]
+    replay = (replay[0].at[iteration % R].set(x), replay[1].at[iteration % R].set(ft))
+    per_cond = lambda a: jnp.swapaxes(a, 0, 1).reshape((M, R * N) + a.shape[3:])  # noqa: E731
+    slot_ok = jnp.arange(R) < jnp.minimum(iteration + 1, R)
+    valid = jnp.broadcast_to(slot_ok[None, :, None, None], (M, R, N, T)).reshape(-1)
+    return replay, per_cond(replay[0]), per_cond(replay[1]), valid
 
 
 # ------------------------------------------------------------------------------ the train step
@@ -529,6 +583,10 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             opt_state = optimizer.init(policy.net)
         else:
             policy, opt_state = None, None
+        replay = None
+        if mdgps and config.sstep_replay > 1:
+            R = config.sstep_replay
+            replay = (jnp.zeros((R, M, N, T, dX), dtype), jnp.zeros((R, M, N, T, 6), dtype))
         full = lambda v: jnp.full((M,), v, dtype)  # noqa: E731
         return TrainState(
             iteration=jnp.zeros((), jnp.int32),
@@ -543,6 +601,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             dyn_prior=jax.tree.map(tile, prior0),
             policy=policy,
             opt_state=opt_state,
+            replay=replay,
         )
 
     def step(state: TrainState, key):
@@ -608,9 +667,14 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         predicted = jax.vmap(laplace_cost)(local, dynamics, qcost, cc)
 
         # 8. S-step
+        replay = state.replay
         if mdgps:
-            policy, opt_state, loss = s_step(net, optimizer, policy, opt_state, s_step_data(local, samples), k_sgd1,
-                                             config.sgd_steps, config.batch_size, config.policy.weight_decay)
+            data, valid = s_step_data(local, samples), None
+            if replay is not None:  # the new controllers' targets on this and the previous iterations' states
+                replay, x_all, ft_all, valid = replay_add(replay, samples.x, samples.ft, state.iteration)
+                data = s_step_data(local, samples._replace(x=x_all, ft=ft_all))
+            policy, opt_state, loss = s_step(net, optimizer, policy, opt_state, data, k_sgd1,
+                                             config.sgd_steps, config.batch_size, config.policy.weight_decay, valid)
         else:
             loss = jnp.asarray(jnp.nan, qcost.Cm.dtype)
 
@@ -618,7 +682,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         new_state = TrainState(
             iteration=state.iteration + 1, key=k_next, conditions=state.conditions, local=local, eta=eta,
             step_mult=step_mult, prev_obj=actual, pred_obj=predicted, buffer=buffer, dyn_prior=prior,
-            policy=policy, opt_state=opt_state)
+            policy=policy, opt_state=opt_state, replay=replay)
         metrics = {
             "iteration": state.iteration,
             "cost_mean": jnp.mean(total),
@@ -654,6 +718,7 @@ __all__ = [
     "make_train",
     "network_policy_fn",
     "policy_prior",
+    "replay_add",
     "s_step",
     "s_step_data",
     "select_reference",

@@ -144,7 +144,7 @@ def make_policy_fn(config: PolicyConfig, dU: int):
     return policy_fn
 
 
-def kl_loss(net: PolicyNet, params: PolicyParams, x, ft, u_target, prec, weight_decay: float = 0.0):
+def kl_loss(net: PolicyNet, params: PolicyParams, x, ft, u_target, prec, weight_decay: float = 0.0, weights=None):
     """The S-step loss: precision-weighted squared error plus weight decay.
 
     ``loss = sum_b (u_b - mu(o_b))' P_b (u_b - mu(o_b)) / (2B) + 1/2 wd sum_kernels W^2``,
@@ -158,13 +158,19 @@ def kl_loss(net: PolicyNet, params: PolicyParams, x, ft, u_target, prec, weight_
       u_target: ``[B, dU]`` local-controller mean actions ``K_t x_b + k_t``.
       prec: ``[B, dU, dU]`` weighted local precisions.
       weight_decay: the L2 weight.
+      weights: optional ``[B]`` non-negative row weights: the fit term becomes
+        ``sum_b w_b r_b' P_b r_b / (2 sum_b w_b)`` (``None``: all 1).
 
     Returns:
       scalar loss.
     """
     mu = policy_mean(net, params, x, ft)
     r = u_target - mu
-    fit = 0.5 * jnp.mean(jnp.einsum("bi,bij,bj->b", r, prec, r))
+    q = jnp.einsum("bi,bij,bj->b", r, prec, r)
+    if weights is None:
+        fit = 0.5 * jnp.mean(q)
+    else:  # rows of weight 0 are ignored, whatever they hold
+        fit = 0.5 * jnp.sum(jnp.where(weights > 0, weights * q, 0.0)) / jnp.sum(weights)
     kernels = [leaf for path, leaf in jax.tree_util.tree_flatten_with_path(params.net)[0] if "kernel" in jax.tree_util.keystr(path)]
     decay = 0.5 * weight_decay * sum(jnp.sum(w * w) for w in kernels)
     return fit + decay
