@@ -190,24 +190,18 @@ def test_kl_loss_row_weights_match_float64():
 
 
 def test_replay_ring_buffer():
-    """Slot i % R holds iteration i; min(i + 1, R) slots are valid; rows per condition as s_step_data orders them."""
-    R, M, N, Tn = 3, 2, 2, 4
-    ring = (jnp.zeros((R, M, N, Tn, 5)), jnp.zeros((R, M, N, Tn, 6)))
+    """Slot i % R holds iteration i (its own targets); min(i + 1, R) slots are valid."""
+    R, B = 3, 2
+    ring = (jnp.zeros((R, B, 4)), jnp.zeros((R, B, 6)), jnp.zeros((R, B, 3)), jnp.zeros((R, B, 3, 3)))
     add = jax.jit(replay_add)
     for i in range(5):
-        # value = 100 i + 10 m + n: which iteration, condition and sample a row came from
-        x = 100.0 * i + 10.0 * jnp.arange(M)[:, None, None, None] + jnp.arange(N)[None, :, None, None]
-        x = jnp.broadcast_to(x, (M, N, Tn, 5))
-        ring, x_all, ft_all, valid = add(ring, x, jnp.broadcast_to(x[..., :1], (M, N, Tn, 6)), jnp.int32(i))
+        data = tuple(jnp.full(a.shape[1:], float(i)) for a in ring)
+        ring, flat, valid = add(ring, data, jnp.int32(i))
         slots = [[0, 0, 0], [0, 1, 0], [0, 1, 2], [3, 1, 2], [3, 4, 2]][i]
-        written = [r < min(i + 1, R) for r in range(R)]
-        expect = np.array([[100.0 * slots[r] + 10 * m + n if written[r] else 0.0 for r in range(R) for n in range(N)]
-                           for m in range(M)])  # [M, R N]
-        assert x_all.shape == (M, R * N, Tn, 5) and ft_all.shape == (M, R * N, Tn, 6)
-        np.testing.assert_array_equal(np.asarray(x_all[:, :, 0, 0]), expect)
-        np.testing.assert_array_equal(np.asarray(ft_all[:, :, 3, 5]), expect)
-        np.testing.assert_array_equal(np.asarray(valid).reshape(M, R * N, Tn)[:, :, 0],
-                                      np.broadcast_to(np.repeat(written, N), (M, R * N)))
+        np.testing.assert_array_equal(np.asarray(ring[0][:, 0, 0]), slots)
+        assert flat[0].shape == (R * B, 4) and flat[3].shape == (R * B, 3, 3)
+        np.testing.assert_array_equal(np.asarray(flat[2][:, 0]), np.repeat(slots, B))
+        np.testing.assert_array_equal(np.asarray(valid), np.repeat(np.arange(R) < min(i + 1, R), B))
 
 
 def test_s_step_trains_on_valid_rows_only():

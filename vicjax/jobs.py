@@ -149,6 +149,8 @@ def _mdgps_config(task: str, policy: str, rollouts: int):
     kw = {}
     if task == "linear":  # the test system: small S-steps and dynamics prior, seconds per run
         kw = dict(sgd_steps=200, em_iters=20, max_clusters=4)
+    elif policy != "lg":  # MJX tasks: the S-step also replays the previous 9 iterations' data (MDGPSConfig.sstep_replay)
+        kw = dict(sstep_replay=10)
     return MDGPSConfig(
         algorithm="traj_opt" if policy == "lg" else "mdgps",
         num_samples=rollouts,

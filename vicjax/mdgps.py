@@ -15,8 +15,8 @@ then trains the force-aware network by MDGPS (Montgomery & Levine 2016). One cal
                       (traj_opt: p_ref = the previous local controller)
     6. step size      Laplace rule: new_mult = pred / (2 max(1e-4, pred - act))
     7. C-step         KL(p || p_ref) <= base_kl_step * step_mult * T   (vicjax.ilqg)
-    8. S-step         Adam on the precision-weighted KL loss, minibatches in lax.scan, on the
-                      last ``sstep_replay`` iterations' sample states with the new controllers' targets
+    8. S-step         Adam on the precision-weighted KL loss, minibatches in lax.scan (on the
+                      last ``sstep_replay`` iterations' S-step data, each with its own targets)
 
 All of it is one ``jax.jit`` program (no host round trips; ``lax.cond`` for the
 iteration-0 step), compiled once for a given configuration and environment, and
@@ -112,16 +112,19 @@ class MDGPSConfig:
       cost: the cost (``vicjax.cost.CostConfig``).
       policy: the network (``vicjax.policy.PolicyConfig``).
       sgd_steps: Adam steps per S-step (reference: a few thousand).
-      sstep_replay: iterations of samples the S-step trains on: the current iteration's
-        and the ``sstep_replay - 1`` previous ones' states (a ring buffer in
-        ``TrainState.replay``), all with the new local controllers' targets
-        ``K_t x + k_t`` and precisions (the previous controllers' own targets were tried:
-        the lag slowed MDGPS on the linear test system to 9% above the LQR optimum in 12
-        iterations). ``1`` is the reference (current samples only); the default 10 keeps
-        every iteration of the default 10-iteration job. Not in the reference: with
-        4 rollouts of a 32-D state per iteration, the current samples alone leave the
-        network's feedback off the samples unconstrained (on ``peg`` ~1 in 5 of its
-        mean-action trials went unstable; see benchmarks/README.md, "Train step — session 3").
+      sstep_replay: iterations of S-step data the network trains on: the current
+        iteration's samples with the new local controllers' targets and precisions, plus
+        the ``sstep_replay - 1`` previous iterations' samples with the targets and
+        precisions of their own iteration's controllers (a ring buffer in
+        ``TrainState.replay``). ``1`` (the default) is the reference: current samples
+        only. Not in the reference; the MJX jobs use 10 (``vicjax.jobs``): with 4 rollouts
+        of a 32-D state per iteration, the current samples alone leave the network's
+        feedback off the samples unconstrained (on ``peg`` ~1 in 5 of its mean-action
+        trials went unstable). Replayed states with the *new* controllers' targets instead
+        were tried: their linear extrapolation to older states is no target (0 of 50 peg
+        trials); and replay's lag slows MDGPS on the linear test system (1.09x the LQR
+        optimum after 12 iterations instead of 1.01x). See benchmarks/README.md, "Train
+        step — session 3".
       batch_size: S-step minibatch (reference 25).
       learning_rate: Adam learning rate (reference 1e-3).
       buffer_size: rollouts per condition kept for the dynamics prior (reference ~20).
@@ -151,7 +154,7 @@ class MDGPSConfig:
     cost: CostConfig = dataclasses.field(default_factory=CostConfig)
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     sgd_steps: int = 3000
-    sstep_replay: int = 10
+    sstep_replay: int = 1
     batch_size: int = 25
     learning_rate: float = 1e-3
     buffer_size: int = 20
@@ -209,9 +212,10 @@ class TrainState(NamedTuple):
       dyn_prior: ``DynamicsPrior`` per condition.
       policy: ``PolicyParams`` of the network (``None`` for ``traj_opt``).
       opt_state: Adam state of the network (``None`` for ``traj_opt``).
-      replay: the S-step's ring buffer ``(x [R, M, N, T, dX], ft [R, M, N, T, 6])`` of the
-        last ``R = MDGPSConfig.sstep_replay`` iterations' samples (slot ``i % R`` holds
-        iteration ``i``; ``vicjax.mdgps.replay_add``); ``None`` for ``R = 1`` and ``traj_opt``.
+      replay: the S-step's ring buffer ``(x [R, B, dX], ft [R, B, 6], u_target [R, B, dU],
+        prec [R, B, dU, dU])`` of the last ``R = MDGPSConfig.sstep_replay`` iterations
+        (``B = M N T``; slot ``i % R`` holds iteration ``i``, ``vicjax.mdgps.replay_add``);
+        ``None`` for ``R = 1`` and ``traj_opt``.
     """
 
     iteration: jax.Array
@@ -479,24 +483,23 @@ def s_step(net, optimizer, params: PolicyParams, opt_state, data, key, steps: in
     return params, opt_state, loss
 
 
-def replay_add(replay, x, ft, iteration):
-    """Write one iteration's sample states into the ring ``replay = (x [R, M, N, T, dX], ft [R, M, N, T, 6])``.
+def replay_add(replay, data, iteration):
+    """Write one iteration's S-step ``data`` (``[B, ...]`` each) into the ring ``replay`` (``[R, B, ...]``).
 
     Args:
-      x: ``[M, N, T, dX]``, ft: ``[M, N, T, 6]`` the iteration's samples; iteration: ``[]`` int.
+      replay: ``(x, ft, u_target, prec)`` with leaves ``[R, B, ...]``; data: the same without
+        ``R`` (``s_step_data``'s output); iteration: ``[]`` int.
 
     Returns:
-      ``(replay, x_all [M, R N, T, dX], ft_all [M, R N, T, 6], valid [M R N T])``: the ring
-      with slot ``iteration % R`` overwritten, its rows per condition, and which rows hold
-      samples (``min(iteration + 1, R)`` slots), in the row order of ``s_step_data``.
+      ``(replay, flat, valid)``: the ring with slot ``iteration % R`` overwritten, its rows
+      flattened to ``[R B, ...]``, and ``valid [R B]`` (the ``min(iteration + 1, R)``
+      slots written so far).
     """
     R = replay[0].shape[0]
-    M, N, T = x.shape[:3]
-    replay = (replay[0].at[iteration % R].set(x), replay[1].at[iteration % R].set(ft))
-    per_cond = lambda a: jnp.swapaxes(a, 0, 1).reshape((M, R * N) + a.shape[3:])  # noqa: E731
-    slot_ok = jnp.arange(R) < jnp.minimum(iteration + 1, R)
-    valid = jnp.broadcast_to(slot_ok[None, :, None, None], (M, R, N, T)).reshape(-1)
-    return replay, per_cond(replay[0]), per_cond(replay[1]), valid
+    replay = tuple(buf.at[iteration % R].set(d) for buf, d in zip(replay, data))
+    flat = tuple(buf.reshape((-1,) + buf.shape[2:]) for buf in replay)
+    valid = jnp.repeat(jnp.arange(R) < jnp.minimum(iteration + 1, R), data[0].shape[0])
+    return replay, flat, valid
 
 
 # ------------------------------------------------------------------------------ the train step
@@ -585,8 +588,9 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             policy, opt_state = None, None
         replay = None
         if mdgps and config.sstep_replay > 1:
-            R = config.sstep_replay
-            replay = (jnp.zeros((R, M, N, T, dX), dtype), jnp.zeros((R, M, N, T, 6), dtype))
+            R, B = config.sstep_replay, M * N * T
+            replay = (jnp.zeros((R, B, dX), dtype), jnp.zeros((R, B, 6), dtype), jnp.zeros((R, B, dU), dtype),
+                      jnp.zeros((R, B, dU, dU), dtype))
         full = lambda v: jnp.full((M,), v, dtype)  # noqa: E731
         return TrainState(
             iteration=jnp.zeros((), jnp.int32),
@@ -670,9 +674,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         replay = state.replay
         if mdgps:
             data, valid = s_step_data(local, samples), None
-            if replay is not None:  # the new controllers' targets on this and the previous iterations' states
-                replay, x_all, ft_all, valid = replay_add(replay, samples.x, samples.ft, state.iteration)
-                data = s_step_data(local, samples._replace(x=x_all, ft=ft_all))
+            if replay is not None:  # this and the previous iterations' data, each with its own targets
+                replay, data, valid = replay_add(replay, data, state.iteration)
             policy, opt_state, loss = s_step(net, optimizer, policy, opt_state, data, k_sgd1,
                                              config.sgd_steps, config.batch_size, config.policy.weight_decay, valid)
         else:
