@@ -121,10 +121,10 @@ class MDGPSConfig:
         of a 32-D state per iteration, the current samples alone leave the network's
         feedback off the samples unconstrained (on ``peg`` ~1 in 5 of its mean-action
         trials went unstable). Replayed states with the *new* controllers' targets instead
-        were tried: their linear extrapolation to older states is no target (0 of 50 peg
-        trials); and replay's lag slows MDGPS on the linear test system (1.09x the LQR
-        optimum after 12 iterations instead of 1.01x). See benchmarks/README.md, "Train
-        step — session 3".
+        were tried: the new controller's linear extrapolation to older states is a poor
+        target (peg network 0/50 and 24/50 for seeds 0 and 1). Replay's lag costs on the
+        linear test system (1.09x the LQR optimum after 12 iterations instead of 1.01x),
+        hence not the default. See benchmarks/README.md, "Train step — session 3".
       batch_size: S-step minibatch (reference 25).
       learning_rate: Adam learning rate (reference 1e-3).
       buffer_size: rollouts per condition kept for the dynamics prior (reference ~20).
