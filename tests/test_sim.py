@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from vicjax.sim import TASKS, build, load_task, mjcf_path, scripted
-from vicjax.sim.env import Condition, make_env
+from vicjax.sim.env import Condition, host_tcp_jacobian, make_env
 from vicjax.types import Samples
 
 N_PER_CASE = 2
@@ -209,14 +209,8 @@ def test_straight_insertion_1mm_off_fails(cases):
 
 def _friction_bound(env, q):
     """Largest tool force (per world axis) the joints' friction loss can hold: sum_i |[(J^T)^+]_ki| f_i."""
-    m = env.task.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[list(env.task.qpos_adr)] = q
-    mujoco.mj_forward(m, d)
-    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    mujoco.mj_jacSite(m, d, jp, jr, env.task.tcp_site)
-    J = np.concatenate([jp, jr])[:, list(env.task.dof_adr)]
-    floss = m.dof_frictionloss[list(env.task.dof_adr)]
+    J = host_tcp_jacobian(env.task, q)
+    floss = env.task.mj_model.dof_frictionloss[list(env.task.dof_adr)]
     return np.abs(np.linalg.pinv(J.T))[:3] @ floss
 
 

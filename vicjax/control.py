@@ -69,7 +69,9 @@ class WeakHybridGains:
 
     The environments use :func:`default_gains` (inertia-scaled, 5 rad/s): a position
     loop 16x softer than the kinematics-only baseline's; ``S1 = S2 = I``, no null-space
-    term. The class defaults are the same gains rounded for the Sawyer-like arm.
+    term, except where the task's spec sets a task-space loop
+    (``TaskSpec.loop_task_kp`` / ``loop_kn``: ``peg``). The class defaults are the same
+    gains rounded for the Sawyer-like arm.
 
     ``task_kp`` (``[6]``, N/m and N m/rad; empty: off) replaces the diagonal stiffness
     ``K_qp = diag(kp)`` by the joint-space matrix ``K_qp(q) = J^T diag(task_kp) J``
