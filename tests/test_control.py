@@ -181,3 +181,36 @@ def test_unknown_controller(setup):
     task, arm, data, *_ = setup
     with pytest.raises(ValueError, match="unknown controller"):
         ctl.command("impedance", data, jnp.zeros(6), jnp.zeros(7), arm)
+
+
+def test_initial_controller_preload():
+    """The first local controller's constant wrench (``TaskSpec.init_wrench``): the opspace action
+    itself; the torque baseline's is the same wrench as joint torques, ``J(q*)^T w``, against
+    MuJoCo's own ``mj_jacSite`` Jacobian at ``q*``; nothing for ``joint_pd`` or a task without one."""
+    from vicjax.mdgps import init_local_controller
+    from vicjax.sim import make_env
+    from vicjax.sim.env import host_tcp_jacobian
+    from vicjax.sim.tasks import PEG_INIT_WRENCH, TaskSpec
+
+    env = make_env("peg", T=3)
+    w = np.asarray(env.task.spec.init_wrench)
+    assert env.task.spec.init_wrench == PEG_INIT_WRENCH and w[2] < 0  # presses down, into the bore
+    cond = env.default_condition()
+    lg = init_local_controller(env, cond, 3, 1.0)
+    np.testing.assert_array_equal(np.asarray(lg.K), 0.0)
+    np.testing.assert_allclose(np.asarray(lg.k), np.broadcast_to(w, (3, 6)), rtol=1e-6)
+
+    tenv = make_env("peg", control="torque", T=3)
+    tc = tenv.default_condition()
+    _, u0 = tenv.init_controller(tc)
+    ref = host_tcp_jacobian(tenv.task, np.asarray(tc.q_star, float)).T @ w
+    np.testing.assert_allclose(np.asarray(u0), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
+    assert np.abs(ref).max() > 0.1  # a real push, not a no-op
+
+    for e in (make_env("peg", control="joint_pd", T=1), make_env("gear", T=1)):
+        K0, u0 = e.init_controller(e.default_condition())
+        assert np.all(np.asarray(K0) == 0) and np.all(np.asarray(u0) == 0)
+
+    for bad in ((1.0, 2.0), (0, 0, float("nan"), 0, 0, 0)):
+        with pytest.raises(ValueError, match="init_wrench"):
+            TaskSpec(name="x", file="peg.xml", init_wrench=bad)

@@ -278,6 +278,25 @@ class MJXEnv:
         """
         return {"opspace": (0.3,) * 3 + (0.03,) * 3, "torque": (0.3,) * 7}.get(self.control)
 
+    def init_controller(self, cond: Condition) -> tuple[jax.Array, jax.Array]:
+        """``(K0 [dU, dX], u0 [dU])`` of the initial local controller ``u = K0 (x - x0) + u0``
+        (used by :func:`vicjax.mdgps.init_local_controller`; jit-safe).
+
+        ``K0 = 0``. ``u0`` is the task's ``TaskSpec.init_wrench`` (world frame): as the action
+        for ``opspace``; for ``torque`` the same wrench as joint torques at the target pose,
+        ``J(q*)^T w``, so the baseline starts with the same push; zeros for ``joint_pd`` and
+        for tasks without one.
+        """
+        w = self.task.spec.init_wrench
+        K0 = jnp.zeros((self.dU, self.dX), jnp.float32)
+        if not w or self.control == "joint_pd":
+            return K0, jnp.zeros((self.dU,), jnp.float32)
+        w = jnp.asarray(w, jnp.float32)
+        if self.control == "opspace":
+            return K0, w
+        J = ctl.tip_jacobian(self._initial_data(self.task.model, jnp.asarray(cond.q_star, jnp.float32)), self.arm)
+        return K0, J.T @ w
+
     @property
     def n_substeps(self) -> int:
         return int(round(self.dt_control / float(self.task.mj_model.opt.timestep)))

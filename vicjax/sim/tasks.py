@@ -53,6 +53,13 @@ class TaskSpec:
         stiffness ``[6]`` (N/m for world x, y, z; N m/rad about them), i.e.
         :attr:`vicjax.control.WeakHybridGains.task_kp`; empty: the diagonal joint loop.
       loop_kn: the null-space stiffness (N m/rad, every joint) that goes with ``loop_task_kp``.
+      init_wrench: ``[6]`` constant tool wrench (world frame, N and N m, as the ``opspace``
+        action) of the initial local controller (:meth:`vicjax.sim.MJXEnv.init_controller`;
+        the ``torque`` baseline starts with the same wrench as joint torques); empty: zero,
+        the reference's. A contact preload: once the part is in the bore the samples show
+        no response to pushing (the fitted dynamics are flat there), so iLQG cannot learn
+        to push where a late entry needs it; the KL bound keeps what the first controller
+        did where the data says nothing.
     """
 
     name: str
@@ -72,6 +79,14 @@ class TaskSpec:
     rest_posture: tuple = (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, 3.3161)
     loop_task_kp: tuple = ()
     loop_kn: float = 0.0
+    init_wrench: tuple = ()
+
+    def __post_init__(self):
+        w = tuple(float(v) for v in self.init_wrench)
+        if w and (len(w) != 6 or not all(np.isfinite(w))):
+            raise ValueError(f"TaskSpec {self.name!r}: init_wrench must be 6 finite numbers (Fx, Fy, Fz in N; "
+                             f"Mx, My, Mz in N m) or empty, got {self.init_wrench}")
+        object.__setattr__(self, "init_wrench", w)
 
 
 TASKS: dict[str, TaskSpec] = {}
@@ -87,7 +102,12 @@ def register_task(spec: TaskSpec) -> TaskSpec:
 # it (316 N/m, the diagonal loop's) and in twist: it lands the peg within the edge break's
 # ~0.5 mm window and presses it in gently (benchmarks/README.md, "Train step", session 3).
 PEG_LOOP_TASK_KP = (3000.0, 3000.0, 316.0, 400.0, 400.0, 10.8)
-register_task(TaskSpec(name="peg", file="peg.xml", loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0))
+# ... and its first local controller presses down with 5 N (``TaskSpec.init_wrench``): a peg that
+# finds the bore late (trial errors beyond the edge break's window) is still pushed home
+# (benchmarks/README.md, "Session 4").
+PEG_INIT_WRENCH = (0.0, 0.0, -5.0, 0.0, 0.0, 0.0)
+register_task(TaskSpec(name="peg", file="peg.xml", loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0,
+                       init_wrench=PEG_INIT_WRENCH))
 
 
 def mjcf_dir() -> Path:
