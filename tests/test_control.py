@@ -207,7 +207,8 @@ def test_initial_controller_preload():
     np.testing.assert_allclose(np.asarray(u0), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
     assert np.abs(ref).max() > 0.1  # a real push, not a no-op
 
-    for e in (make_env("peg", control="joint_pd", T=1), make_env("gear", T=1)):
+    assert make_env("gear", T=1).task.spec.init_wrench == PEG_INIT_WRENCH  # gear: the same preload
+    for e in (make_env("peg", control="joint_pd", T=1), make_env("square", T=1)):
         K0, u0 = e.init_controller(e.default_condition())
         assert np.all(np.asarray(K0) == 0) and np.all(np.asarray(u0) == 0)
 
