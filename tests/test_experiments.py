@@ -179,11 +179,12 @@ def test_runner_resumes_finished_cells(linear_results):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "not yet true in simulation (2026-12-12, session 3): ours 8/16 vs kinematics only 9/16 in this "
-    "setting, 51/100 vs 45/100 with 10 iterations x 50 trials (benchmarks/RESULTS.md); strict: "
-    "remove this marker when it passes"))
 def test_reduced_peg_ours_beats_kinematics_only():
+    """The paper's Table I claim for task 1 in the CI setting (2 seeds x 8 trials, 3 iterations).
+
+    Measured 2026-12-12 (session 4, 5 N first-controller preload): ours 16/16 vs kinematics only
+    9/16, 127 s on the 2-core CPU (session 3, without the preload: 8/16 vs 9/16, then an xfail).
+    """
     res = E.run_experiments(E.REDUCED, progress=print)
     kin = next(c for c in res["cells"] if c["method"] == "kinematic")["eval"]["0"]
     ours = next(c for c in res["cells"] if c["method"] == "opspace")["eval"]["0"]
