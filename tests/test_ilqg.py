@@ -184,7 +184,9 @@ def test_auto_accelerator_rules(monkeypatch):
     """On accelerators: parallel for small batches, fused for large ones; a batch in which
     one problem's Cuu is not PD runs the fused pass for all (one decision per batch)."""
     assert ilqg.default_backward_method(6, "gpu") == ("parallel", 1)
-    assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=32) == ("parallel", 1)
+    assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=1) == ("parallel", 1)
+    assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=32) == ("fused", 4)
+    assert ilqg.default_backward_method(7, "gpu", batched=True, batch_size=64) == ("fused", 4)
     assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=8192) == ("fused", 1)
     assert ilqg.default_backward_method(8, "gpu", batched=True, batch_size=8192) == ("homogeneous", 1)
     assert ilqg.default_backward_method(6, "cpu", batched=True, batch_size=8) == ("scan", 1)

@@ -88,8 +88,11 @@ def test_small_setting_numbers_are_labelled(stem):
     small = "SMALL SETTING" in text
     assert small != ("full setting:" in text), "outputs must be labelled as exactly one of small / full setting"
     if small:
+        # every table is labelled: the small run's own, or a committed measured run (notebook 03 shows
+        # benchmarks/results/table1_*_cpu_*.json under "MEASURED RUN <file>")
         tables = [t for t in outputs if "| " in t and "paper" in t]
-        assert tables and all("SMALL SETTING" in t for t in tables), "a small-setting table without its label"
+        assert any("SMALL SETTING" in t for t in tables), "no labelled small-setting table"
+        assert all("SMALL SETTING" in t or "MEASURED RUN" in t for t in tables), "a table without its label"
         assert "not the paper's" in text
 
 

@@ -360,11 +360,11 @@ _MAX_FUSED_DU = 7
 
 
 # method="auto" on accelerators, by batch size: (largest batch, method, unroll), first
-# match wins. Predictions until the GPU run of benchmarks/bench_ilqg.py (which prints
-# the measured fastest variant per batch size, "auto table" line, to paste here): the
-# parallel-in-time pass has O(log T) depth (latency-bound small batches), the fused
-# sequential pass ~6x fewer flops (throughput-bound large batches).
-_ACCEL_AUTO = ((128, "parallel", 1), (None, "fused", 1))
+# match wins. From the H100 run of benchmarks/bench_ilqg.py (session 4, JAX 0.11.2; its
+# "auto table" line; benchmarks/README.md): parallel-in-time at B = 1 (2.42 ms vs fused
+# 2.54), fused with unroll 4 at B = 64 (3.57 ms vs parallel 5.14), fused unroll 1 from
+# B = 1024 (11.4 ms vs parallel 49; B = 8192: 65 ms vs unroll 4's 75).
+_ACCEL_AUTO = ((1, "parallel", 1), (64, "fused", 4), (None, "fused", 1))
 
 
 def default_backward_method(
