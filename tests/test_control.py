@@ -190,11 +190,11 @@ def test_initial_controller_preload():
     from vicjax.mdgps import init_local_controller
     from vicjax.sim import make_env
     from vicjax.sim.env import host_tcp_jacobian
-    from vicjax.sim.tasks import PEG_INIT_WRENCH, TaskSpec
+    from vicjax.sim.tasks import PRELOAD_WRENCH, TaskSpec
 
     env = make_env("peg", T=3)
     w = np.asarray(env.task.spec.init_wrench)
-    assert env.task.spec.init_wrench == PEG_INIT_WRENCH and w[2] < 0  # presses down, into the bore
+    assert env.task.spec.init_wrench == PRELOAD_WRENCH and w[2] < 0  # presses down, into the bore
     cond = env.default_condition()
     lg = init_local_controller(env, cond, 3, 1.0)
     np.testing.assert_array_equal(np.asarray(lg.K), 0.0)
@@ -207,7 +207,7 @@ def test_initial_controller_preload():
     np.testing.assert_allclose(np.asarray(u0), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
     assert np.abs(ref).max() > 0.1  # a real push, not a no-op
 
-    assert make_env("gear", T=1).task.spec.init_wrench == PEG_INIT_WRENCH  # gear: the same preload
+    assert make_env("gear", T=1).task.spec.init_wrench == PRELOAD_WRENCH  # gear: the same preload
     for e in (make_env("peg", control="joint_pd", T=1), make_env("square", T=1)):
         K0, u0 = e.init_controller(e.default_condition())
         assert np.all(np.asarray(K0) == 0) and np.all(np.asarray(u0) == 0)

@@ -41,7 +41,7 @@ import numpy as np
 
 from vicjax.sim import build
 from vicjax.sim.build import PEG, HeldPart, _f, _quat, ring_of_boxes, scene_xml
-from vicjax.sim.tasks import PEG_INIT_WRENCH, TaskSpec, register_task
+from vicjax.sim.tasks import PRELOAD_WRENCH, TaskSpec, register_task
 
 # Tool orientation at the goal, in the goal frame (same as vicjax.sim.env.TOOL_IN_GOAL):
 # tool x = goal y, tool y = goal x, tool z = -goal z. The held body has the tool's axes.
@@ -442,7 +442,7 @@ GEARSET_TASKS = {
     "gear": register_task(TaskSpec(
         name="gear", file="gear.xml", start_height=0.02, goal_depth=GEAR["shaft_height"],
         success_depth=GEAR["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=1.0,
-        init_wrench=PEG_INIT_WRENCH)),  # 5 N preload, as peg: ours 3/100 -> ~53% (benchmarks/README, session 4)
+        init_wrench=PRELOAD_WRENCH)),  # as peg: Table I ours 3/100 -> 60/100 (benchmarks/RESULTS.md)
     "square": register_task(TaskSpec(
         name="square", file="square.xml", start_height=0.02, goal_depth=SQUARE["shaft_height"],
         success_depth=SQUARE["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,

@@ -102,12 +102,12 @@ def register_task(spec: TaskSpec) -> TaskSpec:
 # it (316 N/m, the diagonal loop's) and in twist: it lands the peg within the edge break's
 # ~0.5 mm window and presses it in gently (benchmarks/README.md, "Train step", session 3).
 PEG_LOOP_TASK_KP = (3000.0, 3000.0, 316.0, 400.0, 400.0, 10.8)
-# ... and its first local controller presses down with 5 N (``TaskSpec.init_wrench``): a peg that
-# finds the bore late (trial errors beyond the edge break's window) is still pushed home
-# (benchmarks/README.md, "Session 4").
-PEG_INIT_WRENCH = (0.0, 0.0, -5.0, 0.0, 0.0, 0.0)
+# The contact preload of the first local controller (``TaskSpec.init_wrench``), 5 N down, for
+# peg and gear: a part that finds the bore late (trial errors beyond the lead-in's window) is
+# still pushed home (benchmarks/README.md, "Session 4").
+PRELOAD_WRENCH = (0.0, 0.0, -5.0, 0.0, 0.0, 0.0)
 register_task(TaskSpec(name="peg", file="peg.xml", loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0,
-                       init_wrench=PEG_INIT_WRENCH))
+                       init_wrench=PRELOAD_WRENCH))
 
 
 def mjcf_dir() -> Path:
