@@ -41,7 +41,7 @@ import numpy as np
 
 from vicjax.sim import build
 from vicjax.sim.build import PEG, HeldPart, _f, _quat, ring_of_boxes, scene_xml
-from vicjax.sim.tasks import PRELOAD_WRENCH, TaskSpec, register_task
+from vicjax.sim.tasks import PEG_LOOP_TASK_KP, PRELOAD_WRENCH, TaskSpec, register_task
 
 # Tool orientation at the goal, in the goal frame (same as vicjax.sim.env.TOOL_IN_GOAL):
 # tool x = goal y, tool y = goal x, tool z = -goal z. The held body has the tool's axes.
@@ -442,7 +442,11 @@ GEARSET_TASKS = {
     "gear": register_task(TaskSpec(
         name="gear", file="gear.xml", start_height=0.02, goal_depth=GEAR["shaft_height"],
         success_depth=GEAR["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=1.0,
-        init_wrench=PRELOAD_WRENCH)),  # as peg: Table I ours 3/100 -> 60/100 (benchmarks/RESULTS.md)
+        # as peg: the preload took Table I ours 3/100 -> 60/100, the peg's task-space loop (stiff
+        # across the axis, soft along it) then 60/100 -> 81/96 in the tuning runs
+        # (benchmarks/README.md, "Session 5"; a softer lateral loop lands off the shaft, a
+        # stiffer one wedges the gear on it)
+        loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0, init_wrench=PRELOAD_WRENCH)),
     "square": register_task(TaskSpec(
         name="square", file="square.xml", start_height=0.02, goal_depth=SQUARE["shaft_height"],
         success_depth=SQUARE["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,
