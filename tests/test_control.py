@@ -146,13 +146,14 @@ def test_default_gains_task_space_loop():
         ctl.default_gains("opspace", mass, task_kp=kc, kn=-1.0)
 
 
-def test_peg_env_uses_its_task_space_loop():
+def test_peg_and_gear_envs_use_the_task_space_loop():
     from vicjax.sim import make_env
     from vicjax.sim.tasks import PEG_LOOP_TASK_KP
 
-    g = make_env("peg", T=1).gains
-    assert g.task_kp == PEG_LOOP_TASK_KP and g.kn == (30.0,) * 7
-    assert make_env("gear", T=1).gains.task_kp == ()  # the gear set's other tasks: the diagonal loop
+    for task in ("peg", "gear"):  # gear: the peg's loop since session 5 (benchmarks/README.md)
+        g = make_env(task, T=1).gains
+        assert g.task_kp == PEG_LOOP_TASK_KP and g.kn == (30.0,) * 7, task
+    assert make_env("square", T=1).gains.task_kp == ()  # square and mesh: the diagonal loop
 
 
 def test_initial_exploration_noise_is_the_environments():

@@ -70,7 +70,7 @@ class WeakHybridGains:
     The environments use :func:`default_gains` (inertia-scaled, 5 rad/s): a position
     loop 16x softer than the kinematics-only baseline's; ``S1 = S2 = I``, no null-space
     term, except where the task's spec sets a task-space loop
-    (``TaskSpec.loop_task_kp`` / ``loop_kn``: ``peg``). The class defaults are the same
+    (``TaskSpec.loop_task_kp`` / ``loop_kn``: ``peg``, ``gear``). The class defaults are the same
     gains rounded for the Sawyer-like arm.
 
     ``task_kp`` (``[6]``, N/m and N m/rad; empty: off) replaces the diagonal stiffness
