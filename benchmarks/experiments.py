@@ -53,6 +53,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--iterations", type=int, default=None, help="most iterations per seed (stops at convergence)")
     p.add_argument("--rollouts", type=int, default=None, help="samples per iteration (paper: 4)")
     p.add_argument("--offsets", type=_floats, default=None, help="Table II base offsets in metres")
+    p.add_argument("--tell-controller", dest="table2_tell_controller", action=argparse.BooleanOptionalAction,
+                   default=None, help="Table II / beyond: re-solve IK for the moved plate (the controller is told; "
+                                      "default: only the plate moves)")
     p.add_argument("--no-table1", action="store_true", help="skip Table I")
     p.add_argument("--table2", action=argparse.BooleanOptionalAction, default=None, help="run Table II")
     p.add_argument("--beyond", action=argparse.BooleanOptionalAction, default=None,
@@ -77,7 +80,7 @@ def settings_from(args) -> "object":
     base = E.REDUCED if args.reduced else E.FULL
     kw = {}
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
-                 "beyond", "beyond_conditions", "seed", "devices"):
+                 "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v

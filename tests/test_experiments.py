@@ -122,6 +122,32 @@ def test_evaluator_trials_distinct_across_seeds_and_paired_across_policies():
     assert not np.array_equal(ev(0.0, 1001), a)
 
 
+def test_evaluator_tells_the_controller_only_when_asked():
+    """``tell_controller=True`` builds every trial's condition with ``job.eval_condition(..., True)``
+    (IK re-solved for the moved plate), at the offset's distance in a horizontal direction;
+    the default goes through ``moved_condition`` and never calls it."""
+    S, trials, off = 2, 6, 0.02
+    calls = []
+
+    def eval_condition(state, o, tell_controller=False):
+        calls.append((np.asarray(o), tell_controller))
+        return jnp.asarray(state.conditions[0] - jnp.asarray(o, jnp.float32))
+
+    job = SimpleNamespace(config={"task": "linear"}, env=_FakeEnv(), eval_condition=eval_condition,
+                          policy=lambda st, which: ((lambda p: p), jnp.zeros(())))
+    state = _FakeState(jnp.zeros((S, 1, 3)))
+    E.make_evaluator(job, state, "lg", trials)(off, 1000)
+    assert calls == []
+    told = E.make_evaluator(job, state, "lg", trials, tell_controller=True)(off, 1000)
+    assert told.shape == (S,) and len(calls) == S * trials and all(t for _, t in calls)
+    offs = np.stack([o for o, _ in calls])
+    np.testing.assert_allclose(np.linalg.norm(offs, axis=1), off, rtol=1e-6)
+    np.testing.assert_array_equal(offs[:, 2], 0.0)
+    assert len({tuple(np.round(o, 9)) for o in offs}) == S * trials  # a direction per trial
+    with pytest.raises(ValueError, match="table2_tell_controller|bool"):
+        E.Settings(table2_tell_controller="yes")
+
+
 # ------------------------------------------------------------------ the runner end to end (linear test system)
 
 LINEAR = dataclasses.replace(E.REDUCED, tasks=("linear",), methods=("kinematic", "opspace"), seeds=2, trials=5,

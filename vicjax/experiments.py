@@ -96,6 +96,11 @@ class Settings:
       rel_cost_tol, window: the convergence rule (``convergence``).
       table2: run Table II; table2_task: its task; table2_policies: its rows.
       offsets: Table II base offsets (m).
+      table2_tell_controller: ``False`` (default, the paper's test as we read it): Table II's
+        and the beyond run's evaluations move only the plate; ``True``: the controller is
+        told, i.e. a fresh condition for the moved plate (IK re-solved: the start ``q0``, the
+        position loop's ``q*`` and the cost target move with it; ``Job.eval_condition``): the
+        learned wrench and network then meet a translated problem, not a lost hole.
       beyond: run the multi-condition training; beyond_conditions: ``M``;
       beyond_offsets: its evaluation offsets (m).
       seed: first training seed; eval_seed: seed of the evaluation trials.
@@ -115,6 +120,7 @@ class Settings:
     table2_task: str = "gear"
     table2_policies: tuple[str, ...] = TABLE2_POLICIES
     offsets: tuple[float, ...] = PAPER_TABLE2_OFFSETS
+    table2_tell_controller: bool = False
     beyond: bool = True
     beyond_conditions: int = 5
     beyond_offsets: tuple[float, ...] = (0.05, 0.10)
@@ -141,6 +147,8 @@ class Settings:
             raise ValueError(f"need window >= 1 and rel_cost_tol >= 0, got {self.window}, {self.rel_cost_tol}")
         if any(o < 0 for o in self.offsets + self.beyond_offsets):
             raise ValueError("offsets must be >= 0 metres")
+        if not isinstance(self.table2_tell_controller, bool):
+            raise ValueError(f"table2_tell_controller must be True or False, got {self.table2_tell_controller!r}")
         if self.beyond_conditions < 2:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
 
@@ -307,8 +315,13 @@ def _seed(tree, s):
     return jax.tree.map(lambda a: a[s], tree)
 
 
-def make_evaluator(job, state, which: str, trials: int):
+def make_evaluator(job, state, which: str, trials: int, tell_controller: bool = False):
     """A compiled evaluator of one trained cell: ``evaluate(offset_m, seed) -> [S] successes``.
+
+    ``tell_controller``: how a trial's plate offset reaches the condition: ``False``,
+    :func:`moved_condition` (only the plate moves); ``True``, ``job.eval_condition(...,
+    tell_controller=True)`` (a fresh condition for the moved plate, IK re-solved per trial
+    on the host).
 
     ``state`` carries a seed axis ``S``. All seeds and trials run in one jitted, vmapped call
     (compiled once; every offset reuses it). Trial ``j`` of seed ``s`` has its own key and,
@@ -320,7 +333,13 @@ def make_evaluator(job, state, which: str, trials: int):
     policy_fn, _ = job.policy(_seed(state, 0), which)
     params = jax.tree.map(lambda *xs: jnp.stack(xs), *[job.policy(_seed(state, s), which)[1] for s in range(S)])
     nominal = jax.tree.map(lambda a: a[0, 0], state.conditions)
+    state0 = _seed(state, 0)
     env = job.env
+
+    def condition(o):
+        if tell_controller:
+            return job.eval_condition(state0, o, tell_controller=True)
+        return moved_condition(job, nominal, o)
 
     @jax.jit
     def run(p, keys, conds):
@@ -333,7 +352,7 @@ def make_evaluator(job, state, which: str, trials: int):
             kdir, ktrial = jax.random.split(jax.random.fold_in(jax.random.key(seed), s))
             angles = np.asarray(jax.random.uniform(kdir, (trials,), minval=0.0, maxval=2 * math.pi))
             offs = offset_m * np.stack([np.cos(angles), np.sin(angles), np.zeros(trials)], 1)
-            conds.append(jax.tree.map(lambda *xs: jnp.stack(xs), *[moved_condition(job, nominal, o) for o in offs]))
+            conds.append(jax.tree.map(lambda *xs: jnp.stack(xs), *[condition(o) for o in offs]))
             keys.append(jax.random.split(ktrial, trials))
         conds = jax.tree.map(lambda *xs: jnp.stack(xs), *conds)
         succ = np.asarray(run(params, jnp.stack(keys), conds))  # [S, trials]
@@ -345,9 +364,11 @@ def make_evaluator(job, state, which: str, trials: int):
 # ------------------------------------------------------------------------------ cells
 
 
-def _cell_record(kind, task, method, policy, settings, train, per_seed_eval, offsets, t_eval, conditions=1):
+def _cell_record(kind, task, method, policy, settings, train, per_seed_eval, offsets, t_eval, conditions=1,
+                 controller_told=False):
     S = settings.seeds
     rec = {"table": kind, "task": task, "method": method, "policy": policy, "conditions": conditions,
+           "controller_told": bool(controller_told),
            "seeds": list(range(settings.seed, settings.seed + S)), "trials_per_seed": settings.trials,
            "first_success": train["first_success"], "converged": train["converged"],
            "iterations_run": train["iterations_run"], "history": train["history"],
@@ -380,13 +401,15 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
     out = []
+    told = settings.table2_tell_controller and kind in ("table2", "beyond")
     for which in (evaluate_policies or [policy]):
         which_eval = "lg" if which == "lg" or method == "kinematic" else "nn"
         t0 = time.perf_counter()
-        ev = make_evaluator(job, train["state"], which_eval, settings.trials)
+        ev = make_evaluator(job, train["state"], which_eval, settings.trials, tell_controller=told)
         results = [ev(off, settings.eval_seed) for off in offsets]
         t_eval = time.perf_counter() - t0
-        rec = _cell_record(kind, task, method, which, settings, train, results, list(offsets), t_eval, conditions)
+        rec = _cell_record(kind, task, method, which, settings, train, results, list(offsets), t_eval, conditions,
+                           controller_told=told)
         rates = ", ".join(f"{o * 100:g} cm: {rec['eval'][f'{o:g}']['successes']}/{rec['eval'][f'{o:g}']['trials']}"
                           for o in offsets)
         say(f"    -> {rates}; train {train['train_s']:.1f} s, eval {t_eval:.1f} s")
@@ -543,7 +566,9 @@ def results_markdown(results: dict, title: str | None = None) -> str:
                          f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
     offs = tuple(dict.fromkeys((0.0,) + tuple(st["offsets"])))
     lines += ["", f"**Table II** (task `{st['table2_task']}`, trained with the base fixed, base moved in a random "
-              "horizontal direction; the controller is not told; 0 cm = the trained position; the iLQG row is the local controller the network was trained with)", "",
+              "horizontal direction; " + ("the controller is TOLD (IK re-solved for the moved plate: start, position-loop "
+              "target and cost target move with it)" if st.get("table2_tell_controller") else "the controller is not told")
+              + "; 0 cm = the trained position; the iLQG row is the local controller the network was trained with)", "",
               "| policy | " + " | ".join(f"{o * 100:g} cm" for o in offs) + " | first success | convergence | cell s |",
               "|---|" + "---|" * (len(offs) + 3)]
     for p in TABLE2_POLICIES:
