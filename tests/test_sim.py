@@ -21,6 +21,9 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 
@@ -32,6 +35,16 @@ N_PER_CASE = 2
 
 
 # ---------------------------------------------------------------------------- models ---
+def test_import_prints_nothing():
+    """``import vicjax.sim`` writes nothing to stdout: MJX >= 4.1's note that the optional
+    Warp backend is missing ("Failed to import warp: ...") is dropped by ``vicjax._mjx``."""
+    p = subprocess.run([sys.executable, "-c", "import vicjax.sim, vicjax.control"], capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "Failed to import" not in p.stdout, p.stdout
+    assert p.stdout == "", p.stdout
+
+
 @pytest.fixture(scope="module")
 def task():
     return load_task("peg")

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+from vicjax._mjx import mjx
 
 from vicjax._checks import check_shape
 

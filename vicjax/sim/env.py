@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from vicjax._mjx import mjx
 
 from vicjax import control as ctl
 from vicjax._checks import check_shape

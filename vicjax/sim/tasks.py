@@ -17,7 +17,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from mujoco import mjx
+from vicjax._mjx import mjx
 
 ARM_JOINTS = tuple(f"j{i}" for i in range(7))
 
