@@ -16,13 +16,13 @@ The same program runs twice with the same key (determinism).
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
-
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
