@@ -76,7 +76,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from vicjax._mjx import mjx
 
 from vicjax import control as ctl
 from vicjax.sim import build, gearset, load_task, scripted

@@ -26,7 +26,7 @@ import vicjax  # noqa: F401  (XLA flags before jax starts)
 
 import jax
 import numpy as np
-from mujoco import mjx
+from vicjax._mjx import mjx
 
 from vicjax.sim import load_task
 from vicjax.sim.env import make_env
