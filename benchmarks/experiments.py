@@ -5,6 +5,16 @@ same settings are kept, so the same command continues a run cut off by a time li
 
     python benchmarks/experiments.py --out $OUT/experiments
 
+On a many-core GPU host, run the cells in parallel processes (compiles overlap on the
+host's cores; the latency-bound rollouts of several processes interleave on the one GPU;
+``OUT/cells/KEY/`` holds each worker's log and results, merged into ``OUT/results.json``)::
+
+    python benchmarks/experiments.py --out $OUT/experiments --workers 10
+
+One cell only (keys ``table:task:method:policy:conditions``)::
+
+    python benchmarks/experiments.py --out runs/one --cells table1:gear:opspace:lg:1
+
 Reduced CPU/CI setting (task peg, kinematics only vs ours, 2 seeds, 8 trials, 3 iterations)::
 
     python benchmarks/experiments.py --reduced --out runs/experiments-reduced
@@ -64,6 +74,13 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=None, help="first training seed")
     p.add_argument("--devices", type=int, default=None, help="shard the seed axis over this many devices")
     p.add_argument("--fresh", action="store_true", help="ignore an existing OUT/results.json (default: resume)")
+    p.add_argument("--cells", type=_tuple, default=None,
+                   help="run only these cells, comma-separated keys table:task:method:policy:conditions "
+                        "(e.g. table1:peg:opspace:lg:1; default: every planned cell)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="cells run at once, one process each (needs --out; on a GPU the processes share it: "
+                        "compiles overlap on the host's cores and the latency-bound rollouts interleave)")
+    p.add_argument("--settings-json", type=Path, default=None, help=argparse.SUPPRESS)  # a worker's settings
     p.add_argument("--results-md", type=Path, default=None, help="(re)generate this RESULTS.md and exit")
     p.add_argument("--from", dest="sources", nargs="*", default=[], metavar="TITLE=RESULTS.json",
                    help="sections of --results-md")
@@ -74,9 +91,12 @@ def parse(argv=None) -> argparse.Namespace:
 
 def settings_from(args) -> "object":
     import dataclasses
+    import json
 
     from vicjax import experiments as E
 
+    if args.settings_json is not None:
+        return E.settings_from_dict(json.loads(args.settings_json.read_text()))
     base = E.REDUCED if args.reduced else E.FULL
     kw = {}
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
@@ -130,12 +150,106 @@ def main(argv=None) -> dict | None:
         if args.out is not None:
             E.write_results(res, args.out)
 
-    results = E.run_experiments(settings, progress=say, previous=previous, on_cell=save)
+    if args.workers > 1:
+        if args.out is None:
+            raise SystemExit("experiments.py: --workers needs --out (the workers' results are merged there)")
+        results = run_parallel(settings, args, previous, say)
+        failed = results.pop("_failed")
+    else:
+        try:
+            results = E.run_experiments(settings, progress=say, previous=previous, on_cell=save, only=args.cells)
+        except ValueError as e:
+            raise SystemExit(f"experiments.py: {e}")
+        failed = []
     save(results)
     print(E.results_markdown(results))
     if args.out is not None:
         print(f"results in {args.out / 'results.json'} and {args.out / 'results.md'}")
+    if failed:
+        raise SystemExit(f"experiments.py: {len(failed)} cell(s) failed: {', '.join(failed)} (logs in "
+                         f"{args.out / 'cells'}); the others are in {args.out / 'results.json'}")
     return results
+
+
+def _cell_dir(out: Path, key: str) -> Path:
+    return out / "cells" / key.replace(":", "_")
+
+
+def run_parallel(settings, args, previous, say) -> dict:
+    """Run the planned cells (or ``args.cells``) in up to ``args.workers`` processes at once.
+
+    Each worker is this script with the same settings (``--settings-json``) and one cell
+    (``--cells KEY --out OUT/cells/KEY``), so it resumes on its own too; its log is
+    ``OUT/cells/KEY/log.txt``. After every finished worker the merged results are written
+    to ``OUT/results.json`` (``vicjax.experiments.merge_results``). On a GPU the workers
+    allocate device memory as they need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false`` unless
+    set), so several fit on one card.
+    """
+    import dataclasses
+    import json
+    import os
+    import subprocess
+
+    from vicjax import experiments as E
+
+    try:
+        cells = E.select_cells(settings, args.cells)
+    except ValueError as e:
+        raise SystemExit(f"experiments.py: {e}")
+    done = {c.get("group", E.cell_id(c)) for c in (previous or {}).get("cells", [])} if (
+        previous and previous.get("settings") == json.loads(json.dumps(dataclasses.asdict(settings)))) else set()
+    parts = [previous] if done else []
+    todo = [E.cell_key(c) for c in cells if E.cell_key(c) not in done]
+    for k in sorted(done):
+        say(f"  {k}: done earlier, kept")
+    args.out.mkdir(parents=True, exist_ok=True)
+    sfile = args.out / "settings.json"
+    sfile.write_text(json.dumps(dataclasses.asdict(settings), indent=1))
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    t0 = time.perf_counter()
+    say(f"{len(todo)} cells in up to {args.workers} worker processes")
+    running: dict[str, tuple] = {}
+    failed: list[str] = []
+    queue = list(todo)
+
+    earlier_s = float(previous.get("total_s", 0.0)) if done else 0.0  # a resumed run's wall time adds up
+
+    def merged() -> dict:
+        return E.merge_results(settings, parts, total_s=earlier_s + time.perf_counter() - t0, workers=args.workers)
+
+    while queue or running:
+        while queue and len(running) < args.workers:
+            key = queue.pop(0)
+            d = _cell_dir(args.out, key)
+            d.mkdir(parents=True, exist_ok=True)
+            log = open(d / "log.txt", "a")
+            cmd = [sys.executable, "-u", str(Path(__file__).resolve()), "--settings-json", str(sfile), "--cells", key,
+                   "--out", str(d)] + (["--fresh"] if args.fresh else [])
+            running[key] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
+                            time.perf_counter())
+            say(f"  started {key}")
+        time.sleep(1.0)
+        for key, (proc, log, t_start) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            log.close()
+            del running[key]
+            d = _cell_dir(args.out, key)
+            lines = (d / "log.txt").read_text(errors="replace").splitlines()
+            if proc.returncode == 0 and (d / "results.json").exists():
+                parts.append(E.load_results(d / "results.json"))
+                summary = [ln.split("->", 1)[1].strip() for ln in lines if "->" in ln]
+                say(f"  finished {key} in {time.perf_counter() - t_start:.0f} s" +
+                    (f": {summary[-1]}" if summary else ""))
+                E.write_results(merged(), args.out)
+            else:
+                failed.append(key)
+                tail = "\n      ".join(lines[-15:])
+                say(f"  FAILED {key} (exit {proc.returncode}); last lines of {d / 'log.txt'}:\n      {tail}")
+    res = merged()
+    res["_failed"] = failed
+    return res
 
 
 if __name__ == "__main__":

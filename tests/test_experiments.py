@@ -86,6 +86,50 @@ def test_planned_grid_of_full_and_reduced_settings():
         dataclasses.replace(E.FULL, seeds=0)
 
 
+def test_cell_keys_selection_and_settings_round_trip():
+    keys = [E.cell_key(c) for c in E.planned_cells(E.FULL)]
+    assert keys[0] == "table1:peg:kinematic:lg:1" and "beyond:gear:opspace:nn:5" in keys and len(set(keys)) == len(keys)
+    sel = E.select_cells(E.FULL, ["table2:gear:opspace:nn:1", "table1:mesh:torque:lg:1"])
+    assert [E.cell_key(c) for c in sel] == ["table1:mesh:torque:lg:1", "table2:gear:opspace:nn:1"]  # planned order
+    assert E.select_cells(E.FULL) == E.planned_cells(E.FULL)
+    with pytest.raises(ValueError, match="not planned.*planned: table1:peg:kinematic:lg:1"):
+        E.select_cells(E.REDUCED, ["table1:gear:opspace:lg:1"])
+    for s in (E.FULL, E.REDUCED, dataclasses.replace(E.FULL, offsets=(0.03,), devices=2)):
+        assert E.settings_from_dict(json.loads(json.dumps(dataclasses.asdict(s)))) == s
+    with pytest.raises(ValueError, match="unknown Settings fields: colour"):
+        E.settings_from_dict({"colour": 1})
+    with pytest.raises(ValueError, match="unknown task"):
+        E.settings_from_dict({"tasks": ["pegg"]})
+
+
+def _fake_results(settings, groups, tag):
+    cells = []
+    for g in groups:
+        table, task, method, policy, conds = g.split(":")
+        evals = ("nn", "lg") if (table == "table2" and policy == "nn") else (policy,)
+        cells += [{"table": table, "task": task, "method": method, "policy": p, "conditions": int(conds),
+                   "group": g, "tag": tag} for p in evals]
+    return {"format": E.RESULTS_FORMAT, "settings": json.loads(json.dumps(dataclasses.asdict(settings))),
+            "machine": {"device_kind": tag}, "started": f"2026-12-1{tag}T00:00:00+00:00", "cells": cells}
+
+
+def test_merge_results_orders_cells_and_rejects_foreign_parts():
+    st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("kinematic", "opspace"), beyond=False)
+    a = _fake_results(st, ["table2:gear:opspace:nn:1", "table1:peg:opspace:lg:1"], "1")
+    b = _fake_results(st, ["table1:peg:opspace:lg:1", "table1:peg:kinematic:lg:1"], "2")
+    m = E.merge_results(st, [a, b], total_s=12.5, workers=3)
+    assert [(c["group"], c["policy"], c["tag"]) for c in m["cells"]] == [
+        ("table1:peg:kinematic:lg:1", "lg", "2"), ("table1:peg:opspace:lg:1", "lg", "1"),  # first part wins
+        ("table2:gear:opspace:nn:1", "nn", "1"), ("table2:gear:opspace:nn:1", "lg", "1")]
+    assert m["total_s"] == 12.5 and m["workers"] == 3 and m["started"].startswith("2026-12-11")
+    assert m["machine"] == {"device_kind": "1"} and m["settings"] == a["settings"]
+    other = _fake_results(dataclasses.replace(st, trials=7), ["table1:peg:opspace:lg:1"], "3")
+    with pytest.raises(ValueError, match="part 1 was run with other settings.*trials"):
+        E.merge_results(st, [a, other])
+    with pytest.raises(ValueError, match="part 0: not a vicjax experiments results"):
+        E.merge_results(st, [{"format": "x"}])
+
+
 def test_moved_condition_moves_only_the_plate():
     from vicjax.sim import Condition
 
@@ -199,6 +243,38 @@ def test_runner_resumes_finished_cells(linear_results):
     again = E.run_experiments(LINEAR, progress=lines.append, previous=json.loads(json.dumps(res)))
     assert sum("done earlier, kept" in ln for ln in lines) == 2
     assert [c["eval"]["0"]["successes"] for c in again["cells"]] == [c["eval"]["0"]["successes"] for c in res["cells"]]
+
+
+def test_parallel_workers_give_the_in_process_results(linear_results, tmp_path):
+    """``benchmarks/experiments.py --workers 2``: one process per cell, merged results equal to
+    the in-process run of the same settings (same seeds, same machine), then a resume."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    res, _ = linear_results
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "experiments.py"
+    cmd = [sys.executable, str(script), "--reduced", "--tasks", "linear", "--trials", str(LINEAR.trials),
+           "--iterations", str(LINEAR.iterations), "--workers", "2", "--out", str(tmp_path)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "2 cells in up to 2 worker processes" in p.stdout and p.stdout.count("finished table1:linear:") == 2
+    par = E.load_results(tmp_path / "results.json")
+    assert par["workers"] == 2 and par["total_s"] > 0 and par["settings"] == json.loads(
+        json.dumps(dataclasses.asdict(LINEAR)))
+    assert [c["group"] for c in par["cells"]] == [c["group"] for c in res["cells"]]
+    for a, b in zip(par["cells"], res["cells"]):
+        assert a["eval"]["0"]["per_seed"] == b["eval"]["0"]["per_seed"]
+        assert a["iterations_run"] == b["iterations_run"]
+        for ha, hb in zip(a["history"], b["history"]):
+            assert [x["cost"] for x in ha] == pytest.approx([x["cost"] for x in hb], rel=1e-4)
+    for key in ("table1_linear_kinematic_lg_1", "table1_linear_opspace_lg_1"):
+        assert (tmp_path / "cells" / key / "log.txt").stat().st_size > 0
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "0 cells in up to 2 worker processes" in again.stdout
+    assert again.stdout.count("done earlier, kept") == 2
+    bad = subprocess.run(cmd[:-4] + ["--workers", "2"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--workers needs --out" in bad.stderr
 
 
 # ------------------------------------------------------------------ the reduced setting on peg (MJX)

@@ -153,6 +153,19 @@ class Settings:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
 
 
+def settings_from_dict(d: dict) -> Settings:
+    """``Settings`` from ``dataclasses.asdict(settings)`` or its JSON (lists become tuples).
+
+    Raises:
+      ValueError: an unknown field, or a value ``Settings`` rejects.
+    """
+    fields = {f.name for f in dataclasses.fields(Settings)}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ValueError(f"unknown Settings fields: {', '.join(unknown)}")
+    return Settings(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
 FULL = Settings()
 """The paper's protocol with our statistics: 5 x 4 cells, 3 seeds, 100 trials, Table II, beyond."""
 
@@ -448,8 +461,79 @@ def planned_cells(settings: Settings) -> list[tuple]:
     return cells
 
 
+def cell_key(cell: tuple) -> str:
+    """``"table:task:method:train_policy:conditions"`` of a ``planned_cells`` tuple (the
+    ``group`` of its records; what ``--cells`` of the command line takes)."""
+    table, task, method, policy, conds = cell[:5]
+    return f"{table}:{task}:{method}:{policy}:{conds}"
+
+
+def select_cells(settings: Settings, only: Sequence[str] | None = None) -> list[tuple]:
+    """``planned_cells(settings)``, restricted to the keys ``only`` (``None``: all).
+
+    Raises:
+      ValueError: a key of ``only`` is not planned by ``settings`` (the message lists the
+        planned keys).
+    """
+    cells = planned_cells(settings)
+    if only is None:
+        return cells
+    keys = [cell_key(c) for c in cells]
+    unknown = [k for k in only if k not in keys]
+    if unknown:
+        raise ValueError(f"cells {', '.join(map(repr, unknown))} are not planned by these settings; "
+                         f"planned: {', '.join(keys)}")
+    return [c for c, k in zip(cells, keys) if k in set(only)]
+
+
+def merge_results(settings: Settings, parts: Sequence[dict], total_s: float | None = None,
+                  workers: int | None = None) -> dict:
+    """One results dict from the results of runs that each made some of ``settings``' cells.
+
+    Used by ``benchmarks/experiments.py --workers N`` (one process per cell). Records keep
+    their own ``machine``, ``wall_s`` and ``cell_wall_s``; cells come in ``planned_cells``
+    order, each taken from the first part that has it. A part made with other settings is an
+    error (its cells would not belong to these tables).
+
+    Args:
+      settings: the settings every part was run with.
+      parts: results dicts (``run_experiments`` / ``load_results``).
+      total_s: wall time of the whole parallel run (kept as ``total_s``).
+      workers: how many ran at once (kept as ``workers``).
+
+    Returns:
+      a results dict like ``run_experiments``'s; cells no part has are simply absent
+      (``results_markdown`` shows them as "not run").
+    """
+    settings_d = json.loads(json.dumps(dataclasses.asdict(settings)))
+    groups: dict[str, list] = {}
+    started = []
+    for i, part in enumerate(parts):
+        if part.get("format") != RESULTS_FORMAT:
+            raise ValueError(f"part {i}: not a vicjax experiments results dict (format {part.get('format')!r})")
+        if part.get("settings") != settings_d:
+            diff = sorted(k for k in settings_d if part.get("settings", {}).get(k) != settings_d[k])
+            raise ValueError(f"part {i} was run with other settings (differ in: {', '.join(diff)})")
+        started.append(part.get("started", ""))
+        mine: dict[str, list] = {}
+        for c in part.get("cells", []):
+            mine.setdefault(c.get("group", cell_id(c)), []).append(c)
+        for g, recs in mine.items():
+            groups.setdefault(g, recs)  # the first part with a cell gives all its records
+    cells = [c for cell in planned_cells(settings) for c in groups.get(cell_key(cell), [])]
+    out = {"format": RESULTS_FORMAT, "settings": settings_d,
+           "machine": parts[0].get("machine") if parts else machine(), "started": min((s for s in started if s), default=datetime.datetime.now(
+               datetime.timezone.utc).isoformat(timespec="seconds")), "cells": cells}
+    if total_s is not None:
+        out["total_s"] = float(total_s)
+    if workers is not None:
+        out["workers"] = int(workers)
+    return out
+
+
 def run_experiments(settings: Settings, progress: Callable[[str], None] | None = print,
-                    previous: dict | None = None, on_cell: Callable[[dict], None] | None = None) -> dict:
+                    previous: dict | None = None, on_cell: Callable[[dict], None] | None = None,
+                    only: Sequence[str] | None = None) -> dict:
     """Run every planned cell (skipping those already in ``previous`` with the same settings).
 
     Args:
@@ -457,6 +541,7 @@ def run_experiments(settings: Settings, progress: Callable[[str], None] | None =
       progress: called with progress lines.
       previous: an earlier results dict (to resume a run cut off by a time limit).
       on_cell: called with the results dict after every cell (write it to disk there).
+      only: run only these cell keys (``cell_key``; ``None``: every planned cell).
 
     Returns:
       ``{"format", "settings", "machine", "started", "cells": [record, ...]}``.
@@ -472,11 +557,11 @@ def run_experiments(settings: Settings, progress: Callable[[str], None] | None =
         results["started"] = previous.get("started", results["started"])
     elif previous:
         say("  (previous results were made with other settings: not reused)")
-    cells = planned_cells(settings)
+    cells = select_cells(settings, only)
     t_all = time.perf_counter()
     say(f"{len(cells)} cells on {results['machine']['device_kind']} ({results['machine']['platform']})")
     for n, (table, task, method, policy, conds, offsets, evals) in enumerate(cells, 1):
-        key = f"{table}:{task}:{method}:{policy}:{conds}"
+        key = cell_key((table, task, method, policy, conds))
         if key in done:
             results["cells"] += done[key]
             say(f"  [{n}/{len(cells)}] {key}: done earlier, kept")
@@ -636,6 +721,6 @@ def results_document(sections: Sequence[tuple[str, dict | None, str]], discussio
 
 
 __all__ = ["FULL", "PAPER_TABLE1", "PAPER_TABLE2", "REDUCED", "Settings", "TABLE1_METHODS", "TABLE1_TASKS",
-           "TABLE2_POLICIES", "cell_id", "convergence", "load_results", "machine", "make_evaluator",
-           "moved_condition", "planned_cells", "pooled", "results_document", "results_markdown", "run_cell",
-           "run_experiments", "train_seeds", "write_results"]
+           "TABLE2_POLICIES", "cell_id", "cell_key", "convergence", "load_results", "machine", "make_evaluator",
+           "merge_results", "moved_condition", "planned_cells", "pooled", "results_document", "results_markdown",
+           "run_cell", "run_experiments", "select_cells", "settings_from_dict", "train_seeds", "write_results"]
