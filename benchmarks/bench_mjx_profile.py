@@ -44,6 +44,11 @@ the shipped scenes are not changed by this script):
   batch 8192 for ``peg``.
 - ``cg``: the CG solver instead of Newton.
 - ``best``: ``mcp`` + ``it3ls4``.
+- ``mcp_it2ls4``, ``mcp_it1ls4``: ``mcp`` with Newton 2 / 4 and 1 / 4. With one
+  iteration MJX runs no solver ``while_loop`` at all (one Newton step from the warm
+  start), so a GPU step has no host round trip for the loop's predicate: the variants
+  say what the loop costs at small batches (the train step's 4 rollouts) and what it
+  does to penetration (min dist column).
 - ``shipped``: the model files as shipped (``mjcf/README.md``: the baseline's solver with
   ``max_contact_points``, i.e. ``mcp``).
 
@@ -100,6 +105,8 @@ VARIANTS = {
     "elliptic": dict(cone="elliptic"),
     "cg": dict(solver="cg"),
     "best": dict(_SOLVER3, max_contact_points="task"),
+    "mcp_it2ls4": dict(iterations=2, ls_iterations=4, max_contact_points="task"),
+    "mcp_it1ls4": dict(iterations=1, ls_iterations=4, max_contact_points="task"),
     "shipped": None,
 }
 
