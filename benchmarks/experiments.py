@@ -140,7 +140,11 @@ def main(argv=None) -> dict | None:
         raise SystemExit(f"experiments.py: {e}")
     previous = None
     if args.out is not None and (args.out / "results.json").exists() and not args.fresh:
-        previous = E.load_results(args.out / "results.json")
+        try:
+            previous = E.load_results(args.out / "results.json")
+        except ValueError as e:  # also json.JSONDecodeError (a truncated or corrupt file)
+            raise SystemExit(f"experiments.py: cannot resume from {args.out / 'results.json'}: {e}. Move it away "
+                             "(or pass --fresh to start over; --fresh ignores every finished cell in it)")
     t0 = time.perf_counter()
 
     def say(line: str) -> None:
@@ -153,13 +157,13 @@ def main(argv=None) -> dict | None:
     if args.workers > 1:
         if args.out is None:
             raise SystemExit("experiments.py: --workers needs --out (the workers' results are merged there)")
-        results = run_parallel(settings, args, previous, say)
-        failed = results.pop("_failed")
+        results, failed = run_parallel(settings, args, previous, say)
     else:
         try:
-            results = E.run_experiments(settings, progress=say, previous=previous, on_cell=save, only=args.cells)
-        except ValueError as e:
+            E.select_cells(settings, args.cells)
+        except ValueError as e:  # an unknown --cells key
             raise SystemExit(f"experiments.py: {e}")
+        results = E.run_experiments(settings, progress=say, previous=previous, on_cell=save, only=args.cells)
         failed = []
     save(results)
     print(E.results_markdown(results))
@@ -175,8 +179,10 @@ def _cell_dir(out: Path, key: str) -> Path:
     return out / "cells" / key.replace(":", "_")
 
 
-def run_parallel(settings, args, previous, say) -> dict:
+def run_parallel(settings, args, previous, say) -> tuple[dict, list[str]]:
     """Run the planned cells (or ``args.cells``) in up to ``args.workers`` processes at once.
+
+    Returns ``(merged results, keys of the cells whose worker failed)``.
 
     Each worker is this script with the same settings (``--settings-json``) and one cell
     (``--cells KEY --out OUT/cells/KEY``), so it resumes on its own too; its log is
@@ -218,38 +224,42 @@ def run_parallel(settings, args, previous, say) -> dict:
     def merged() -> dict:
         return E.merge_results(settings, parts, total_s=earlier_s + time.perf_counter() - t0, workers=args.workers)
 
-    while queue or running:
-        while queue and len(running) < args.workers:
-            key = queue.pop(0)
-            d = _cell_dir(args.out, key)
-            d.mkdir(parents=True, exist_ok=True)
-            log = open(d / "log.txt", "a")
-            cmd = [sys.executable, "-u", str(Path(__file__).resolve()), "--settings-json", str(sfile), "--cells", key,
-                   "--out", str(d)] + (["--fresh"] if args.fresh else [])
-            running[key] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
-                            time.perf_counter())
-            say(f"  started {key}")
-        time.sleep(1.0)
-        for key, (proc, log, t_start) in list(running.items()):
-            if proc.poll() is None:
-                continue
+    try:
+        while queue or running:
+            while queue and len(running) < args.workers:
+                key = queue.pop(0)
+                d = _cell_dir(args.out, key)
+                d.mkdir(parents=True, exist_ok=True)
+                log = open(d / "log.txt", "a")
+                cmd = [sys.executable, "-u", str(Path(__file__).resolve()), "--settings-json", str(sfile), "--cells", key,
+                       "--out", str(d)] + (["--fresh"] if args.fresh else [])
+                running[key] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
+                                time.perf_counter())
+                say(f"  started {key}")
+            time.sleep(1.0)
+            for key, (proc, log, t_start) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                log.close()
+                del running[key]
+                d = _cell_dir(args.out, key)
+                lines = (d / "log.txt").read_text(errors="replace").splitlines()
+                if proc.returncode == 0 and (d / "results.json").exists():
+                    parts.append(E.load_results(d / "results.json"))
+                    summary = [ln.split("->", 1)[1].strip() for ln in lines if "->" in ln]
+                    say(f"  finished {key} in {time.perf_counter() - t_start:.0f} s" +
+                        (f": {summary[-1]}" if summary else ""))
+                    E.write_results(merged(), args.out)
+                else:
+                    failed.append(key)
+                    tail = "\n      ".join(lines[-15:])
+                    say(f"  FAILED {key} (exit {proc.returncode}); last lines of {d / 'log.txt'}:\n      {tail}")
+    finally:  # interrupted (Ctrl-C, a time limit): stop the workers; finished cells are on disk
+        for proc, log, _ in running.values():
+            proc.terminate()
+            proc.wait()
             log.close()
-            del running[key]
-            d = _cell_dir(args.out, key)
-            lines = (d / "log.txt").read_text(errors="replace").splitlines()
-            if proc.returncode == 0 and (d / "results.json").exists():
-                parts.append(E.load_results(d / "results.json"))
-                summary = [ln.split("->", 1)[1].strip() for ln in lines if "->" in ln]
-                say(f"  finished {key} in {time.perf_counter() - t_start:.0f} s" +
-                    (f": {summary[-1]}" if summary else ""))
-                E.write_results(merged(), args.out)
-            else:
-                failed.append(key)
-                tail = "\n      ".join(lines[-15:])
-                say(f"  FAILED {key} (exit {proc.returncode}); last lines of {d / 'log.txt'}:\n      {tail}")
-    res = merged()
-    res["_failed"] = failed
-    return res
+    return merged(), failed
 
 
 if __name__ == "__main__":

@@ -275,6 +275,16 @@ def test_parallel_workers_give_the_in_process_results(linear_results, tmp_path):
     assert again.stdout.count("done earlier, kept") == 2
     bad = subprocess.run(cmd[:-4] + ["--workers", "2"], capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--workers needs --out" in bad.stderr
+    # a worker that fails (here: a corrupt results file in its folder) is reported with its log; the others land
+    out2 = tmp_path / "second"
+    (out2 / "cells" / "table1_linear_kinematic_lg_1").mkdir(parents=True)
+    (out2 / "cells" / "table1_linear_kinematic_lg_1" / "results.json").write_text('{"format": ')
+    p2 = subprocess.run(cmd[:-1] + [str(out2)], capture_output=True, text=True, timeout=600)
+    assert p2.returncode != 0 and "1 cell(s) failed: table1:linear:kinematic:lg:1" in p2.stderr
+    assert "FAILED table1:linear:kinematic:lg:1" in p2.stdout and "cannot resume from" in p2.stdout
+    kept = E.load_results(out2 / "results.json")
+    assert [c["group"] for c in kept["cells"]] == ["table1:linear:opspace:lg:1"]
+    assert kept["cells"][0]["eval"]["0"]["per_seed"] == res["cells"][1]["eval"]["0"]["per_seed"]
 
 
 # ------------------------------------------------------------------ the reduced setting on peg (MJX)
