@@ -521,9 +521,10 @@ def merge_results(settings: Settings, parts: Sequence[dict], total_s: float | No
         for g, recs in mine.items():
             groups.setdefault(g, recs)  # the first part with a cell gives all its records
     cells = [c for cell in planned_cells(settings) for c in groups.get(cell_key(cell), [])]
+    now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     out = {"format": RESULTS_FORMAT, "settings": settings_d,
-           "machine": parts[0].get("machine") if parts else machine(), "started": min((s for s in started if s), default=datetime.datetime.now(
-               datetime.timezone.utc).isoformat(timespec="seconds")), "cells": cells}
+           "machine": parts[0].get("machine") if parts else machine(),
+           "started": min((s for s in started if s), default=now), "cells": cells}
     if total_s is not None:
         out["total_s"] = float(total_s)
     if workers is not None:
