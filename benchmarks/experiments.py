@@ -154,15 +154,15 @@ def main(argv=None) -> dict | None:
         if args.out is not None:
             E.write_results(res, args.out)
 
+    try:
+        cells = E.select_cells(settings, args.cells)
+    except ValueError as e:  # an unknown --cells key
+        raise SystemExit(f"experiments.py: {e}")
     if args.workers > 1:
         if args.out is None:
             raise SystemExit("experiments.py: --workers needs --out (the workers' results are merged there)")
-        results, failed = run_parallel(settings, args, previous, say)
+        results, failed = run_parallel(settings, cells, args, previous, say)
     else:
-        try:
-            E.select_cells(settings, args.cells)
-        except ValueError as e:  # an unknown --cells key
-            raise SystemExit(f"experiments.py: {e}")
         results = E.run_experiments(settings, progress=say, previous=previous, on_cell=save, only=args.cells)
         failed = []
     save(results)
@@ -179,8 +179,8 @@ def _cell_dir(out: Path, key: str) -> Path:
     return out / "cells" / key.replace(":", "_")
 
 
-def run_parallel(settings, args, previous, say) -> tuple[dict, list[str]]:
-    """Run the planned cells (or ``args.cells``) in up to ``args.workers`` processes at once.
+def run_parallel(settings, cells, args, previous, say) -> tuple[dict, list[str]]:
+    """Run ``cells`` (``select_cells`` tuples) in up to ``args.workers`` processes at once.
 
     Returns ``(merged results, keys of the cells whose worker failed)``.
 
@@ -191,33 +191,28 @@ def run_parallel(settings, args, previous, say) -> tuple[dict, list[str]]:
     allocate device memory as they need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false`` unless
     set), so several fit on one card.
     """
-    import dataclasses
     import json
     import os
     import subprocess
 
     from vicjax import experiments as E
 
-    try:
-        cells = E.select_cells(settings, args.cells)
-    except ValueError as e:
-        raise SystemExit(f"experiments.py: {e}")
+    settings_d = E.settings_to_dict(settings)
     done = {c.get("group", E.cell_id(c)) for c in (previous or {}).get("cells", [])} if (
-        previous and previous.get("settings") == json.loads(json.dumps(dataclasses.asdict(settings)))) else set()
+        previous and previous.get("settings") == settings_d) else set()
     parts = [previous] if done else []
-    todo = [E.cell_key(c) for c in cells if E.cell_key(c) not in done]
+    queue = [E.cell_key(c) for c in cells if E.cell_key(c) not in done]
     for k in sorted(done):
         say(f"  {k}: done earlier, kept")
     args.out.mkdir(parents=True, exist_ok=True)
     sfile = args.out / "settings.json"
-    sfile.write_text(json.dumps(dataclasses.asdict(settings), indent=1))
+    sfile.write_text(json.dumps(settings_d, indent=1))
     env = dict(os.environ)
     env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     t0 = time.perf_counter()
-    say(f"{len(todo)} cells in up to {args.workers} worker processes")
+    say(f"{len(queue)} cells in up to {args.workers} worker processes")
     running: dict[str, tuple] = {}
     failed: list[str] = []
-    queue = list(todo)
 
     earlier_s = float(previous.get("total_s", 0.0)) if done else 0.0  # a resumed run's wall time adds up
 

@@ -96,6 +96,7 @@ def test_cell_keys_selection_and_settings_round_trip():
         E.select_cells(E.REDUCED, ["table1:gear:opspace:lg:1"])
     for s in (E.FULL, E.REDUCED, dataclasses.replace(E.FULL, offsets=(0.03,), devices=2)):
         assert E.settings_from_dict(json.loads(json.dumps(dataclasses.asdict(s)))) == s
+        assert E.settings_to_dict(s) == json.loads(json.dumps(dataclasses.asdict(s)))
     with pytest.raises(ValueError, match="unknown Settings fields: colour"):
         E.settings_from_dict({"colour": 1})
     with pytest.raises(ValueError, match="unknown task"):

@@ -153,6 +153,12 @@ class Settings:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
 
 
+def settings_to_dict(settings: Settings) -> dict:
+    """``settings`` as its JSON form (tuples as lists): what a ``results.json`` stores and
+    what resuming and merging compare against; ``settings_from_dict`` inverts it."""
+    return json.loads(json.dumps(dataclasses.asdict(settings)))
+
+
 def settings_from_dict(d: dict) -> Settings:
     """``Settings`` from ``dataclasses.asdict(settings)`` or its JSON (lists become tuples).
 
@@ -505,7 +511,7 @@ def merge_results(settings: Settings, parts: Sequence[dict], total_s: float | No
       a results dict like ``run_experiments``'s; cells no part has are simply absent
       (``results_markdown`` shows them as "not run").
     """
-    settings_d = json.loads(json.dumps(dataclasses.asdict(settings)))
+    settings_d = settings_to_dict(settings)
     groups: dict[str, list] = {}
     started = []
     for i, part in enumerate(parts):
@@ -552,7 +558,7 @@ def run_experiments(settings: Settings, progress: Callable[[str], None] | None =
     results = {"format": RESULTS_FORMAT, "settings": settings_d, "machine": machine(),
                "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "cells": []}
     done: dict[str, list] = {}
-    if previous and previous.get("settings") == json.loads(json.dumps(settings_d)):
+    if previous and previous.get("settings") == settings_to_dict(settings):
         for c in previous.get("cells", []):
             done.setdefault(c.get("group", cell_id(c)), []).append(c)
         results["started"] = previous.get("started", results["started"])
@@ -724,4 +730,5 @@ def results_document(sections: Sequence[tuple[str, dict | None, str]], discussio
 __all__ = ["FULL", "PAPER_TABLE1", "PAPER_TABLE2", "REDUCED", "Settings", "TABLE1_METHODS", "TABLE1_TASKS",
            "TABLE2_POLICIES", "cell_id", "cell_key", "convergence", "load_results", "machine", "make_evaluator",
            "merge_results", "moved_condition", "planned_cells", "pooled", "results_document", "results_markdown",
-           "run_cell", "run_experiments", "select_cells", "settings_from_dict", "train_seeds", "write_results"]
+           "run_cell", "run_experiments", "select_cells", "settings_from_dict", "settings_to_dict", "train_seeds",
+           "write_results"]
