@@ -335,6 +335,9 @@ def test_train_step_compiles_once(mdgps_run):
         for k in ("cost_mean", "kl", "eta", "step_mult", "policy_loss", "success_rate"):
             assert np.isfinite(r[k]), k
         assert r["cost_samples"].shape == (4,)
+        assert r["success_samples"].shape == (4,) and set(np.unique(r["success_samples"])) <= {0.0, 1.0}
+        assert float(np.mean(r["success_samples"])) == pytest.approx(float(r["success_rate"]))
+        assert "final_tip_samples" not in r  # the linear system has no rollout_info
 
 
 def test_mdgps_reaches_lqr_optimum_and_network_matches(mdgps_run):
@@ -382,6 +385,43 @@ def test_vmap_over_seeds_matches_single_runs(mdgps_run):
     assert not np.allclose(np.asarray(batch.local.k[0]), np.asarray(batch.local.k[1]))
     assert m["cost_mean"].shape == (2,) and m["cost_samples"].shape == (2, 4)
     assert np.asarray(batch.iteration).tolist() == [3, 3]
+
+
+class _EnvWithInfo(LinearPointMass):
+    """The linear system plus a ``rollout_info`` like the MuJoCo envs' (tip = final point 0 minus target)."""
+
+    def rollout_info(self, policy_fn, params, key, num_samples, cond, noise_scale=1.0):
+        from vicjax.sim.env import RolloutInfo
+
+        s = self.rollout(policy_fn, params, key, num_samples, cond, noise_scale)
+        idx = np.arange(self.dX)[self.point_index][:3]
+        tip = s.x[:, :, idx] - jnp.asarray(self.target_x, s.x.dtype)[idx]
+        tip = jnp.concatenate([tip, tip[:, -1:]], axis=1)  # [N, T+1, 3]
+        tilt = jnp.linalg.norm(tip, axis=-1) * 100.0
+        return s, RolloutInfo(tip_local=tip, tilt_deg=tilt, min_dist=jnp.zeros(s.x.shape[:2]),
+                              final_qpos=jnp.zeros((num_samples, 7)))
+
+
+def test_per_sample_metrics_follow_rollout_info():
+    """``success_samples`` and, for envs with ``rollout_info``, each sample's final tip and tilt,
+    condition-major ``[M*N]`` like ``cost_samples``; the samples are those of ``rollout``."""
+    env = _EnvWithInfo(T=T, x0_std=0.05)
+    cfg = MDGPSConfig(algorithm="traj_opt", **BASE)
+    conds = jnp.array([[0.3, -0.2, 0.25], [-0.25, 0.3, 0.1]], jnp.float32)
+    init, step = make_train(cfg, env, conditions=conds)
+    state = init(jax.random.key(0))
+    _, m = step(state, jax.random.key(3))
+    _, m_plain = make_train(cfg, ENV, conditions=conds)[1](state, jax.random.key(3))
+    np.testing.assert_array_equal(np.asarray(m["cost_samples"]), np.asarray(m_plain["cost_samples"]))
+    N = cfg.num_samples
+    assert m["final_tip_samples"].shape == (2 * N, 3) and m["final_tilt_samples"].shape == (2 * N,)
+    # recompute condition 1's rollouts as the train step drew them
+    k_roll = jax.random.split(jax.random.key(3))[0]
+    lg1 = jax.tree.map(lambda a: a[1], state.local)
+    s1, info1 = env.rollout_info(lg_policy_fn, lg1, jax.random.split(k_roll, 2)[1], N, conds[1])
+    np.testing.assert_allclose(np.asarray(m["final_tip_samples"][N:]), np.asarray(info1.tip_local[:, -1]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(m["final_tilt_samples"][N:]), np.asarray(info1.tilt_deg[:, -1]), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(m["success_samples"][N:]), np.asarray(s1.success, np.float32))
 
 
 def test_traj_opt_variant_with_two_conditions_reaches_lqr_optimum():

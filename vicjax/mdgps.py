@@ -548,7 +548,11 @@ def make_train(config: MDGPSConfig, env, conditions=None):
       ``step_mult_cond`` ``[M]``, ``cstep_ok`` (all conditions' C-steps found a PD
       controller), ``ref_fallback`` (conditions whose C-step used the previous local
       controller as reference, ``MDGPSConfig.ref_fallback_ratio``), ``policy_loss`` (S-step loss after training; NaN for traj_opt),
-      ``predicted_cost``, ``expected_cost`` (Laplace, means over conditions).
+      ``predicted_cost``, ``expected_cost`` (Laplace, means over conditions),
+      ``success_samples [M*N]`` (1.0 where a sample succeeded, condition-major like
+      ``cost_samples``) and, for the MuJoCo tasks (envs with ``rollout_info``), where each
+      sample ended: ``final_tip_samples [M*N, 3]`` (the part's true tip in the goal frame,
+      m; depth = -z) and ``final_tilt_samples [M*N]`` (degrees).
 
     Raises:
       ValueError: a bad config/env pairing (e.g. ``num_samples * T < batch_size`` is fine,
@@ -614,8 +618,13 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         k_next, k_sgd0, k_sgd1 = jax.random.split(state.key, 3)
 
         # 1. rollouts of the local controllers, per condition
-        samples = jax.vmap(lambda lg, k, c: env.rollout(lg_policy_fn, lg, k, N, c))(
-            state.local, jax.random.split(k_roll, M), state.conditions)
+        roll_keys = jax.random.split(k_roll, M)
+        if hasattr(env, "rollout_info"):  # the same samples, plus where each one ended
+            samples, rinfo = jax.vmap(lambda lg, k, c: env.rollout_info(lg_policy_fn, lg, k, N, c))(
+                state.local, roll_keys, state.conditions)
+        else:
+            samples, rinfo = jax.vmap(lambda lg, k, c: env.rollout(lg_policy_fn, lg, k, N, c))(
+                state.local, roll_keys, state.conditions), None
 
         # 2. cost expansion along the samples
         qcost, cc, costs = jax.vmap(
@@ -703,7 +712,11 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             "policy_loss": loss,
             "expected_cost": jnp.mean(actual),
             "predicted_cost": jnp.mean(predicted),
+            "success_samples": samples.success.reshape(-1).astype(total.dtype),
         }
+        if rinfo is not None:
+            metrics["final_tip_samples"] = rinfo.tip_local[:, :, -1].reshape(M * N, 3)
+            metrics["final_tilt_samples"] = rinfo.tilt_deg[:, :, -1].reshape(M * N)
         return new_state, metrics
 
     return init_fn, jax.jit(step)
