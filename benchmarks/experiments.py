@@ -73,6 +73,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--beyond-conditions", type=int, default=None, help="training conditions of the beyond run")
     p.add_argument("--seed", type=int, default=None, help="first training seed")
     p.add_argument("--devices", type=int, default=None, help="shard the seed axis over this many devices")
+    p.add_argument("--action-weight", type=float, default=None,
+                   help="the cost's action penalty w_u for every cell (default: vicjax.cost.CostConfig's, 1e-3)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing OUT/results.json (default: resume)")
     p.add_argument("--cells", type=_tuple, default=None,
                    help="run only these cells, comma-separated keys table:task:method:policy:conditions "
@@ -100,7 +102,7 @@ def settings_from(args) -> "object":
     base = E.REDUCED if args.reduced else E.FULL
     kw = {}
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
-                 "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices"):
+                 "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v
@@ -199,7 +201,7 @@ def run_parallel(settings, cells, args, previous, say) -> tuple[dict, list[str]]
 
     settings_d = E.settings_to_dict(settings)
     done = {c.get("group", E.cell_id(c)) for c in (previous or {}).get("cells", [])} if (
-        previous and previous.get("settings") == settings_d) else set()
+        previous and E.same_settings(previous.get("settings"), settings)) else set()
     parts = [previous] if done else []
     queue = [E.cell_key(c) for c in cells if E.cell_key(c) not in done]
     for k in sorted(done):

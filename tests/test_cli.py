@@ -62,7 +62,7 @@ def reference_run(tmp_path_factory):
     "main,options",
     [
         (cli.train_main, ["--task", "--method", "--policy", "--iterations", "--rollouts", "--seed", "--seeds",
-                          "--conditions", "--out", "--resume", "--force", "kinematic", "opspace-ft", "nn-ft-first",
+                          "--conditions", "--action-weight", "--out", "--resume", "--force", "kinematic", "opspace-ft", "nn-ft-first",
                           "peg", "gear", "square", "mesh"]),
         (cli.eval_main, ["DIR", "--trials", "--base-offset", "--direction", "--tell-controller", "--policy",
                          "--video", "success_rate", "controller is not told"]),
@@ -91,6 +91,25 @@ def test_unknown_option_and_bad_values(capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
         cli.train_main(["--task", "linear", "--rollouts", "1", "--out", str(tmp_path / "x")])
     assert e.value.code == 1 and "--rollouts must be >= 2" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_action_weight_reaches_the_cost_and_loads_back(tmp_path, capsys):
+    from vicjax import jobs
+    from vicjax.cost import CostConfig
+
+    job = jobs.build_job(task="linear", policy="lg", action_weight=1e-4)
+    assert job.mdgps_config.cost.action_weight == 1e-4
+    assert job.config["resolved"]["mdgps"]["cost"]["action_weight"] == 1e-4
+    assert jobs.job_from_config(job.config).mdgps_config.cost.action_weight == 1e-4
+    default = jobs.build_job(task="linear", policy="lg")
+    assert default.mdgps_config.cost.action_weight == CostConfig().action_weight
+    assert jobs.job_from_config(default.config).mdgps_config == default.mdgps_config
+    with pytest.raises(ValueError, match="--action-weight must be a finite number >= 0"):
+        jobs.build_job(task="linear", action_weight=-1.0)
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--task", "linear", "--action-weight", "nan", "--out", str(tmp_path / "x")])
+    assert e.value.code == 1 and "--action-weight must be a finite number >= 0" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
 

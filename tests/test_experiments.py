@@ -103,6 +103,28 @@ def test_cell_keys_selection_and_settings_round_trip():
         E.settings_from_dict({"tasks": ["pegg"]})
 
 
+def test_action_weight_setting_and_older_results_files():
+    s = dataclasses.replace(E.FULL, action_weight=1e-4)
+    assert E.settings_from_dict(E.settings_to_dict(s)) == s
+    old = E.settings_to_dict(E.FULL)
+    del old["action_weight"]  # a results file written before the field existed
+    assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
+    assert not E.same_settings({"colour": 1}, E.FULL) and not E.same_settings(None, E.FULL)
+    for bad in (-1.0, float("nan"), "1e-4"):
+        with pytest.raises(ValueError, match="action_weight must be a finite number"):
+            dataclasses.replace(E.FULL, action_weight=bad)
+    st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("opspace",), beyond=False, table2=False)
+    part = _fake_results(st, ["table1:peg:opspace:lg:1"], "1")
+    del part["settings"]["action_weight"]
+    assert [c["group"] for c in E.merge_results(st, [part])["cells"]] == ["table1:peg:opspace:lg:1"]
+    with pytest.raises(ValueError, match="other settings.*action_weight"):
+        E.merge_results(dataclasses.replace(st, action_weight=1e-4), [part])
+    md = E.results_markdown({**E.merge_results(dataclasses.replace(st, action_weight=1e-4), []),
+                             "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1, "host_cpus": 2,
+                                         "jax": "x"}})
+    assert "cost action weight 0.0001 (default 1e-3)" in md
+
+
 def _fake_results(settings, groups, tag):
     cells = []
     for g in groups:

@@ -71,6 +71,9 @@ class TrainArgs:
     devices: Optional[int] = None
     """Devices to split the batch over (jax.sharding): the seeds if --seeds > 1, else the conditions. Default:
     as many of jax.devices() as divide that batch (1 device: no sharding); a given count must divide it."""
+    action_weight: Optional[float] = None
+    """The cost's action penalty w_u of 1/2 w_u |u|^2 (the action is a wrench in N and N m, or joint
+    torques). Default: vicjax.cost.CostConfig's, 1e-3."""
     out: Optional[Path] = None
     """Run directory (default: runs/<time>-<task>-<method>-<policy>). Must be empty or absent, unless --resume
     or --force."""
@@ -181,6 +184,7 @@ def train_main(argv: list[str] | None = None) -> None:
         job = jobs.build_job(
             task=args.task, method=args.method, policy=args.policy, iterations=args.iterations,
             rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
+            action_weight=args.action_weight,
         )
         from vicjax import sharding
 

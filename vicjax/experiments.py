@@ -105,6 +105,8 @@ class Settings:
       beyond_offsets: its evaluation offsets (m).
       seed: first training seed; eval_seed: seed of the evaluation trials.
       devices: shard the seed axis over this many devices (``None``: no sharding).
+      action_weight: the cost's action penalty ``w_u`` for every cell (``None``: the
+        ``vicjax.cost.CostConfig`` default, 1e-3; ``vicjax-train --action-weight``).
     """
 
     tasks: tuple[str, ...] = TABLE1_TASKS
@@ -127,6 +129,7 @@ class Settings:
     seed: int = 0
     eval_seed: int = 1000
     devices: int | None = None
+    action_weight: float | None = None
 
     def __post_init__(self):
         from vicjax import jobs
@@ -151,6 +154,9 @@ class Settings:
             raise ValueError(f"table2_tell_controller must be True or False, got {self.table2_tell_controller!r}")
         if self.beyond_conditions < 2:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
+        if self.action_weight is not None and not (isinstance(self.action_weight, (int, float))
+                                                   and np.isfinite(self.action_weight) and self.action_weight >= 0):
+            raise ValueError(f"action_weight must be a finite number >= 0 or None, got {self.action_weight!r}")
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -170,6 +176,17 @@ def settings_from_dict(d: dict) -> Settings:
     if unknown:
         raise ValueError(f"unknown Settings fields: {', '.join(unknown)}")
     return Settings(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def same_settings(d: dict | None, settings: Settings) -> bool:
+    """Whether a results file's ``settings`` dict ``d`` means ``settings`` (fields added since
+    the file was written take their defaults, so older files still resume and merge)."""
+    if not isinstance(d, dict):
+        return False
+    try:
+        return settings_to_dict(settings_from_dict(d)) == settings_to_dict(settings)
+    except (TypeError, ValueError):
+        return False
 
 
 FULL = Settings()
@@ -415,7 +432,8 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
 
     say = progress or (lambda s: None)
     job = jobs.build_job(task=task, method=method, policy=policy, iterations=settings.iterations,
-                         rollouts=settings.rollouts, seed=settings.seed, seeds=settings.seeds, conditions=conditions)
+                         rollouts=settings.rollouts, seed=settings.seed, seeds=settings.seeds, conditions=conditions,
+                         action_weight=settings.action_weight)
     say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
@@ -517,7 +535,7 @@ def merge_results(settings: Settings, parts: Sequence[dict], total_s: float | No
     for i, part in enumerate(parts):
         if part.get("format") != RESULTS_FORMAT:
             raise ValueError(f"part {i}: not a vicjax experiments results dict (format {part.get('format')!r})")
-        if part.get("settings") != settings_d:
+        if not same_settings(part.get("settings"), settings):
             diff = sorted(k for k in settings_d if part.get("settings", {}).get(k) != settings_d[k])
             raise ValueError(f"part {i} was run with other settings (differ in: {', '.join(diff)})")
         started.append(part.get("started", ""))
@@ -558,7 +576,7 @@ def run_experiments(settings: Settings, progress: Callable[[str], None] | None =
     results = {"format": RESULTS_FORMAT, "settings": settings_d, "machine": machine(),
                "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "cells": []}
     done: dict[str, list] = {}
-    if previous and previous.get("settings") == settings_to_dict(settings):
+    if previous and same_settings(previous.get("settings"), settings):
         for c in previous.get("cells", []):
             done.setdefault(c.get("group", cell_id(c)), []).append(c)
         results["started"] = previous.get("started", results["started"])
@@ -620,7 +638,9 @@ def results_markdown(results: dict, title: str | None = None) -> str:
                  else "the run did not finish (cells written so far)."),
               f"Settings: {st['seeds']} seeds x {st['trials']} mean-action trials per cell, <= {st['iterations']} "
               f"iterations x {st['rollouts']} rollouts; convergence = 100% sample success and < "
-              f"{100 * st['rel_cost_tol']:g}% cost change over {st['window']} iterations. Rates are pooled over "
+              f"{100 * st['rel_cost_tol']:g}% cost change over {st['window']} iterations"
+              + (f"; cost action weight {st['action_weight']:g} (default 1e-3)" if st.get("action_weight") is not None
+                 else "") + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
     tasks = list(TABLE1_TASKS) + [t for t in st["tasks"] if t not in TABLE1_TASKS]
     lines += ["**Table I** (success rate [95% CI] (successes/trials); paper: real robot, 5 trials)", "",
@@ -730,5 +750,5 @@ def results_document(sections: Sequence[tuple[str, dict | None, str]], discussio
 __all__ = ["FULL", "PAPER_TABLE1", "PAPER_TABLE2", "REDUCED", "Settings", "TABLE1_METHODS", "TABLE1_TASKS",
            "TABLE2_POLICIES", "cell_id", "cell_key", "convergence", "load_results", "machine", "make_evaluator",
            "merge_results", "moved_condition", "planned_cells", "pooled", "results_document", "results_markdown",
-           "run_cell", "run_experiments", "select_cells", "settings_from_dict", "settings_to_dict", "train_seeds",
-           "write_results"]
+           "run_cell", "run_experiments", "same_settings", "select_cells", "settings_from_dict", "settings_to_dict",
+           "train_seeds", "write_results"]

@@ -85,7 +85,10 @@ def _action_labels(env, method: str, task: str) -> list[str]:
     return [f"q{i} ref [rad]" for i in range(env.dU)]
 
 
-def _validate(task, method, policy, iterations, rollouts, seeds, conditions):
+def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None):
+    if action_weight is not None and not (isinstance(action_weight, (int, float)) and math.isfinite(action_weight)
+                                          and action_weight >= 0):
+        raise ValueError(f"--action-weight must be a finite number >= 0, got {action_weight!r}")
     if task not in TASKS:
         raise ValueError(f"--task must be one of {', '.join(TASKS)}, got {task!r}")
     if method not in METHODS:
@@ -142,7 +145,8 @@ def _offset_condition(env, task: str, offset) -> Any:
     return env.make_condition(plate_offset=offset)
 
 
-def _mdgps_config(task: str, policy: str, rollouts: int):
+def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | None = None):
+    from vicjax.cost import CostConfig
     from vicjax.mdgps import MDGPSConfig
     from vicjax.policy import PolicyConfig
 
@@ -151,6 +155,8 @@ def _mdgps_config(task: str, policy: str, rollouts: int):
         kw = dict(sgd_steps=200, em_iters=20, max_clusters=4)
     elif policy != "lg":  # MJX tasks: the S-step also replays the previous 9 iterations' data (MDGPSConfig.sstep_replay)
         kw = dict(sstep_replay=10)
+    if action_weight is not None:
+        kw["cost"] = dataclasses.replace(CostConfig(), action_weight=float(action_weight))
     return MDGPSConfig(
         algorithm="traj_opt" if policy == "lg" else "mdgps",
         num_samples=rollouts,
@@ -341,13 +347,18 @@ def _kinematic_plan(env, task: str, conds, M: int):
 
 
 def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", iterations: int = 10,
-              rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1) -> Job:
+              rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1,
+              action_weight: float | None = None) -> Job:
     """The job for these command-line choices (see ``vicjax-train --help``).
+
+    ``action_weight``: the cost's action penalty ``w_u`` (``vicjax.cost.CostConfig``;
+    ``None``: its default, 1e-3). Recorded in ``config["resolved"]["mdgps"]["cost"]``, which
+    is where ``job_from_config`` reads it back (so runs saved before the option load as before).
 
     Raises:
       ValueError: an unknown or unsupported choice, naming the option.
     """
-    _validate(task, method, policy, iterations, rollouts, seeds, conditions)
+    _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight)
     env = _make_env(task, method)
     conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
     from vicjax.run import to_jsonable
@@ -366,7 +377,7 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
         return Job(to_jsonable(config), env, init, None, None, _action_labels(env, method, task))
     from vicjax.mdgps import make_train
 
-    mcfg = _mdgps_config(task, policy, rollouts)
+    mcfg = _mdgps_config(task, policy, rollouts, action_weight)
     init, step = make_train(mcfg, env, conds)
     config = {**choices, "resolved": {"env": _env_record(env), "mdgps": mcfg, "condition_offsets": _offsets(conditions)}}
     return Job(to_jsonable(config), env, init, step, mcfg, _action_labels(env, method, task))
@@ -390,6 +401,10 @@ def job_from_config(config: dict) -> Job:
     choices = {k: config[k] for k in CHOICES}
     if config["method"] == "kinematic":
         choices["iterations"] = 10  # resolved to 0 and policy lg either way
+    else:
+        cost = ((config.get("resolved") or {}).get("mdgps") or {}).get("cost") or {}
+        if "action_weight" in cost:
+            choices["action_weight"] = cost["action_weight"]
     job = build_job(**choices)
     diff = config_diff(config.get("resolved", {}), job.config["resolved"])
     if diff:
