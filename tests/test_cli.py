@@ -15,10 +15,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vicjax import cli
 from vicjax import run as R
+
+ROOT = Path(__file__).resolve().parents[1]
 
 JOB = ["--task", "linear", "--policy", "lg", "--iterations", "6", "--seed", "3", "--no-progress", "--no-plots"]
 
@@ -272,3 +275,47 @@ def test_render_writes_mp4_or_says_why(reference_run, tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     data = out.read_bytes()
     assert data[4:8] == b"ftyp" and len(data) > 2000
+
+
+def test_cost_breakdown_tool_on_a_run(reference_run, tmp_path, capsys):
+    """benchmarks/cost_breakdown.py: the split adds up to the env's own trajectory cost, the
+    action part is 1/2 w_u |u|^2 of the same rollouts, and bad requests say what exists."""
+    import importlib.util
+
+    import jax
+
+    from vicjax import jobs
+    from vicjax.cost import make_step_cost, trajectory_costs
+    from vicjax.mdgps import lg_policy_fn
+
+    spec = importlib.util.spec_from_file_location("cost_breakdown", ROOT / "benchmarks" / "cost_breakdown.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    out = tmp_path / "costs.json"
+    rows = tool.main([str(reference_run), "--steps", "6", "--samples", "3", "--noise", "0", "--seed", "5",
+                      "--out", str(out)])
+    assert [(r["checkpoint"], r["condition"], r["noise"]) for r in rows] == [(6, 0, 0.0)]
+    r = rows[0]
+    assert json.loads(out.read_text())["rows"][0]["total"] == r["total"]
+    assert r["depth_mm"] is None  # the linear system has no rollout_info
+    # independent: the same rollouts through the env and vicjax.cost's step cost
+    config = R.RunDir(reference_run).read_config()
+    job = jobs.job_from_config(config)
+    ck = R.Checkpointer(R.RunDir(reference_run).checkpoint_path)
+    state, _ = ck.restore(jax.eval_shape(job.init, jax.random.key(0)), 6)
+    ck.close()
+    env, cfg = job.env, job.mdgps_config
+    lg = jax.tree.map(lambda a: a[0], state.local)
+    cond = jax.tree.map(lambda a: a[0], state.conditions)
+    s = env.rollout(lg_policy_fn, lg, jax.random.key(5), 3, cond, noise_scale=0.0)
+    c = np.asarray(trajectory_costs(make_step_cost(cfg.cost, env.target_x, env.point_index, env.T), s.x, s.u), np.float64)
+    split = np.asarray(r["running_point"]) + np.asarray(r["final_point"]) + np.asarray(r["action"])
+    np.testing.assert_allclose(np.asarray(r["total"]), c.sum(1), rtol=1e-5)
+    np.testing.assert_allclose(split, c.sum(1), rtol=1e-5)
+    act = 0.5 * cfg.cost.action_weight * np.sum(np.asarray(s.u, np.float64) ** 2, axis=(1, 2))
+    np.testing.assert_allclose(np.asarray(r["action"]), act, rtol=1e-4)
+    assert r["success"] == np.asarray(s.success).tolist()
+    for argv, msg in ((["--steps", "1"], r"no checkpoint \[1\].*on disk: \[4, 5, 6\]"),
+                      (["--conditions", "2"], "conditions 0..0")):
+        with pytest.raises(SystemExit, match=msg):
+            tool.main([str(reference_run), *argv])
