@@ -110,7 +110,7 @@ def test_action_weight_setting_and_older_results_files():
     del old["action_weight"]  # a results file written before the field existed
     assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
     assert not E.same_settings({"colour": 1}, E.FULL) and not E.same_settings(None, E.FULL)
-    for bad in (-1.0, float("nan"), "1e-4"):
+    for bad in (-1.0, float("nan"), "1e-4", True):
         with pytest.raises(ValueError, match="action_weight must be a finite number"):
             dataclasses.replace(E.FULL, action_weight=bad)
     st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("opspace",), beyond=False, table2=False)

@@ -14,6 +14,9 @@ six; one rollout each, own keys), shared by the tests through a module fixture:
    (goal error, grasp offset, joint offsets, F/T noise and, for ``square`` / ``mesh``, the
    work piece's start angle, unknown to the strategy: its yaw sweep searches it).
 
+CI (``-m "not slow"``) runs the ``gear`` program only (~110 s of compile + run on a 2-core
+CPU; ``square`` and ``mesh`` take ~130 s each): their models are checked and stepped once in
+CI, their feasibility rollouts run with ``pytest -m slow tests/test_gearset.py``.
 The kinematics-only way-point baseline is checked on the host (IK reaches every way-point);
 its MJX rollouts are behind ``slow``.
 """
@@ -61,11 +64,12 @@ def test_loads_in_mujoco_and_mjx(name):
     for a, b in zip(m.pair_geom1, m.pair_geom2):
         types = {int(m.geom_type[a]), int(m.geom_type[b])}
         assert types <= {int(box), int(cap)}, (m.geom(a).name, m.geom(b).name)
-    # MJX runs a step of it
-    from mujoco import mjx
+    # MJX runs a step of it (``gear``: its rollouts in the ``cases`` fixture, in CI too, step it)
+    if name != "gear":
+        from mujoco import mjx
 
-    d = jax.jit(mjx.step)(task.model, mjx.make_data(task.model))
-    assert np.all(np.isfinite(np.asarray(d.qpos)))
+        d = jax.jit(mjx.step)(task.model, mjx.make_data(task.model))
+        assert np.all(np.isfinite(np.asarray(d.qpos)))
 
 
 def _apothem(m, prefix):
@@ -208,7 +212,10 @@ _MISS = {"gear": dict(search=False, offset=(0.0, 0.0025)), "square": dict(search
 N_RANDOMISED = {"square": 4, "mesh": 4}
 
 
-@pytest.fixture(scope="module", params=GEARSET)
+# CI runs the ``gear`` feasibility rollouts; ``square`` and ``mesh`` (~130 s of MJX compile +
+# run each on a 2-core CPU) are behind ``slow`` (their models still load and step in CI,
+# ``test_loads_in_mujoco_and_mjx``; ``pytest -m slow tests/test_gearset.py`` runs them)
+@pytest.fixture(scope="module", params=["gear"] + [pytest.param(n, marks=pytest.mark.slow) for n in ("square", "mesh")])
 def cases(request):
     name = request.param
     env = make_env(name, control="opspace", state="plain", T=100)

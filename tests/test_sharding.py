@@ -184,14 +184,16 @@ def test_mesh_for_batch_one_device():
 
 @pytest.fixture(scope="module")
 def train_check():
-    return _run_check("--parts=seeds,train_lg")
+    return _run_check("--parts=train_lg")
 
 
+@pytest.mark.slow  # CI checks shard_seeds on the toy step (test_train_wrappers_on_a_toy_train_step)
 @needs_lapack_pool
-def test_seeds_vmapped_and_sharded_equal(train_check):
-    assert train_check["seeds_local_K_shape"][0] == 1  # S = 4 seeds over 4 devices
-    _assert_close(train_check["seeds_metrics"], 1e-6, "seed metrics")
-    _assert_close(train_check["seeds_state"], 1e-6, "seed state")
+def test_seeds_vmapped_and_sharded_equal():
+    res = _run_check("--parts=seeds")
+    assert res["seeds_local_K_shape"][0] == 1  # S = 4 seeds over 4 devices
+    _assert_close(res["seeds_metrics"], 1e-6, "seed metrics")
+    _assert_close(res["seeds_state"], 1e-6, "seed state")
 
 
 @needs_lapack_pool

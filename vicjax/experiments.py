@@ -154,9 +154,7 @@ class Settings:
             raise ValueError(f"table2_tell_controller must be True or False, got {self.table2_tell_controller!r}")
         if self.beyond_conditions < 2:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
-        if self.action_weight is not None and not (isinstance(self.action_weight, (int, float))
-                                                   and np.isfinite(self.action_weight) and self.action_weight >= 0):
-            raise ValueError(f"action_weight must be a finite number >= 0 or None, got {self.action_weight!r}")
+        jobs.check_action_weight(self.action_weight, "action_weight")
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -572,7 +570,7 @@ def run_experiments(settings: Settings, progress: Callable[[str], None] | None =
       ``{"format", "settings", "machine", "started", "cells": [record, ...]}``.
     """
     say = progress or (lambda s: None)
-    settings_d = dataclasses.asdict(settings)
+    settings_d = settings_to_dict(settings)
     results = {"format": RESULTS_FORMAT, "settings": settings_d, "machine": machine(),
                "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "cells": []}
     done: dict[str, list] = {}
@@ -626,8 +624,15 @@ def _find(results: dict, table: str, task: str, method: str, policy: str | None 
     return None
 
 
+def _sci(v: float) -> str:
+    """``1e-3`` style (one significant digit as written in the docs), e.g. ``_sci(0.001) == '1e-3'``."""
+    m, e = f"{v:.0e}".split("e")
+    return f"{m}e{int(e)}"
+
+
 def results_markdown(results: dict, title: str | None = None) -> str:
     """Markdown tables of one results dict (Table I, Table II, beyond), paper numbers side by side."""
+    from vicjax.cost import CostConfig
     st, mach = results["settings"], results["machine"]
     lines = []
     if title:
@@ -639,7 +644,7 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               f"Settings: {st['seeds']} seeds x {st['trials']} mean-action trials per cell, <= {st['iterations']} "
               f"iterations x {st['rollouts']} rollouts; convergence = 100% sample success and < "
               f"{100 * st['rel_cost_tol']:g}% cost change over {st['window']} iterations"
-              + (f"; cost action weight {st['action_weight']:g} (default 1e-3)" if st.get("action_weight") is not None
+              + (f"; cost action weight {st['action_weight']:g} (default {_sci(CostConfig().action_weight)})" if st.get("action_weight") is not None
                  else "") + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
     tasks = list(TABLE1_TASKS) + [t for t in st["tasks"] if t not in TABLE1_TASKS]

@@ -85,10 +85,16 @@ def _action_labels(env, method: str, task: str) -> list[str]:
     return [f"q{i} ref [rad]" for i in range(env.dU)]
 
 
+def check_action_weight(action_weight, name: str = "--action-weight") -> None:
+    """Raise ``ValueError`` (naming ``name``) unless ``action_weight`` is ``None`` or a finite
+    number >= 0 (the cost's action penalty ``w_u``, ``vicjax.cost.CostConfig``)."""
+    if action_weight is not None and not (isinstance(action_weight, (int, float)) and not isinstance(action_weight, bool)
+                                          and math.isfinite(action_weight) and action_weight >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {action_weight!r}")
+
+
 def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None):
-    if action_weight is not None and not (isinstance(action_weight, (int, float)) and math.isfinite(action_weight)
-                                          and action_weight >= 0):
-        raise ValueError(f"--action-weight must be a finite number >= 0, got {action_weight!r}")
+    check_action_weight(action_weight)
     if task not in TASKS:
         raise ValueError(f"--task must be one of {', '.join(TASKS)}, got {task!r}")
     if method not in METHODS:
