@@ -15,7 +15,7 @@ One cell only (keys ``table:task:method:policy:conditions``)::
 
     python benchmarks/experiments.py --out runs/one --cells table1:gear:opspace:lg:1
 
-Reduced CPU/CI setting (task peg, kinematics only vs ours, 2 seeds, 8 trials, 3 iterations)::
+Reduced CPU/CI-sized setting (task peg, kinematics only vs ours, 2 seeds, 16 trials, 3 iterations, action weight 1e-4)::
 
     python benchmarks/experiments.py --reduced --out runs/experiments-reduced
 
@@ -54,7 +54,7 @@ def parse(argv=None) -> argparse.Namespace:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, default=None, help="output folder (results.json, results.md)")
     p.add_argument("--reduced", action="store_true",
-                   help="the CI setting: task peg, kinematic vs opspace, 2 seeds, 8 trials, 3 iterations, no Table II")
+                   help="the CI-sized setting: task peg, kinematic vs opspace, 2 seeds x 16 trials, 3 iterations, action weight 1e-4, no Table II")
     p.add_argument("--tasks", type=_tuple, default=None, help="comma-separated tasks (default: all four)")
     p.add_argument("--methods", type=_tuple, default=None, help="comma-separated Table I methods (default: all five)")
     p.add_argument("--table1-policy", default=None, help="controller of the Table I rows: lg (iLQG, the paper's) or nn")

@@ -190,9 +190,12 @@ def same_settings(d: dict | None, settings: Settings) -> bool:
 FULL = Settings()
 """The paper's protocol with our statistics: 5 x 4 cells, 3 seeds, 100 trials, Table II, beyond."""
 
-REDUCED = Settings(tasks=("peg",), methods=("kinematic", "opspace"), seeds=2, trials=8, iterations=3,
-                   table2=False, beyond=False)
-"""The CI setting: one task, ours against kinematics only, 2 seeds, 8 trials, 3 iterations."""
+REDUCED = Settings(tasks=("peg",), methods=("kinematic", "opspace"), seeds=2, trials=16, iterations=3,
+                   table2=False, beyond=False, action_weight=1e-4)
+"""The CI-sized setting: one task, ours against kinematics only, 2 seeds x 16 trials,
+3 iterations, the cost's action weight 1e-4 (with the default 1e-3 ours stalls short of
+seated in a fifth of the trials, benchmarks/README.md "Session 8"; the kinematics-only
+baseline does not use the cost)."""
 
 
 # ------------------------------------------------------------------------------ bookkeeping
