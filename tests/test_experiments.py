@@ -217,8 +217,10 @@ def test_evaluator_tells_the_controller_only_when_asked():
 
 # ------------------------------------------------------------------ the runner end to end (linear test system)
 
+# the linear runs keep the cost's default action weight (REDUCED's 1e-4 is for peg), written out so that
+# the --reduced command line below can name it
 LINEAR = dataclasses.replace(E.REDUCED, tasks=("linear",), methods=("kinematic", "opspace"), seeds=2, trials=5,
-                             iterations=2, action_weight=None)
+                             iterations=2, action_weight=1e-3)
 
 
 @pytest.fixture(scope="module")
@@ -278,7 +280,8 @@ def test_parallel_workers_give_the_in_process_results(linear_results, tmp_path):
     res, _ = linear_results
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "experiments.py"
     cmd = [sys.executable, str(script), "--reduced", "--tasks", "linear", "--trials", str(LINEAR.trials),
-           "--iterations", str(LINEAR.iterations), "--workers", "2", "--out", str(tmp_path)]
+           "--iterations", str(LINEAR.iterations), "--action-weight", str(LINEAR.action_weight), "--workers", "2",
+           "--out", str(tmp_path)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "2 cells in up to 2 worker processes" in p.stdout and p.stdout.count("finished table1:linear:") == 2
