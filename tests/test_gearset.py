@@ -212,9 +212,7 @@ _MISS = {"gear": dict(search=False, offset=(0.0, 0.0025)), "square": dict(search
 N_RANDOMISED = {"square": 4, "mesh": 4}
 
 
-# CI runs the ``gear`` feasibility rollouts; ``square`` and ``mesh`` (~130 s of MJX compile +
-# run each on a 2-core CPU) are behind ``slow`` (their models still load and step in CI,
-# ``test_loads_in_mujoco_and_mjx``; ``pytest -m slow tests/test_gearset.py`` runs them)
+# ``square`` / ``mesh`` behind ``slow``: see the module docstring
 @pytest.fixture(scope="module", params=["gear"] + [pytest.param(n, marks=pytest.mark.slow) for n in ("square", "mesh")])
 def cases(request):
     name = request.param
