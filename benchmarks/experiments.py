@@ -75,6 +75,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--devices", type=int, default=None, help="shard the seed axis over this many devices")
     p.add_argument("--action-weight", type=float, default=None,
                    help="the cost's action penalty w_u for every cell (default: vicjax.cost.CostConfig's, 1e-3)")
+    p.add_argument("--action-ref", choices=("zero", "init"), default=None,
+                   help="what the action penalty is measured from for every cell: zero, or init (the initial "
+                        "controller's constant action, the contact preload) (default: vicjax.cost.CostConfig's, zero)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing OUT/results.json (default: resume)")
     p.add_argument("--cells", type=_tuple, default=None,
                    help="run only these cells, comma-separated keys table:task:method:policy:conditions "
@@ -102,7 +105,8 @@ def settings_from(args) -> "object":
     base = E.REDUCED if args.reduced else E.FULL
     kw = {}
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
-                 "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight"):
+                 "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight",
+                 "action_ref"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v

@@ -113,6 +113,16 @@ def test_action_weight_reaches_the_cost_and_loads_back(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli.train_main(["--task", "linear", "--action-weight", "nan", "--out", str(tmp_path / "x")])
     assert e.value.code == 1 and "--action-weight must be a finite number >= 0" in capsys.readouterr().err
+    # what the penalty is measured from: recorded, read back, validated
+    pre = jobs.build_job(task="linear", policy="lg", action_ref="init")
+    assert pre.mdgps_config.cost.action_ref == "init" and pre.config["resolved"]["mdgps"]["cost"]["action_ref"] == "init"
+    assert jobs.job_from_config(pre.config).mdgps_config == pre.mdgps_config
+    assert default.mdgps_config.cost.action_ref == CostConfig().action_ref == "zero"
+    with pytest.raises(ValueError, match="--action-ref must be one of zero, init"):
+        jobs.build_job(task="linear", action_ref="preload")
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--task", "linear", "--action-ref", "preload", "--out", str(tmp_path / "y")])
+    assert e.value.code == 2 and "preload" in capsys.readouterr().err  # tyro refuses the choice
     assert not (tmp_path / "x").exists()
 
 
@@ -312,6 +322,7 @@ def test_cost_breakdown_tool_on_a_run(reference_run, tmp_path, capsys):
     split = np.asarray(r["running_point"]) + np.asarray(r["final_point"]) + np.asarray(r["action"])
     np.testing.assert_allclose(np.asarray(r["total"]), c.sum(1), rtol=1e-5)
     np.testing.assert_allclose(split, c.sum(1), rtol=1e-5)
+    assert cfg.cost.action_ref == "zero"  # the penalty is measured from zero: |u|^2
     act = 0.5 * cfg.cost.action_weight * np.sum(np.asarray(s.u, np.float64) ** 2, axis=(1, 2))
     np.testing.assert_allclose(np.asarray(r["action"]), act, rtol=1e-4)
     assert r["success"] == np.asarray(s.success).tolist()

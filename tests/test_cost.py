@@ -19,8 +19,9 @@ CFG = CostConfig(
 )
 
 
-def _ref_cost(cfg, x, u, t, target, idx):
+def _ref_cost(cfg, x, u, t, target, idx, u_ref=None):
     """Float64 step cost, value / gradient / Hessian over y = [x; u] from the closed form."""
+    du = u if u_ref is None else u - u_ref
     wp = np.asarray(cfg.point_weights)
     z = wp * (x[idx] - target[idx])
     val, g_p, H_p = 0.0, np.zeros(9), np.zeros((9, 9))
@@ -30,12 +31,12 @@ def _ref_cost(cfg, x, u, t, target, idx):
         val += r * (0.5 * term.l2 * z @ z + term.l1 * s)
         g_p += r * (term.l2 * wp * z + term.l1 * wp * z / s)
         H_p += r * (term.l2 * np.diag(wp**2) + term.l1 * np.diag(wp) @ (np.eye(9) / s - np.outer(z, z) / s**3) @ np.diag(wp))
-    val += 0.5 * cfg.action_weight * u @ u
+    val += 0.5 * cfg.action_weight * du @ du
     g = np.zeros(dX + dU)
     H = np.zeros((dX + dU, dX + dU))
     g[idx] = g_p
     H[np.ix_(idx, idx)] = H_p
-    g[dX:] = cfg.action_weight * u
+    g[dX:] = cfg.action_weight * du
     H[dX:, dX:] = cfg.action_weight * np.eye(dU)
     return val, g, H
 
@@ -49,13 +50,15 @@ def test_ramps():
         ramp_multiplier("cubic", 4)
 
 
-def test_step_cost_and_expansion_match_closed_form(x64):
+@pytest.mark.parametrize("with_ref", [False, True], ids=["u_ref zero", "u_ref given"])
+def test_step_cost_and_expansion_match_closed_form(x64, with_ref):
     rng = np.random.default_rng(0)
     N = 5
     x = rng.normal(size=(N, T, dX)) * 0.3
     u = rng.normal(size=(N, T, dU))
     target = rng.normal(size=dX) * 0.1
-    step_cost = make_step_cost(CFG, target, IDX, T)
+    u_ref = rng.normal(size=dU) * 3.0 if with_ref else None
+    step_cost = make_step_cost(CFG, target, IDX, T, u_ref)
     costs = np.asarray(jax.jit(lambda x, u: trajectory_costs(step_cost, x, u))(x, u))
     qc, cc, ls = jax.jit(lambda x, u: quadratic_expansion(step_cost, x, u))(x, u)
     Cm_ref = np.zeros((T, dX + dU, dX + dU))
@@ -63,7 +66,7 @@ def test_step_cost_and_expansion_match_closed_form(x64):
     cc_ref = np.zeros(T)
     for t in range(T):
         for n in range(N):
-            val, g, H = _ref_cost(CFG, x[n, t], u[n, t], t, target, IDX)
+            val, g, H = _ref_cost(CFG, x[n, t], u[n, t], t, target, IDX, u_ref)
             y = np.concatenate([x[n, t], u[n, t]])
             assert abs(costs[n, t] - val) <= 1e-12 * max(1.0, abs(val))
             assert abs(float(ls[n, t]) - val) <= 1e-12 * max(1.0, abs(val))
@@ -120,6 +123,11 @@ def test_bad_input():
         PointCostTerm(ramp="cubic")
     with pytest.raises(ValueError, match="point_weights"):
         CostConfig(point_weights=(1.0, 2.0))
+    with pytest.raises(ValueError, match="action_ref"):
+        CostConfig(action_ref="preload")
+    bad_ref = make_step_cost(CostConfig(), np.zeros(dX), IDX, T, u_ref=np.zeros(dU + 1))
+    with pytest.raises(ValueError, match="u_ref"):
+        bad_ref(np.zeros(dX), np.zeros(dU), 0)
     step_cost = make_step_cost(CostConfig(), np.zeros(dX), IDX, T)
     with pytest.raises(ValueError, match="u:"):
         quadratic_expansion(step_cost, np.zeros((2, T, dX)), np.zeros((3, T, dU)))

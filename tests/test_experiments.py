@@ -123,6 +123,21 @@ def test_action_weight_setting_and_older_results_files():
                              "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1, "host_cpus": 2,
                                          "jax": "x"}})
     assert "cost action weight 0.0001 (default 1e-3)" in md
+    assert "action penalty measured from" not in md
+
+
+def test_action_ref_setting():
+    s = dataclasses.replace(E.FULL, action_ref="init")
+    assert E.settings_from_dict(E.settings_to_dict(s)) == s
+    old = E.settings_to_dict(E.FULL)
+    del old["action_ref"]  # a results file written before the field existed
+    assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
+    with pytest.raises(ValueError, match="action_ref must be one of zero, init"):
+        dataclasses.replace(E.FULL, action_ref="preload")
+    st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("opspace",), beyond=False, table2=False, action_ref="init")
+    md = E.results_markdown({**E.merge_results(st, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
+                                                                   "host_cpus": 2, "jax": "x"}})
+    assert "action penalty measured from the initial controller's action (preload) (default zero)" in md
 
 
 def _fake_results(settings, groups, tag):

@@ -17,6 +17,7 @@ from vicjax.cost import CostConfig, PointCostTerm, make_step_cost, quadratic_exp
 from vicjax.envs import LinearPointMass
 from vicjax.mdgps import (
     MDGPSConfig,
+    action_refs,
     c_step,
     init_local_controller,
     lg_policy_fn,
@@ -123,6 +124,26 @@ def test_initial_local_controller_is_pd_about_the_start():
     np.testing.assert_allclose(np.asarray(lg.inv_cov[3]), np.diag(1 / var), rtol=1e-5)
     with pytest.raises(ValueError, match="action_std"):
         init_local_controller(Bare(), None, 5, init_var=0.5, action_std=(0.1, 0.2, 0.3))
+
+
+def test_action_refs_follow_the_initial_controllers_constant_action():
+    @dataclasses.dataclass(frozen=True)
+    class Pushed:  # an environment whose initial controller pushes with a per-condition action
+        dU: int = 2
+
+        def init_controller(self, cond):
+            return jnp.zeros((2, 4)), jnp.stack([cond, -2.0 * cond])
+
+    conds = jnp.array([1.0, 3.0])
+    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(action_ref="init"), Pushed(), conds, 2)),
+                                  [[1.0, -2.0], [3.0, -6.0]])
+    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(), Pushed(), conds, 2)), np.zeros((2, 2)))
+
+    @dataclasses.dataclass(frozen=True)
+    class Bare:  # no initial controller: nothing to measure from but zero
+        dU: int = 3
+
+    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(action_ref="init"), Bare(), conds, 2)), np.zeros((2, 3)))
 
 
 def test_iteration0_policy_fit():

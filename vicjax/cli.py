@@ -74,6 +74,10 @@ class TrainArgs:
     action_weight: Optional[float] = None
     """The cost's action penalty w_u of 1/2 w_u |u|^2 (the action is a wrench in N and N m, or joint
     torques). Default: vicjax.cost.CostConfig's, 1e-3."""
+    action_ref: Optional[Literal["zero", "init"]] = None
+    """What the action penalty is measured from: zero (the reference GPS code's |u|^2) or init (the initial
+    controller's constant action: the task's contact preload, so holding it is free). Default:
+    vicjax.cost.CostConfig's, zero."""
     out: Optional[Path] = None
     """Run directory (default: runs/<time>-<task>-<method>-<policy>). Must be empty or absent, unless --resume
     or --force."""
@@ -184,7 +188,7 @@ def train_main(argv: list[str] | None = None) -> None:
         job = jobs.build_job(
             task=args.task, method=args.method, policy=args.policy, iterations=args.iterations,
             rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
-            action_weight=args.action_weight,
+            action_weight=args.action_weight, action_ref=args.action_ref,
         )
         from vicjax import sharding
 

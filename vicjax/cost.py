@@ -9,7 +9,11 @@ environment's ``target_x``), each cost term is the l1/l2 mixture in its sqrt for
 
 and the step cost is::
 
-    l_t(x, u) = sum_terms r_t * phi(d) + 1/2 action_weight sum(u^2)
+    l_t(x, u) = sum_terms r_t * phi(d) + 1/2 action_weight sum((u - u_ref)^2)
+
+with ``u_ref`` zero (the reference's penalty, ``CostConfig.action_ref = "zero"``) or the
+initial local controller's constant action (``"init"``: for the MuJoCo tasks the task's
+contact preload, e.g. 5 N down), so that holding the preload that seats a part is free;
 
 with ``r_t`` each term's time ramp (constant, linear ``(t+1)/T``, quadratic
 ``((t+1)/T)^2`` or final-only), its last entry multiplied by the term's ``final_mult``
@@ -78,7 +82,16 @@ class CostConfig:
     Attributes:
       terms: the point-cost terms (default: running l1 0.1 / l2 10, plus final-only l1 1 x10).
       point_weights: ``wp``, 9 weights of the point coordinates, or ``None`` for ones.
-      action_weight: ``w_u`` of ``1/2 w_u |u|^2``.
+      action_weight: ``w_u`` of ``1/2 w_u |u - u_ref|^2``.
+      action_ref: what the action penalty is measured from: ``"zero"`` (the reference
+        GPS code's ``1/2 w_u |u|^2``) or ``"init"`` (the initial local controller's
+        constant action ``u0`` of each condition, ``env.init_controller``: for the MuJoCo
+        tasks the task's contact preload, ``TaskSpec.init_wrench``, as a wrench or as
+        the same wrench in joint torques; zero where the environment has none). With
+        ``"zero"`` the penalty charges the downward push that seats a part, and a part
+        stalled just short of home can cost less than a seated one (``benchmarks/README.md``,
+        "Session 8"); ``"init"`` keeps the penalty's curvature (and so the regularisation of
+        the C-step's gains) and charges only the wrench beyond the preload.
     """
 
     terms: tuple[PointCostTerm, ...] = (
@@ -87,8 +100,11 @@ class CostConfig:
     )
     point_weights: tuple[float, ...] | None = None
     action_weight: float = 1e-3
+    action_ref: Literal["zero", "init"] = "zero"
 
     def __post_init__(self):
+        if self.action_ref not in ("zero", "init"):
+            raise ValueError(f"CostConfig.action_ref must be 'zero' or 'init', got {self.action_ref!r}")
         if self.point_weights is not None and len(self.point_weights) != 9:
             raise ValueError(f"CostConfig.point_weights needs 9 entries, got {len(self.point_weights)}")
         if self.action_weight < 0:
@@ -137,27 +153,32 @@ def _term_weights(config: CostConfig, T: int) -> tuple[np.ndarray, np.ndarray, n
 
 
 def make_target_cost(config: CostConfig, point_index, dX: int, T: int):
-    """Build the step cost with the target as an argument: ``l(x, u, t, target_x [dX]) -> scalar``.
+    """Build the step cost with the target as an argument: ``l(x, u, t, target_x [dX], u_ref=None) -> scalar``.
 
     For several initial conditions whose goals differ (the train step vmaps over them).
+    ``u_ref [dU]`` is the action the penalty is measured from (``None``: zero); the caller
+    picks it by ``config.action_ref``.
     """
     idx = point_indices(point_index, dX)
     wp = np.ones(9) if config.point_weights is None else np.asarray(config.point_weights, dtype=np.float64)
     rl2, rl1, alphas = _term_weights(config, T)
     wu = config.action_weight
 
-    def step_cost(x, u, t, target_x):
+    def step_cost(x, u, t, target_x, u_ref=None):
         dtype = x.dtype
+        if u_ref is not None and jnp.shape(u_ref) != jnp.shape(u):
+            raise ValueError(f"u_ref: expected the action's shape {jnp.shape(u)}, got {jnp.shape(u_ref)}")
+        du = u if u_ref is None else u - jnp.asarray(u_ref, u.dtype)
         d = jnp.asarray(wp, dtype) * (x[idx] - jnp.asarray(target_x, dtype)[idx])
         dd = jnp.sum(d * d)
         l2_part = 0.5 * jnp.asarray(rl2, dtype)[t] * dd
         l1_part = jnp.sum(jnp.asarray(rl1, dtype)[:, t] * jnp.sqrt(jnp.asarray(alphas, dtype) + dd))
-        return l2_part + l1_part + 0.5 * wu * jnp.sum(u * u)
+        return l2_part + l1_part + 0.5 * wu * jnp.sum(du * du)
 
     return step_cost
 
 
-def make_step_cost(config: CostConfig, target_x, point_index, T: int):
+def make_step_cost(config: CostConfig, target_x, point_index, T: int, u_ref=None):
     """Build the step cost ``l(x [dX], u [dU], t int) -> scalar`` for one environment.
 
     Args:
@@ -165,13 +186,16 @@ def make_step_cost(config: CostConfig, target_x, point_index, T: int):
       target_x: ``[dX]`` goal state; its ``point_index`` entries are the target points.
       point_index: where the 9 point coordinates sit in ``x`` (slice or sequence).
       T: horizon (for the ramps).
+      u_ref: ``[dU]`` action the penalty is measured from, or ``None`` (zero); see
+        ``CostConfig.action_ref``.
 
     Returns:
       ``step_cost(x [dX], u [dU], t) -> scalar``, pure and differentiable.
     """
     target_x = np.asarray(target_x)
     cost = make_target_cost(config, point_index, target_x.shape[-1], T)
-    return lambda x, u, t: cost(x, u, t, target_x)
+    u_ref = None if u_ref is None else np.asarray(u_ref)
+    return lambda x, u, t: cost(x, u, t, target_x, u_ref)
 
 
 def trajectory_costs(step_cost, x, u):

@@ -107,6 +107,9 @@ class Settings:
       devices: shard the seed axis over this many devices (``None``: no sharding).
       action_weight: the cost's action penalty ``w_u`` for every cell (``None``: the
         ``vicjax.cost.CostConfig`` default, 1e-3; ``vicjax-train --action-weight``).
+      action_ref: what that penalty is measured from for every cell, ``"zero"`` or
+        ``"init"`` (the initial controller's constant action, e.g. the contact preload;
+        ``None``: the ``CostConfig`` default, zero; ``vicjax-train --action-ref``).
     """
 
     tasks: tuple[str, ...] = TABLE1_TASKS
@@ -130,6 +133,7 @@ class Settings:
     eval_seed: int = 1000
     devices: int | None = None
     action_weight: float | None = None
+    action_ref: str | None = None
 
     def __post_init__(self):
         from vicjax import jobs
@@ -155,6 +159,7 @@ class Settings:
         if self.beyond_conditions < 2:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
         jobs.check_action_weight(self.action_weight, "action_weight")
+        jobs.check_action_ref(self.action_ref, "action_ref")
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -434,7 +439,7 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
     say = progress or (lambda s: None)
     job = jobs.build_job(task=task, method=method, policy=policy, iterations=settings.iterations,
                          rollouts=settings.rollouts, seed=settings.seed, seeds=settings.seeds, conditions=conditions,
-                         action_weight=settings.action_weight)
+                         action_weight=settings.action_weight, action_ref=settings.action_ref)
     say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
@@ -648,7 +653,10 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               f"iterations x {st['rollouts']} rollouts; convergence = 100% sample success and < "
               f"{100 * st['rel_cost_tol']:g}% cost change over {st['window']} iterations"
               + (f"; cost action weight {st['action_weight']:g} (default {_sci(CostConfig().action_weight)})" if st.get("action_weight") is not None
-                 else "") + ". Rates are pooled over "
+                 else "")
+              + (f"; action penalty measured from {'the initial controller' + chr(39) + 's action (preload)' if st['action_ref'] == 'init' else 'zero'}"
+                 f" (default {CostConfig().action_ref})" if st.get("action_ref") is not None else "")
+              + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
     tasks = list(TABLE1_TASKS) + [t for t in st["tasks"] if t not in TABLE1_TASKS]
     lines += ["**Table I** (success rate [95% CI] (successes/trials); paper: real robot, 5 trials)", "",

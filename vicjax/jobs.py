@@ -85,6 +85,9 @@ def _action_labels(env, method: str, task: str) -> list[str]:
     return [f"q{i} ref [rad]" for i in range(env.dU)]
 
 
+ACTION_REFS = ("zero", "init")
+
+
 def check_action_weight(action_weight, name: str = "--action-weight") -> None:
     """Raise ``ValueError`` (naming ``name``) unless ``action_weight`` is ``None`` or a finite
     number >= 0 (the cost's action penalty ``w_u``, ``vicjax.cost.CostConfig``)."""
@@ -93,8 +96,16 @@ def check_action_weight(action_weight, name: str = "--action-weight") -> None:
         raise ValueError(f"{name} must be a finite number >= 0, got {action_weight!r}")
 
 
-def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None):
+def check_action_ref(action_ref, name: str = "--action-ref") -> None:
+    """Raise ``ValueError`` (naming ``name``) unless ``action_ref`` is ``None``, ``"zero"`` or
+    ``"init"`` (what the cost's action penalty is measured from, ``vicjax.cost.CostConfig``)."""
+    if action_ref is not None and action_ref not in ACTION_REFS:
+        raise ValueError(f"{name} must be one of {', '.join(ACTION_REFS)}, got {action_ref!r}")
+
+
+def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None):
     check_action_weight(action_weight)
+    check_action_ref(action_ref)
     if task not in TASKS:
         raise ValueError(f"--task must be one of {', '.join(TASKS)}, got {task!r}")
     if method not in METHODS:
@@ -151,7 +162,8 @@ def _offset_condition(env, task: str, offset) -> Any:
     return env.make_condition(plate_offset=offset)
 
 
-def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | None = None):
+def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | None = None,
+                  action_ref: str | None = None):
     from vicjax.cost import CostConfig
     from vicjax.mdgps import MDGPSConfig
     from vicjax.policy import PolicyConfig
@@ -161,8 +173,13 @@ def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | 
         kw = dict(sgd_steps=200, em_iters=20, max_clusters=4)
     elif policy != "lg":  # MJX tasks: the S-step also replays the previous 9 iterations' data (MDGPSConfig.sstep_replay)
         kw = dict(sstep_replay=10)
+    cost_kw = {}
     if action_weight is not None:
-        kw["cost"] = dataclasses.replace(CostConfig(), action_weight=float(action_weight))
+        cost_kw["action_weight"] = float(action_weight)
+    if action_ref is not None:
+        cost_kw["action_ref"] = action_ref
+    if cost_kw:
+        kw["cost"] = dataclasses.replace(CostConfig(), **cost_kw)
     return MDGPSConfig(
         algorithm="traj_opt" if policy == "lg" else "mdgps",
         num_samples=rollouts,
@@ -354,17 +371,20 @@ def _kinematic_plan(env, task: str, conds, M: int):
 
 def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", iterations: int = 10,
               rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1,
-              action_weight: float | None = None) -> Job:
+              action_weight: float | None = None, action_ref: str | None = None) -> Job:
     """The job for these command-line choices (see ``vicjax-train --help``).
 
     ``action_weight``: the cost's action penalty ``w_u`` (``vicjax.cost.CostConfig``;
     ``None``: its default, 1e-3). Recorded in ``config["resolved"]["mdgps"]["cost"]``, which
     is where ``job_from_config`` reads it back (so runs saved before the option load as before).
+    ``action_ref``: what that penalty is measured from, ``"zero"`` or ``"init"`` (the initial
+    controller's constant action, e.g. the contact preload; ``CostConfig.action_ref``;
+    ``None``: its default), recorded and read back the same way.
 
     Raises:
       ValueError: an unknown or unsupported choice, naming the option.
     """
-    _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight)
+    _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight, action_ref)
     env = _make_env(task, method)
     conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
     from vicjax.run import to_jsonable
@@ -383,7 +403,7 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
         return Job(to_jsonable(config), env, init, None, None, _action_labels(env, method, task))
     from vicjax.mdgps import make_train
 
-    mcfg = _mdgps_config(task, policy, rollouts, action_weight)
+    mcfg = _mdgps_config(task, policy, rollouts, action_weight, action_ref)
     init, step = make_train(mcfg, env, conds)
     config = {**choices, "resolved": {"env": _env_record(env), "mdgps": mcfg, "condition_offsets": _offsets(conditions)}}
     return Job(to_jsonable(config), env, init, step, mcfg, _action_labels(env, method, task))
@@ -409,8 +429,9 @@ def job_from_config(config: dict) -> Job:
         choices["iterations"] = 10  # resolved to 0 and policy lg either way
     else:
         cost = ((config.get("resolved") or {}).get("mdgps") or {}).get("cost") or {}
-        if "action_weight" in cost:
-            choices["action_weight"] = cost["action_weight"]
+        for name in ("action_weight", "action_ref"):
+            if name in cost:
+                choices[name] = cost[name]
     job = build_job(**choices)
     diff = config_diff(config.get("resolved", {}), job.config["resolved"])
     if diff:
@@ -422,4 +443,4 @@ def job_from_config(config: dict) -> Job:
     return job
 
 
-__all__ = ["Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job", "job_from_config"]
+__all__ = ["ACTION_REFS", "Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job", "job_from_config"]

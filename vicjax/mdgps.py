@@ -505,6 +505,19 @@ def replay_add(replay, data, iteration):
 # ------------------------------------------------------------------------------ the train step
 
 
+def action_refs(cost: CostConfig, env, conds, M: int) -> jax.Array:
+    """``[M, dU]``: per condition, the action the cost's penalty is measured from.
+
+    Zeros for ``cost.action_ref == "zero"``; for ``"init"`` the initial local controller's
+    constant action ``u0`` of ``env.init_controller(cond)`` (zeros for an environment
+    without one), see ``vicjax.cost.CostConfig``.
+    """
+    dU = int(env.dU)
+    if cost.action_ref == "init" and hasattr(env, "init_controller"):
+        return jax.vmap(lambda c: jnp.asarray(env.init_controller(c)[1], jnp.float32))(conds)
+    return jnp.zeros((M, dU), jnp.float32)
+
+
 def _stack_conditions(env, conditions):
     default = jax.tree.map(jnp.asarray, env.default_condition())
     if conditions is None:
@@ -569,6 +582,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         targets = jax.vmap(env.target_x_for)(conds)
     else:
         targets = jnp.broadcast_to(jnp.asarray(env.target_x), (M, dX))
+    u_refs = action_refs(config.cost, env, conds, M)
     net = make_net(config.policy, dU)
     optimizer = optax.adam(config.learning_rate)
     mdgps = config.uses_network
@@ -628,8 +642,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
 
         # 2. cost expansion along the samples
         qcost, cc, costs = jax.vmap(
-            lambda x, u, g: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g), x, u))(
-            samples.x, samples.u, targets.astype(samples.x.dtype))
+            lambda x, u, g, r: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g, r), x, u))(
+            samples.x, samples.u, targets.astype(samples.x.dtype), u_refs.astype(samples.u.dtype))
 
         # 3. dynamics: buffer, GMM prior, per-step fit
         buffer = jax.vmap(dyn_lib.buffer_add_core)(state.buffer, samples.x, samples.u)
@@ -724,6 +738,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
 
 __all__ = [
     "MDGPSConfig",
+    "action_refs",
     "TrainState",
     "c_step",
     "init_local_controller",
