@@ -12,6 +12,15 @@ the part ended (depth, lateral offset, tilt)::
 Checkpoint ``k`` holds the state after ``k`` iterations, so its local controllers are the
 ones that drew iteration ``k``'s samples. This is how the session-8 collapse of the
 five-condition ``gear`` run was traced to the action penalty (``benchmarks/RESULTS.md``).
+
+With ``--controllers`` nothing is rolled out: each checkpoint's local controllers are
+summarised instead (the C-step's eta and step multiplier; the feedback gains' Frobenius
+norm ``|K_t|`` and the exploration std ``sqrt(diag cov_t)``, median and max over ``t``; the
+network head's std; the largest ``|u|`` per action in the dynamics buffer, i.e. in the
+rollouts drawn so far). This is how the session-10 runaway samples of the default job at
+``--action-weight 1e-4`` were traced to gains that grew tenfold in one C-step::
+
+    python benchmarks/cost_breakdown.py runs/aw4 --controllers --out aw4_gains.json
 """
 
 from __future__ import annotations
@@ -34,6 +43,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--noise", type=float, nargs="+", default=[1.0, 0.0],
                    help="exploration noise scales (1 = the controller's own, 0 = mean action)")
     p.add_argument("--seed", type=int, default=11, help="PRNG seed of the rollouts")
+    p.add_argument("--controllers", action="store_true",
+                   help="summarise each checkpoint's local controllers (gains, exploration std, eta, buffer actions) "
+                        "instead of rolling them out")
     p.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
     return p.parse_args(argv)
 
@@ -91,6 +103,33 @@ def breakdown(job, state, condition: int, samples: int, noise: float, key):
     return out
 
 
+def controller_stats(state, condition: int) -> dict:
+    """Summary of condition ``condition``'s local controller in a (one-seed) train state.
+
+    Returns:
+      dict: ``eta``, ``step_mult`` (floats); ``gain_norm_median`` / ``gain_norm_max``
+      (Frobenius norm of ``K_t [dU, dX]`` over ``t``); ``action_std_median`` /
+      ``action_std_max`` (``[dU]``, of ``sqrt(diag cov_t)`` over ``t``); ``network_std``
+      (``[dU]`` or ``None`` without a network); ``buffer_abs_u_max`` (``[dU]``, over the
+      rollouts in the dynamics buffer; zeros before the first iteration).
+    """
+    import numpy as np
+
+    pick = lambda a: np.asarray(a, np.float64)[condition]  # noqa: E731
+    K, cov = pick(state.local.K), pick(state.local.cov)
+    gains = np.linalg.norm(K, axis=(1, 2))
+    std = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
+    u = pick(state.buffer.u)  # [capacity, T, dU]; rows 0 .. count-1 hold rollouts
+    u = u[: int(pick(state.buffer.count))]
+    if u.shape[0] == 0:
+        u = np.zeros((1,) + u.shape[1:])
+    net_std = None if state.policy is None else np.sqrt(np.asarray(state.policy.var, np.float64)).reshape(-1).tolist()
+    return {"eta": float(pick(state.eta)), "step_mult": float(pick(state.step_mult)),
+            "gain_norm_median": float(np.median(gains)), "gain_norm_max": float(gains.max()),
+            "action_std_median": np.median(std, 0).tolist(), "action_std_max": std.max(0).tolist(),
+            "network_std": net_std, "buffer_abs_u_max": np.abs(u).reshape(-1, u.shape[-1]).max(0).tolist()}
+
+
 def main(argv=None) -> list[dict]:
     args = parse(argv)
     import jax
@@ -125,6 +164,15 @@ def main(argv=None) -> list[dict]:
         for step in steps:
             state, _ = ckpt.restore(template, step)
             for m in args.conditions:
+                if args.controllers:
+                    r = controller_stats(state, m)
+                    rows.append({"checkpoint": step, "condition": m, **r})
+                    f = lambda v: np.round(np.asarray(v, np.float64), 3).tolist()  # noqa: E731
+                    print(f"checkpoint {step} condition {m}: eta {r['eta']:.3g}, step mult {r['step_mult']:.3g}, "
+                          f"|K| median {r['gain_norm_median']:.3g} max {r['gain_norm_max']:.3g}\n  action std median "
+                          f"{f(r['action_std_median'])}, max {f(r['action_std_max'])}\n  buffer max |u| "
+                          f"{f(r['buffer_abs_u_max'])}", flush=True)
+                    continue
                 for ns in args.noise:
                     r = breakdown(job, state, m, args.samples, ns, jax.random.key(args.seed))
                     rows.append({"checkpoint": step, "condition": m, "noise": ns, **r})

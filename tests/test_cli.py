@@ -65,7 +65,7 @@ def reference_run(tmp_path_factory):
     "main,options",
     [
         (cli.train_main, ["--task", "--method", "--policy", "--iterations", "--rollouts", "--seed", "--seeds",
-                          "--conditions", "--action-weight", "--out", "--resume", "--force", "kinematic", "opspace-ft", "nn-ft-first",
+                          "--conditions", "--action-weight", "--action-ref", "--out", "--resume", "--force", "kinematic", "opspace-ft", "nn-ft-first",
                           "peg", "gear", "square", "mesh"]),
         (cli.eval_main, ["DIR", "--trials", "--base-offset", "--direction", "--tell-controller", "--policy",
                          "--video", "success_rate", "controller is not told"]),
@@ -118,6 +118,11 @@ def test_action_weight_reaches_the_cost_and_loads_back(tmp_path, capsys):
     assert pre.mdgps_config.cost.action_ref == "init" and pre.config["resolved"]["mdgps"]["cost"]["action_ref"] == "init"
     assert jobs.job_from_config(pre.config).mdgps_config == pre.mdgps_config
     assert default.mdgps_config.cost.action_ref == CostConfig().action_ref == "zero"
+    import copy
+
+    older = copy.deepcopy(default.config)  # a run saved before the setting existed loads as trained (zero)
+    del older["resolved"]["mdgps"]["cost"]["action_ref"]
+    assert jobs.job_from_config(older).mdgps_config == default.mdgps_config
     with pytest.raises(ValueError, match="--action-ref must be one of zero, init"):
         jobs.build_job(task="linear", action_ref="preload")
     with pytest.raises(SystemExit) as e:
@@ -330,3 +335,14 @@ def test_cost_breakdown_tool_on_a_run(reference_run, tmp_path, capsys):
                       (["--conditions", "2"], "conditions 0..0")):
         with pytest.raises(SystemExit, match=msg):
             tool.main([str(reference_run), *argv])
+    # --controllers: the local controllers' summary, against NumPy on the restored state
+    (g,) = tool.main([str(reference_run), "--steps", "6", "--controllers"])
+    K, cov = np.asarray(state.local.K[0], np.float64), np.asarray(state.local.cov[0], np.float64)
+    norms = [np.sqrt(np.sum(K[t] ** 2)) for t in range(env.T)]
+    assert g["checkpoint"] == 6 and g["eta"] == pytest.approx(float(state.eta[0]))
+    assert g["gain_norm_median"] == pytest.approx(np.median(norms), rel=1e-6) and g["gain_norm_max"] == pytest.approx(max(norms), rel=1e-6)
+    np.testing.assert_allclose(g["action_std_max"], np.sqrt([[cov[t, j, j] for j in range(env.dU)] for t in range(env.T)]).max(0), rtol=1e-6)
+    n = int(state.buffer.count[0])
+    assert 0 < n <= state.buffer.u.shape[1]
+    np.testing.assert_allclose(g["buffer_abs_u_max"], np.abs(np.asarray(state.buffer.u[0, :n])).max((0, 1)), rtol=1e-6)
+    assert g["network_std"] is None  # an lg run has no network

@@ -118,6 +118,13 @@ def test_run_dir_new_refuse_force_resume(tmp_path):
     assert R.RunDir(d).read_config()["iterations"] == 9
     assert (d / "metrics.jsonl").exists()  # resume keeps the run's files
 
+    # a setting added after the run was saved: absent counts as the value it was trained with
+    R.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "old way"}, resume=True, added={"new": "old way"})
+    with pytest.raises(R.RunError, match="new: 'old way' -> 'other way'"):
+        R.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "other way"}, resume=True, added={"new": "old way"})
+    assert R.config_diff({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 2}) == []
+    assert R.config_diff({"a": {"b": 1, "c": 3}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 3}) == ["a.c: 3 -> 2"]
+
     # --force removes the run's files but never files it does not know
     (d / "notes.txt").write_text("mine")
     R.prepare_run_dir(d, {**CONFIG, "lr": 0.1}, force=True)

@@ -195,7 +195,8 @@ def train_main(argv: list[str] | None = None) -> None:
         batch = args.seeds if args.seeds > 1 else args.conditions
         mesh = sharding.mesh_for_batch(args.devices, batch) if job.step is not None else None
         out = args.out or _default_out(args)
-        run = R.prepare_run_dir(out, job.config, resume=args.resume, force=args.force, resume_may_change=("iterations",))
+        run = R.prepare_run_dir(out, job.config, resume=args.resume, force=args.force, resume_may_change=("iterations",),
+                                added={f"resolved.{k}": v for k, v in jobs.ADDED_SETTINGS.items()})
     except (ValueError, R.RunError) as e:
         _fail("vicjax-train", e)
 

@@ -87,6 +87,11 @@ def _action_labels(env, method: str, task: str) -> list[str]:
 
 ACTION_REFS = ("zero", "init")
 
+ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero"}
+"""Resolved settings (flattened keys below ``config["resolved"]``) added after runs were
+saved without them, with the value those runs were trained with: ``job_from_config`` and
+``--resume`` treat an absent one as that value (``vicjax.run.config_diff``)."""
+
 
 def check_action_weight(action_weight, name: str = "--action-weight") -> None:
     """Raise ``ValueError`` (naming ``name``) unless ``action_weight`` is ``None`` or a finite
@@ -433,7 +438,7 @@ def job_from_config(config: dict) -> Job:
             if name in cost:
                 choices[name] = cost[name]
     job = build_job(**choices)
-    diff = config_diff(config.get("resolved", {}), job.config["resolved"])
+    diff = config_diff(config.get("resolved", {}), job.config["resolved"], added=ADDED_SETTINGS)
     if diff:
         raise ValueError(
             "this run was made with other settings than this vicjax resolves its options to ("

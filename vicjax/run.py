@@ -204,14 +204,20 @@ def _flatten(d: Mapping, prefix: str = "") -> dict:
     return out
 
 
-def config_diff(saved: Mapping, current: Mapping, ignore: Iterable[str] = ()) -> list[str]:
+def config_diff(saved: Mapping, current: Mapping, ignore: Iterable[str] = (),
+                added: Mapping[str, Any] | None = None) -> list[str]:
     """The settings that differ between two configurations, as ``"key: saved -> current"``.
 
     Nested mappings are compared leaf by leaf (keys joined with ``.``); top-level keys in
-    ``ignore`` (and everything below them) are skipped.
+    ``ignore`` (and everything below them) are skipped. ``added`` maps flattened keys of
+    settings introduced after ``saved`` may have been written to the value that reproduces
+    the earlier behaviour: such a key absent from ``saved`` counts as that value (so a run
+    saved before the setting existed still loads and resumes, unless the current value differs).
     """
     ignore = set(ignore)
+    added = dict(added or {})
     saved = {k: v for k, v in _flatten(saved).items() if k.split(".")[0] not in ignore}
+    saved.update({k: v for k, v in added.items() if k not in saved and k.split(".")[0] not in ignore})
     current = {k: v for k, v in _flatten(current).items() if k.split(".")[0] not in ignore}
     keys = sorted(set(saved) | set(current))
     missing = object()
@@ -229,6 +235,7 @@ def prepare_run_dir(
     resume: bool = False,
     force: bool = False,
     resume_may_change: Iterable[str] = (),
+    added: Mapping[str, Any] | None = None,
 ) -> RunDir:
     """Open ``path`` for a new run, or for resuming the run it holds, and save the configuration.
 
@@ -240,6 +247,8 @@ def prepare_run_dir(
       force: start afresh, deleting the previous run's files in ``path`` (only files a run
         writes; anything else is left alone).
       resume_may_change: configuration keys that may differ on resume.
+      added: settings introduced after a saved configuration may have been written, with
+        the values that reproduce the earlier behaviour (``config_diff``).
 
     Returns:
       The ``RunDir``.
@@ -256,7 +265,7 @@ def prepare_run_dir(
         raise RunError(f"{run.path} exists and is not a directory; choose another --out")
     if resume:
         saved = run.read_config()
-        diff = config_diff(saved, config, ignore=resume_may_change)
+        diff = config_diff(saved, config, ignore=resume_may_change, added=added)
         if diff:
             raise RunError(
                 f"cannot resume {run.path}: its configuration ({run.config_path}) differs from this one in "
