@@ -110,6 +110,14 @@ def test_torque_limits_clip(setup):
     assert np.all(np.abs(np.asarray(out)) <= np.asarray(task.torque_limit) + 1e-6)
 
 
+def test_limit_action_clips_each_component():
+    lim = (20.0, 20.0, 20.0, 2.0, 2.0, 2.0)
+    u = jnp.array([[35.0, -50.0, 5.0, 2.5, -0.5, -3.0], [0.0, 19.9, -20.0, 2.0, -2.0, 1.0]])
+    np.testing.assert_allclose(np.asarray(ctl.limit_action(u, lim)),
+                               [[20.0, -20.0, 5.0, 2.0, -0.5, -2.0], [0.0, 19.9, -20.0, 2.0, -2.0, 1.0]], rtol=1e-7)
+    assert ctl.limit_action(u, None) is u
+
+
 def test_joint_pd_reference(setup):
     task, arm, data, q, qd, _, _ = setup
     gains = ctl.JointPDGains()

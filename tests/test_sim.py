@@ -137,6 +137,10 @@ def test_bad_env_arguments(task):
         make_env(task, state="full")
     with pytest.raises(ValueError, match="multiple of the physics step"):
         make_env(task, dt_control=0.051)
+    for bad in ((20.0,) * 5, (20.0,) * 5 + (0.0,), (20.0,) * 5 + (float("inf"),)):
+        with pytest.raises(ValueError, match="action_limit must be 6 positive finite bounds"):
+            make_env(task, action_limit=bad)
+    assert make_env(task, action_limit=[20, 20, 20, 2, 2, 2]).action_limit == (20.0,) * 3 + (2.0,) * 3
 
 
 # -------------------------------------------------------------------------- rollouts ---

@@ -240,6 +240,15 @@ CONTROLLERS = ("opspace", "torque", "joint_pd")
 ACTION_DIM = {"opspace": 6, "torque": 7, "joint_pd": 7}
 
 
+def limit_action(action: jax.Array, limit: tuple | None) -> jax.Array:
+    """``action [..., dU]`` clipped to ``[-limit, limit]`` per component (``limit``: ``[dU]``
+    positive bounds, e.g. a commanded-wrench limit in N and N m); unchanged for ``None``."""
+    if limit is None:
+        return action
+    lim = jnp.asarray(limit, action.dtype)
+    return jnp.clip(action, -lim, lim)
+
+
 def check_action(control: str, action) -> None:
     """Raise ``ValueError`` unless ``action`` has shape ``[ACTION_DIM[control]]``."""
     if control not in ACTION_DIM:
@@ -275,6 +284,7 @@ __all__ = [
     "inertia_scaled_gains",
     "gravity_torque",
     "joint_pd",
+    "limit_action",
     "loop_stiffness_torque",
     "point_jacobian",
     "tip_jacobian",

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
@@ -233,6 +234,11 @@ class MJXEnv:
       ft_noise_std: ``[6]`` F/T noise std.
       gains: controller gains (:class:`vicjax.control.WeakHybridGains` or
         :class:`vicjax.control.JointPDGains`; ``None`` = defaults).
+      action_limit: ``None`` (off, the default) or ``[dU]`` positive bounds: the policy's
+        action is clipped to ``[-action_limit, action_limit]`` before the controller sees
+        it, and the samples record the clipped action (what was applied, so the dynamics
+        fit sees the true input). For ``opspace`` a commanded-wrench limit (N, N m), as a
+        real operational-space controller has; the joint torque limits apply either way.
     """
 
     task: Task
@@ -243,6 +249,7 @@ class MJXEnv:
     ft_filter_tau: float = 0.05
     ft_noise_std: tuple = FT_NOISE_STD
     gains: Any = None
+    action_limit: tuple | None = None
 
     def __post_init__(self):
         if self.control not in ctl.CONTROLLERS:
@@ -253,6 +260,12 @@ class MJXEnv:
                              f"{self.task.mj_model.opt.timestep}")
         if self.T < 1:
             raise ValueError(f"T must be >= 1, got {self.T}")
+        if self.action_limit is not None:
+            lim = tuple(float(v) for v in self.action_limit)
+            if len(lim) != self.dU or not all(math.isfinite(v) and v > 0 for v in lim):
+                raise ValueError(f"action_limit must be {self.dU} positive finite bounds (one per action of "
+                                 f"{self.control!r}) or None, got {self.action_limit}")
+            object.__setattr__(self, "action_limit", lim)
         if self.gains is None:
             spec = self.task.spec
             object.__setattr__(self, "gains", ctl.default_gains(self.control, joint_inertia_diag(self.task),
@@ -472,6 +485,7 @@ class MJXEnv:
             x = self.observe(d, ft)
             tip, tilt = self._tip_in_goal(d)
             u = policy_fn(params, x, ft, t, eps_t)
+            u = ctl.limit_action(u, self.action_limit)
 
             def substep(c, _):
                 d, ft_sum, mind = c
