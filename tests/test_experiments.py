@@ -347,3 +347,21 @@ def test_reduced_peg_ours_beats_kinematics_only():
     assert kin["trials"] == ours["trials"] == E.REDUCED.seeds * E.REDUCED.trials
     # a clear margin: the 95% intervals do not overlap
     assert ours["ci95"][0] > kin["ci95"][1], (ours, kin)
+
+
+def test_committed_results_md_is_what_the_stored_results_generate(tmp_path):
+    """benchmarks/RESULTS.md is generated, never edited by hand: the regeneration script, run on
+    the stored results files and the discussion text, reproduces it byte for byte."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "RESULTS.md"
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    p = subprocess.run(["bash", str(root / "benchmarks" / "regenerate_results_md.sh"), str(out)], cwd=root, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert out.read_text() == (root / "benchmarks" / "RESULTS.md").read_text(), (
+        "benchmarks/RESULTS.md differs from what benchmarks/regenerate_results_md.sh writes: regenerate it")
