@@ -638,6 +638,9 @@ def _sci(v: float) -> str:
     return f"{m}e{int(e)}"
 
 
+_ACTION_REF_WORDS = {"init": "the initial controller's action (preload)", "zero": "zero"}
+
+
 def results_markdown(results: dict, title: str | None = None) -> str:
     """Markdown tables of one results dict (Table I, Table II, beyond), paper numbers side by side."""
     from vicjax.cost import CostConfig
@@ -654,7 +657,7 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               f"{100 * st['rel_cost_tol']:g}% cost change over {st['window']} iterations"
               + (f"; cost action weight {st['action_weight']:g} (default {_sci(CostConfig().action_weight)})" if st.get("action_weight") is not None
                  else "")
-              + (f"; action penalty measured from {'the initial controller' + chr(39) + 's action (preload)' if st['action_ref'] == 'init' else 'zero'}"
+              + (f"; action penalty measured from {_ACTION_REF_WORDS.get(st['action_ref'], st['action_ref'])}"
                  f" (default {CostConfig().action_ref})" if st.get("action_ref") is not None else "")
               + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
