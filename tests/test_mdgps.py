@@ -445,6 +445,38 @@ def test_per_sample_metrics_follow_rollout_info():
     np.testing.assert_array_equal(np.asarray(m["success_samples"][N:]), np.asarray(s1.success, np.float32))
 
 
+class _PushedEnv(LinearPointMass):
+    """The linear system whose initial controller pushes with a constant force ``U0`` (a preload)."""
+
+    def init_controller(self, cond):
+        K, _ = super().init_controller(cond)
+        return K, jnp.asarray(U0, K.dtype)
+
+
+U0 = (0.5, -0.3, 1.0)
+
+
+def test_train_step_measures_the_action_penalty_from_the_preload():
+    """``CostConfig.action_ref = "init"``: the train step's sample costs are the step cost with
+    ``u_ref = u0`` of the initial controller, on the same rollouts (not the ``|u|^2`` costs)."""
+    env = _PushedEnv(T=10, x0_std=0.05)
+    cfg = MDGPSConfig(algorithm="traj_opt", **{**BASE, "cost": dataclasses.replace(QUAD_COST, action_ref="init")})
+    conds = jnp.array([[0.3, -0.2, 0.25], [-0.25, 0.3, 0.1]], jnp.float32)
+    init, step = make_train(cfg, env, conditions=conds)
+    state = init(jax.random.key(0))
+    _, m = step(state, jax.random.key(3))
+    N = cfg.num_samples
+    k_roll = jax.random.split(jax.random.key(3))[0]
+    for c in range(2):
+        lg = jax.tree.map(lambda a: a[c], state.local)
+        s = env.rollout(lg_policy_fn, lg, jax.random.split(k_roll, 2)[c], N, conds[c])
+        with_ref = trajectory_costs(make_step_cost(cfg.cost, env.target_x, env.point_index, env.T, np.asarray(U0)), s.x, s.u)
+        from_zero = trajectory_costs(make_step_cost(cfg.cost, env.target_x, env.point_index, env.T), s.x, s.u)
+        got = np.asarray(m["cost_samples"][c * N:(c + 1) * N])
+        np.testing.assert_allclose(got, np.asarray(with_ref).sum(-1), rtol=1e-5)
+        assert np.abs(got - np.asarray(from_zero).sum(-1)).min() > 1e-4  # the reference matters here
+
+
 def test_traj_opt_variant_with_two_conditions_reaches_lqr_optimum():
     """iLQG alone (no network), through the same train step, two initial conditions at once (vmap)."""
     cfg = MDGPSConfig(algorithm="traj_opt", **BASE)

@@ -582,7 +582,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         targets = jax.vmap(env.target_x_for)(conds)
     else:
         targets = jnp.broadcast_to(jnp.asarray(env.target_x), (M, dX))
-    u_refs = action_refs(config.cost, env, conds, M)
+    u_refs = action_refs(config.cost, env, conds, M) if config.cost.action_ref != "zero" else None
     net = make_net(config.policy, dU)
     optimizer = optax.adam(config.learning_rate)
     mdgps = config.uses_network
@@ -641,9 +641,14 @@ def make_train(config: MDGPSConfig, env, conditions=None):
                 state.local, roll_keys, state.conditions), None
 
         # 2. cost expansion along the samples
-        qcost, cc, costs = jax.vmap(
-            lambda x, u, g, r: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g, r), x, u))(
-            samples.x, samples.u, targets.astype(samples.x.dtype), u_refs.astype(samples.u.dtype))
+        if u_refs is None:  # the reference's |u|^2: the same program as before action_ref existed
+            qcost, cc, costs = jax.vmap(
+                lambda x, u, g: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g), x, u))(
+                samples.x, samples.u, targets.astype(samples.x.dtype))
+        else:
+            qcost, cc, costs = jax.vmap(
+                lambda x, u, g, r: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g, r), x, u))(
+                samples.x, samples.u, targets.astype(samples.x.dtype), u_refs.astype(samples.u.dtype))
 
         # 3. dynamics: buffer, GMM prior, per-step fit
         buffer = jax.vmap(dyn_lib.buffer_add_core)(state.buffer, samples.x, samples.u)
