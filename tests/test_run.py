@@ -124,6 +124,7 @@ def test_run_dir_new_refuse_force_resume(tmp_path):
         R.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "other way"}, resume=True, added={"new": "old way"})
     assert R.config_diff({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 2}) == []
     assert R.config_diff({"a": {"b": 1, "c": 3}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 3}) == ["a.c: 3 -> 2"]
+    assert R.config_diff({"a": {"b": 1}}, {"a": {"b": 1}}, added={"a.c": 2}) == []  # neither has it
 
     # --force removes the run's files but never files it does not know
     (d / "notes.txt").write_text("mine")

@@ -75,6 +75,10 @@ class PointCostTerm:
             raise ValueError(f"PointCostTerm needs l1 >= 0, l2 >= 0, alpha > 0, final_mult >= 0, got {self}")
 
 
+ACTION_REFS = ("zero", "init")
+"""What the action penalty can be measured from (``CostConfig.action_ref``)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class CostConfig:
     """The paper's cost: l1/l2 terms on the end-effector points plus an action penalty.
@@ -103,7 +107,7 @@ class CostConfig:
     action_ref: Literal["zero", "init"] = "zero"
 
     def __post_init__(self):
-        if self.action_ref not in ("zero", "init"):
+        if self.action_ref not in ACTION_REFS:
             raise ValueError(f"CostConfig.action_ref must be 'zero' or 'init', got {self.action_ref!r}")
         if self.point_weights is not None and len(self.point_weights) != 9:
             raise ValueError(f"CostConfig.point_weights needs 9 entries, got {len(self.point_weights)}")
@@ -248,6 +252,7 @@ def quadratic_expansion(step_cost, x, u) -> tuple[QuadraticCost, jax.Array, jax.
 
 
 __all__ = [
+    "ACTION_REFS",
     "CostConfig",
     "PointCostTerm",
     "make_step_cost",

@@ -43,6 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vicjax.cost import ACTION_REFS  # the --action-ref choices
+
 MJX_TASKS = ("peg", "gear", "square", "mesh")
 TASKS = MJX_TASKS + ("linear",)
 METHODS = {
@@ -85,7 +87,6 @@ def _action_labels(env, method: str, task: str) -> list[str]:
     return [f"q{i} ref [rad]" for i in range(env.dU)]
 
 
-ACTION_REFS = ("zero", "init")
 
 ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "env.action_limit": None}
 """Resolved settings (flattened keys below ``config["resolved"]``) added after runs were

@@ -211,14 +211,15 @@ def config_diff(saved: Mapping, current: Mapping, ignore: Iterable[str] = (),
     Nested mappings are compared leaf by leaf (keys joined with ``.``); top-level keys in
     ``ignore`` (and everything below them) are skipped. ``added`` maps flattened keys of
     settings introduced after ``saved`` may have been written to the value that reproduces
-    the earlier behaviour: such a key absent from ``saved`` counts as that value (so a run
-    saved before the setting existed still loads and resumes, unless the current value differs).
+    the earlier behaviour: such a key absent from ``saved`` but present in ``current`` counts
+    as that value (so a run saved before the setting existed still loads and resumes, unless
+    the current value differs; configurations without the setting are unaffected).
     """
     ignore = set(ignore)
     added = dict(added or {})
     saved = {k: v for k, v in _flatten(saved).items() if k.split(".")[0] not in ignore}
-    saved.update({k: v for k, v in added.items() if k not in saved and k.split(".")[0] not in ignore})
     current = {k: v for k, v in _flatten(current).items() if k.split(".")[0] not in ignore}
+    saved.update({k: v for k, v in added.items() if k not in saved and k in current})
     keys = sorted(set(saved) | set(current))
     missing = object()
     return [
