@@ -18,7 +18,7 @@ summarised instead (the C-step's eta and step multiplier; the feedback gains' Fr
 norm ``|K_t|`` and the exploration std ``sqrt(diag cov_t)``, median and max over ``t``; the
 network head's std; the largest ``|u|`` per action in the dynamics buffer, i.e. in the
 rollouts drawn so far). This is how the session-10 runaway samples of the default job at
-``--action-weight 1e-4`` were traced to gains that grew tenfold in one C-step::
+``--action-weight 1e-4`` were traced to the C-step that raised the gains tenfold before them::
 
     python benchmarks/cost_breakdown.py runs/aw4 --controllers --out aw4_gains.json
 """
