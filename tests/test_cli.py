@@ -122,6 +122,7 @@ def test_action_weight_reaches_the_cost_and_loads_back(tmp_path, capsys):
 
     older = copy.deepcopy(default.config)  # a run saved before the setting existed loads as trained (zero)
     del older["resolved"]["mdgps"]["cost"]["action_ref"]
+    del older["resolved"]["mdgps"]["cost"]["points"]
     assert jobs.job_from_config(older).mdgps_config == default.mdgps_config
     with pytest.raises(ValueError, match="--action-ref must be one of zero, init"):
         jobs.build_job(task="linear", action_ref="preload")

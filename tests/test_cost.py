@@ -131,3 +131,68 @@ def test_bad_input():
     step_cost = make_step_cost(CostConfig(), np.zeros(dX), IDX, T)
     with pytest.raises(ValueError, match="u:"):
         quadratic_expansion(step_cost, np.zeros((2, T, dX)), np.zeros((3, T, dU)))
+
+
+# ------------------------------------------------------------- points="axis" (yaw-blind)
+
+
+def _axis_ref(cfg, x, t, target, idx):
+    """Float64 value of the 'axis' step cost (no action penalty) from its formula."""
+    def axis_points(p9):
+        p0, p1, p2 = p9[0:3], p9[3:6], p9[6:9]
+        a, b = p1 - p0, p2 - p0
+        return np.concatenate([p0, p0 + np.cross(a, b) / np.linalg.norm(a)])
+    d = axis_points(x[idx]) - axis_points(target[idx])
+    dd = 1.5 * d @ d
+    val = 0.0
+    for term in cfg.terms:
+        r = ramp_multiplier(term.ramp, T, term.final_mult)[t]
+        val += r * (0.5 * term.l2 * dd + term.l1 * np.sqrt(term.alpha + dd))
+    return val
+
+
+def _tool_state(p0, R, r=0.05, rng=None):
+    x = np.zeros(dX) if rng is None else rng.normal(size=dX)
+    x[IDX] = np.concatenate([p0, p0 + r * R[:, 0], p0 + r * R[:, 1]])
+    return x
+
+
+def _rot(axis, angle):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_axis_points_cost_matches_formula_and_ignores_yaw(x64):
+    rng = np.random.default_rng(3)
+    cfg = CostConfig(terms=CFG.terms, action_weight=0.0, points="axis")
+    plane = CostConfig(terms=CFG.terms, action_weight=0.0)
+    R0 = _rot(rng.normal(size=3), 0.7)
+    target = _tool_state(np.array([0.1, -0.2, 0.3]), R0)
+    cost = make_step_cost(cfg, target, IDX, T)
+    cost_plane = make_step_cost(plane, target, IDX, T)
+    for t in range(T):
+        x = _tool_state(rng.normal(size=3) * 0.01 + target[IDX][:3], _rot(rng.normal(size=3), 0.3) @ R0, rng=rng)
+        assert float(cost(x, np.zeros(dU), t)) == pytest.approx(_axis_ref(cfg, x, t, target, IDX), rel=1e-12)
+        # a turn about the tool axis changes nothing; the plane points see it
+        z = R0[:, 2]
+        turned = _tool_state(target[IDX][:3], _rot(z, 0.6) @ R0)
+        assert float(cost(turned, np.zeros(dU), t)) == pytest.approx(float(cost(target, np.zeros(dU), t)), rel=1e-12)
+        assert float(cost_plane(turned, np.zeros(dU), t)) > 1.1 * float(cost_plane(target, np.zeros(dU), t))
+        # a pure translation costs what it costs with the plane points (the 3/2 scale)
+        moved = _tool_state(target[IDX][:3] + rng.normal(size=3) * 0.01, R0)
+        assert float(cost(moved, np.zeros(dU), t)) == pytest.approx(float(cost_plane(moved, np.zeros(dU), t)), rel=1e-10)
+    # its gradient, by autodiff, against central differences of the float64 formula
+    x = _tool_state(target[IDX][:3] + 0.003, _rot([1.0, 0.2, 0.0], 0.2) @ R0, rng=rng)
+    g = np.asarray(jax.grad(cost)(x, np.zeros(dU), T - 1))
+    h = 1e-6
+    fd = np.array([(_axis_ref(cfg, x + h * e, T - 1, target, IDX) - _axis_ref(cfg, x - h * e, T - 1, target, IDX)) / (2 * h)
+                   for e in np.eye(dX)])
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_axis_points_config_errors():
+    with pytest.raises(ValueError, match="points must be 'plane' or 'axis'"):
+        CostConfig(points="four")
+    with pytest.raises(ValueError, match="leave them None with points='axis'"):
+        CostConfig(points="axis", point_weights=(1.0,) * 9)

@@ -96,6 +96,15 @@ class CostConfig:
         stalled just short of home can cost less than a seated one (``benchmarks/README.md``,
         "Session 8"); ``"init"`` keeps the penalty's curvature (and so the regularisation of
         the C-step's gains) and charges only the wrench beyond the preload.
+      points: what the point terms measure: ``"plane"`` (the paper's three points
+        ``p0, p1, p2`` defining the tool's plane, 9 coordinates, ``point_weights`` apply)
+        or ``"axis"`` (``p0`` and ``p0 + r z_tool``, with ``z_tool = (p1 - p0) x (p2 - p0) / r^2``
+        and ``r = |p1 - p0|``: blind to the rotation about the tool axis; the squared
+        offsets are scaled by 3/2 so a pure translation costs what it costs with
+        ``"plane"``; ``point_weights`` must be ``None``). For tasks whose work piece stands at
+        an unknown angle about the insertion axis (``square``, ``mesh``), where the three
+        points' nominal yaw makes a part seated at the work piece's angle cost more than one
+        left on top (``benchmarks/README.md``, "Session 10").
     """
 
     terms: tuple[PointCostTerm, ...] = (
@@ -105,8 +114,14 @@ class CostConfig:
     point_weights: tuple[float, ...] | None = None
     action_weight: float = 1e-3
     action_ref: Literal["zero", "init"] = "zero"
+    points: Literal["plane", "axis"] = "plane"
 
     def __post_init__(self):
+        if self.points not in ("plane", "axis"):
+            raise ValueError(f"CostConfig.points must be 'plane' or 'axis', got {self.points!r}")
+        if self.points == "axis" and self.point_weights is not None:
+            raise ValueError("CostConfig.point_weights weigh the 9 coordinates of the 'plane' points; "
+                             "leave them None with points='axis'")
         if self.action_ref not in ACTION_REFS:
             raise ValueError(f"CostConfig.action_ref must be 'zero' or 'init', got {self.action_ref!r}")
         if self.point_weights is not None and len(self.point_weights) != 9:
@@ -156,6 +171,13 @@ def _term_weights(config: CostConfig, T: int) -> tuple[np.ndarray, np.ndarray, n
     return rl2, rl1, alphas
 
 
+def _axis_points(p9: jax.Array) -> jax.Array:
+    """``[6]``: ``p0`` and ``p0 + r z_tool`` from the three tool points ``p9 [9]`` (``CostConfig.points``)."""
+    p0, p1, p2 = p9[0:3], p9[3:6], p9[6:9]
+    a, b = p1 - p0, p2 - p0
+    return jnp.concatenate([p0, p0 + jnp.cross(a, b) / jnp.sqrt(jnp.sum(a * a))])
+
+
 def make_target_cost(config: CostConfig, point_index, dX: int, T: int):
     """Build the step cost with the target as an argument: ``l(x, u, t, target_x [dX], u_ref=None) -> scalar``.
 
@@ -167,14 +189,19 @@ def make_target_cost(config: CostConfig, point_index, dX: int, T: int):
     wp = np.ones(9) if config.point_weights is None else np.asarray(config.point_weights, dtype=np.float64)
     rl2, rl1, alphas = _term_weights(config, T)
     wu = config.action_weight
+    axis = config.points == "axis"
 
     def step_cost(x, u, t, target_x, u_ref=None):
         dtype = x.dtype
         if u_ref is not None and jnp.shape(u_ref) != jnp.shape(u):
             raise ValueError(f"u_ref: expected the action's shape {jnp.shape(u)}, got {jnp.shape(u_ref)}")
         du = u if u_ref is None else u - jnp.asarray(u_ref, u.dtype)
-        d = jnp.asarray(wp, dtype) * (x[idx] - jnp.asarray(target_x, dtype)[idx])
-        dd = jnp.sum(d * d)
+        if axis:
+            d = _axis_points(x[idx]) - _axis_points(jnp.asarray(target_x, dtype)[idx])
+            dd = 1.5 * jnp.sum(d * d)
+        else:
+            d = jnp.asarray(wp, dtype) * (x[idx] - jnp.asarray(target_x, dtype)[idx])
+            dd = jnp.sum(d * d)
         l2_part = 0.5 * jnp.asarray(rl2, dtype)[t] * dd
         l1_part = jnp.sum(jnp.asarray(rl1, dtype)[:, t] * jnp.sqrt(jnp.asarray(alphas, dtype) + dd))
         return l2_part + l1_part + 0.5 * wu * jnp.sum(du * du)

@@ -88,7 +88,7 @@ def _action_labels(env, method: str, task: str) -> list[str]:
 
 
 
-ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "env.action_limit": None}
+ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "mdgps.cost.points": "plane", "env.action_limit": None}
 """Resolved settings (flattened keys below ``config["resolved"]``) added after runs were
 saved without them, with the value those runs were trained with: ``job_from_config`` and
 ``--resume`` treat an absent one as that value (``vicjax.run.config_diff``)."""
