@@ -70,8 +70,7 @@ def breakdown(job, state, condition: int, samples: int, noise: float, key):
     step_cost = make_target_cost(cfg.cost, env.point_index, env.dX, T)
     lg = jax.tree.map(lambda a: a[condition], state.local)
     cond = jax.tree.map(lambda a: a[condition], state.conditions)
-    M = jax.tree.leaves(state.conditions)[0].shape[0]
-    u_ref = action_refs(cfg.cost, env, state.conditions, M)[condition]
+    u_ref = action_refs(cfg.cost, env, state.conditions)[condition]
 
     has_info = hasattr(env, "rollout_info")
     target_x = env.target_x_for if hasattr(env, "target_x_for") else (lambda c: jnp.asarray(env.target_x))
@@ -84,10 +83,9 @@ def breakdown(job, state, condition: int, samples: int, noise: float, key):
         else:
             s, end = env.rollout(lg_policy_fn, lg, key, samples, cond, noise_scale=noise), None
         tx = target_x(cond).astype(s.x.dtype)
-        du = s.u - u_ref.astype(s.u.dtype)
-        c = jax.vmap(lambda x, uu: jax.vmap(lambda xx, u1, t: step_cost(xx, u1, t, tx, u_ref.astype(s.u.dtype)))(
-            x, uu, jnp.arange(T)))(s.x, s.u)
-        act = 0.5 * cfg.cost.action_weight * jnp.sum(du**2, -1)
+        ref = u_ref.astype(s.u.dtype)
+        c = jax.vmap(lambda x, uu: jax.vmap(lambda xx, u1, t: step_cost(xx, u1, t, tx, ref))(x, uu, jnp.arange(T)))(s.x, s.u)
+        act = 0.5 * cfg.cost.action_weight * jnp.sum((s.u - ref) ** 2, -1)
         return s.success, end, c, act
 
     success, end, c, act = run(lg, cond, key)

@@ -49,6 +49,7 @@ def _floats(s: str) -> tuple[float, ...]:
 
 def parse(argv=None) -> argparse.Namespace:
     from vicjax import experiments as E
+    from vicjax.cost import ACTION_REFS
 
     p = argparse.ArgumentParser(prog="experiments.py", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -75,7 +76,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--devices", type=int, default=None, help="shard the seed axis over this many devices")
     p.add_argument("--action-weight", type=float, default=None,
                    help="the cost's action penalty w_u for every cell (default: vicjax.cost.CostConfig's, 1e-3)")
-    p.add_argument("--action-ref", choices=("zero", "init"), default=None,
+    p.add_argument("--action-ref", choices=ACTION_REFS, default=None,
                    help="what the action penalty is measured from for every cell: zero, or init (the initial "
                         "controller's constant action, the contact preload) (default: vicjax.cost.CostConfig's, zero)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing OUT/results.json (default: resume)")

@@ -135,15 +135,15 @@ def test_action_refs_follow_the_initial_controllers_constant_action():
             return jnp.zeros((2, 4)), jnp.stack([cond, -2.0 * cond])
 
     conds = jnp.array([1.0, 3.0])
-    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(action_ref="init"), Pushed(), conds, 2)),
+    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(action_ref="init"), Pushed(), conds)),
                                   [[1.0, -2.0], [3.0, -6.0]])
-    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(), Pushed(), conds, 2)), np.zeros((2, 2)))
+    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(), Pushed(), conds)), np.zeros((2, 2)))
 
     @dataclasses.dataclass(frozen=True)
     class Bare:  # no initial controller: nothing to measure from but zero
         dU: int = 3
 
-    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(action_ref="init"), Bare(), conds, 2)), np.zeros((2, 3)))
+    np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(action_ref="init"), Bare(), conds)), np.zeros((2, 3)))
 
 
 def test_iteration0_policy_fit():

@@ -123,7 +123,7 @@ class CostConfig:
             raise ValueError("CostConfig.point_weights weigh the 9 coordinates of the 'plane' points; "
                              "leave them None with points='axis'")
         if self.action_ref not in ACTION_REFS:
-            raise ValueError(f"CostConfig.action_ref must be 'zero' or 'init', got {self.action_ref!r}")
+            raise ValueError(f"CostConfig.action_ref must be one of {', '.join(repr(r) for r in ACTION_REFS)}, got {self.action_ref!r}")
         if self.point_weights is not None and len(self.point_weights) != 9:
             raise ValueError(f"CostConfig.point_weights needs 9 entries, got {len(self.point_weights)}")
         if self.action_weight < 0:

@@ -87,7 +87,6 @@ def _action_labels(env, method: str, task: str) -> list[str]:
     return [f"q{i} ref [rad]" for i in range(env.dU)]
 
 
-
 ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "mdgps.cost.points": "plane", "env.action_limit": None}
 """Resolved settings (flattened keys below ``config["resolved"]``) added after runs were
 saved without them, with the value those runs were trained with: ``job_from_config`` and

@@ -505,17 +505,16 @@ def replay_add(replay, data, iteration):
 # ------------------------------------------------------------------------------ the train step
 
 
-def action_refs(cost: CostConfig, env, conds, M: int) -> jax.Array:
-    """``[M, dU]``: per condition, the action the cost's penalty is measured from.
+def action_refs(cost: CostConfig, env, conds) -> jax.Array:
+    """``[M, dU]``: per condition of ``conds`` (leading axis ``M``), the action the cost's penalty is measured from.
 
     Zeros for ``cost.action_ref == "zero"``; for ``"init"`` the initial local controller's
     constant action ``u0`` of ``env.init_controller(cond)`` (zeros for an environment
     without one), see ``vicjax.cost.CostConfig``.
     """
-    dU = int(env.dU)
     if cost.action_ref == "init" and hasattr(env, "init_controller"):
         return jax.vmap(lambda c: jnp.asarray(env.init_controller(c)[1], jnp.float32))(conds)
-    return jnp.zeros((M, dU), jnp.float32)
+    return jnp.zeros((jax.tree.leaves(conds)[0].shape[0], int(env.dU)), jnp.float32)
 
 
 def _stack_conditions(env, conditions):
@@ -582,7 +581,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         targets = jax.vmap(env.target_x_for)(conds)
     else:
         targets = jnp.broadcast_to(jnp.asarray(env.target_x), (M, dX))
-    u_refs = action_refs(config.cost, env, conds, M) if config.cost.action_ref != "zero" else None
+    # None for "zero": the step cost then traces the reference's |u|^2, the program of before the option
+    u_refs = action_refs(config.cost, env, conds) if config.cost.action_ref != "zero" else None
     net = make_net(config.policy, dU)
     optimizer = optax.adam(config.learning_rate)
     mdgps = config.uses_network
@@ -641,14 +641,10 @@ def make_train(config: MDGPSConfig, env, conditions=None):
                 state.local, roll_keys, state.conditions), None
 
         # 2. cost expansion along the samples
-        if u_refs is None:  # the reference's |u|^2: the same program as before action_ref existed
-            qcost, cc, costs = jax.vmap(
-                lambda x, u, g: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g), x, u))(
-                samples.x, samples.u, targets.astype(samples.x.dtype))
-        else:
-            qcost, cc, costs = jax.vmap(
-                lambda x, u, g, r: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g, r), x, u))(
-                samples.x, samples.u, targets.astype(samples.x.dtype), u_refs.astype(samples.u.dtype))
+        refs = None if u_refs is None else u_refs.astype(samples.u.dtype)  # None: an empty pytree under vmap
+        qcost, cc, costs = jax.vmap(
+            lambda x, u, g, r: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g, r), x, u))(
+            samples.x, samples.u, targets.astype(samples.x.dtype), refs)
 
         # 3. dynamics: buffer, GMM prior, per-step fit
         buffer = jax.vmap(dyn_lib.buffer_add_core)(state.buffer, samples.x, samples.u)
