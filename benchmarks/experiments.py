@@ -49,7 +49,8 @@ def _floats(s: str) -> tuple[float, ...]:
 
 def parse(argv=None) -> argparse.Namespace:
     from vicjax import experiments as E
-    from vicjax.cost import ACTION_REFS
+    from vicjax.cost import ACTION_REFS, COST_POINTS
+    from vicjax.jobs import SEARCHES
 
     p = argparse.ArgumentParser(prog="experiments.py", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -79,6 +80,12 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--action-ref", choices=ACTION_REFS, default=None,
                    help="what the action penalty is measured from for every cell: zero, or init (the initial "
                         "controller's constant action, the contact preload) (default: vicjax.cost.CostConfig's, zero)")
+    p.add_argument("--cost-points", choices=COST_POINTS, default=None,
+                   help="what the cost's point terms measure for every cell: plane (the paper's three points) or axis "
+                        "(blind to the turn about the tool axis) (default: vicjax.cost.CostConfig's, plane)")
+    p.add_argument("--search", choices=SEARCHES, default=None,
+                   help="ours (the opspace cells) trains a residual wrench on the task's scripted press-and-search "
+                        "strategy (beyond the paper; default: off)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing OUT/results.json (default: resume)")
     p.add_argument("--cells", type=_tuple, default=None,
                    help="run only these cells, comma-separated keys table:task:method:policy:conditions "
@@ -107,7 +114,7 @@ def settings_from(args) -> "object":
     kw = {}
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
                  "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight",
-                 "action_ref"):
+                 "action_ref", "cost_points", "search"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v

@@ -132,6 +132,38 @@ def test_action_weight_reaches_the_cost_and_loads_back(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
+def test_cost_points_and_search_options(tmp_path, capsys):
+    import copy
+
+    from vicjax import jobs
+
+    axis = jobs.build_job(task="linear", policy="lg", cost_points="axis")
+    assert axis.mdgps_config.cost.points == "axis" and axis.config["resolved"]["mdgps"]["cost"]["points"] == "axis"
+    assert jobs.job_from_config(axis.config).mdgps_config == axis.mdgps_config
+    with pytest.raises(ValueError, match="--cost-points must be one of plane, axis, got 'yaw'"):
+        jobs.build_job(task="linear", cost_points="yaw")
+    with pytest.raises(ValueError, match="--search must be one of twist"):
+        jobs.build_job(task="peg", search="spiral")
+    for kw in (dict(task="linear"), dict(task="peg", method="kinematic"), dict(task="peg", method="torque")):
+        with pytest.raises(ValueError, match="use it with --method opspace or opspace-ft"):
+            jobs.build_job(search="twist", **kw)
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--task", "peg", "--search", "spiral", "--out", str(tmp_path / "s")])
+    assert e.value.code == 2 and "spiral" in capsys.readouterr().err  # tyro refuses the choice
+    # an MJX job with the search: recorded in the resolved env, read back from there
+    job = jobs.build_job(task="peg", policy="lg", search="twist", iterations=1)
+    assert job.env.search == "twist" and job.config["resolved"]["env"]["search"] == "twist"
+    back = jobs.job_from_config(job.config)
+    assert back.env.search == "twist" and back.config == job.config
+    plain = copy.deepcopy(job.config)
+    plain["resolved"]["env"]["search"] = None  # the same run without it resolves to another job
+    assert jobs.job_from_config(plain).env.search is None
+    older = copy.deepcopy(plain)  # saved before the setting existed: loads as trained (no search)
+    del older["resolved"]["env"]["search"]
+    assert jobs.job_from_config(older).env.search is None
+    assert not (tmp_path / "s").exists()
+
+
 def test_refuses_foreign_dir_and_other_run(tmp_path, capsys, reference_run):
     foreign = tmp_path / "foreign"
     foreign.mkdir()

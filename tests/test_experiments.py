@@ -140,6 +140,30 @@ def test_action_ref_setting():
     assert "action penalty measured from the initial controller's action (preload) (default zero)" in md
 
 
+def test_cost_points_and_search_settings():
+    from vicjax import jobs
+    from vicjax.sim.env import SEARCHES
+
+    assert jobs.SEARCHES == SEARCHES  # the lazily-imported copy agrees with the environment's
+    s = dataclasses.replace(E.FULL, cost_points="axis", search="twist")
+    assert E.settings_from_dict(E.settings_to_dict(s)) == s
+    old = E.settings_to_dict(E.FULL)
+    del old["cost_points"], old["search"]  # a results file written before the fields existed
+    assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
+    with pytest.raises(ValueError, match="cost_points must be one of plane, axis"):
+        dataclasses.replace(E.FULL, cost_points="yaw")
+    with pytest.raises(ValueError, match="search must be one of twist"):
+        dataclasses.replace(E.FULL, search="spiral")
+    # the search is ours only: the baselines have no operational-space wrench to add it to
+    assert [E.cell_search(s, m) for m in ("kinematic", "torque", "torque-ft", "opspace", "opspace-ft")] == [
+        None, None, None, "twist", "twist"]
+    assert E.cell_search(E.FULL, "opspace") is None
+    st = dataclasses.replace(s, tasks=("square",), methods=("opspace",), beyond=False, table2=False)
+    md = E.results_markdown({**E.merge_results(st, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
+                                                                   "host_cpus": 2, "jax": "x"}})
+    assert "cost points axis (default plane)" in md and "residual on the task's scripted press-and-search" in md
+
+
 def _fake_results(settings, groups, tag):
     cells = []
     for g in groups:

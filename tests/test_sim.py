@@ -141,6 +141,35 @@ def test_bad_env_arguments(task):
         with pytest.raises(ValueError, match="action_limit must be 6 positive finite bounds"):
             make_env(task, action_limit=bad)
     assert make_env(task, action_limit=[20, 20, 20, 2, 2, 2]).action_limit == (20.0,) * 3 + (2.0,) * 3
+    with pytest.raises(ValueError, match="unknown search 'spiral'"):
+        make_env(task, search="spiral")
+    with pytest.raises(ValueError, match="needs control='opspace'"):
+        make_env(task, control="torque", search="twist")
+
+
+def test_search_runs_the_scripted_strategy_under_a_residual(task):
+    """``MJXEnv(search="twist")``: a zero residual reproduces the scripted strategy's rollout
+    (to float32 rounding), the samples record the residual, the initial controller's constant action is
+    zero, and a condition made by another environment is refused."""
+    from vicjax.sim import gearset
+
+    env_s = make_env(task, search="twist", T=4)
+    env_p = make_env(task, T=4)
+    cs, cp = env_s.default_condition(), env_p.default_condition()
+    assert isinstance(cs.search, gearset.TwistParams) and cp.search is None
+    assert np.all(np.asarray(env_s.init_controller(cs)[1]) == 0)
+    assert np.any(np.asarray(env_p.init_controller(cp)[1]) != 0)  # peg's contact preload, without the search
+    pol, params = gearset.task_strategy(env_p, cp)
+    key = jax.random.key(3)
+    scripted_run = jax.jit(lambda k: env_p.rollout(pol, params, k, 2, cp, 1.0))(key)
+    residual = jax.jit(lambda k, c: env_s.rollout(lambda p, x, ft, t, eps: 0.1 * eps, None, k, 2, c, 0.0))(key, cs)
+    # two programs, so float32 rounding may differ (seen: 1e-8); without the strategy the arm drifts by mm
+    np.testing.assert_allclose(np.asarray(residual.x), np.asarray(scripted_run.x), rtol=0, atol=1e-5)
+    assert np.all(np.asarray(residual.u) == 0) and np.abs(np.asarray(scripted_run.u)).max() > 1.0
+    with pytest.raises(ValueError, match="has no search parameters"):
+        env_s.rollout(pol, params, key, 2, cp, 1.0)
+    with pytest.raises(ValueError, match="carries search parameters"):
+        env_p.rollout(pol, params, key, 2, cs, 1.0)
 
 
 # -------------------------------------------------------------------------- rollouts ---

@@ -78,6 +78,14 @@ class TrainArgs:
     """What the action penalty is measured from: zero (the reference GPS code's |u|^2) or init (the initial
     controller's constant action: the task's contact preload, so holding it is free). Default:
     vicjax.cost.CostConfig's, zero."""
+    cost_points: Optional[Literal["plane", "axis"]] = None
+    """What the cost's point terms measure: plane (the paper's three tool points, which fix the turn about the
+    tool axis) or axis (the tool-centre point and a point along the tool axis: blind to that turn, for square
+    and mesh, whose work piece stands at an unknown angle). Default: vicjax.cost.CostConfig's, plane."""
+    search: Optional[Literal["twist"]] = None
+    """Beyond the paper: twist = the task's scripted press-and-search strategy (a descending impedance, the yaw
+    sweep of square/mesh, released at the measured depth) runs in the operational-space controller, and what is
+    learned is a residual wrench added to it (vicjax.sim.MJXEnv.search). opspace methods only. Default: off."""
     out: Optional[Path] = None
     """Run directory (default: runs/<time>-<task>-<method>-<policy>). Must be empty or absent, unless --resume
     or --force."""
@@ -188,7 +196,8 @@ def train_main(argv: list[str] | None = None) -> None:
         job = jobs.build_job(
             task=args.task, method=args.method, policy=args.policy, iterations=args.iterations,
             rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
-            action_weight=args.action_weight, action_ref=args.action_ref,
+            action_weight=args.action_weight, action_ref=args.action_ref, cost_points=args.cost_points,
+            search=args.search,
         )
         from vicjax import sharding
 

@@ -77,6 +77,8 @@ class PointCostTerm:
 
 ACTION_REFS = ("zero", "init")
 """What the action penalty can be measured from (``CostConfig.action_ref``)."""
+COST_POINTS = ("plane", "axis")
+"""What the point terms can measure (``CostConfig.points``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +119,7 @@ class CostConfig:
     points: Literal["plane", "axis"] = "plane"
 
     def __post_init__(self):
-        if self.points not in ("plane", "axis"):
+        if self.points not in COST_POINTS:
             raise ValueError(f"CostConfig.points must be 'plane' or 'axis', got {self.points!r}")
         if self.points == "axis" and self.point_weights is not None:
             raise ValueError("CostConfig.point_weights weigh the 9 coordinates of the 'plane' points; "
@@ -280,6 +282,7 @@ def quadratic_expansion(step_cost, x, u) -> tuple[QuadraticCost, jax.Array, jax.
 
 __all__ = [
     "ACTION_REFS",
+    "COST_POINTS",
     "CostConfig",
     "PointCostTerm",
     "make_step_cost",

@@ -110,6 +110,11 @@ class Settings:
       action_ref: what that penalty is measured from for every cell, ``"zero"`` or
         ``"init"`` (the initial controller's constant action, e.g. the contact preload;
         ``None``: the ``CostConfig`` default, zero; ``vicjax-train --action-ref``).
+      cost_points: what the cost's point terms measure for every cell, ``"plane"`` or
+        ``"axis"`` (``None``: the ``CostConfig`` default, plane; ``vicjax-train --cost-points``).
+      search: ``None`` or ``"twist"``: the operational-space cells (ours) train a residual on
+        the task's scripted press-and-search strategy (``vicjax-train --search``; beyond the
+        paper); the kinematic and torque baselines are unaffected.
     """
 
     tasks: tuple[str, ...] = TABLE1_TASKS
@@ -134,6 +139,8 @@ class Settings:
     devices: int | None = None
     action_weight: float | None = None
     action_ref: str | None = None
+    cost_points: str | None = None
+    search: str | None = None
 
     def __post_init__(self):
         from vicjax import jobs
@@ -160,6 +167,8 @@ class Settings:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
         jobs.check_action_weight(self.action_weight, "action_weight")
         jobs.check_action_ref(self.action_ref, "action_ref")
+        jobs.check_cost_points(self.cost_points, "cost_points")
+        jobs.check_search(self.search, "search")
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -423,6 +432,14 @@ def _cell_record(kind, task, method, policy, settings, train, per_seed_eval, off
     return rec
 
 
+def cell_search(settings: Settings, method: str) -> str | None:
+    """``settings.search`` for a cell of ``method``: it applies to the operational-space
+    methods (ours) only; the kinematic and torque baselines have no wrench to add it to."""
+    from vicjax import jobs
+
+    return settings.search if jobs.METHODS[method][0] == "opspace" else None
+
+
 def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings, offsets: Sequence[float],
              conditions: int = 1, progress: Callable[[str], None] | None = None, evaluate_policies=None) -> list[dict]:
     """Train one cell (all seeds at once) and evaluate it at ``offsets`` (m).
@@ -439,7 +456,8 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
     say = progress or (lambda s: None)
     job = jobs.build_job(task=task, method=method, policy=policy, iterations=settings.iterations,
                          rollouts=settings.rollouts, seed=settings.seed, seeds=settings.seeds, conditions=conditions,
-                         action_weight=settings.action_weight, action_ref=settings.action_ref)
+                         action_weight=settings.action_weight, action_ref=settings.action_ref,
+                         cost_points=settings.cost_points, search=cell_search(settings, method))
     say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
@@ -659,6 +677,9 @@ def results_markdown(results: dict, title: str | None = None) -> str:
                  else "")
               + (f"; action penalty measured from {_ACTION_REF_WORDS.get(st['action_ref'], st['action_ref'])}"
                  f" (default {CostConfig().action_ref})" if st.get("action_ref") is not None else "")
+              + (f"; cost points {st['cost_points']} (default {CostConfig().points})" if st.get("cost_points") is not None else "")
+              + ("; ours trained as a residual on the task's scripted press-and-search strategy (search "
+                 f"{st['search']})" if st.get("search") is not None else "")
               + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
     tasks = list(TABLE1_TASKS) + [t for t in st["tasks"] if t not in TABLE1_TASKS]

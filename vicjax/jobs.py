@@ -43,7 +43,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vicjax.cost import ACTION_REFS  # the --action-ref choices
+from vicjax.cost import ACTION_REFS, COST_POINTS  # the --action-ref / --cost-points choices
+
+#: The --search choices: ``vicjax.sim.env.SEARCHES`` (not imported here: MuJoCo loads lazily; a test checks they agree).
+SEARCHES = ("twist",)
 
 MJX_TASKS = ("peg", "gear", "square", "mesh")
 TASKS = MJX_TASKS + ("linear",)
@@ -87,7 +90,8 @@ def _action_labels(env, method: str, task: str) -> list[str]:
     return [f"q{i} ref [rad]" for i in range(env.dU)]
 
 
-ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "mdgps.cost.points": "plane", "env.action_limit": None}
+ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "mdgps.cost.points": "plane", "env.action_limit": None,
+                  "env.search": None}
 """Resolved settings (flattened keys below ``config["resolved"]``) added after runs were
 saved without them, with the value those runs were trained with: ``job_from_config`` and
 ``--resume`` treat an absent one as that value (``vicjax.run.config_diff``)."""
@@ -108,9 +112,26 @@ def check_action_ref(action_ref, name: str = "--action-ref") -> None:
         raise ValueError(f"{name} must be one of {', '.join(ACTION_REFS)}, got {action_ref!r}")
 
 
-def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None):
+def check_cost_points(cost_points, name: str = "--cost-points") -> None:
+    """Raise ``ValueError`` (naming ``name``) unless ``cost_points`` is ``None``, ``"plane"`` or
+    ``"axis"`` (what the cost's point terms measure, ``vicjax.cost.CostConfig.points``)."""
+    if cost_points is not None and cost_points not in COST_POINTS:
+        raise ValueError(f"{name} must be one of {', '.join(COST_POINTS)}, got {cost_points!r}")
+
+
+def check_search(search, name: str = "--search") -> None:
+    """Raise ``ValueError`` (naming ``name``) unless ``search`` is ``None`` or one of
+    ``vicjax.sim.env.SEARCHES`` (``MJXEnv.search``)."""
+    if search is not None and search not in SEARCHES:
+        raise ValueError(f"{name} must be one of {', '.join(SEARCHES)} (or left out), got {search!r}")
+
+
+def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None,
+              cost_points=None, search=None):
     check_action_weight(action_weight)
     check_action_ref(action_ref)
+    check_cost_points(cost_points)
+    check_search(search)
     if task not in TASKS:
         raise ValueError(f"--task must be one of {', '.join(TASKS)}, got {task!r}")
     if method not in METHODS:
@@ -119,6 +140,10 @@ def _validate(task, method, policy, iterations, rollouts, seeds, conditions, act
         raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {policy!r}")
     if task == "linear" and method not in ("opspace", "kinematic"):
         raise ValueError("the linear test system has one action space (a force): use --method opspace or kinematic")
+    if search is not None and (task == "linear" or METHODS[method][0] != "opspace"):
+        raise ValueError(f"--search {search} adds the scripted wrench of an MJX task's operational-space "
+                         f"controller: use it with --method opspace or opspace-ft on {', '.join(MJX_TASKS)}, "
+                         f"not --task {task} --method {method}")
     if iterations < 0:
         raise ValueError(f"--iterations must be >= 0, got {iterations}")
     if rollouts < 2:
@@ -140,7 +165,7 @@ def _stack(conds):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *conds)
 
 
-def _make_env(task: str, method: str):
+def _make_env(task: str, method: str, search: str | None = None):
     if task == "linear":
         from vicjax.envs import LinearPointMass
 
@@ -150,7 +175,7 @@ def _make_env(task: str, method: str):
     if task not in sim.TASKS:
         raise ValueError(f"task {task!r} is not available in this vicjax (available: {', '.join(sorted(sim.TASKS))})")
     control, state = METHODS[method]
-    return sim.make_env(task, control=control, state=state)
+    return sim.make_env(task, control=control, state=state, **({"search": search} if search is not None else {}))
 
 
 def _offset_condition(env, task: str, offset) -> Any:
@@ -168,7 +193,7 @@ def _offset_condition(env, task: str, offset) -> Any:
 
 
 def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | None = None,
-                  action_ref: str | None = None):
+                  action_ref: str | None = None, cost_points: str | None = None):
     from vicjax.cost import CostConfig
     from vicjax.mdgps import MDGPSConfig
     from vicjax.policy import PolicyConfig
@@ -183,6 +208,8 @@ def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | 
         cost_kw["action_weight"] = float(action_weight)
     if action_ref is not None:
         cost_kw["action_ref"] = action_ref
+    if cost_points is not None:
+        cost_kw["points"] = cost_points
     if cost_kw:
         kw["cost"] = dataclasses.replace(CostConfig(), **cost_kw)
     return MDGPSConfig(
@@ -376,7 +403,8 @@ def _kinematic_plan(env, task: str, conds, M: int):
 
 def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", iterations: int = 10,
               rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1,
-              action_weight: float | None = None, action_ref: str | None = None) -> Job:
+              action_weight: float | None = None, action_ref: str | None = None, cost_points: str | None = None,
+              search: str | None = None) -> Job:
     """The job for these command-line choices (see ``vicjax-train --help``).
 
     ``action_weight``: the cost's action penalty ``w_u`` (``vicjax.cost.CostConfig``;
@@ -384,13 +412,21 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
     is where ``job_from_config`` reads it back (so runs saved before the option load as before).
     ``action_ref``: what that penalty is measured from, ``"zero"`` or ``"init"`` (the initial
     controller's constant action, e.g. the contact preload; ``CostConfig.action_ref``;
-    ``None``: its default), recorded and read back the same way.
+    ``None``: its default), recorded and read back the same way. ``cost_points``: what the
+    cost's point terms measure, ``"plane"`` (the paper's three points) or ``"axis"`` (the tool
+    axis only, blind to the turn about it: for ``square``/``mesh``, whose work piece stands at
+    an unknown angle; ``CostConfig.points``), recorded and read back the same way.
+    ``search``: ``None`` or ``"twist"``: the task's scripted press-and-search strategy runs in
+    the operational-space controller and the learner adds a residual wrench
+    (``vicjax.sim.MJXEnv.search``; beyond the paper); ``opspace`` methods on MJX tasks only;
+    recorded in ``config["resolved"]["env"]`` and read back from there.
 
     Raises:
       ValueError: an unknown or unsupported choice, naming the option.
     """
-    _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight, action_ref)
-    env = _make_env(task, method)
+    _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight, action_ref, cost_points,
+              search)
+    env = _make_env(task, method, search)
     conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
     from vicjax.run import to_jsonable
 
@@ -408,7 +444,7 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
         return Job(to_jsonable(config), env, init, None, None, _action_labels(env, method, task))
     from vicjax.mdgps import make_train
 
-    mcfg = _mdgps_config(task, policy, rollouts, action_weight, action_ref)
+    mcfg = _mdgps_config(task, policy, rollouts, action_weight, action_ref, cost_points)
     init, step = make_train(mcfg, env, conds)
     config = {**choices, "resolved": {"env": _env_record(env), "mdgps": mcfg, "condition_offsets": _offsets(conditions)}}
     return Job(to_jsonable(config), env, init, step, mcfg, _action_labels(env, method, task))
@@ -437,6 +473,11 @@ def job_from_config(config: dict) -> Job:
         for name in ("action_weight", "action_ref"):
             if name in cost:
                 choices[name] = cost[name]
+        if "points" in cost:
+            choices["cost_points"] = cost["points"]
+        search = ((config.get("resolved") or {}).get("env") or {}).get("search")
+        if search is not None:
+            choices["search"] = search
     job = build_job(**choices)
     diff = config_diff(config.get("resolved", {}), job.config["resolved"], added=ADDED_SETTINGS)
     if diff:
@@ -448,4 +489,4 @@ def job_from_config(config: dict) -> Job:
     return job
 
 
-__all__ = ["ACTION_REFS", "Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job", "job_from_config"]
+__all__ = ["ACTION_REFS", "COST_POINTS", "SEARCHES", "Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job", "job_from_config"]

@@ -51,6 +51,8 @@ from vicjax._checks import check_shape
 from vicjax.sim.tasks import Task, load_task
 from vicjax.types import Samples
 
+#: Values of :attr:`MJXEnv.search` besides None.
+SEARCHES = ("twist",)
 POINT_OFFSET = 0.05  # m, distance of p1, p2 from the tool-centre point
 FT_NOISE_STD = (2.0, 2.0, 0.5, 0.5, 0.5, 0.1)  # Fx, Fy (N); Fz (N); Mx, My (N m); Mz (N m)
 GRAVITY = np.array([0.0, 0.0, -9.81])
@@ -67,12 +69,17 @@ class Condition(NamedTuple):
       q0: ``[7]`` nominal initial joint angles (IK of the start pose).
       q_star: ``[7]`` IK joint angles of the target end-effector pose (the goal).
       points_target: ``[9]`` the three tool points at the target pose.
+      search: ``None``, or the parameters of the scripted press-and-search wrench
+        (:class:`vicjax.sim.gearset.TwistParams`) that an environment with
+        ``MJXEnv.search = "twist"`` adds under the policy's action; they aim at this
+        condition's nominal goal (a plate moved without telling the controller keeps them).
     """
 
     plate_offset: jax.Array
     q0: jax.Array
     q_star: jax.Array
     points_target: jax.Array
+    search: Any = None
 
 
 class Variation(NamedTuple):
@@ -239,6 +246,17 @@ class MJXEnv:
         it, and the samples record the clipped action (what was applied, so the dynamics
         fit sees the true input). For ``opspace`` a commanded-wrench limit (N, N m), as a
         real operational-space controller has; the joint torque limits apply either way.
+      search: ``None`` (the default: the policy's action is the whole wrench, as in the
+        paper) or ``"twist"`` (``opspace`` only; beyond the paper): the task's scripted
+        press-and-search strategy (:func:`vicjax.sim.gearset.task_strategy`: an impedance
+        descending onto the goal, a yaw sweep for ``square``/``mesh``, released at the
+        measured depth) runs inside the controller, and the policy's action is a residual
+        wrench added to it. The samples record the residual (what the policy chose), the
+        initial controller's constant action is zero (the strategy presses), and the
+        strategy's parameters travel in :attr:`Condition.search` (made by
+        :meth:`make_condition`). A learner then sees the strategy as part of the plant: the
+        local linear-Gaussian controllers cannot represent its depth-triggered switching,
+        it can.
     """
 
     task: Task
@@ -250,6 +268,7 @@ class MJXEnv:
     ft_noise_std: tuple = FT_NOISE_STD
     gains: Any = None
     action_limit: tuple | None = None
+    search: str | None = None
 
     def __post_init__(self):
         if self.control not in ctl.CONTROLLERS:
@@ -260,6 +279,12 @@ class MJXEnv:
                              f"{self.task.mj_model.opt.timestep}")
         if self.T < 1:
             raise ValueError(f"T must be >= 1, got {self.T}")
+        if self.search is not None:
+            if self.search not in SEARCHES:
+                raise ValueError(f"unknown search {self.search!r}; known: None, {', '.join(map(repr, SEARCHES))}")
+            if self.control != "opspace":
+                raise ValueError(f"search={self.search!r} adds a wrench, so it needs control='opspace', "
+                                 f"got control={self.control!r}")
         if self.action_limit is not None:
             lim = tuple(float(v) for v in self.action_limit)
             if len(lim) != self.dU or not all(math.isfinite(v) and v > 0 for v in lim):
@@ -297,12 +322,12 @@ class MJXEnv:
 
         ``K0 = 0``. ``u0`` is the task's ``TaskSpec.init_wrench`` (world frame): as the action
         for ``opspace``; for ``torque`` the same wrench as joint torques at the target pose,
-        ``J(q*)^T w``, so the baseline starts with the same push; zeros for ``joint_pd`` and
-        for tasks without one.
+        ``J(q*)^T w``, so the baseline starts with the same push; zeros for ``joint_pd``, for
+        tasks without one and with ``search`` (the scripted strategy presses).
         """
         w = self.task.spec.init_wrench
         K0 = jnp.zeros((self.dU, self.dX), jnp.float32)
-        if not w or self.control == "joint_pd":
+        if not w or self.control == "joint_pd" or self.search is not None:
             return K0, jnp.zeros((self.dU,), jnp.float32)
         w = jnp.asarray(w, jnp.float32)
         if self.control == "opspace":
@@ -334,6 +359,8 @@ class MJXEnv:
 
         Runs IK on the host (native MuJoCo) for the start pose (tip ``start_height``
         above the goal) and the target pose (tip ``goal_depth`` below the goal entrance).
+        With ``search``, also the scripted strategy's parameters for this goal
+        (:attr:`Condition.search`).
         """
         off = np.asarray(plate_offset, float)
         check_shape("plate_offset", off, (3,))
@@ -344,7 +371,12 @@ class MJXEnv:
         q0 = ik(self.task, gp + self.task.spec.start_height * axis, R, q_init=q_star)
         pts = tool_points(gp - self.task.spec.goal_depth * axis, R)
         f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-        return Condition(f32(off), f32(q0), f32(q_star), f32(pts))
+        cond = Condition(f32(off), f32(q0), f32(q_star), f32(pts))
+        if self.search is not None:
+            from vicjax.sim import gearset
+
+            cond = cond._replace(search=gearset.task_strategy(self, cond)[1])
+        return cond
 
     @functools.cached_property
     def _default_condition(self) -> Condition:
@@ -478,6 +510,7 @@ class MJXEnv:
         sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std
         eps_all = jax.random.normal(k_eps, (self.T, self.dU)) * noise_scale
         arm, control, gains = self.arm, self.control, self.gains
+        search_fn = self._search_fn(cond)
 
         def control_step(carry, inp):
             d, ft = carry
@@ -486,10 +519,12 @@ class MJXEnv:
             tip, tilt = self._tip_in_goal(d)
             u = policy_fn(params, x, ft, t, eps_t)
             u = ctl.limit_action(u, self.action_limit)
+            # with ``search`` the controller gets the scripted wrench plus the residual u
+            u_cmd = u if search_fn is None else u + search_fn(cond.search, x, ft, t, jnp.zeros_like(eps_t))
 
             def substep(c, _):
                 d, ft_sum, mind = c
-                tau = ctl.command(control, d, u, cond.q_star, arm, gains)
+                tau = ctl.command(control, d, u_cmd, cond.q_star, arm, gains)
                 d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
                 dist = d._impl.contact.dist
                 if dist.size:
@@ -514,6 +549,20 @@ class MJXEnv:
             final_qpos=d.qpos,
         )
         return samples, info
+
+    def _search_fn(self, cond: Condition):
+        """The scripted strategy's ``policy_fn`` for ``search``, or None without one."""
+        if self.search is None:
+            if cond.search is not None:
+                raise ValueError("the condition carries search parameters but the environment has search=None: "
+                                 "make the condition with this environment's make_condition")
+            return None
+        if cond.search is None:
+            raise ValueError(f"the environment has search={self.search!r} but the condition has no search "
+                             "parameters: make it with this environment's make_condition (or default_condition)")
+        from vicjax.sim import gearset
+
+        return gearset.make_twist_policy(self.dt_control)
 
     def _check(self, key, num_samples, cond):
         if not isinstance(num_samples, (int, np.integer)) or num_samples < 1:
