@@ -7,6 +7,7 @@ r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
   "Table I, ours (opspace) trained as a residual on the task's scripted press-and-search strategy (--search twist, beyond the paper) on square and mesh, cost points axis, action weight 1e-4, this 2-core CPU (session 11; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_square_mesh_opspace_cpu_session11_search.json" \
   "The same on peg and gear (session 11)=$r/table1_peg_gear_opspace_cpu_session11_search.json" \
+  "The same with the F/T-augmented state (ours, F/T-augmented), square and mesh (session 11)=$r/table1_square_mesh_opspace-ft_cpu_session11_search.json" \
   "The scripted press-and-search strategy alone: the same settings with 0 iterations (the residual's initial controller is zero), the same evaluation trials (session 11)=$r/table1_opspace_cpu_session11_search_iteration0.json" \
   "Table I, ours (opspace) on square with the action weight 1e-4, this 2-core CPU (session 10; 2 seeds x 50 trials, <= 10 iterations; the task has neither the preload nor the task-space loop)=$r/table1_square_opspace_cpu_session10_aw1e-4.json" \
   "Table I, ours (opspace) on mesh, same settings (session 10)=$r/table1_mesh_opspace_cpu_session10_aw1e-4.json" \
