@@ -254,9 +254,9 @@ class MJXEnv:
         wrench added to it. The samples record the residual (what the policy chose), the
         initial controller's constant action is zero (the strategy presses), and the
         strategy's parameters travel in :attr:`Condition.search` (made by
-        :meth:`make_condition`). A learner then sees the strategy as part of the plant: the
-        local linear-Gaussian controllers cannot represent its depth-triggered switching,
-        it can.
+        :meth:`make_condition`). A learner then sees the strategy as part of the plant: it
+        supplies the depth-triggered switching that the local linear-Gaussian controllers
+        cannot represent.
     """
 
     task: Task
