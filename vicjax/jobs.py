@@ -105,25 +105,28 @@ def check_action_weight(action_weight, name: str = "--action-weight") -> None:
         raise ValueError(f"{name} must be a finite number >= 0, got {action_weight!r}")
 
 
+def _check_choice(value, choices, name: str, note: str = "") -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is ``None`` or one of ``choices``."""
+    if value is not None and value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(choices)}{note}, got {value!r}")
+
+
 def check_action_ref(action_ref, name: str = "--action-ref") -> None:
     """Raise ``ValueError`` (naming ``name``) unless ``action_ref`` is ``None``, ``"zero"`` or
     ``"init"`` (what the cost's action penalty is measured from, ``vicjax.cost.CostConfig``)."""
-    if action_ref is not None and action_ref not in ACTION_REFS:
-        raise ValueError(f"{name} must be one of {', '.join(ACTION_REFS)}, got {action_ref!r}")
+    _check_choice(action_ref, ACTION_REFS, name)
 
 
 def check_cost_points(cost_points, name: str = "--cost-points") -> None:
     """Raise ``ValueError`` (naming ``name``) unless ``cost_points`` is ``None``, ``"plane"`` or
     ``"axis"`` (what the cost's point terms measure, ``vicjax.cost.CostConfig.points``)."""
-    if cost_points is not None and cost_points not in COST_POINTS:
-        raise ValueError(f"{name} must be one of {', '.join(COST_POINTS)}, got {cost_points!r}")
+    _check_choice(cost_points, COST_POINTS, name)
 
 
 def check_search(search, name: str = "--search") -> None:
     """Raise ``ValueError`` (naming ``name``) unless ``search`` is ``None`` or one of
     ``vicjax.sim.env.SEARCHES`` (``MJXEnv.search``)."""
-    if search is not None and search not in SEARCHES:
-        raise ValueError(f"{name} must be one of {', '.join(SEARCHES)} (or left out), got {search!r}")
+    _check_choice(search, SEARCHES, name, " (or left out)")
 
 
 def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None,
@@ -175,7 +178,7 @@ def _make_env(task: str, method: str, search: str | None = None):
     if task not in sim.TASKS:
         raise ValueError(f"task {task!r} is not available in this vicjax (available: {', '.join(sorted(sim.TASKS))})")
     control, state = METHODS[method]
-    return sim.make_env(task, control=control, state=state, **({"search": search} if search is not None else {}))
+    return sim.make_env(task, control=control, state=state, search=search)
 
 
 def _offset_condition(env, task: str, offset) -> Any:
@@ -470,11 +473,9 @@ def job_from_config(config: dict) -> Job:
         choices["iterations"] = 10  # resolved to 0 and policy lg either way
     else:
         cost = ((config.get("resolved") or {}).get("mdgps") or {}).get("cost") or {}
-        for name in ("action_weight", "action_ref"):
-            if name in cost:
-                choices[name] = cost[name]
-        if "points" in cost:
-            choices["cost_points"] = cost["points"]
+        for field, option in (("action_weight", "action_weight"), ("action_ref", "action_ref"), ("points", "cost_points")):
+            if field in cost:
+                choices[option] = cost[field]
         search = ((config.get("resolved") or {}).get("env") or {}).get("search")
         if search is not None:
             choices["search"] = search
