@@ -21,6 +21,16 @@ interval.
     python benchmarks/bench_mjx_success.py --quick --out /tmp/s.json     # CPU: 4 trials
     python benchmarks/bench_mjx_success.py --trials 64 --out succ.json   # GPU
 
+``--variants JSON``: a paired sweep of the gear-set strategy's parameters instead
+(``gear`` / ``square`` / ``mesh``, ``force`` strategy, ``default`` randomisation): a JSON
+list of keyword overrides of :func:`vicjax.sim.gearset.task_strategy` (SI units; a key
+ending in ``_deg`` is given in degrees, e.g. ``yaw_amp_deg``), every variant on the same
+trials (one compiled program, the strategy's parameters are its argument), each reported
+with the trials it gained and lost against the first variant:
+
+    python benchmarks/bench_mjx_success.py --tasks square --trials 64 --seed 1 \
+        --variants '[{}, {"yaw_rate_deg": 40, "yaw_amp_deg": 60}]'
+
 Device-agnostic (``jax.devices()[0]``). Defaults: 8 trials per setting on the CPU, 256 on
 a GPU; ``--quick``: 4 trials, ``square`` and ``mesh``, the ``force`` strategy only.
 """
@@ -78,6 +88,49 @@ def settings(env) -> dict:
     return out
 
 
+def variant_kwargs(over: dict) -> dict:
+    """``task_strategy`` keywords of one ``--variants`` entry (``*_deg`` keys to radians)."""
+    if not isinstance(over, dict):
+        raise SystemExit(f"--variants: every entry must be a JSON object of task_strategy keywords, got {over!r}")
+    out = {}
+    for k, v in over.items():
+        if k.endswith("_deg"):
+            out[k[:-4]] = math.radians(float(v))
+        else:
+            out[k] = v
+    return out
+
+
+def run_variants(tasks, variants, n: int, seed: int):
+    """Rows of the paired sweep (see the module docstring)."""
+    rows = []
+    for name in tasks:
+        if name not in gearset.STRATEGY:
+            raise SystemExit(f"--variants applies to the gear-set tasks {sorted(gearset.STRATEGY)}, not {name!r}")
+        env = make_env(load_task(name), control="opspace", T=100)
+        cond, var = env.default_condition(), env.default_variation()
+        pol, _ = gearset.task_strategy(env)
+        fn = jax.jit(lambda p, k, env=env, pol=pol, cond=cond, var=var: env.rollout_info(pol, p, k, n, cond, 0.0, var)[0].success)
+        key = jax.random.key(seed)
+        first = None
+        for over in variants:
+            try:
+                _, p = gearset.task_strategy(env, **variant_kwargs(over))
+            except TypeError as e:
+                raise SystemExit(f"--variants: {over} is not a set of task_strategy keywords ({e})") from None
+            t0 = time.perf_counter()
+            ok = np.asarray(jax.block_until_ready(fn(p, key)))
+            first = ok if first is None else first
+            k = int(ok.sum())
+            lo, hi = wilson(k, n)
+            row = dict(task=name, variant=over, trials=n, successes=k, rate=k / n, wilson_lo=lo, wilson_hi=hi,
+                       gained=int((ok & ~first).sum()), lost=int((~ok & first).sum()), seconds=time.perf_counter() - t0)
+            rows.append(row)
+            print(f"{name:6s} {json.dumps(over):60s} {k:3d}/{n:<3d} [{lo:.2f}, {hi:.2f}]  +{row['gained']} -{row['lost']} "
+                  f"vs the first  ({row['seconds']:.0f} s incl. compile)", flush=True)
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", default=None, help="comma-separated task names")
@@ -86,11 +139,26 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", type=str, default=None)
+    ap.add_argument("--variants", type=str, default=None,
+                    help="JSON list of task_strategy overrides: a paired sweep (module docstring)")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     gpu = dev.platform != "cpu"
     n = args.trials or (4 if args.quick else (256 if gpu else 8))
     tasks = args.tasks.split(",") if args.tasks else (["square", "mesh"] if args.quick else list(TASK_NAMES))
+    if args.variants is not None:
+        try:
+            variants = json.loads(args.variants)
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"--variants is not valid JSON: {e}") from None
+        if not isinstance(variants, list) or not variants:
+            raise SystemExit("--variants must be a non-empty JSON list of objects")
+        rows = run_variants(tasks if args.tasks else ["square", "mesh"], variants, n, args.seed)
+        if args.out:
+            Path(args.out).write_text(json.dumps(dict(device=str(dev.device_kind), jax=jax.__version__, seed=args.seed,
+                                                      rows=rows), indent=1))
+            print("wrote", args.out)
+        return rows
     kinds = args.kinds.split(",") if args.kinds else (["force"] if args.quick else ["force", "kinematic"])
 
     # compile every (task, strategy) program first, concurrently (XLA compiles outside the GIL)
