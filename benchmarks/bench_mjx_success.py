@@ -88,6 +88,13 @@ def settings(env) -> dict:
     return out
 
 
+def write_json(path, dev, seed: int, rows: list, **extra) -> None:
+    """Write the run's rows with the device, JAX version and seed to ``path``."""
+    Path(path).write_text(json.dumps(dict(device=str(dev.device_kind), jax=jax.__version__, seed=seed, rows=rows, **extra),
+                                     indent=1))
+    print("wrote", path)
+
+
 def variant_kwargs(over: dict) -> dict:
     """``task_strategy`` keywords of one ``--variants`` entry (``*_deg`` keys to radians)."""
     if not isinstance(over, dict):
@@ -107,9 +114,8 @@ def run_variants(tasks, variants, n: int, seed: int):
     for name in tasks:
         if name not in gearset.STRATEGY:
             raise SystemExit(f"--variants applies to the gear-set tasks {sorted(gearset.STRATEGY)}, not {name!r}")
-        env = make_env(load_task(name), control="opspace", T=100)
+        env, pol, _ = strategy(load_task(name), "force")
         cond, var = env.default_condition(), env.default_variation()
-        pol, _ = gearset.task_strategy(env)
         fn = jax.jit(lambda p, k, env=env, pol=pol, cond=cond, var=var: env.rollout_info(pol, p, k, n, cond, 0.0, var)[0].success)
         key = jax.random.key(seed)
         first = None
@@ -155,9 +161,7 @@ def main(argv=None):
             raise SystemExit("--variants must be a non-empty JSON list of objects")
         rows = run_variants(tasks if args.tasks else ["square", "mesh"], variants, n, args.seed)
         if args.out:
-            Path(args.out).write_text(json.dumps(dict(device=str(dev.device_kind), jax=jax.__version__, seed=args.seed,
-                                                      rows=rows), indent=1))
-            print("wrote", args.out)
+            write_json(args.out, dev, args.seed, rows)
         return rows
     kinds = args.kinds.split(",") if args.kinds else (["force"] if args.quick else ["force", "kinematic"])
 
@@ -208,9 +212,7 @@ def main(argv=None):
     print(f"device: {dev.device_kind}; seed {args.seed}")
     print(table)
     if args.out:
-        Path(args.out).write_text(json.dumps(dict(device=str(dev.device_kind), jax=jax.__version__, seed=args.seed,
-                                                  rows=rows, table=table), indent=1))
-        print("wrote", args.out)
+        write_json(args.out, dev, args.seed, rows, table=table)
     return rows
 
 
