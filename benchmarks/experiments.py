@@ -96,7 +96,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--settings-json", type=Path, default=None, help=argparse.SUPPRESS)  # a worker's settings
     p.add_argument("--results-md", type=Path, default=None, help="(re)generate this RESULTS.md and exit")
     p.add_argument("--from", dest="sources", nargs="*", default=[], metavar="TITLE=RESULTS.json",
-                   help="sections of --results-md")
+                   help="sections of --results-md, newest first; a TITLE starting with '+' repeats the previous "
+                        "section's protocol with other seeds (pooled with it in the summary), one starting with '-' "
+                        "is a variant or ablation (left out of the summary)")
     p.add_argument("--discussion", type=Path, default=Path(__file__).with_name("results_discussion.md"),
                    help="discussion text of --results-md")
     return p.parse_args(argv)
@@ -131,10 +133,17 @@ def results_md(args) -> None:
         title, _, path = src.rpartition("=")
         if not path:
             raise SystemExit(f"--from needs TITLE=PATH, got {src!r}")
+        # '+': the previous section's protocol with other seeds (pooled in the summary); '-': a variant
+        role = {"+": "pool", "-": "variant"}.get(title[:1])
         p = Path(path)
-        sections.append((title, E.load_results(p) if p.exists() else None, "" if p.exists() else f"({p} not found)"))
+        sections.append((title[1:] if role else title, E.load_results(p) if p.exists() else None,
+                         "" if p.exists() else f"({p} not found)", role))
     discussion = args.discussion.read_text() if args.discussion.exists() else "(no discussion file)"
-    args.results_md.write_text(E.results_document(sections, discussion))
+    try:
+        doc = E.results_document(sections, discussion)
+    except ValueError as e:
+        raise SystemExit(f"experiments.py --results-md: {e}")
+    args.results_md.write_text(doc)
     print(f"wrote {args.results_md}")
 
 

@@ -2,27 +2,29 @@
 # Regenerate benchmarks/RESULTS.md from the stored results files (newest sections first) and
 # benchmarks/results_discussion.md. Run from the repository root: bash benchmarks/regenerate_results_md.sh [OUT.md]
 # (tests/test_experiments.py checks that the committed RESULTS.md is what this writes).
+# A title starting with '+' repeats the previous section's protocol with other seeds (pooled in the summary);
+# one starting with '-' is a variant, an ablation or superseded (kept below, left out of the summary).
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
   "Beyond the paper, task gear, 5 training conditions, controller told, action weight 1e-4, this 2-core CPU (session 12; seeds 0-1, 2 seeds x 10 trials per offset)=$r/beyond_gear_cpu_session12_told_aw1e-4.json" \
-  "The same, seeds 2-3 (session 12; the same evaluation trials as seeds 0-1)=$r/beyond_gear_cpu_session12_told_aw1e-4_seeds2-3.json" \
+  "+The same, seeds 2-3 (session 12; the same evaluation trials as seeds 0-1)=$r/beyond_gear_cpu_session12_told_aw1e-4_seeds2-3.json" \
   "Table II, task gear, controller told (IK re-solved), action weight 1e-4, this 2-core CPU (session 12; 2 seeds x 16 trials per offset, the first-layer ablation included)=$r/table2_gear_cpu_session12_told_aw1e-4.json" \
   "Table I, ours (opspace) trained as a residual on the task's scripted press-and-search strategy (--search twist, beyond the paper) on square and mesh, cost points axis, action weight 1e-4, this 2-core CPU (session 11; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_square_mesh_opspace_cpu_session11_search.json" \
-  "The same on peg and gear (session 11)=$r/table1_peg_gear_opspace_cpu_session11_search.json" \
+  "-The same on peg and gear (session 11)=$r/table1_peg_gear_opspace_cpu_session11_search.json" \
   "The same with the F/T-augmented state (ours, F/T-augmented), square and mesh (session 11)=$r/table1_square_mesh_opspace-ft_cpu_session11_search.json" \
-  "The scripted press-and-search strategy alone: the same settings with 0 iterations (the residual's initial controller is zero), the same evaluation trials (session 11)=$r/table1_opspace_cpu_session11_search_iteration0.json" \
+  "-The scripted press-and-search strategy alone: the same settings with 0 iterations (the residual's initial controller is zero), the same evaluation trials (session 11)=$r/table1_opspace_cpu_session11_search_iteration0.json" \
   "Table I, ours (opspace) on square with the action weight 1e-4, this 2-core CPU (session 10; 2 seeds x 50 trials, <= 10 iterations; the task has neither the preload nor the task-space loop)=$r/table1_square_opspace_cpu_session10_aw1e-4.json" \
   "Table I, ours (opspace) on mesh, same settings (session 10)=$r/table1_mesh_opspace_cpu_session10_aw1e-4.json" \
-  "Table I, ours (opspace) on peg with the action weight 1e-3 measured from the preload (CostConfig.action_ref init), this 2-core CPU (session 10; 2 seeds x 50 trials)=$r/table1_peg_opspace_cpu_session10_aw1e-3_init.json" \
-  "Table I, ours (opspace) on gear, same settings (session 10)=$r/table1_gear_opspace_cpu_session10_aw1e-3_init.json" \
+  "-Table I, ours (opspace) on peg with the action weight 1e-3 measured from the preload (CostConfig.action_ref init), this 2-core CPU (session 10; 2 seeds x 50 trials)=$r/table1_peg_opspace_cpu_session10_aw1e-3_init.json" \
+  "-Table I, ours (opspace) on gear, same settings (session 10)=$r/table1_gear_opspace_cpu_session10_aw1e-3_init.json" \
   "Table I, ours (opspace) on peg and gear with the cost's action weight 1e-4, this 2-core CPU (session 8; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_opspace_cpu_session8_aw1e-4.json" \
-  "Table I, ours (opspace) on peg and gear with the default action weight 1e-3, same code and run (session 8; 2 seeds x 50 trials)=$r/table1_opspace_cpu_session8_aw1e-3.json" \
+  "-Table I, ours (opspace) on peg and gear with the default action weight 1e-3, same code and run (session 8; 2 seeds x 50 trials)=$r/table1_opspace_cpu_session8_aw1e-3.json" \
   "Table I, task peg, this 2-core CPU (session 4; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_peg_cpu_session4.json" \
   "Table I, task gear, this 2-core CPU (session 5; ours re-run with the gear's task-space loop; 2 seeds x 50 trials)=$r/table1_gear_cpu_session5.json" \
   "Table II, task gear, controller not told, this 2-core CPU (session 6; 2 seeds x 24 trials per offset)=$r/table2_gear_cpu_session6.json" \
   "Table II, task gear, controller told (IK re-solved), this 2-core CPU (session 6; 2 seeds x 16 trials per offset)=$r/table2_gear_cpu_session6_told.json" \
   "Beyond the paper, task gear, 5 training conditions, controller told, this 2-core CPU (session 7; 2 seeds x 16 trials per offset)=$r/beyond_gear_cpu_session7_told.json" \
-  "Table I, task gear, session 4 (diagonal joint loop; superseded by session 5)=$r/table1_gear_cpu_session4.json" \
-  "Before the preload: task peg (session 3)=$r/table1_peg_cpu_session3.json" \
-  "Before the preload: task gear (session 4)=$r/table1_gear_cpu_session4_nopreload.json"
+  "-Table I, task gear, session 4 (diagonal joint loop; superseded by session 5)=$r/table1_gear_cpu_session4.json" \
+  "-Before the preload: task peg (session 3)=$r/table1_peg_cpu_session3.json" \
+  "-Before the preload: task gear (session 4)=$r/table1_gear_cpu_session4_nopreload.json"

@@ -389,3 +389,63 @@ def test_committed_results_md_is_what_the_stored_results_generate(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     assert out.read_text() == (root / "benchmarks" / "RESULTS.md").read_text(), (
         "benchmarks/RESULTS.md differs from what benchmarks/regenerate_results_md.sh writes: regenerate it")
+
+
+def _summary_results(settings, cells, seed=0):
+    """A results dict with the given ``(table, task, method, policy, {offset: (k, n)})`` cells."""
+    out = []
+    for table, task, method, policy, evals in cells:
+        out.append({"table": table, "task": task, "method": method, "policy": policy,
+                    "conditions": settings.beyond_conditions if table == "beyond" else 1,
+                    "eval": {f"{o:g}": E.pooled([{"successes": k, "trials": n}]) for o, (k, n) in evals.items()},
+                    "first_success": [1], "converged": [None], "train_s": 1.0, "eval_s": 1.0, "wall_s": 2.0})
+    st = json.loads(json.dumps(dataclasses.asdict(dataclasses.replace(settings, seed=seed))))
+    return {"format": E.RESULTS_FORMAT, "settings": st, "machine": {"device_kind": "cpu", "platform": "cpu",
+            "devices": 1, "host_cpus": 2, "jax": "x"}, "cells": out}
+
+
+def test_results_summary_takes_the_newest_cell_pools_seeds_and_skips_variants():
+    from vicjax.run import proportion_ci
+
+    new = _summary_results(E.FULL, [("table1", "peg", "opspace", "lg", {0.0: (9, 10)}),
+                                    ("beyond", "gear", "opspace", "nn", {0.0: (3, 4), 0.1: (1, 4)})], seed=0)
+    again = _summary_results(E.FULL, [("beyond", "gear", "opspace", "nn", {0.0: (4, 4), 0.1: (2, 4)})], seed=2)
+    variant = _summary_results(E.FULL, [("table1", "gear", "opspace", "lg", {0.0: (1, 10)})])
+    old = _summary_results(E.FULL, [("table1", "peg", "opspace", "lg", {0.0: (2, 10)}),
+                                    ("table1", "gear", "opspace", "lg", {0.0: (7, 10)}),
+                                    ("table2", "gear", "opspace", "nn", {0.0: (5, 5), 0.01: (3, 5)})])
+    sections = [("new", new, ""), ("new, seeds 2-3", again, "", "pool"), ("a variant", variant, "", "variant"),
+                ("missing", None, "(not found)"), ("old", old, "")]
+    md = E.results_summary(sections)
+    rows = {ln.split(" | ")[0].strip("| "): ln for ln in md.splitlines() if ln.startswith("| ")}
+    ours = rows[E.METHOD_LABELS["opspace"]].split(" | ")
+    assert ours[1].startswith("90% ") and ours[1].endswith("(9/10) §1; paper 5/5")  # the newest, not §5's 2/10
+    assert "(7/10) §5" in ours[2] and "(1/10)" not in md  # the variant is left out, the older section fills in
+    assert "not measured; paper 2/5" in ours[3]
+    lo, hi = proportion_ci(3, 8)
+    assert f"38% [{100 * lo:.0f}, {100 * hi:.0f}] (3/8) §1+2" in md and "(7/8) §1+2" in md  # pooled over seeds
+    t2 = [ln for ln in md.splitlines() if ln.startswith(f"| {E.POLICY_LABELS['nn']} | not told")][0]
+    assert "(5/5) §5" in t2 and "(3/5) §5; paper 9/10" in t2
+    assert "left out" in md and "(§3)" in md
+    doc = E.results_document(sections, "text")
+    assert doc.index("## Summary") < doc.index("## §1 new") < doc.index("## §3 a variant") < doc.index("## §5 old")
+    # a pooled section must repeat the previous one's protocol with another seed
+    with pytest.raises(ValueError, match="settings differ in action_weight"):
+        E.results_summary([("a", new, ""), ("b", _summary_results(dataclasses.replace(E.FULL, action_weight=1e-4),
+                                                                  [], seed=2), "", "pool")])
+    with pytest.raises(ValueError, match="same seed"):
+        E.results_summary([("a", new, ""), ("b", new, "", "pool")])
+    with pytest.raises(ValueError, match="no results"):
+        E.results_summary([("a", None, ""), ("b", new, "", "pool")])
+    with pytest.raises(ValueError, match="role must be one of"):
+        E.results_summary([("a", new, "", "extra")])
+
+
+def test_results_markdown_leaves_out_tables_a_run_did_not_plan():
+    st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("opspace",), table2=False, beyond=False)
+    md = E.results_markdown(_summary_results(st, [("table1", "peg", "opspace", "lg", {0.0: (9, 10)})]))
+    assert "**Table I**" in md and "(Table II and beyond the paper: not in these settings.)" in md
+    assert "**Table II**" not in md and "**Beyond the paper**" not in md
+    st = dataclasses.replace(E.FULL, tasks=(), methods=(), table2=False, beyond=True)
+    md = E.results_markdown(_summary_results(st, [("beyond", "gear", "opspace", "nn", {0.0: (1, 2)})]))
+    assert "(Table I: not in these settings.)" in md and "**Beyond the paper**" in md and "**Table II**" not in md

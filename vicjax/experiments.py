@@ -80,6 +80,7 @@ PAPER_TABLE2_OFFSETS = (0.01, 0.02, 0.05)
 PAPER_TABLE2 = {"lg": [(8, 10), (5, 10), (6, 10)], "nn": [(9, 10), (8, 10), (6, 10)],
                 "nn-ft-first": [(0, 10)] * 3}
 RESULTS_FORMAT = 1
+SECTION_ROLES = (None, "pool", "variant")  # of a RESULTS.md section in ``results_summary``
 
 
 @dataclasses.dataclass(frozen=True)
@@ -682,6 +683,26 @@ def results_markdown(results: dict, title: str | None = None) -> str:
                  f"{st['search']})" if st.get("search") is not None else "")
               + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
+    has1 = any(c["table"] == "table1" for c in results["cells"])
+    if (st["tasks"] and st["methods"]) or has1:
+        lines += _table1_lines(results, st)
+    else:
+        lines += ["(Table I: not in these settings.)"]
+    offs = tuple(dict.fromkeys((0.0,) + tuple(st["offsets"])))
+    has = {k: any(c["table"] == k for c in results["cells"]) for k in ("table2", "beyond")}
+    skipped = [name for k, name, on in (("table2", "Table II", st["table2"]), ("beyond", "beyond the paper", st["beyond"]))
+               if not on and not has[k]]
+    if skipped:
+        lines += ["", f"({' and '.join(skipped)}: not in these settings.)"]
+    if st["table2"] or has["table2"]:
+        lines += _table2_lines(results, st, offs)
+    if st["beyond"] or has["beyond"]:
+        lines += _beyond_lines(results, st, offs)
+    return "\n".join(lines) + "\n"
+
+
+def _table1_lines(results: dict, st: dict) -> list[str]:
+    lines = []
     tasks = list(TABLE1_TASKS) + [t for t in st["tasks"] if t not in TABLE1_TASKS]
     lines += ["**Table I** (success rate [95% CI] (successes/trials); paper: real robot, 5 trials)", "",
               "| method | " + " | ".join(f"task {i + 1} `{t}`" if t in TABLE1_TASKS else f"`{t}` (test system)"
@@ -716,7 +737,11 @@ def results_markdown(results: dict, title: str | None = None) -> str:
             lines.append(f"| {m} | {t} | {_fmt_iters(c['first_success'], st['iterations'])} | "
                          f"{_fmt_iters(c['converged'], st['iterations'])} | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
                          f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
-    offs = tuple(dict.fromkeys((0.0,) + tuple(st["offsets"])))
+    return lines
+
+
+def _table2_lines(results: dict, st: dict, offs: tuple) -> list[str]:
+    lines = []
     lines += ["", f"**Table II** (task `{st['table2_task']}`, trained with the base fixed, base moved in a random "
               "horizontal direction; " + ("the controller is TOLD (IK re-solved for the moved plate: start, position-loop "
               "target and cost target move with it)" if st.get("table2_tell_controller") else "the controller is not told")
@@ -735,6 +760,11 @@ def results_markdown(results: dict, title: str | None = None) -> str:
         tail = ("- | - | -" if c is None else f"{_fmt_iters(c['first_success'], 0)} | {_fmt_iters(c['converged'], 0)} | "
                 f"{c.get('cell_wall_s', c['wall_s']):.1f}")
         lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(cells) + f" | {tail} |")
+    return lines
+
+
+def _beyond_lines(results: dict, st: dict, offs: tuple) -> list[str]:
+    lines = []
     boffs = tuple(dict.fromkeys(tuple(offs) + tuple(st["beyond_offsets"])))
     lines += ["", f"**Beyond the paper**: task `{st['table2_task']}`, trained on {st['beyond_conditions']} base "
               "positions at once (nominal + a 2 cm circle)", "",
@@ -747,7 +777,7 @@ def results_markdown(results: dict, title: str | None = None) -> str:
             continue
         lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(_fmt_rate(c["eval"].get(f"{o:g}")) for o in boffs)
                      + f" | {c.get('cell_wall_s', c['wall_s']):.1f} |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def write_results(results: dict, out: str | os.PathLike) -> tuple[Path, Path]:
@@ -772,14 +802,130 @@ def load_results(path: str | os.PathLike) -> dict:
     return res
 
 
-def results_document(sections: Sequence[tuple[str, dict | None, str]], discussion: str) -> str:
-    """The text of ``benchmarks/RESULTS.md``: each ``(title, results or None, note)`` section, then ``discussion``."""
+def _settings_but_seed(res: dict) -> dict:
+    return {k: v for k, v in res["settings"].items() if k != "seed"}
+
+
+def _pooled_eval(found: Sequence[tuple[int, dict]], offset: str) -> tuple[dict | None, list[int]]:
+    """Pool one offset's evaluation over ``(section number, cell)`` pairs (Wilson interval)."""
+    parts = [(i, c["eval"][offset]) for i, c in found if offset in c["eval"]]
+    if not parts:
+        return None, []
+    return pooled([{"successes": e["successes"], "trials": e["trials"]} for _, e in parts]), [i for i, _ in parts]
+
+
+def _refs(ids: Sequence[int]) -> str:
+    return "§" + "+".join(str(i) for i in ids)
+
+
+def results_summary(sections: Sequence[tuple]) -> str:
+    """The headline tables of ``RESULTS.md``: every cell's newest measurement, with its section.
+
+    Args:
+      sections: ``(title, results or None, note[, role])`` in document order, newest first
+        (as ``results_document`` takes them). ``role`` is ``None`` (the default: a candidate
+        for the summary), ``"pool"`` (the previous section's protocol with other seeds:
+        ``settings`` equal but for ``seed``, checked; its cells are pooled with that
+        section's) or ``"variant"`` (an ablation or a variant that is not the configuration
+        we stand behind: left out of the summary, kept in the document).
+
+    Returns:
+      Markdown: a Table I grid (per cell the first section that measured it, numbered ``§i``
+      as in ``results_document``), a Table II grid (the newest told and not-told sections)
+      and the newest beyond-the-paper section, each rate with its Wilson 95% interval.
+
+    Raises:
+      ValueError: a pooled section's settings differ from the previous section's beyond the
+        seed, or a role is unknown.
+    """
+    groups: list[list[tuple[int, dict]]] = []  # sections pooled together, in order
+    for i, sec in enumerate(sections, 1):
+        res = sec[1]
+        role = sec[3] if len(sec) > 3 else None
+        if role not in SECTION_ROLES:
+            raise ValueError(f"section {i} ({sec[0]!r}): role must be one of {SECTION_ROLES}, got {role!r}")
+        if role == "variant":
+            continue
+        if role == "pool":
+            if not groups or i == 1 or sections[i - 2][1] is None or res is None or groups[-1][-1][0] != i - 1:
+                raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one, but one of them has no results")
+            prev = groups[-1][0][1]
+            if _settings_but_seed(prev) != _settings_but_seed(res):
+                diff = sorted(k for k in set(prev["settings"]) | set(res["settings"]) if k != "seed"
+                              and prev["settings"].get(k) != res["settings"].get(k))
+                raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one but its settings differ "
+                                 f"in {', '.join(diff)}; only the seed may differ")
+            if res["settings"].get("seed") == prev["settings"].get("seed"):
+                raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one but has the same seed")
+            groups[-1].append((i, res))
+        elif res is not None:
+            groups.append([(i, res)])
+
+    def first(table, task, method, policy=None, conditions=1, when=lambda res: True):
+        for g in groups:
+            found = [(i, c) for i, r in g if when(r) and (c := _find(r, table, task, method, policy, conditions))]
+            if found:
+                return found, g[0][1]
+        return [], None
+
+    lines = ["## Summary: the newest measurement of every cell", "",
+             "Each cell is the newest section (below, numbered) that measured it, pooled over the seeds of "
+             "sections that repeat one protocol; sections of variants and ablations (" +
+             (", ".join(f"§{i}" for i, sec in enumerate(sections, 1) if len(sec) > 3 and sec[3] == "variant") or "none")
+             + ") are left out. Settings differ between cells (see each section). Success rate "
+             "[95% CI] (successes/trials) with the mean action; paper: real robot.", "",
+             "**Table I** (targets: ours >= 95% on every task within 10 iterations)", "",
+             "| method | " + " | ".join(f"task {i + 1} `{t}`" for i, t in enumerate(TABLE1_TASKS)) + " |",
+             "|---|" + "---|" * len(TABLE1_TASKS)]
+    for m in TABLE1_METHODS:
+        row = []
+        for j, t in enumerate(TABLE1_TASKS):
+            found, _ = first("table1", t, m)
+            e, ids = _pooled_eval(found, "0")
+            paper = "paper %d/%d" % PAPER_TABLE1[m][j]
+            row.append(f"not measured; {paper}" if e is None else f"{_fmt_rate(e)} {_refs(ids)}; {paper}")
+        lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(row) + " |")
+    lines += ["", "**Table II** (task `gear`, base moved; targets: >= 90% at 1 and 2 cm, >= 80% at 5 cm)", "",
+              "| policy | controller | " + " | ".join(f"{o * 100:g} cm" for o in (0.0,) + PAPER_TABLE2_OFFSETS) + " |",
+              "|---|---|" + "---|" * (1 + len(PAPER_TABLE2_OFFSETS))]
+    for told in (False, True):
+        for pol in TABLE2_POLICIES:
+            found, _ = first("table2", "gear", "opspace", pol,
+                             when=lambda r, told=told: bool(r["settings"].get("table2_tell_controller")) == told)
+            cells = []
+            for o in (0.0,) + PAPER_TABLE2_OFFSETS:
+                e, ids = _pooled_eval(found, f"{o:g}")
+                pp = ("; paper %d/%d" % PAPER_TABLE2[pol][PAPER_TABLE2_OFFSETS.index(o)]) if o in PAPER_TABLE2_OFFSETS else ""
+                cells.append(("not measured" if e is None else f"{_fmt_rate(e)} {_refs(ids)}") + pp)
+            lines.append(f"| {POLICY_LABELS[pol]} | {'told' if told else 'not told (paper)'} | " + " | ".join(cells) + " |")
+    found_any = [g for g in groups if any(c["table"] == "beyond" for _, r in g for c in r["cells"])]
+    if found_any:
+        st = found_any[0][0][1]["settings"]
+        boffs = tuple(dict.fromkeys((0.0,) + tuple(st["offsets"]) + tuple(st["beyond_offsets"])))
+        lines += ["", f"**Beyond the paper** (task `{st['table2_task']}`, trained on {st['beyond_conditions']} base "
+                  f"positions at once; controller {'told' if st.get('table2_tell_controller') else 'not told'})", "",
+                  "| policy | " + " | ".join(f"{o * 100:g} cm" for o in boffs) + " |", "|---|" + "---|" * len(boffs)]
+        for pol in ("lg", "nn"):
+            found = [(i, c) for i, r in found_any[0]
+                     if (c := _find(r, "beyond", st["table2_task"], "opspace", pol, st["beyond_conditions"]))]
+            cells = []
+            for o in boffs:
+                e, ids = _pooled_eval(found, f"{o:g}")
+                cells.append("not measured" if e is None else f"{_fmt_rate(e)} {_refs(ids)}")
+            lines.append(f"| {POLICY_LABELS[pol]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def results_document(sections: Sequence[tuple], discussion: str) -> str:
+    """The text of ``benchmarks/RESULTS.md``: the summary (``results_summary``), then each
+    ``(title, results or None, note[, role])`` section numbered ``§1, §2, ...``
+    (newest first), then ``discussion``."""
     lines = ["# Table I and Table II in simulation", "",
              "Generated by `python benchmarks/experiments.py --results-md benchmarks/RESULTS.md --from ...` from the "
              "runs' `results.json` (do not edit the tables by hand; the discussion comes from "
-             "`benchmarks/results_discussion.md`).", ""]
-    for title, res, note in sections:
-        lines += [f"## {title}", ""]
+             "`benchmarks/results_discussion.md`).", "", results_summary(sections)]
+    for i, (title, res, note, *_) in enumerate(sections, 1):
+        lines += [f"## §{i} {title}", ""]
         if note:
             lines += [note, ""]
         lines.append(results_markdown(res) if res is not None else "not run.\n")
@@ -790,5 +936,6 @@ def results_document(sections: Sequence[tuple[str, dict | None, str]], discussio
 __all__ = ["FULL", "PAPER_TABLE1", "PAPER_TABLE2", "REDUCED", "Settings", "TABLE1_METHODS", "TABLE1_TASKS",
            "TABLE2_POLICIES", "cell_id", "cell_key", "convergence", "load_results", "machine", "make_evaluator",
            "merge_results", "moved_condition", "planned_cells", "pooled", "results_document", "results_markdown",
+           "results_summary",
            "run_cell", "run_experiments", "same_settings", "select_cells", "settings_from_dict", "settings_to_dict",
            "train_seeds", "write_results"]
