@@ -298,7 +298,7 @@ def test_runner_bookkeeping(linear_results, tmp_path):
     md = (tmp_path / "results.md").read_text()
     assert "`linear` (test system)" in md and "paper 5/5" in md and "not run" in md
     doc = E.results_document([("reduced", back, "note"), ("full GPU", None, "")], "observed X")
-    assert "## reduced" in doc and "## full GPU" in doc and "observed X" in doc
+    assert "## §1 reduced" in doc and "## §2 full GPU" in doc and "observed X" in doc and "## Summary" in doc
 
 
 def test_runner_resumes_finished_cells(linear_results):
