@@ -13,6 +13,7 @@ python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --fr
   "Beyond the paper, task gear, 5 training conditions, controller told, action weight 1e-4, this 2-core CPU (session 12; seeds 0-1, 2 seeds x 10 trials per offset)=$r/beyond_gear_cpu_session12_told_aw1e-4.json" \
   "+The same, seeds 2-3 (session 12; the same evaluation trials as seeds 0-1)=$r/beyond_gear_cpu_session12_told_aw1e-4_seeds2-3.json" \
   "Table II, task gear, controller told (IK re-solved), action weight 1e-4, this 2-core CPU (session 12; 2 seeds x 16 trials per offset, the first-layer ablation included)=$r/table2_gear_cpu_session12_told_aw1e-4.json" \
+  "+The same, seeds 2-3, the network and its iLQG controller (session 13; other evaluation trials than seeds 0-1)=$r/table2_gear_cpu_session13_told_aw1e-4_seeds2-3.json" \
   "Table I, ours (opspace) trained as a residual on the task's scripted press-and-search strategy (--search twist, beyond the paper) on square and mesh, cost points axis, action weight 1e-4, this 2-core CPU (session 11; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_square_mesh_opspace_cpu_session11_search.json" \
   "-The same on peg and gear (session 11)=$r/table1_peg_gear_opspace_cpu_session11_search.json" \
   "The same with the F/T-augmented state (ours, F/T-augmented), square and mesh (session 11)=$r/table1_square_mesh_opspace-ft_cpu_session11_search.json" \
