@@ -683,13 +683,12 @@ def results_markdown(results: dict, title: str | None = None) -> str:
                  f"{st['search']})" if st.get("search") is not None else "")
               + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
-    has1 = any(c["table"] == "table1" for c in results["cells"])
-    if (st["tasks"] and st["methods"]) or has1:
+    has = {k: any(c["table"] == k for c in results["cells"]) for k in ("table1", "table2", "beyond")}
+    if (st["tasks"] and st["methods"]) or has["table1"]:
         lines += _table1_lines(results, st)
     else:
         lines += ["(Table I: not in these settings.)"]
     offs = tuple(dict.fromkeys((0.0,) + tuple(st["offsets"])))
-    has = {k: any(c["table"] == k for c in results["cells"]) for k in ("table2", "beyond")}
     skipped = [name for k, name, on in (("table2", "Table II", st["table2"]), ("beyond", "beyond the paper", st["beyond"]))
                if not on and not has[k]]
     if skipped:
@@ -802,16 +801,12 @@ def load_results(path: str | os.PathLike) -> dict:
     return res
 
 
-def _settings_but_seed(res: dict) -> dict:
-    return {k: v for k, v in res["settings"].items() if k != "seed"}
-
-
 def _pooled_eval(found: Sequence[tuple[int, dict]], offset: str) -> tuple[dict | None, list[int]]:
     """Pool one offset's evaluation over ``(section number, cell)`` pairs (Wilson interval)."""
     parts = [(i, c["eval"][offset]) for i, c in found if offset in c["eval"]]
     if not parts:
         return None, []
-    return pooled([{"successes": e["successes"], "trials": e["trials"]} for _, e in parts]), [i for i, _ in parts]
+    return pooled([e for _, e in parts]), [i for i, _ in parts]
 
 
 def _refs(ids: Sequence[int]) -> str:
@@ -839,40 +834,42 @@ def results_summary(sections: Sequence[tuple]) -> str:
         seed, or a role is unknown.
     """
     groups: list[list[tuple[int, dict]]] = []  # sections pooled together, in order
+    variants: list[int] = []
     for i, sec in enumerate(sections, 1):
         res = sec[1]
         role = sec[3] if len(sec) > 3 else None
         if role not in SECTION_ROLES:
             raise ValueError(f"section {i} ({sec[0]!r}): role must be one of {SECTION_ROLES}, got {role!r}")
         if role == "variant":
-            continue
-        if role == "pool":
-            if not groups or i == 1 or sections[i - 2][1] is None or res is None or groups[-1][-1][0] != i - 1:
-                raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one, but one of them has no results")
-            prev = groups[-1][0][1]
-            if _settings_but_seed(prev) != _settings_but_seed(res):
-                diff = sorted(k for k in set(prev["settings"]) | set(res["settings"]) if k != "seed"
-                              and prev["settings"].get(k) != res["settings"].get(k))
+            variants.append(i)
+        elif role == "pool":
+            # the previous section must be in the last group (it has results and is no variant)
+            if res is None or not groups or groups[-1][-1][0] != i - 1:
+                raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one, but one of them has no "
+                                 "results or the previous one is a variant")
+            prev = groups[-1][0][1]["settings"]
+            diff = sorted(k for k in set(prev) | set(res["settings"]) if k != "seed" and prev.get(k) != res["settings"].get(k))
+            if diff:
                 raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one but its settings differ "
                                  f"in {', '.join(diff)}; only the seed may differ")
-            if res["settings"].get("seed") == prev["settings"].get("seed"):
+            if res["settings"].get("seed") == prev.get("seed"):
                 raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one but has the same seed")
             groups[-1].append((i, res))
         elif res is not None:
             groups.append([(i, res)])
 
     def first(table, task, method, policy=None, conditions=1, when=lambda res: True):
+        """``(section, cell)`` pairs of the first group that measured the cell (``[]`` if none)."""
         for g in groups:
             found = [(i, c) for i, r in g if when(r) and (c := _find(r, table, task, method, policy, conditions))]
             if found:
-                return found, g[0][1]
-        return [], None
+                return found
+        return []
 
     lines = ["## Summary: the newest measurement of every cell", "",
              "Each cell is the newest section (below, numbered) that measured it, pooled over the seeds of "
-             "sections that repeat one protocol; sections of variants and ablations (" +
-             (", ".join(f"§{i}" for i, sec in enumerate(sections, 1) if len(sec) > 3 and sec[3] == "variant") or "none")
-             + ") are left out. Settings differ between cells (see each section). Success rate "
+             "sections that repeat one protocol; sections of variants and ablations ("
+             + (", ".join(f"§{i}" for i in variants) or "none") + ") are left out. Settings differ between cells (see each section). Success rate "
              "[95% CI] (successes/trials) with the mean action; paper: real robot.", "",
              "**Table I** (targets: ours >= 95% on every task within 10 iterations)", "",
              "| method | " + " | ".join(f"task {i + 1} `{t}`" for i, t in enumerate(TABLE1_TASKS)) + " |",
@@ -880,7 +877,7 @@ def results_summary(sections: Sequence[tuple]) -> str:
     for m in TABLE1_METHODS:
         row = []
         for j, t in enumerate(TABLE1_TASKS):
-            found, _ = first("table1", t, m)
+            found = first("table1", t, m)
             e, ids = _pooled_eval(found, "0")
             paper = "paper %d/%d" % PAPER_TABLE1[m][j]
             row.append(f"not measured; {paper}" if e is None else f"{_fmt_rate(e)} {_refs(ids)}; {paper}")
@@ -890,8 +887,8 @@ def results_summary(sections: Sequence[tuple]) -> str:
               "|---|---|" + "---|" * (1 + len(PAPER_TABLE2_OFFSETS))]
     for told in (False, True):
         for pol in TABLE2_POLICIES:
-            found, _ = first("table2", "gear", "opspace", pol,
-                             when=lambda r, told=told: bool(r["settings"].get("table2_tell_controller")) == told)
+            found = first("table2", "gear", "opspace", pol,
+                          when=lambda r, told=told: bool(r["settings"].get("table2_tell_controller")) == told)
             cells = []
             for o in (0.0,) + PAPER_TABLE2_OFFSETS:
                 e, ids = _pooled_eval(found, f"{o:g}")
