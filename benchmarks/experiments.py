@@ -86,6 +86,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--search", choices=SEARCHES, default=None,
                    help="ours (the opspace cells) trains a residual wrench on the task's scripted press-and-search "
                         "strategy (beyond the paper; default: off)")
+    p.add_argument("--goal-relative", action=argparse.BooleanOptionalAction, default=None,
+                   help="the learned controllers act on the state relative to their condition's goal: with "
+                        "--tell-controller they follow the moved goal (default: off, the absolute state)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing OUT/results.json (default: resume)")
     p.add_argument("--cells", type=_tuple, default=None,
                    help="run only these cells, comma-separated keys table:task:method:policy:conditions "
@@ -116,7 +119,7 @@ def settings_from(args) -> "object":
     kw = {}
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
                  "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight",
-                 "action_ref", "cost_points", "search"):
+                 "action_ref", "cost_points", "search", "goal_relative"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v

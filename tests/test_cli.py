@@ -164,6 +164,45 @@ def test_cost_points_and_search_options(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
+def test_goal_relative_option(tmp_path, capsys):
+    import copy
+
+    import jax
+    import jax.numpy as jnp
+
+    from vicjax import jobs
+    from vicjax.mdgps import GoalRelative
+
+    job = jobs.build_job(task="linear", policy="lg", goal_relative=True)
+    assert job.goal_relative and job.config["resolved"]["mdgps"]["policy"]["goal_relative"] is True
+    back = jobs.job_from_config(job.config)
+    assert back.goal_relative and back.mdgps_config == job.mdgps_config
+    default = jobs.build_job(task="linear", policy="lg")
+    assert not default.goal_relative
+    older = copy.deepcopy(default.config)  # saved before the setting existed: loads as trained (absolute state)
+    del older["resolved"]["mdgps"]["policy"]["goal_relative"]
+    assert jobs.job_from_config(older).mdgps_config == default.mdgps_config
+    with pytest.raises(ValueError, match="--method kinematic learns none"):
+        jobs.build_job(task="linear", method="kinematic", goal_relative=True)
+    with pytest.raises(ValueError, match="--goal-relative must be True or False"):
+        jobs.build_job(task="linear", goal_relative="yes")
+    # the local controller comes bound to its condition's goal: unchanged there, retargeted per condition
+    state = job.init(jax.random.key(0))
+    fn, params = job.policy(state, "lg")
+    raw_fn, raw = default.policy(default.init(jax.random.key(0)), "lg")
+    assert isinstance(params, GoalRelative) and not isinstance(raw, GoalRelative)
+    x = jnp.asarray(job.env.x0_mean(job.env.default_condition()))
+    eps = jnp.zeros((job.env.dU,))
+    np.testing.assert_allclose(np.asarray(fn(params, x, None, 0, eps)), np.asarray(raw_fn(raw, x, None, 0, eps)), rtol=1e-6)
+    cond = job.env.default_condition()
+    assert job.retarget(raw, cond) is raw
+    np.testing.assert_array_equal(np.asarray(job.retarget(params, cond).goal), np.asarray(params.goal))
+    with pytest.raises(SystemExit) as e:  # the command line takes it as a flag
+        cli.train_main(["--task", "linear", "--method", "kinematic", "--goal-relative", "--out", str(tmp_path / "g")])
+    assert e.value.code == 1 and "--method kinematic learns none" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()
+
+
 def test_refuses_foreign_dir_and_other_run(tmp_path, capsys, reference_run):
     foreign = tmp_path / "foreign"
     foreign.mkdir()

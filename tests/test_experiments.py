@@ -162,6 +162,16 @@ def test_cost_points_and_search_settings():
     md = E.results_markdown({**E.merge_results(st, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
                                                                    "host_cpus": 2, "jax": "x"}})
     assert "cost points axis (default plane)" in md and "residual on the task's scripted press-and-search" in md
+    # goal-relative controllers: recorded, read back, said in the settings line, refused unless a bool
+    g = dataclasses.replace(st, goal_relative=True)
+    assert E.settings_from_dict(E.settings_to_dict(g)) == g
+    del old["goal_relative"]
+    assert E.same_settings(old, E.FULL) and not E.same_settings(old, dataclasses.replace(E.FULL, goal_relative=True))
+    md = E.results_markdown({**E.merge_results(g, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
+                                                                  "host_cpus": 2, "jax": "x"}})
+    assert "relative to the goal (goal-relative)" in md
+    with pytest.raises(ValueError, match="goal_relative must be True or False"):
+        dataclasses.replace(E.FULL, goal_relative=1)
 
 
 def _fake_results(settings, groups, tag):
@@ -218,7 +228,7 @@ class _FakeEnv:
 def test_evaluator_trials_distinct_across_seeds_and_paired_across_policies():
     S, trials = 4, 40
     job = SimpleNamespace(config={"task": "linear"}, env=_FakeEnv(),
-                          policy=lambda st, which: ((lambda p: p), jnp.zeros(())))
+                          policy=lambda st, which: ((lambda p: p), jnp.zeros(())), retarget=lambda p, c: p)
     state = _FakeState(jnp.zeros((S, 1, 3)))
     ev = E.make_evaluator(job, state, "lg", trials)
     a = ev(0.0, 1000)
@@ -240,7 +250,7 @@ def test_evaluator_tells_the_controller_only_when_asked():
         return jnp.asarray(state.conditions[0] - jnp.asarray(o, jnp.float32))
 
     job = SimpleNamespace(config={"task": "linear"}, env=_FakeEnv(), eval_condition=eval_condition,
-                          policy=lambda st, which: ((lambda p: p), jnp.zeros(())))
+                          policy=lambda st, which: ((lambda p: p), jnp.zeros(())), retarget=lambda p, c: p)
     state = _FakeState(jnp.zeros((S, 1, 3)))
     E.make_evaluator(job, state, "lg", trials)(off, 1000)
     assert calls == []

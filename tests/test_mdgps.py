@@ -16,8 +16,12 @@ from vicjax import ilqg
 from vicjax.cost import CostConfig, PointCostTerm, make_step_cost, quadratic_expansion, trajectory_costs
 from vicjax.envs import LinearPointMass
 from vicjax.mdgps import (
+    GoalRelative,
     MDGPSConfig,
     action_refs,
+    goal_relative_fn,
+    goal_state,
+    retarget,
     c_step,
     init_local_controller,
     lg_policy_fn,
@@ -178,6 +182,89 @@ def test_iteration0_policy_fit():
     assert lin_err < 0.08 * scale, (lin_err, scale)
     # the linearised covariance is the network's variance plus a small residual
     np.testing.assert_allclose(np.asarray(jnp.diagonal(lin.cov, axis1=-2, axis2=-1)), 1.0, atol=0.05)
+
+
+def test_goal_relative_pieces():
+    """GoalRelative runs its inner policy on x - goal + origin; retarget rebinds only
+    GoalRelative parameters; s_step_data and linearise_policy with goals are the absolute-state
+    versions of a network whose standardisation mean moved by the goal (an identity)."""
+    cond = ENV.default_condition()
+    lg = init_local_controller(ENV, cond, T, init_var=1.0)
+    rng = np.random.default_rng(0)
+    lg = lg._replace(K=jnp.asarray(rng.normal(size=lg.K.shape), jnp.float32))
+    x = jnp.asarray(rng.normal(size=(ENV.dX,)), jnp.float32)
+    eps = jnp.asarray(rng.normal(size=(ENV.dU,)), jnp.float32)
+    home = goal_state(ENV, cond)
+    np.testing.assert_array_equal(np.asarray(home), np.asarray(ENV.target_x, np.float32))
+    delta = jnp.asarray(rng.normal(size=(ENV.dX,)), jnp.float32)
+    fn = goal_relative_fn(lg_policy_fn)
+    p = GoalRelative(lg, home, home)
+    np.testing.assert_allclose(np.asarray(fn(p, x, None, 3, eps)), np.asarray(lg_policy_fn(lg, x, None, 3, eps)), rtol=1e-6)
+    moved = retarget(p, home + delta)  # the goal moved by delta: the controller acts on x - delta
+    np.testing.assert_allclose(np.asarray(fn(moved, x, None, 3, eps)),
+                               np.asarray(lg_policy_fn(lg, x - delta, None, 3, eps)), rtol=1e-5, atol=1e-5)
+    assert retarget(lg, home + delta) is lg  # anything else is left as it is
+    # network side
+    samples = ENV.rollout(lg_policy_fn, init_local_controller(ENV, cond, T, 1.0), jax.random.key(0), 4, cond)
+    cfg = PolicyConfig(hidden=(16,))
+    net = make_net(cfg, ENV.dU)
+    params = init_policy(cfg, jax.random.key(1), ENV.dX, ENV.dU)
+    params = fit_standardisation(params, samples.x.reshape(-1, ENV.dX), samples.ft.reshape(-1, 6))
+    g = jnp.asarray(rng.normal(size=(ENV.dX,)), jnp.float32)
+    stack = lambda tree: jax.tree.map(lambda a: a[None], tree)  # noqa: E731
+    x_rel, ft, u_tgt, prec = s_step_data(stack(lg), stack(samples), g[None])
+    x_abs, _, u_abs, _ = s_step_data(stack(lg), stack(samples))
+    np.testing.assert_allclose(np.asarray(x_rel), np.asarray(x_abs - g), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(u_tgt), np.asarray(u_abs))  # targets of the absolute state
+    with jax.enable_x64(True):  # 4 samples in 15 dimensions: a float32 regression amplifies rounding
+        f64 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tree)  # noqa: E731
+        p64, x64, ft64, g64 = f64(params), f64(samples.x), f64(samples.ft), f64(g)
+        lin_rel = linearise_policy(net, p64, x64, ft64, 1.0, "pooled", goal=g64)
+        lin_ref = linearise_policy(net, p64._replace(x_mean=p64.x_mean + g64), x64, ft64, 1.0, "pooled")
+        for a, b in zip(lin_rel, lin_ref):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9)
+
+
+@dataclasses.dataclass(frozen=True)
+class _GoalMovesWithStart(LinearPointMass):
+    """The linear system with a goal per condition: each condition's goal sits as far from the
+    default goal as its start from the default start, so every condition is the same problem
+    relative to its goal (F/T off: the spring reads the absolute position)."""
+
+    def target_x_for(self, cond):
+        d = jnp.asarray(cond, jnp.float32) - jnp.asarray(self.start, jnp.float32)
+        return jnp.asarray(self.target_x, jnp.float32) + jnp.concatenate([d, jnp.zeros(3), jnp.tile(d, 3)])
+
+
+def test_goal_relative_network_follows_a_moved_goal():
+    """MDGPS with PolicyConfig.goal_relative on two conditions with different goals: the network,
+    bound to the goal of a third, unseen condition, is near the LQR optimum there (the same
+    problem relative to its goal); bound to a training condition's goal instead, it misses."""
+    env = _GoalMovesWithStart(T=T, x0_std=0.05, ft_gain=0.0)
+    s0 = np.asarray(env.start)
+    conds = jnp.asarray(s0 + np.array([[0.0, 0.0, 0.0], [0.2, -0.1, 0.05]]), jnp.float32)
+    cfg = MDGPSConfig(**{**BASE, "policy": PolicyConfig(hidden=(32, 32), goal_relative=True)})
+    init, step = make_train(cfg, env, conditions=conds)
+    state = init(jax.random.key(0))
+    for i in range(10):
+        state, m = step(state, jax.random.key(200 + i))
+        assert bool(m["cstep_ok"])
+    K_opt, k_opt, expected_cost = lqr_reference(env, QUAD_COST)  # the default condition's problem
+    opt = expected_cost(K_opt, k_opt)
+    unseen = jnp.asarray(s0 + np.array([-0.15, 0.2, -0.1]), jnp.float32)
+    fn = goal_relative_fn(network_policy_fn(cfg, env))
+    params = GoalRelative(state.policy, jnp.zeros((env.dX,)), goal_state(env, unseen))
+
+    def cost(p, cond):
+        s = env.rollout(fn, p, jax.random.key(9), 64, cond, noise_scale=0.0)
+        sc = make_step_cost(QUAD_COST, np.asarray(goal_state(env, cond)), env.point_index, T)
+        return float(jnp.mean(jnp.sum(trajectory_costs(sc, s.x, s.u), -1)))
+
+    told = cost(params, unseen)
+    stale = cost(retarget(params, goal_state(env, conds[1])), unseen)
+    print(f"LQR optimum {opt:.4f}; goal-relative network at an unseen goal {told:.4f}, bound to a training goal {stale:.4f}")
+    assert told <= 1.10 * opt, (told, opt)
+    assert stale > 3 * opt, (stale, opt)
 
 
 def _kl_loss_f64(mu, u, prec, w=None, decay=0.0):

@@ -86,6 +86,11 @@ class TrainArgs:
     """Beyond the paper: twist = the task's scripted press-and-search strategy (a descending impedance, the yaw
     sweep of square/mesh, released at the measured depth) runs in the operational-space controller, and what is
     learned is a residual wrench added to it (vicjax.sim.MJXEnv.search). opspace methods only. Default: off."""
+    goal_relative: bool = False
+    """The learned controllers act on the state relative to their condition's goal (joint angles minus the
+    goal's, tool points minus their targets, as the paper's GPS framework measures the points): the network
+    is trained on it, and told of a moved goal (vicjax-eval --tell-controller) both controllers follow it.
+    Same network with one training condition; not with --method kinematic. Default: off (absolute state)."""
     out: Optional[Path] = None
     """Run directory (default: runs/<time>-<task>-<method>-<policy>). Must be empty or absent, unless --resume
     or --force."""
@@ -197,7 +202,7 @@ def train_main(argv: list[str] | None = None) -> None:
             task=args.task, method=args.method, policy=args.policy, iterations=args.iterations,
             rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
             action_weight=args.action_weight, action_ref=args.action_ref, cost_points=args.cost_points,
-            search=args.search,
+            search=args.search, goal_relative=args.goal_relative,
         )
         from vicjax import sharding
 
@@ -293,8 +298,8 @@ def _write_plots(run, job, state, rows) -> list[Path]:
         paths.append(R.plot_training(rows, run.plots_path / "training.png"))
     state = _first_seed(state, job.config["seeds"])
     which = job.default_policy()
-    policy_fn, params = job.policy(state, which)
     cond = job.eval_condition(state, np.zeros(3))
+    policy_fn, params = job.policy(state, which, cond=cond)
     samples = jax.jit(lambda p, k, c: job.env.rollout(policy_fn, p, k, 8, c, noise_scale=0.0))(
         params, jax.random.key(job.config["seed"] + 777), cond
     )
@@ -362,7 +367,9 @@ def evaluate(job, state, *, trials: int, base_offset: float, direction: float | 
 
     @jax.jit
     def run_trials(p, keys, cs):
-        return jax.vmap(lambda k, c: job.env.rollout(policy_fn, p, k, 1, c, noise_scale=0.0).success[0])(keys, cs)
+        # a goal-relative controller is bound to each trial's goal (job.retarget; a no-op otherwise)
+        return jax.vmap(lambda k, c: job.env.rollout(policy_fn, job.retarget(p, c), k, 1, c,
+                                                     noise_scale=0.0).success[0])(keys, cs)
 
     success = np.asarray(run_trials(params, jax.random.split(ktrial, trials), conds))
     return R.success_summary(success)

@@ -116,6 +116,10 @@ class Settings:
       search: ``None`` or ``"twist"``: the operational-space cells (ours) train a residual on
         the task's scripted press-and-search strategy (``vicjax-train --search``; beyond the
         paper); the kinematic and torque baselines are unaffected.
+      goal_relative: the learned controllers of every cell but the kinematic baseline act on
+        the state relative to their condition's goal (``vicjax-train --goal-relative``): with
+        ``table2_tell_controller`` they follow the told goal; with one training condition the
+        same training run.
     """
 
     tasks: tuple[str, ...] = TABLE1_TASKS
@@ -142,6 +146,7 @@ class Settings:
     action_ref: str | None = None
     cost_points: str | None = None
     search: str | None = None
+    goal_relative: bool = False
 
     def __post_init__(self):
         from vicjax import jobs
@@ -162,8 +167,9 @@ class Settings:
             raise ValueError(f"need window >= 1 and rel_cost_tol >= 0, got {self.window}, {self.rel_cost_tol}")
         if any(o < 0 for o in self.offsets + self.beyond_offsets):
             raise ValueError("offsets must be >= 0 metres")
-        if not isinstance(self.table2_tell_controller, bool):
-            raise ValueError(f"table2_tell_controller must be True or False, got {self.table2_tell_controller!r}")
+        for name in ("table2_tell_controller", "goal_relative"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.beyond_conditions < 2:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
         jobs.check_action_weight(self.action_weight, "action_weight")
@@ -395,7 +401,8 @@ def make_evaluator(job, state, which: str, trials: int, tell_controller: bool = 
 
     @jax.jit
     def run(p, keys, conds):
-        one = lambda pp, k, c: env.rollout(policy_fn, pp, k, 1, c, noise_scale=0.0).success[0]  # noqa: E731
+        # a goal-relative controller is bound to each trial's goal (job.retarget; a no-op otherwise)
+        one = lambda pp, k, c: env.rollout(policy_fn, job.retarget(pp, c), k, 1, c, noise_scale=0.0).success[0]  # noqa: E731
         return jax.vmap(lambda pp, ks, cs: jax.vmap(lambda k, c: one(pp, k, c))(ks, cs))(p, keys, conds)
 
     def evaluate(offset_m: float, seed: int):
@@ -458,7 +465,8 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
     job = jobs.build_job(task=task, method=method, policy=policy, iterations=settings.iterations,
                          rollouts=settings.rollouts, seed=settings.seed, seeds=settings.seeds, conditions=conditions,
                          action_weight=settings.action_weight, action_ref=settings.action_ref,
-                         cost_points=settings.cost_points, search=cell_search(settings, method))
+                         cost_points=settings.cost_points, search=cell_search(settings, method),
+                         goal_relative=settings.goal_relative and method != "kinematic")
     say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
@@ -681,6 +689,7 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               + (f"; cost points {st['cost_points']} (default {CostConfig().points})" if st.get("cost_points") is not None else "")
               + ("; ours trained as a residual on the task's scripted press-and-search strategy (search "
                  f"{st['search']})" if st.get("search") is not None else "")
+              + ("; learned controllers act on the state relative to the goal (goal-relative)" if st.get("goal_relative") else "")
               + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
     has = {k: any(c["table"] == k for c in results["cells"]) for k in ("table1", "table2", "beyond")}
@@ -847,8 +856,9 @@ def results_summary(sections: Sequence[tuple]) -> str:
             if res is None or not groups or groups[-1][-1][0] != i - 1:
                 raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one, but one of them has no "
                                  "results or the previous one is a variant")
-            prev = groups[-1][0][1]["settings"]
-            diff = sorted(k for k in set(prev) | set(res["settings"]) if k != "seed" and prev.get(k) != res["settings"].get(k))
+            # fields added since a file was written take their defaults (same_settings)
+            prev, cur = (settings_to_dict(settings_from_dict(g)) for g in (groups[-1][0][1]["settings"], res["settings"]))
+            diff = sorted(k for k in set(prev) | set(cur) if k != "seed" and prev.get(k) != cur.get(k))
             if diff:
                 raise ValueError(f"section {i} ({sec[0]!r}) is pooled with the previous one but its settings differ "
                                  f"in {', '.join(diff)}; only the seed may differ")

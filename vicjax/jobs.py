@@ -91,7 +91,7 @@ def _action_labels(env, method: str, task: str) -> list[str]:
 
 
 ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "mdgps.cost.points": "plane", "env.action_limit": None,
-                  "env.search": None}
+                  "env.search": None, "mdgps.policy.goal_relative": False}
 """Resolved settings (flattened keys below ``config["resolved"]``) added after runs were
 saved without them, with the value those runs were trained with: ``job_from_config`` and
 ``--resume`` treat an absent one as that value (``vicjax.run.config_diff``)."""
@@ -130,7 +130,12 @@ def check_search(search, name: str = "--search") -> None:
 
 
 def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None,
-              cost_points=None, search=None):
+              cost_points=None, search=None, goal_relative=False):
+    if not isinstance(goal_relative, bool):
+        raise ValueError(f"--goal-relative must be True or False, got {goal_relative!r}")
+    if goal_relative and method == "kinematic":
+        raise ValueError("--goal-relative makes the learned controllers act on the state relative to the goal; "
+                         "--method kinematic learns none (its way-points are planned for each condition's goal)")
     check_action_weight(action_weight)
     check_action_ref(action_ref)
     check_cost_points(cost_points)
@@ -196,7 +201,7 @@ def _offset_condition(env, task: str, offset) -> Any:
 
 
 def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | None = None,
-                  action_ref: str | None = None, cost_points: str | None = None):
+                  action_ref: str | None = None, cost_points: str | None = None, goal_relative: bool = False):
     from vicjax.cost import CostConfig
     from vicjax.mdgps import MDGPSConfig
     from vicjax.policy import PolicyConfig
@@ -218,7 +223,7 @@ def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | 
     return MDGPSConfig(
         algorithm="traj_opt" if policy == "lg" else "mdgps",
         num_samples=rollouts,
-        policy=PolicyConfig(ft_input="first" if policy == "nn-ft-first" else "second_last"),
+        policy=PolicyConfig(ft_input="first" if policy == "nn-ft-first" else "second_last", goal_relative=goal_relative),
         **kw,
     )
 
@@ -279,14 +284,42 @@ class Job:
                 f"{c['rollouts']} rollouts, {c['conditions']} condition(s), seed {c['seed']}"
                 + (f" (+{c['seeds'] - 1} more seeds, vmapped)" if c["seeds"] > 1 else ""))
 
-    def policy(self, state, which: str, condition: int = 0):
+    @property
+    def goal_relative(self) -> bool:
+        """Whether the controllers act on the state relative to the goal (``build_job(goal_relative=)``)."""
+        return self.mdgps_config is not None and self.mdgps_config.policy.goal_relative
+
+    def policy(self, state, which: str, condition: int = 0, cond=None):
         """``(policy_fn, params)`` of one single-seed ``state``.
 
         Args:
           state: a trained state (no seed axis).
           which: ``"nn"`` (the network) or ``"lg"`` (the local controller of ``condition``).
           condition: which condition's local controller.
+          cond: the condition pytree the policy will run on (default: training condition
+            ``condition``). A goal-relative job's controllers (``goal_relative``) come as
+            ``vicjax.mdgps.GoalRelative`` parameters bound to ``cond``'s goal state (a moved,
+            told goal moves them with it); ``retarget`` rebinds them, e.g. per trial under
+            ``vmap``. Other jobs ignore ``cond``.
         """
+        fn, params = self._policy(state, which, condition)
+        if not self.goal_relative:
+            return fn, params
+        from vicjax.mdgps import GoalRelative, goal_relative_fn, goal_state
+
+        home = goal_state(self.env, jax.tree.map(lambda a: a[condition], state.conditions))
+        origin = jnp.zeros_like(home) if which == "nn" else home
+        params = GoalRelative(params, origin, home)
+        return goal_relative_fn(fn), (params if cond is None else self.retarget(params, cond))
+
+    def retarget(self, params, cond):
+        """``params`` of ``policy`` bound to the goal of condition ``cond`` (a no-op unless the
+        job is goal-relative; jittable, so it can bind each trial's condition under ``vmap``)."""
+        from vicjax.mdgps import goal_state, retarget
+
+        return retarget(params, goal_state(self.env, cond)) if self.goal_relative else params
+
+    def _policy(self, state, which: str, condition: int = 0):
         from vicjax.mdgps import lg_policy_fn, network_policy_fn
 
         if which == "nn":
@@ -334,8 +367,10 @@ class Job:
         return moved_condition(self, nominal, offset)
 
     def render_trajectory(self, policy_fn, params, seed: int, cond):
-        """``(mj_model, qpos [F, nq], fps)`` of one mean-action rollout, for ``vicjax.render``."""
+        """``(mj_model, qpos [F, nq], fps)`` of one mean-action rollout on ``cond``, for
+        ``vicjax.render`` (``params`` of ``policy``, bound to ``cond``'s goal here)."""
         key = jax.random.key(seed)
+        params = self.retarget(params, cond)
         if self.config["task"] == "linear":
             import mujoco
 
@@ -407,7 +442,7 @@ def _kinematic_plan(env, task: str, conds, M: int):
 def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", iterations: int = 10,
               rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1,
               action_weight: float | None = None, action_ref: str | None = None, cost_points: str | None = None,
-              search: str | None = None) -> Job:
+              search: str | None = None, goal_relative: bool = False) -> Job:
     """The job for these command-line choices (see ``vicjax-train --help``).
 
     ``action_weight``: the cost's action penalty ``w_u`` (``vicjax.cost.CostConfig``;
@@ -422,13 +457,18 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
     ``search``: ``None`` or ``"twist"``: the task's scripted press-and-search strategy runs in
     the operational-space controller and the learner adds a residual wrench
     (``vicjax.sim.MJXEnv.search``; beyond the paper); ``opspace`` methods on MJX tasks only;
-    recorded in ``config["resolved"]["env"]`` and read back from there.
+    recorded in ``config["resolved"]["env"]`` and read back from there. ``goal_relative``: the
+    controllers act on the state relative to their condition's goal state (the network is
+    trained on ``x - x*(cond)``, ``vicjax.policy.PolicyConfig.goal_relative``; ``Job.policy``
+    returns ``vicjax.mdgps.GoalRelative`` parameters, which ``Job.retarget`` binds to a moved
+    goal), recorded in ``config["resolved"]["mdgps"]["policy"]`` and read back from there;
+    not with ``kinematic``.
 
     Raises:
       ValueError: an unknown or unsupported choice, naming the option.
     """
     _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight, action_ref, cost_points,
-              search)
+              search, goal_relative)
     env = _make_env(task, method, search)
     conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
     from vicjax.run import to_jsonable
@@ -447,7 +487,7 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
         return Job(to_jsonable(config), env, init, None, None, _action_labels(env, method, task))
     from vicjax.mdgps import make_train
 
-    mcfg = _mdgps_config(task, policy, rollouts, action_weight, action_ref, cost_points)
+    mcfg = _mdgps_config(task, policy, rollouts, action_weight, action_ref, cost_points, goal_relative)
     init, step = make_train(mcfg, env, conds)
     config = {**choices, "resolved": {"env": _env_record(env), "mdgps": mcfg, "condition_offsets": _offsets(conditions)}}
     return Job(to_jsonable(config), env, init, step, mcfg, _action_labels(env, method, task))
@@ -479,6 +519,9 @@ def job_from_config(config: dict) -> Job:
         search = ((config.get("resolved") or {}).get("env") or {}).get("search")
         if search is not None:
             choices["search"] = search
+        pol = ((config.get("resolved") or {}).get("mdgps") or {}).get("policy") or {}
+        if pol.get("goal_relative") is not None:
+            choices["goal_relative"] = pol["goal_relative"]
     job = build_job(**choices)
     diff = config_diff(config.get("resolved", {}), job.config["resolved"], added=ADDED_SETTINGS)
     if diff:

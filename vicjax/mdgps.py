@@ -44,6 +44,12 @@ Choices, where the reference leaves room:
   previous C-step output, ``act`` that of the current ``p_ref`` under the current fit
   (all including the cost expansion's constant); so both are computed at the end of an
   iteration and carried as two scalars per condition.
+- Goal-relative network (``PolicyConfig.goal_relative``, off by default): the network is
+  trained on ``x - x*(cond)``, its condition's goal state subtracted (as the paper's GPS
+  framework measures the end-effector points from their targets); its linearisation is
+  still a controller of the absolute state. ``GoalRelative`` binds a network or a local
+  controller to a goal (``retarget`` moves it), so a controller told of a moved goal acts
+  on the state relative to the new one.
 - A C-step that finds no positive-definite controller (``info.ok`` False) or returns
   non-finite values keeps the previous local controller and eta; ``metrics['cstep_ok']``
   says so (never silent).
@@ -247,6 +253,50 @@ def network_policy_fn(config: MDGPSConfig, env) -> Callable:
     return make_policy_fn(config.policy, env.dU)
 
 
+class GoalRelative(NamedTuple):
+    """A controller bound to a goal: it runs its inner policy on ``x - goal + origin``.
+
+    Attributes:
+      params: the inner policy's parameters (``PolicyParams``, ``LinearGaussianPolicy``, ...).
+      origin: ``[dX]`` the goal state the inner policy acts about: zeros for a network trained
+        on goal-relative states (``PolicyConfig.goal_relative``), the training condition's
+        goal state for a local controller (its gains act on the absolute state).
+      goal: ``[dX]`` the goal state of the condition it runs on (``goal_state``; see
+        ``retarget``). ``goal == origin`` runs the inner policy unchanged.
+    """
+
+    params: Any
+    origin: jax.Array
+    goal: jax.Array
+
+
+def goal_relative_fn(policy_fn: Callable) -> Callable:
+    """``policy_fn`` for ``GoalRelative`` parameters:
+    ``fn(p, x [dX], ft, t, eps) = policy_fn(p.params, x - p.goal + p.origin, ft, t, eps)``."""
+
+    def fn(p: GoalRelative, x_t, ft_t, t, eps_t):
+        return policy_fn(p.params, x_t - p.goal.astype(x_t.dtype) + p.origin.astype(x_t.dtype), ft_t, t, eps_t)
+
+    return fn
+
+
+def goal_state(env, cond) -> jax.Array:
+    """``[dX]`` the goal state of condition ``cond``: ``env.target_x_for(cond)`` where the
+    environment has per-condition goals (the MJX tasks: ``q*``, zero velocities, target
+    points), else ``env.target_x`` (jittable)."""
+    if hasattr(env, "target_x_for"):
+        return env.target_x_for(cond)
+    return jnp.asarray(env.target_x, jnp.float32)
+
+
+def retarget(params, goal) -> Any:
+    """``params`` bound to the goal state ``goal [dX]`` if it is ``GoalRelative``, else
+    unchanged (so callers may retarget any controller's parameters; jittable)."""
+    if isinstance(params, GoalRelative):
+        return params._replace(goal=jnp.asarray(goal, params.goal.dtype))
+    return params
+
+
 def init_local_controller(env, cond, T: int, init_var: float, action_std=None) -> LinearGaussianPolicy:
     """The reference's initial controller for one condition: ``u = K0 (x - x0) + u0``, cov ``init_var S^2``.
 
@@ -388,7 +438,8 @@ def pooled_policy_prior(x, mu, strength, var_floor: float = 1e-6) -> NIWPrior:
     return NIWPrior(jnp.broadcast_to(mean, (T,) + mean.shape), strength * jnp.broadcast_to(cov, (T,) + cov.shape), s, s)
 
 
-def linearise_policy(net, params: PolicyParams, x, ft, prior_strength: float, prior: str = "jacobian") -> LinearGaussianPolicy:
+def linearise_policy(net, params: PolicyParams, x, ft, prior_strength: float, prior: str = "jacobian",
+                     goal=None) -> LinearGaussianPolicy:
     """Linear-Gaussian fit of the network along one condition's samples.
 
     Per step ``t``: prior-regularised regression (``vicjax.dynamics.conditional_gaussian_core``,
@@ -400,12 +451,15 @@ def linearise_policy(net, params: PolicyParams, x, ft, prior_strength: float, pr
       net: the Flax module; params: its ``PolicyParams``.
       x: ``[N, T, dX]``; ft: ``[N, T, 6]``.
       prior_strength: strength of the Jacobian prior (0: plain regression).
+      goal: ``None``, or ``[dX]``: the network sees ``x - goal`` (``PolicyConfig.goal_relative``);
+        the fit is still a controller of the absolute state ``x``.
 
     Returns:
       ``LinearGaussianPolicy`` ``p_ref`` with leaves ``[T, ...]``.
     """
     N, T, dX = x.shape
-    mean = lambda xx, ff: policy_mean(net, params, xx, ff)  # noqa: E731
+    shift = jnp.zeros((dX,), x.dtype) if goal is None else jnp.asarray(goal, x.dtype)
+    mean = lambda xx, ff: policy_mean(net, params, xx - shift, ff)  # noqa: E731
     mu = mean(x, ft)
     niw = None
     if prior_strength > 0 and prior == "jacobian":
@@ -418,8 +472,11 @@ def linearise_policy(net, params: PolicyParams, x, ft, prior_strength: float, pr
     return make_lg_policy(fit.F, fit.f, fit.cov + jnp.diag(params.var))
 
 
-def s_step_data(local: LinearGaussianPolicy, samples: Samples):
+def s_step_data(local: LinearGaussianPolicy, samples: Samples, goals=None):
     """S-step targets from local controllers ``[M, T, ...]`` and samples ``[M, N, T, .]``.
+
+    ``goals``: ``None``, or ``[M, dX]`` the conditions' goal states: the network's input is
+    then ``x - goals[m]`` (``PolicyConfig.goal_relative``); the targets stay ``K_t x + k_t``.
 
     Returns:
       ``(x [B, dX], ft [B, 6], u_target [B, dU], prec [B, dU, dU])`` with ``B = M N T``:
@@ -430,7 +487,8 @@ def s_step_data(local: LinearGaussianPolicy, samples: Samples):
     M, N, T, dU = u_tgt.shape
     prec = jnp.broadcast_to(local.inv_cov[:, None], (M, N, T, dU, dU))
     flat = lambda a: a.reshape((M * N * T,) + a.shape[3:])  # noqa: E731
-    return flat(samples.x), flat(samples.ft), flat(u_tgt), flat(prec)
+    x_in = samples.x if goals is None else samples.x - goals[:, None, None].astype(samples.x.dtype)
+    return flat(x_in), flat(samples.ft), flat(u_tgt), flat(prec)
 
 
 def s_step(net, optimizer, params: PolicyParams, opt_state, data, key, steps: int, batch_size: int, weight_decay: float,
@@ -583,6 +641,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         targets = jnp.broadcast_to(jnp.asarray(env.target_x), (M, dX))
     # None for "zero": the step cost then traces the reference's |u|^2, the program of before the option
     u_refs = action_refs(config.cost, env, conds) if config.cost.action_ref != "zero" else None
+    # the network's input: x, or x - x*(cond) (PolicyConfig.goal_relative)
+    goals = targets if config.policy.goal_relative else None
     net = make_net(config.policy, dU)
     optimizer = optax.adam(config.learning_rate)
     mdgps = config.uses_network
@@ -655,11 +715,11 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         policy, opt_state = state.policy, state.opt_state
         if mdgps:
             # 4. iteration 0: fit the standardisation once, catch the network up to the initial controllers
-            x_all = samples.x.reshape(-1, dX)
+            x_all = (samples.x if goals is None else samples.x - goals[:, None, None].astype(samples.x.dtype)).reshape(-1, dX)
             ft_all = samples.ft.reshape(-1, samples.ft.shape[-1])
             fitted = fit_standardisation(policy, x_all, ft_all)
             policy = jax.tree.map(lambda a, b: jnp.where(first, a, b), fitted, policy)
-            data0 = s_step_data(state.local, samples)
+            data0 = s_step_data(state.local, samples, goals)
             policy, opt_state = lax.cond(
                 first,
                 lambda p, o: s_step(net, optimizer, p, o, data0, k_sgd0, config.sgd_steps, config.batch_size,
@@ -667,9 +727,9 @@ def make_train(config: MDGPSConfig, env, conditions=None):
                 lambda p, o: (p, o),
                 policy, opt_state)
             # 5. linearise the network along the samples
-            ref = jax.vmap(lambda x, ft: linearise_policy(net, policy, x, ft, config.policy_prior_strength,
-                                              config.policy_prior))(
-                samples.x, samples.ft)
+            lin = lambda x, ft, g=None: linearise_policy(net, policy, x, ft, config.policy_prior_strength,  # noqa: E731
+                                                         config.policy_prior, g)
+            ref = jax.vmap(lin)(samples.x, samples.ft, *(() if goals is None else (goals,)))
         else:
             ref = state.local
 
@@ -697,7 +757,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         # 8. S-step
         replay = state.replay
         if mdgps:
-            data, valid = s_step_data(local, samples), None
+            data, valid = s_step_data(local, samples, goals), None
             if replay is not None:  # this and the previous iterations' data, each with its own targets
                 replay, data, valid = replay_add(replay, data, state.iteration)
             policy, opt_state, loss = s_step(net, optimizer, policy, opt_state, data, k_sgd1,
@@ -744,7 +804,11 @@ __all__ = [
     "c_step",
     "init_local_controller",
     "laplace_cost",
+    "GoalRelative",
+    "goal_relative_fn",
+    "goal_state",
     "linearise_policy",
+    "retarget",
     "lg_policy_fn",
     "make_lg_policy",
     "make_train",

@@ -39,11 +39,19 @@ class PolicyConfig:
       ft_input: where the F/T reading enters: ``second_last`` (the paper's), ``first``
         (Table II ablation) or ``none``.
       weight_decay: L2 penalty ``1/2 wd sum(W^2)`` on the kernels in the S-step loss.
+      goal_relative: the network sees the state relative to its condition's goal state,
+        ``x - x*(cond)`` (joint angles minus the goal's IK angles, tool points minus their
+        targets), instead of ``x``; not in the paper's text, but its GPS framework measures the
+        end-effector points from their targets ("so that the goal is always zero"). With one
+        training condition it trains the same network (the standardisation absorbs the
+        constant shift); it matters where the goal moves: several training conditions, and a
+        controller told of a moved goal (``vicjax.mdgps.GoalRelative``).
     """
 
     hidden: tuple[int, ...] = (64, 64)
     ft_input: FtInput = "second_last"
     weight_decay: float = 1e-4
+    goal_relative: bool = False
 
     def __post_init__(self):
         if len(self.hidden) < 1 or any(h < 1 for h in self.hidden):
@@ -52,6 +60,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.ft_input must be one of {FT_INPUTS}, got {self.ft_input!r}")
         if self.weight_decay < 0:
             raise ValueError(f"PolicyConfig.weight_decay must be >= 0, got {self.weight_decay}")
+        if not isinstance(self.goal_relative, bool):
+            raise ValueError(f"PolicyConfig.goal_relative must be True or False, got {self.goal_relative!r}")
 
 
 class PolicyNet(nn.Module):
