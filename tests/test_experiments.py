@@ -449,6 +449,22 @@ def test_results_summary_takes_the_newest_cell_pools_seeds_and_skips_variants():
         E.results_summary([("a", None, ""), ("b", new, "", "pool")])
     with pytest.raises(ValueError, match="role must be one of"):
         E.results_summary([("a", new, "", "extra")])
+    # told sections with goal-relative controllers get rows of their own (Table II and beyond); the
+    # goal-relative rows appear only where measured, the not-told ones always
+    told = dataclasses.replace(E.FULL, table2_tell_controller=True)
+    rel = _summary_results(dataclasses.replace(told, goal_relative=True),
+                           [("table2", "gear", "opspace", "nn", {0.0: (4, 4), 0.01: (4, 4)}),
+                            ("beyond", "gear", "opspace", "nn", {0.0: (2, 2), 0.1: (1, 2)})])
+    ab = _summary_results(told, [("table2", "gear", "opspace", "nn", {0.01: (1, 4)}),
+                                 ("beyond", "gear", "opspace", "nn", {0.1: (0, 2)})])
+    md = E.results_summary([("rel", rel, ""), ("abs", ab, "")])
+    line = lambda start: [ln for ln in md.splitlines() if ln.startswith(start)]  # noqa: E731
+    nn = f"| {E.POLICY_LABELS['nn']} | "
+    assert "(4/4) §1; paper 9/10" in line(nn + "told, goal-relative |")[0]
+    assert "(1/4) §2; paper 9/10" in line(nn + "told |")[0]
+    assert len(line(nn + "told, goal-relative |")) == 2  # Table II and beyond
+    assert "(0/2) §2" in line(nn + "told |")[1] and "(1/2) §1" in line(nn + "told, goal-relative |")[1]
+    assert "goal-relative" not in E.results_summary([("abs", ab, "")])
 
 
 def test_results_markdown_leaves_out_tables_a_run_did_not_plan():

@@ -895,32 +895,55 @@ def results_summary(sections: Sequence[tuple]) -> str:
     lines += ["", "**Table II** (task `gear`, base moved; targets: >= 90% at 1 and 2 cm, >= 80% at 5 cm)", "",
               "| policy | controller | " + " | ".join(f"{o * 100:g} cm" for o in (0.0,) + PAPER_TABLE2_OFFSETS) + " |",
               "|---|---|" + "---|" * (1 + len(PAPER_TABLE2_OFFSETS))]
-    for told in (False, True):
+    for mode in _CONTROLLER_MODES:
         for pol in TABLE2_POLICIES:
-            found = first("table2", "gear", "opspace", pol,
-                          when=lambda r, told=told: bool(r["settings"].get("table2_tell_controller")) == told)
+            found = first("table2", "gear", "opspace", pol, when=lambda r, mode=mode: _controller_mode(r["settings"]) == mode)
+            if not found and mode == _CONTROLLER_MODES[-1]:
+                continue  # goal-relative rows only where measured
             cells = []
             for o in (0.0,) + PAPER_TABLE2_OFFSETS:
                 e, ids = _pooled_eval(found, f"{o:g}")
                 pp = ("; paper %d/%d" % PAPER_TABLE2[pol][PAPER_TABLE2_OFFSETS.index(o)]) if o in PAPER_TABLE2_OFFSETS else ""
                 cells.append(("not measured" if e is None else f"{_fmt_rate(e)} {_refs(ids)}") + pp)
-            lines.append(f"| {POLICY_LABELS[pol]} | {'told' if told else 'not told (paper)'} | " + " | ".join(cells) + " |")
-    found_any = [g for g in groups if any(c["table"] == "beyond" for _, r in g for c in r["cells"])]
-    if found_any:
-        st = found_any[0][0][1]["settings"]
+            lines.append(f"| {POLICY_LABELS[pol]} | {mode} | " + " | ".join(cells) + " |")
+    # beyond: the newest section of each controller mode
+    newest = {}
+    for g in groups:
+        mode = _controller_mode(g[0][1]["settings"])
+        if mode not in newest and any(c["table"] == "beyond" for _, r in g for c in r["cells"]):
+            newest[mode] = g
+    if newest:
+        modes = [m for m in _CONTROLLER_MODES if m in newest]
+        st = newest[modes[0]][0][1]["settings"]
         boffs = tuple(dict.fromkeys((0.0,) + tuple(st["offsets"]) + tuple(st["beyond_offsets"])))
         lines += ["", f"**Beyond the paper** (task `{st['table2_task']}`, trained on {st['beyond_conditions']} base "
-                  f"positions at once; controller {'told' if st.get('table2_tell_controller') else 'not told'})", "",
-                  "| policy | " + " | ".join(f"{o * 100:g} cm" for o in boffs) + " |", "|---|" + "---|" * len(boffs)]
-        for pol in ("lg", "nn"):
-            found = [(i, c) for i, r in found_any[0]
-                     if (c := _find(r, "beyond", st["table2_task"], "opspace", pol, st["beyond_conditions"]))]
-            cells = []
-            for o in boffs:
-                e, ids = _pooled_eval(found, f"{o:g}")
-                cells.append("not measured" if e is None else f"{_fmt_rate(e)} {_refs(ids)}")
-            lines.append(f"| {POLICY_LABELS[pol]} | " + " | ".join(cells) + " |")
+                  "positions at once)", "",
+                  "| policy | controller | " + " | ".join(f"{o * 100:g} cm" for o in boffs) + " |",
+                  "|---|---|" + "---|" * len(boffs)]
+        for mode in modes:
+            g = newest[mode]
+            gst = g[0][1]["settings"]
+            for pol in ("lg", "nn"):
+                found = [(i, c) for i, r in g
+                         if (c := _find(r, "beyond", gst["table2_task"], "opspace", pol, gst["beyond_conditions"]))]
+                cells = []
+                for o in boffs:
+                    e, ids = _pooled_eval(found, f"{o:g}")
+                    cells.append("not measured" if e is None else f"{_fmt_rate(e)} {_refs(ids)}")
+                lines.append(f"| {POLICY_LABELS[pol]} | {mode} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+_CONTROLLER_MODES = ("not told (paper)", "told", "told, goal-relative")
+
+
+def _controller_mode(settings: dict) -> str:
+    """How a section's Table II / beyond evaluations reach the controller (``_CONTROLLER_MODES``):
+    not told, told (absolute state), or told with goal-relative controllers (the same as not
+    told when the controller is not told: its goal does not move)."""
+    if not settings.get("table2_tell_controller"):
+        return _CONTROLLER_MODES[0]
+    return _CONTROLLER_MODES[2] if settings.get("goal_relative") else _CONTROLLER_MODES[1]
 
 
 def results_document(sections: Sequence[tuple], discussion: str) -> str:
