@@ -7,6 +7,9 @@
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
+  "Table II, task gear, controller told, goal-relative controllers (--goal-relative), action weight 1e-4, this 2-core CPU (session 14; seeds 0-1, 2 seeds x 16 trials per offset, the first-layer ablation included)=$r/table2_gear_cpu_session14_told_goalrel_aw1e-4.json" \
+  "+The same, seeds 2-3, the network and its iLQG controller (session 14; other evaluation trials than seeds 0-1)=$r/table2_gear_cpu_session14_told_goalrel_aw1e-4_seeds2-3.json" \
+  "Beyond the paper, task gear, 5 training conditions, controller told, goal-relative controllers, action weight 1e-4, this 2-core CPU (session 14; seeds 0-1, 2 seeds x 10 trials per offset)=$r/beyond_gear_cpu_session14_told_goalrel_aw1e-4.json" \
   "Table II, task gear, controller not told (the paper's protocol), action weight 1e-4, this 2-core CPU (session 13; 2 seeds x 16 trials per offset, the first-layer ablation included)=$r/table2_gear_cpu_session13_aw1e-4.json" \
   "Table I, the baselines and ours with the F/T-augmented state on peg and gear with ours' cost settings there (action weight 1e-4, points plane), this 2-core CPU (session 13; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_peg_gear_baselines_opspace-ft_cpu_session13_aw1e-4.json" \
   "Table I, the baselines on square and mesh (kinematics only, iLQG torque, iLQG torque F/T-augmented) with ours' cost settings there (cost points axis, action weight 1e-4), this 2-core CPU (session 13; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_square_mesh_baselines_cpu_session13_aw1e-4_axis.json" \

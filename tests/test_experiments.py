@@ -367,18 +367,19 @@ def test_parallel_workers_give_the_in_process_results(linear_results, tmp_path):
 
 @pytest.mark.slow
 def test_reduced_peg_ours_beats_kinematics_only():
-    """The paper's Table I claim for task 1 in the reduced setting (``E.REDUCED``: 2 seeds x 16
-    trials, 3 iterations, action weight 1e-4).
+    """The paper's Table I claim for task 1 in the reduced setting (``E.REDUCED``: 2 seeds, 3
+    iterations, action weight 1e-4), evaluated on 2 x 32 trials.
 
-    Measured 2026-12-17 (session 9, 2-core CPU): ours 30/32 vs kinematics only 21/32, 446 s.
-    With the earlier setting (2 x 8 trials, the default action weight 1e-3) this failed in
-    session 9: ours 12/16 vs 9/16 (intervals overlap; session 4's code: 16/16 vs 9/16); with
-    2 x 8 trials and 1e-4: 15/16 vs 9/16, still overlapping at 16 trials.
+    Measured 2026-12-17 (session 9, 2-core CPU) with REDUCED's 2 x 16 trials: ours 30/32 vs
+    kinematics only 21/32, 446 s; on session 14's CPU the same run gave 29/32 vs 21/32, whose 95%
+    intervals touch ([0.76, 0.97] vs [0.48, 0.80]), hence 32 trials per seed here. With the
+    earlier setting (2 x 8 trials, the default action weight 1e-3) this failed in session 9: ours
+    12/16 vs 9/16; with 2 x 8 trials and 1e-4: 15/16 vs 9/16, still overlapping at 16 trials.
     """
-    res = E.run_experiments(E.REDUCED, progress=print)
+    res = E.run_experiments(dataclasses.replace(E.REDUCED, trials=32), progress=print)
     kin = next(c for c in res["cells"] if c["method"] == "kinematic")["eval"]["0"]
     ours = next(c for c in res["cells"] if c["method"] == "opspace")["eval"]["0"]
-    assert kin["trials"] == ours["trials"] == E.REDUCED.seeds * E.REDUCED.trials
+    assert kin["trials"] == ours["trials"] == E.REDUCED.seeds * 32
     # a clear margin: the 95% intervals do not overlap
     assert ours["ci95"][0] > kin["ci95"][1], (ours, kin)
 

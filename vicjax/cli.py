@@ -129,7 +129,8 @@ class EvalArgs:
     """Direction of --base-offset in radians in the horizontal plane (default: random per trial)."""
     tell_controller: bool = False
     """Tell the controller where the moved plate is: re-solve IK for it, so the start, q* and the cost target
-    follow the plate (an easier test than Table II's; for comparison)."""
+    follow the plate (an easier test than Table II's; for comparison); a run trained with --goal-relative
+    then acts on the state relative to the moved goal."""
     policy: Optional[Literal["lg", "nn"]] = None
     """Evaluate the network (nn) or the local controller of condition 0 (lg). Default: nn where one was trained,
     else lg."""
