@@ -192,10 +192,13 @@ def cases(env):
     press = spiral._replace(f_ff=jnp.zeros(6), press=jnp.float32(10.0), insert_force=jnp.float32(10.0),
                             k_lat=jnp.float32(0.0), spiral=jnp.float32(0.0), t_search=jnp.float32(0.0))
     flat = cond._replace(plate_offset=jnp.array([0.03, 0.0, 0.0], jnp.float32))  # boss 3 cm away
+    # the straight insertion 1 mm off in the three other horizontal directions (cases 4-6)
+    others = [cond._replace(plate_offset=cond.plate_offset + jnp.array(d, jnp.float32))
+              for d in ([-0.001, 0.0, 0.0], [0.0, 0.001, 0.0], [0.0, -0.001, 0.0])]
     nominal, default = env.nominal_variation(), env.default_variation()
-    params = _stack([spiral, straight, press, spiral])
-    conds = _stack([cond, off_1mm, flat, cond])
-    var = _stack([nominal, nominal, default, default])
+    params = _stack([spiral, straight, press, spiral] + [straight] * 3)
+    conds = _stack([cond, off_1mm, flat, cond] + others)
+    var = _stack([nominal, nominal, default, default] + [nominal] * 3)
 
     @jax.jit
     def run(params, conds, var, key):
@@ -210,8 +213,8 @@ def cases(env):
 def test_shapes_and_contract(env, cases):
     (s, info), _ = cases
     assert isinstance(s, Samples)
-    assert s.x.shape == (4, N_PER_CASE, env.T, 32) and s.u.shape == (4, N_PER_CASE, env.T, 6)
-    assert s.ft.shape == (4, N_PER_CASE, env.T, 6) and s.success.shape == (4, N_PER_CASE)
+    assert s.x.shape == (7, N_PER_CASE, env.T, 32) and s.u.shape == (7, N_PER_CASE, env.T, 6)
+    assert s.ft.shape == (7, N_PER_CASE, env.T, 6) and s.success.shape == (7, N_PER_CASE)
     assert env.dX == 32 and env.dU == 6 and env.point_index == tuple(range(14, 23))
     assert env.target_x.shape == (32,)
 
@@ -228,7 +231,10 @@ def test_no_nan_no_penetration(env, cases):
         assert np.all(np.isfinite(np.asarray(leaf)))
     # resting penetration is a few um; impacts (entering the bore at a few cm/s) reach ~0.2 mm
     md = np.asarray(info.min_dist)
-    assert md.min() > -0.3e-3
+    assert md[[0, 2, 3]].min() > -0.3e-3
+    # the straight insertions 1 mm off (cases 1, 4-6): a tip pressed onto the rim's edge, or sliding
+    # off it into the bore, sinks in deeper (soft contact on an edge; 0.31-0.47 mm on an AVX-512 CPU)
+    assert md[[1, 4, 5, 6]].min() > -0.6e-3
     assert np.median(md[0, :, -20:]) > -0.01e-3  # seated and pressed with 5 N: < 10 um
     tip = np.asarray(info.tip_local)
     depth = -tip[..., 2]
@@ -247,10 +253,17 @@ def test_scripted_strategy_succeeds_from_nominal(cases):
     assert np.asarray(-info.tip_local[0, :, -1, 2]).min() > 0.019  # seated: tip ~20 mm deep
 
 
-def test_straight_insertion_1mm_off_fails(cases):
+def test_straight_insertion_1mm_off_mostly_jams(cases):
+    """Straight down onto the nominal hole while it is 1 mm off (+x, -x, +y, -y): no better than a
+    coin, and where it fails the tip stays on the rim. (Until session 13 this asserted that +x
+    always fails; on an AVX-512 CPU the same +x rollout slid in, and -x slides in from 1 and 2 mm:
+    the arm's compliance drags the tip that way. Measured there: 1 of 4 in, failures <= 0.3 mm deep.)"""
     (s, info), _ = cases
-    assert not np.any(np.asarray(s.success[1]))
-    assert np.asarray(-info.tip_local[1, :, :, 2]).max() < 0.2e-3  # never even 0.2 mm into the hole
+    straight = [1, 4, 5, 6]
+    ok = np.asarray(s.success)[straight].all(axis=1)  # the nominal variation: both rollouts alike
+    assert ok.sum() <= 2, ok
+    depth = (-np.asarray(info.tip_local)[straight, :, :, 2]).max(axis=(1, 2))
+    assert np.all(depth[~ok] < 0.5e-3), depth  # jammed on the rim, not stuck halfway
 
 
 def _friction_bound(env, q):
