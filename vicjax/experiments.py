@@ -822,6 +822,11 @@ def _refs(ids: Sequence[int]) -> str:
     return "§" + "+".join(str(i) for i in ids)
 
 
+def _summary_cell(e: dict | None, ids: Sequence[int]) -> str:
+    """A summary cell: the pooled rate with its sections, or ``not measured``."""
+    return "not measured" if e is None else f"{_fmt_rate(e)} {_refs(ids)}"
+
+
 def results_summary(sections: Sequence[tuple]) -> str:
     """The headline tables of ``RESULTS.md``: every cell's newest measurement, with its section.
 
@@ -890,7 +895,7 @@ def results_summary(sections: Sequence[tuple]) -> str:
             found = first("table1", t, m)
             e, ids = _pooled_eval(found, "0")
             paper = "paper %d/%d" % PAPER_TABLE1[m][j]
-            row.append(f"not measured; {paper}" if e is None else f"{_fmt_rate(e)} {_refs(ids)}; {paper}")
+            row.append(f"{_summary_cell(e, ids)}; {paper}")
         lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(row) + " |")
     lines += ["", "**Table II** (task `gear`, base moved; targets: >= 90% at 1 and 2 cm, >= 80% at 5 cm)", "",
               "| policy | controller | " + " | ".join(f"{o * 100:g} cm" for o in (0.0,) + PAPER_TABLE2_OFFSETS) + " |",
@@ -904,7 +909,7 @@ def results_summary(sections: Sequence[tuple]) -> str:
             for o in (0.0,) + PAPER_TABLE2_OFFSETS:
                 e, ids = _pooled_eval(found, f"{o:g}")
                 pp = ("; paper %d/%d" % PAPER_TABLE2[pol][PAPER_TABLE2_OFFSETS.index(o)]) if o in PAPER_TABLE2_OFFSETS else ""
-                cells.append(("not measured" if e is None else f"{_fmt_rate(e)} {_refs(ids)}") + pp)
+                cells.append(_summary_cell(e, ids) + pp)
             lines.append(f"| {POLICY_LABELS[pol]} | {mode} | " + " | ".join(cells) + " |")
     # beyond: the newest section of each controller mode
     newest = {}
@@ -929,7 +934,7 @@ def results_summary(sections: Sequence[tuple]) -> str:
                 cells = []
                 for o in boffs:
                     e, ids = _pooled_eval(found, f"{o:g}")
-                    cells.append("not measured" if e is None else f"{_fmt_rate(e)} {_refs(ids)}")
+                    cells.append(_summary_cell(e, ids))
                 lines.append(f"| {POLICY_LABELS[pol]} | {mode} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

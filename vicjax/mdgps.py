@@ -715,11 +715,9 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         policy, opt_state = state.policy, state.opt_state
         if mdgps:
             # 4. iteration 0: fit the standardisation once, catch the network up to the initial controllers
-            x_all = (samples.x if goals is None else samples.x - goals[:, None, None].astype(samples.x.dtype)).reshape(-1, dX)
-            ft_all = samples.ft.reshape(-1, samples.ft.shape[-1])
-            fitted = fit_standardisation(policy, x_all, ft_all)
+            data0 = s_step_data(state.local, samples, goals)  # its inputs are the network's (x or x - goal)
+            fitted = fit_standardisation(policy, data0[0], data0[1])
             policy = jax.tree.map(lambda a, b: jnp.where(first, a, b), fitted, policy)
-            data0 = s_step_data(state.local, samples, goals)
             policy, opt_state = lax.cond(
                 first,
                 lambda p, o: s_step(net, optimizer, p, o, data0, k_sgd0, config.sgd_steps, config.batch_size,
