@@ -291,6 +291,13 @@ def test_runner_bookkeeping(linear_results, tmp_path):
         assert e["successes"] == sum(p["successes"] for p in e["per_seed"])
         assert e["ci95"][0] <= e["success_rate"] <= e["ci95"][1]
         assert c["wall_s"] >= c["eval_s"] > 0 and c["machine"] == res["machine"]["device_kind"]
+    import mujoco
+
+    # the versions and the CPU that a simulated figure depends on are recorded and shown
+    mach = res["machine"]
+    assert mach["mujoco"] == mujoco.__version__ and mach["jax"] == jax.__version__ and isinstance(mach["cpu"], str)
+    head = E.results_markdown(res).splitlines()[0]
+    assert f"JAX {jax.__version__}, MuJoCo {mujoco.__version__};" in head and (not mach["cpu"] or mach["cpu"] in head)
     kin, ours = cells
     assert kin["iterations_run"] == [0, 0] and kin["history"] == [[], []]
     assert all(1 <= n <= 2 for n in ours["iterations_run"])

@@ -266,12 +266,26 @@ def pooled(per_seed: Sequence[dict]) -> dict:
             "seed_rates": rates}
 
 
+def _cpu_model() -> str:
+    """The host CPU's model name, with ``avx512`` appended where it has AVX-512 (simulated
+    contacts round differently with and without it), or ``""`` where unknown."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor()
+    name = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), "")
+    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
+    return f"{name}, avx512" if "avx512f" in flags else name
+
+
 def machine() -> dict:
-    """The device and host this process runs on."""
+    """The device and host this process runs on (and the MuJoCo and JAX versions)."""
+    import mujoco
+
     d = jax.devices()[0]
     return {"platform": d.platform, "device_kind": getattr(d, "device_kind", d.platform),
             "devices": jax.device_count(), "host_cpus": os.cpu_count(), "python": platform.python_version(),
-            "jax": jax.__version__, "host": platform.node()}
+            "jax": jax.__version__, "mujoco": mujoco.__version__, "cpu": _cpu_model(), "host": platform.node()}
 
 
 # ------------------------------------------------------------------------------ training
@@ -676,7 +690,8 @@ def results_markdown(results: dict, title: str | None = None) -> str:
     if title:
         lines += [f"### {title}", ""]
     lines += [f"Machine: {mach['device_kind']} ({mach['platform']}, {mach['devices']} device(s), "
-              f"{mach['host_cpus']} host CPUs), JAX {mach['jax']}; started {results.get('started', '?')}; "
+              f"{mach['host_cpus']} host CPUs{'; ' + mach['cpu'] if mach.get('cpu') else ''}), JAX {mach['jax']}"
+              f"{', MuJoCo ' + mach['mujoco'] if mach.get('mujoco') else ''}; started {results.get('started', '?')}; "
               + (f"total {results['total_s']:.0f} s." if "total_s" in results
                  else "the run did not finish (cells written so far)."),
               f"Settings: {st['seeds']} seeds x {st['trials']} mean-action trials per cell, <= {st['iterations']} "
