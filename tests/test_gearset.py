@@ -204,6 +204,46 @@ def test_bad_input():
         gearset.waypoint_targets(make_env("gear", control="joint_pd", T=10), waypoints=((0.0, 0.0, 1.0), (0.0, 0.0, 0.5)))
 
 
+def test_jam_relief_lifts_on_a_blocked_twist():
+    """The twist strategy's jam relief: above the release depth, a filtered moment about the
+    tool axis beyond ``jam_moment`` replaces the capped push (``-press`` along the goal axis)
+    by the lift ``jam_lift`` and lets the yaw go (as once released: the action is that of the
+    released strategy plus the change of push); below the threshold, past the release depth,
+    with the relief off or without the twist search, the F/T reading does not enter."""
+    from vicjax.sim.env import POINT_OFFSET
+
+    env = make_env("mesh", T=10)
+    pol, on = gearset.task_strategy(env, jam_moment=1.0, jam_lift=2.5)
+    _, off = gearset.task_strategy(env, jam_moment=0.0)
+    _, no_twist = gearset.task_strategy(env, search=False, jam_moment=1.0, jam_lift=2.5)  # part of the search
+    axis, goal, R = np.asarray(on.axis), np.asarray(on.goal), np.asarray(on.R_goal)
+
+    def state(height):
+        p0 = goal + height * axis
+        x = np.zeros(32, np.float32)
+        x[14:17], x[17:20], x[20:23] = p0, p0 + POINT_OFFSET * R[:, 0], p0 + POINT_OFFSET * R[:, 1]
+        return jnp.asarray(x)
+
+    t, eps = jnp.int32(60), jnp.zeros(6)  # 3 s: the search is on, the reference far below
+    quiet, blocked = jnp.zeros(6), jnp.zeros(6).at[5].set(-1.5)
+    for h in (0.003, -0.5 * float(on.release_depth)):  # above the entrance; dropped in, not released
+        x = state(h)
+        u0, u1 = (np.asarray(pol(on, x, f, t, eps)) for f in (quiet, blocked))
+        let_go = on._replace(release_depth=jnp.float32(-1.0), jam_moment=jnp.float32(0.0))  # yaw released
+        lift = (2.5 + float(on.press)) * np.concatenate([axis, np.zeros(3)])  # -press -> +2.5 N
+        np.testing.assert_allclose(u1, np.asarray(pol(let_go, x, quiet, t, eps)) + lift, atol=1e-4)
+        assert np.abs(u1 - u0).max() > 1.0
+        np.testing.assert_array_equal(np.asarray(pol(on, x, blocked.at[5].set(0.9), t, eps)), u0)  # below threshold
+        for other in (off, no_twist):
+            np.testing.assert_array_equal(np.asarray(pol(other, x, blocked, t, eps)), np.asarray(pol(other, x, quiet, t, eps)))
+    deep = state(-1.5 * float(on.release_depth))  # released to the fit: the relief is off
+    np.testing.assert_array_equal(np.asarray(pol(on, deep, blocked, t, eps)), np.asarray(pol(on, deep, quiet, t, eps)))
+    with pytest.raises(ValueError, match="jam_moment and jam_lift"):
+        gearset.twist_search(env, jam_moment=-1.0)
+    with pytest.raises(ValueError, match="jam_moment and jam_lift"):
+        gearset.twist_search(env, jam_moment=1.0, jam_lift=-2.0)
+
+
 # -------------------------------------------------------------------- feasibility ---
 _MISS = {"gear": dict(search=False, offset=(0.0, 0.0025)), "square": dict(search=False), "mesh": dict(search=False)}
 # randomised rollouts of the strategy per task (cases 2..); square / mesh: four, so that

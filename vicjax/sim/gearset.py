@@ -615,6 +615,12 @@ class TwistParams(NamedTuple):
         counts as "dropped in" (then lateral and yaw stiffness are released).
       spiral, twist: 1.0 / 0.0 switches of the two searches.
       goal_depth: seated depth (m).
+      jam_moment, jam_lift: jam relief of the twist search (off when ``jam_moment`` is 0 or
+        the twist is off): while the part has not
+        dropped in (``release_depth``) and the filtered F/T reading's moment about the tool
+        axis exceeds ``jam_moment`` (N m; a twist blocked by the work piece: the `mesh`
+        gear's teeth wedged on the mating gear's), the axial push is replaced by a lift of
+        ``jam_lift`` (N) until the moment falls, and the sweep goes on.
     """
 
     goal: object
@@ -648,6 +654,8 @@ class TwistParams(NamedTuple):
     spiral: object
     twist: object
     goal_depth: object
+    jam_moment: object
+    jam_lift: object
 
 
 # Per-task defaults of the strategy (see mjcf/README.md for the reasoning). The square and
@@ -668,10 +676,13 @@ STRATEGY = {
     "square": dict(press=3.0, insert_force=8.0, spiral=False, twist=True, yaw_amp=math.radians(55.0),
                    yaw_rate=math.radians(30.0), v_desc=0.03, settle=0.2, k_lat=3000.0, d_lat=40.0,
                    insert_depth=0.00035, release_depth=0.00035),
-    # mesh: the bore slides onto the shaft first; "in" is when the teeth have meshed
+    # mesh: the bore slides onto the shaft first; "in" is when the teeth have meshed. Jam
+    # relief: a sweep that wedges the teeth on the mating gear's (the moment about the axis
+    # climbs to 2-6 N m against ~0.1 N m while sweeping; the part tilts 2 deg and stops) lifts
+    # it with 2 N and lets its yaw go (paired runs, 3 x 64 trials: 173 -> 184 seated, none lost)
     "mesh": dict(press=3.0, insert_force=8.0, spiral=False, twist=True, yaw_amp=math.radians(25.0),
                  yaw_rate=math.radians(40.0), v_desc=0.03, settle=0.2,
-                 insert_depth=MESH["shaft_height"] - MESH["thickness"] + 0.001),
+                 insert_depth=MESH["shaft_height"] - MESH["thickness"] + 0.001, jam_moment=1.0, jam_lift=2.0),
 }
 
 
@@ -682,7 +693,7 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
                  yaw_rate: float = 0.0, pitch: float = 0.0004, speed: float = 0.003, t_search: float | None = None,
                  insert_depth: float = 0.001, release_depth: float | None = None, yaw_phase: float = 0.0,
                  spiral: bool = False,
-                 twist: bool = False):
+                 twist: bool = False, jam_moment: float = 0.0, jam_lift: float = 0.0):
     """``(policy_fn, params)`` of the press / search / insert strategy for an ``opspace`` env.
 
     A Cartesian impedance about a reference pose, in the 6-D wrench action. Translation:
@@ -700,8 +711,10 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
     the whole range); once the tip is ``release_depth`` past the entrance (the part has
     dropped into the chamfers / between the teeth: the axial position has advanced) the
     yaw is released to the fit, once ``insert_depth`` past it the lateral stiffness too,
-    and the push rises to ``insert_force``. The work piece's angle is not an input: the
-    sweep is a search, ended by the measured depth. Memoryless in ``(x, t)``: it runs
+    and the push rises to ``insert_force``. Jam relief (``jam_moment > 0``, with the twist):
+    while a moment about the tool axis beyond ``jam_moment`` says the twist is blocked, the
+    part is lifted with ``jam_lift`` and its yaw let go. The work piece's angle is not an input: the
+    sweep is a search, ended by the measured depth. Memoryless in ``(x, ft, t)``: it runs
     inside the batched rollout. ``search=False`` turns both searches off (a straight
     insertion at ``offset``/``yaw0``, yaw held).
 
@@ -716,7 +729,8 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
 
     Raises:
       ValueError: ``env`` is not ``opspace``, a non-positive force / speed, a negative
-        ``yaw_amp`` / ``yaw_rate``, or a twist with ``yaw_amp > 0`` and ``yaw_rate = 0``.
+        ``yaw_amp`` / ``yaw_rate`` / ``jam_moment`` / ``jam_lift``, or a twist with
+        ``yaw_amp > 0`` and ``yaw_rate = 0``.
     """
     import jax.numpy as jnp
 
@@ -726,6 +740,8 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
         raise ValueError("press, insert_force and v_desc must be positive")
     if yaw_amp < 0 or yaw_rate < 0 or (twist and search and yaw_amp > 0 and yaw_rate == 0):
         raise ValueError(f"yaw_amp and yaw_rate must be >= 0 (yaw_rate > 0 for a twist), got {yaw_amp}, {yaw_rate}")
+    if jam_moment < 0 or jam_lift < 0:
+        raise ValueError(f"jam_moment and jam_lift must be >= 0, got {jam_moment}, {jam_lift}")
     cond = env.default_condition() if cond is None else cond
     spec = env.task.spec
     h0 = spec.start_height if start_height is None else start_height
@@ -744,6 +760,7 @@ def twist_search(env, cond=None, *, offset=(0.0, 0.0), yaw0: float = 0.0, search
         yaw_rate=f32(yaw_rate), yaw_phase=f32(yaw_phase), t_ramp=f32(max(t_ramp, 1e-6)), release_depth=f32(release), pitch=f32(pitch), speed=f32(speed), t_search=f32(ts),
         insert_depth=f32(insert_depth), spiral=f32(1.0 if (spiral and search) else 0.0),
         twist=f32(1.0 if (twist and search) else 0.0), goal_depth=f32(spec.goal_depth),
+        jam_moment=f32(jam_moment), jam_lift=f32(jam_lift),
     )
     return make_twist_policy(env.dt_control), params
 
@@ -777,7 +794,7 @@ def make_twist_policy(dt_control: float):
     from vicjax.sim.env import POINT_OFFSET
 
     def policy(p: TwistParams, x, ft, t, eps):
-        del ft, eps
+        del eps
         p0, p1, p2 = x[14:17], x[17:20], x[20:23]
         v0 = x[23:26]
         ex, ey = (p1 - p0) / POINT_OFFSET, (p2 - p0) / POINT_OFFSET
@@ -803,6 +820,10 @@ def make_twist_policy(dt_control: float):
         h_ref = jnp.maximum(h_ref, -p.goal_depth)
         cap = jnp.where(inside, p.insert_force, p.press)
         f_ax = jnp.maximum(p.k_ax * (h_ref - height) - p.d_ax * ax_vel, -cap)
+        # jam relief: a twist blocked by the work piece (moment about the axis) lifts the part
+        # and lets its yaw go (the wrist's twisting moment is what wedges it)
+        jammed = (p.twist * p.jam_moment > 0) & (jnp.abs(ft[5]) > p.jam_moment) & (-height <= p.release_depth)
+        f_ax = jnp.where(jammed, p.jam_lift, f_ax)
         # orientation: no sampled feedback (the wrist is light and heavily armatured); the
         # loop's rest orientation is moved to the nominal one turned by the yaw reference
         # (twist search: ramp to the low end during the approach, then a triangle wave
@@ -813,7 +834,7 @@ def make_twist_policy(dt_control: float):
         wave = jnp.where(pre, w_start * jnp.minimum(time / p.t_ramp, 1.0), 1.0 - jnp.abs(jnp.mod(u, 4.0) - 2.0))
         yaw_ref = p.yaw0 + p.twist * p.yaw_amp * wave
         yaw_now = -(_rotvec_err(ex, ey, ez, p.R_goal) @ p.axis)
-        released = -height > p.release_depth
+        released = (-height > p.release_depth) | jammed
         yaw = jnp.where(released, yaw_now, yaw_ref)
         force = p.lat.T @ f_lat + f_ax * p.axis
         # cancel the position loop at (current position, reference orientation)
