@@ -7,6 +7,9 @@
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
+  "Table I, ours (opspace) on mesh trained as a residual on the scripted press-and-search strategy with its jam relief (session 15: jam_moment 1 N m, jam_lift 2 N; --search twist, cost points axis, action weight 1e-4), this 2-core CPU (session 15, mujoco 4.2.0, AVX-512; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_mesh_opspace_cpu_session15_search_jam.json" \
+  "The same with the F/T-augmented state (ours, F/T-augmented), mesh (session 15)=$r/table1_mesh_opspace-ft_cpu_session15_search_jam.json" \
+  "-The scripted strategy with the jam relief alone: the same settings with 0 iterations (the residual's initial controller is zero), the same evaluation trials (session 15)=$r/table1_mesh_opspace_cpu_session15_search_jam_iteration0.json" \
   "Table II, task gear, controller told, goal-relative controllers (--goal-relative), action weight 1e-4, this 2-core CPU (session 14; seeds 0-1, 2 seeds x 16 trials per offset, the first-layer ablation included)=$r/table2_gear_cpu_session14_told_goalrel_aw1e-4.json" \
   "+The same, seeds 2-3, the network and its iLQG controller (session 14; other evaluation trials than seeds 0-1)=$r/table2_gear_cpu_session14_told_goalrel_aw1e-4_seeds2-3.json" \
   "+The same, seeds 2-3, the first-layer ablation (session 15, mujoco 4.2.0, AVX-512 CPU; the evaluation trials of the session-14 seeds 2-3 run)=$r/table2_gear_cpu_session15_told_goalrel_aw1e-4_ablation_seeds2-3.json" \
