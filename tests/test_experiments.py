@@ -19,6 +19,7 @@ from typing import NamedTuple
 import jax
 
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -291,8 +292,6 @@ def test_runner_bookkeeping(linear_results, tmp_path):
         assert e["successes"] == sum(p["successes"] for p in e["per_seed"])
         assert e["ci95"][0] <= e["success_rate"] <= e["ci95"][1]
         assert c["wall_s"] >= c["eval_s"] > 0 and c["machine"] == res["machine"]["device_kind"]
-    import mujoco
-
     # the versions and the CPU that a simulated figure depends on are recorded and shown
     mach = res["machine"]
     assert mach["mujoco"] == mujoco.__version__ and mach["jax"] == jax.__version__ and isinstance(mach["cpu"], str)

@@ -226,11 +226,11 @@ def test_jam_relief_lifts_on_a_blocked_twist():
 
     t, eps = jnp.int32(60), jnp.zeros(6)  # 3 s: the search is on, the reference far below
     quiet, blocked = jnp.zeros(6), jnp.zeros(6).at[5].set(-1.5)
+    let_go = on._replace(release_depth=jnp.float32(-1.0), jam_moment=jnp.float32(0.0))  # yaw released
+    lift = (2.5 + float(on.press)) * np.concatenate([axis, np.zeros(3)])  # -press -> +2.5 N
     for h in (0.003, -0.5 * float(on.release_depth)):  # above the entrance; dropped in, not released
         x = state(h)
         u0, u1 = (np.asarray(pol(on, x, f, t, eps)) for f in (quiet, blocked))
-        let_go = on._replace(release_depth=jnp.float32(-1.0), jam_moment=jnp.float32(0.0))  # yaw released
-        lift = (2.5 + float(on.press)) * np.concatenate([axis, np.zeros(3)])  # -press -> +2.5 N
         np.testing.assert_allclose(u1, np.asarray(pol(let_go, x, quiet, t, eps)) + lift, atol=1e-4)
         assert np.abs(u1 - u0).max() > 1.0
         np.testing.assert_array_equal(np.asarray(pol(on, x, blocked.at[5].set(0.9), t, eps)), u0)  # below threshold

@@ -822,7 +822,8 @@ def make_twist_policy(dt_control: float):
         f_ax = jnp.maximum(p.k_ax * (h_ref - height) - p.d_ax * ax_vel, -cap)
         # jam relief: a twist blocked by the work piece (moment about the axis) lifts the part
         # and lets its yaw go (the wrist's twisting moment is what wedges it)
-        jammed = (p.twist * p.jam_moment > 0) & (jnp.abs(ft[5]) > p.jam_moment) & (-height <= p.release_depth)
+        dropped = -height > p.release_depth
+        jammed = (p.twist * p.jam_moment > 0) & (jnp.abs(ft[5]) > p.jam_moment) & ~dropped
         f_ax = jnp.where(jammed, p.jam_lift, f_ax)
         # orientation: no sampled feedback (the wrist is light and heavily armatured); the
         # loop's rest orientation is moved to the nominal one turned by the yaw reference
@@ -834,7 +835,7 @@ def make_twist_policy(dt_control: float):
         wave = jnp.where(pre, w_start * jnp.minimum(time / p.t_ramp, 1.0), 1.0 - jnp.abs(jnp.mod(u, 4.0) - 2.0))
         yaw_ref = p.yaw0 + p.twist * p.yaw_amp * wave
         yaw_now = -(_rotvec_err(ex, ey, ez, p.R_goal) @ p.axis)
-        released = (-height > p.release_depth) | jammed
+        released = dropped | jammed
         yaw = jnp.where(released, yaw_now, yaw_ref)
         force = p.lat.T @ f_lat + f_ax * p.axis
         # cancel the position loop at (current position, reference orientation)
