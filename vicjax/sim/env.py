@@ -30,6 +30,13 @@ nominal ``N(0, goal_offset_std)`` in x, y; the work piece's hinge angles (``squa
 the shaft, ``mesh``: the mating gear) ``U(-work_angle_range_deg, +work_angle_range_deg)``
 off nominal; F/T noise; the policy's ``eps ~ N(0, I)`` scaled by ``noise_scale``. The grasp offset and goal error are applied by vmapping over
 per-sample copies of ``model.body_pos`` / ``model.body_quat``.
+
+Precision: the physics, the controllers' torque laws and the state's kinematics trace
+with ``jax.default_matmul_precision("highest")`` (:func:`vicjax._linalg.full_precision`
+on :meth:`MJXEnv.rollout_info`, :meth:`MJXEnv.x0_mean`, :meth:`MJXEnv.point_jacobians_at`
+and :meth:`MJXEnv.init_controller`). On NVIDIA GPUs JAX's default float32 matmul is TF32
+(a 10-bit mantissa, relative error ~1e-3 per product), which is far coarser than the
+sub-millimetre clearances of the tasks; on the CPU the setting changes nothing.
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ from vicjax._mjx import mjx
 
 from vicjax import control as ctl
 from vicjax._checks import check_shape
+from vicjax._linalg import full_precision
 from vicjax.sim.tasks import Task, load_task
 from vicjax.types import Samples
 
@@ -316,6 +324,7 @@ class MJXEnv:
         """
         return {"opspace": (0.3,) * 3 + (0.03,) * 3, "torque": (0.3,) * 7}.get(self.control)
 
+    @full_precision
     def init_controller(self, cond: Condition) -> tuple[jax.Array, jax.Array]:
         """``(K0 [dU, dX], u0 [dU])`` of the initial local controller ``u = K0 (x - x0) + u0``
         (used by :func:`vicjax.mdgps.init_local_controller`; jit-safe).
@@ -405,7 +414,7 @@ class MJXEnv:
 
     @functools.cached_property
     def _x0_fn(self):
-        return jax.jit(lambda q0: self.observe(self._initial_data(self.task.model, q0), jnp.zeros(6)))
+        return jax.jit(full_precision(lambda q0: self.observe(self._initial_data(self.task.model, q0), jnp.zeros(6))))
 
     # ---- state and sensing ----
     def observe(self, data: mjx.Data, ft: jax.Array) -> jax.Array:
@@ -427,6 +436,7 @@ class MJXEnv:
         pts = [p0, p0 + POINT_OFFSET * R[:, 0], p0 + POINT_OFFSET * R[:, 1]]
         return jnp.concatenate([ctl.point_jacobian(data, p, self.arm)[0] for p in pts], axis=0)
 
+    @full_precision
     def point_jacobians_at(self, q: jax.Array) -> jax.Array:
         """``[9, 7]`` Jacobian of the three tool points at joint angles ``q [7]`` (nominal model;
         jittable, vmappable): ``d points / d q``, for the cost's linearisation."""
@@ -572,6 +582,7 @@ class MJXEnv:
         check_shape("cond.q_star", cond.q_star, (7,))
         check_shape("cond.points_target", cond.points_target, (9,))
 
+    @full_precision
     def rollout_info(self, policy_fn: PolicyFn, params, key: jax.Array, num_samples: int, cond: Condition,
                      noise_scale=1.0, variation: Variation | None = None) -> tuple[Samples, RolloutInfo]:
         """:meth:`rollout` plus :class:`RolloutInfo` diagnostics (same randomness).
