@@ -448,6 +448,19 @@ def test_train_step_compiles_once(mdgps_run):
         assert "final_tip_samples" not in r  # the linear system has no rollout_info
 
 
+def test_train_step_traces_at_full_matmul_precision(mdgps_run):
+    """Every matrix product of the train step lowers with HIGHEST precision (no TF32 on an
+    NVIDIA GPU); JAX's default lowers them as DEFAULT."""
+    import re
+
+    _, _, step, states, _ = mdgps_run
+    text = step.lower(states[0], jax.random.key(1)).as_text()
+    dots = [ln for ln in text.splitlines() if "stablehlo.dot_general" in ln]
+    assert len(dots) > 10
+    precs = {m.groups() if (m := re.search(r"precision = \[(\w+), (\w+)\]", ln)) else None for ln in dots}
+    assert precs == {("HIGHEST", "HIGHEST")}
+
+
 def test_mdgps_reaches_lqr_optimum_and_network_matches(mdgps_run):
     cfg, _, _, states, rows = mdgps_run
     K_opt, k_opt, expected_cost = lqr_reference(ENV, QUAD_COST)

@@ -20,7 +20,10 @@ then trains the force-aware network by MDGPS (Montgomery & Levine 2016). One cal
 
 All of it is one ``jax.jit`` program (no host round trips; ``lax.cond`` for the
 iteration-0 step), compiled once for a given configuration and environment, and
-``jax.vmap``-able over seeds (batched ``TrainState`` and keys).
+``jax.vmap``-able over seeds (batched ``TrainState`` and keys). It traces with
+``jax.default_matmul_precision("highest")``: on an NVIDIA GPU JAX's default float32
+matmul is TF32, too coarse for the cost expansion, the policy linearisation and the
+physics (the S-step's network training included, a small cost at these sizes).
 
 Choices, where the reference leaves room:
 
@@ -85,6 +88,7 @@ from jax import lax
 from vicjax import dynamics as dyn_lib
 from vicjax import ilqg
 from vicjax._checks import check_shape, check_tree_finite
+from vicjax._linalg import full_precision
 from vicjax.cost import CostConfig, make_target_cost, quadratic_expansion
 from vicjax.dynamics import DynamicsPrior, NIWPrior, TransitionBuffer
 from vicjax.policy import PolicyConfig, PolicyParams, fit_standardisation, init_policy, kl_loss, make_net, make_policy_fn, policy_mean
@@ -792,7 +796,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             metrics["final_tilt_samples"] = rinfo.tilt_deg[:, :, -1].reshape(M * N)
         return new_state, metrics
 
-    return init_fn, jax.jit(step)
+    return init_fn, jax.jit(full_precision(step))
 
 
 __all__ = [
