@@ -89,6 +89,10 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--goal-relative", action=argparse.BooleanOptionalAction, default=None,
                    help="the learned controllers act on the state relative to their condition's goal: with "
                         "--tell-controller they follow the moved goal (default: off, the absolute state)")
+    p.add_argument("--select", choices=("last", "best"), default=None,
+                   help="which controllers of each seed are evaluated: last (after the last iteration or convergence; "
+                        "the paper's) or best (those rolled out at the iteration with the highest sample success, then "
+                        "the lowest sample cost) (default: last)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing OUT/results.json (default: resume)")
     p.add_argument("--cells", type=_tuple, default=None,
                    help="run only these cells, comma-separated keys table:task:method:policy:conditions "
@@ -119,7 +123,7 @@ def settings_from(args) -> "object":
     kw = {}
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
                  "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight",
-                 "action_ref", "cost_points", "search", "goal_relative"):
+                 "action_ref", "cost_points", "search", "goal_relative", "select"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v

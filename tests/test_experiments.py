@@ -43,6 +43,23 @@ def test_convergence_rule():
         E.convergence([1, 1], [1.0])
 
 
+def test_best_iteration_rule():
+    """The highest sample success, then the lowest cost, then the earliest; NaN is worst."""
+    assert E.best_iteration([0.5, 1.0, 1.0, 0.75], [0.9, 0.5, 0.4, 0.1]) == 2
+    assert E.best_iteration([1.0, 1.0], [0.4, 0.4]) == 0  # a tie: the earliest
+    assert E.best_iteration([0.25], [3.0]) == 0
+    assert E.best_iteration([1.0, 1.0, 0.0], [float("nan"), 0.7, 0.1]) == 1
+    assert E.best_iteration([float("nan"), 0.5], [0.1, 0.9]) == 1
+    with pytest.raises(ValueError, match="non-zero length"):
+        E.best_iteration([], [])
+    with pytest.raises(ValueError, match="select must be one of last, best"):
+        dataclasses.replace(E.REDUCED, select="median")
+    # files written before the setting existed mean "last"
+    d = E.settings_to_dict(E.REDUCED)
+    del d["select"]
+    assert E.same_settings(d, E.REDUCED) and not E.same_settings(d, dataclasses.replace(E.REDUCED, select="best"))
+
+
 def _wilson(k, n, z=statistics.NormalDist().inv_cdf(0.975)):
     p = k / n
     c = (p + z * z / (2 * n)) / (1 + z * z / n)
@@ -315,6 +332,48 @@ def test_runner_bookkeeping(linear_results, tmp_path):
     assert "`linear` (test system)" in md and "paper 5/5" in md and "not run" in md
     doc = E.results_document([("reduced", back, "note"), ("full GPU", None, "")], "observed X")
     assert "## §1 reduced" in doc and "## §2 full GPU" in doc and "observed X" in doc and "## Summary" in doc
+
+
+def test_select_best_keeps_the_state_that_was_rolled_out_at_the_best_iteration():
+    """``select="best"``: each seed's returned state is the one before its best iteration (whose
+    local controllers made that iteration's samples), the same as a run stopped just before it."""
+    from vicjax import jobs
+
+    settings = dataclasses.replace(LINEAR, methods=("opspace",), iterations=3, rel_cost_tol=0.0, select="best")
+    job = jobs.build_job(task="linear", method="opspace", policy="lg", iterations=3, rollouts=settings.rollouts,
+                         seed=0, seeds=2, action_weight=settings.action_weight)
+    best = E.train_seeds(job, settings)
+    last = E.train_seeds(job, dataclasses.replace(settings, select="last"))
+    assert best["history"] == last["history"] and last["selected"] == [None, None]
+    for s in range(2):
+        h = best["history"][s]
+        assert best["selected"][s] == E.best_iteration([x["success"] for x in h], [x["cost"] for x in h]) + 1
+    for j in sorted(set(best["selected"])):  # the run stopped after j - 1 iterations
+        short = E.train_seeds(job, dataclasses.replace(settings, iterations=j - 1, select="last"))
+        for s in [s for s in range(2) if best["selected"][s] == j]:
+            a, b = (jax.tree.map(lambda x: np.asarray(x[s]), t["state"].local) for t in (best, short))
+            jax.tree.map(np.testing.assert_array_equal, a, b)
+    # "last" evaluates the controllers of the final update, which were never rolled out
+    for s in range(2):
+        assert not np.array_equal(np.asarray(best["state"].local.K[s]), np.asarray(last["state"].local.K[s]))
+
+
+def test_select_best_keeps_an_earlier_state_when_later_iterations_are_worse():
+    """A scripted job (no physics): success 0.5, 1, 0.75, 1, 1 at costs 0.9, 0.6, 0.3, 0.5, 0.7:
+    the best iteration is the 4th, whose samples came from the state after 3 updates."""
+    succ = jnp.asarray([0.5, 1.0, 0.75, 1.0, 1.0])
+    cost = jnp.asarray([0.9, 0.6, 0.3, 0.5, 0.7])
+
+    def step(state, key):
+        i = state["i"]
+        return {"i": i + 1}, {"cost_mean": cost[i], "success_rate": succ[i]}
+
+    job = SimpleNamespace(init=lambda key: {"i": jnp.asarray(0)}, step=step)
+    settings = dataclasses.replace(LINEAR, iterations=5, rel_cost_tol=0.0, select="best")
+    best = E.train_seeds(job, settings)
+    assert best["selected"] == [4, 4] and np.asarray(best["state"]["i"]).tolist() == [3, 3]
+    last = E.train_seeds(job, dataclasses.replace(settings, select="last"))
+    assert last["selected"] == [None, None] and np.asarray(last["state"]["i"]).tolist() == [5, 5]
 
 
 def test_runner_resumes_finished_cells(linear_results):

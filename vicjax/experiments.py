@@ -83,6 +83,10 @@ RESULTS_FORMAT = 1
 SECTION_ROLES = (None, "pool", "variant")  # of a RESULTS.md section in ``results_summary``
 
 
+SELECTS = ("last", "best")
+"""``Settings.select``: which controllers of a trained seed are evaluated."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Settings:
     """What to run (hashable; recorded in the results).
@@ -120,6 +124,11 @@ class Settings:
         the state relative to their condition's goal (``vicjax-train --goal-relative``): with
         ``table2_tell_controller`` they follow the told goal; with one training condition the
         same training run.
+      select: which of a seed's controllers is evaluated: ``"last"`` (default, the paper's:
+        the controllers after the last iteration, or after convergence) or ``"best"``: the
+        ones that were rolled out at the iteration with the highest sample success, the
+        lowest mean sample cost among those (:func:`best_iteration`; the earliest on a tie).
+        Selection uses only the training samples; the evaluation trials are fresh.
     """
 
     tasks: tuple[str, ...] = TABLE1_TASKS
@@ -147,6 +156,7 @@ class Settings:
     cost_points: str | None = None
     search: str | None = None
     goal_relative: bool = False
+    select: str = "last"
 
     def __post_init__(self):
         from vicjax import jobs
@@ -170,6 +180,8 @@ class Settings:
         for name in ("table2_tell_controller", "goal_relative"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.select not in SELECTS:
+            raise ValueError(f"select must be one of {', '.join(SELECTS)}, got {self.select!r}")
         if self.beyond_conditions < 2:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
         jobs.check_action_weight(self.action_weight, "action_weight")
@@ -298,6 +310,23 @@ def _seed_keys(seed: int, seeds: int):
     return jax.vmap(jax.random.key)(jnp.arange(seed, seed + seeds, dtype=jnp.uint32))
 
 
+def best_iteration(success: Sequence[float], cost: Sequence[float]) -> int:
+    """0-based index of a seed's best training iteration: the highest sample success rate,
+    among those the lowest mean sample cost, the earliest on a tie (``Settings.select``).
+
+    Args:
+      success: ``[I]`` sample success rate per iteration (``I >= 1``).
+      cost: ``[I]`` mean sample cost per iteration (NaN counts as worse than any number).
+    """
+    s = np.asarray(success, float).reshape(-1)
+    c = np.asarray(cost, float).reshape(-1)
+    if s.shape != c.shape or s.size == 0:
+        raise ValueError(f"success and cost need the same non-zero length, got {s.shape} and {c.shape}")
+    s = np.where(np.isfinite(s), s, -np.inf)
+    c = np.where(np.isfinite(c), c, np.inf)
+    return int(np.lexsort((np.arange(s.size), c, -s))[0])
+
+
 @jax.jit
 def _freeze(done, old, new):
     """Keep ``old`` where ``done [S]`` (converged seeds stop training)."""
@@ -312,8 +341,11 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
 
     Returns:
       ``{"state": batched state [S, ...], "history": [S][I] {"cost", "success"},
-      "first_success": [S], "converged": [S], "iterations_run": [S], "train_s", "first_step_s"}``
-      (``first_step_s`` includes compilation).
+      "first_success": [S], "converged": [S], "iterations_run": [S], "selected": [S],
+      "train_s", "first_step_s"}`` (``first_step_s`` includes compilation). With
+      ``settings.select == "best"`` each seed's ``state`` is the one whose controllers were
+      rolled out at its :func:`best_iteration` (the state before that iteration's update) and
+      ``selected`` that iteration (1-based); with ``"last"``, the final state and ``None``.
     """
     from vicjax.run import iteration_key
 
@@ -337,6 +369,8 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
     conv = [None] * S
     done = np.zeros(S, bool)
     first_step_s = None
+    best = settings.select == "best"
+    best_state, selected = (state, [None] * S)
     if step is not None:
         for i in range(settings.iterations):
             ti = time.perf_counter()
@@ -344,6 +378,15 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
             new, metrics = step(state, keys)
             cost = np.asarray(metrics["cost_mean"], float)
             succ = np.asarray(metrics["success_rate"], float)
+            if best:  # the controllers just rolled out are those of ``state`` (before the update)
+                improved = np.zeros(S, bool)
+                for s in range(S):
+                    if not done[s]:
+                        h = history[s] + [{"cost": float(cost[s]), "success": float(succ[s])}]
+                        improved[s] = best_iteration([x["success"] for x in h], [x["cost"] for x in h]) == len(h) - 1
+                        selected[s] = len(h) if improved[s] else selected[s]
+                if improved.any():
+                    best_state = _freeze(jnp.asarray(~improved), best_state, state)
             state = _freeze(jnp.asarray(done), state, new) if done.any() else new
             for s in range(S):
                 if done[s]:
@@ -360,10 +403,12 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
                          f"{np.array2string(succ, precision=2)}, {dt:.1f} s" + (" (incl. compile)" if i == 0 else ""))
             if done.all():
                 break
+    if best and step is not None and settings.iterations > 0:
+        state = best_state
     jax.block_until_ready(state)
     return {"state": state, "history": history, "first_success": first, "converged": conv,
-            "iterations_run": [len(h) for h in history], "train_s": time.perf_counter() - t0,
-            "first_step_s": first_step_s}
+            "iterations_run": [len(h) for h in history], "selected": selected,
+            "train_s": time.perf_counter() - t0, "first_step_s": first_step_s}
 
 
 # ------------------------------------------------------------------------------ evaluation
@@ -446,6 +491,7 @@ def _cell_record(kind, task, method, policy, settings, train, per_seed_eval, off
            "seeds": list(range(settings.seed, settings.seed + S)), "trials_per_seed": settings.trials,
            "first_success": train["first_success"], "converged": train["converged"],
            "iterations_run": train["iterations_run"], "history": train["history"],
+           "selected": train.get("selected", [None] * S),
            "train_s": train["train_s"], "first_step_s": train["first_step_s"], "eval_s": t_eval,
            "eval": {}}
     for off, succ in zip(offsets, per_seed_eval):
@@ -706,6 +752,8 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               + ("; ours trained as a residual on the task's scripted press-and-search strategy (search "
                  f"{st['search']})" if st.get("search") is not None else "")
               + ("; learned controllers act on the state relative to the goal (goal-relative)" if st.get("goal_relative") else "")
+              + ("; each seed evaluated with the controllers of its best training iteration (select best: highest "
+                 "sample success, then lowest sample cost)" if st.get("select", "last") == "best" else "")
               + ". Rates are pooled over "
               "seeds with Wilson 95% intervals; 'seeds' lists the per-seed rates.", ""]
     has = {k: any(c["table"] == k for c in results["cells"]) for k in ("table1", "table2", "beyond")}
@@ -758,8 +806,10 @@ def _table1_lines(results: dict, st: dict) -> list[str]:
                 lines.append(f"| {m} | {t} | (nothing learned) | - | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
                              f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
                 continue
+            sel = c.get("selected") or []
+            sel = f" (selected: {'/'.join('-' if v is None else str(v) for v in sel)})" if any(v is not None for v in sel) else ""
             lines.append(f"| {m} | {t} | {_fmt_iters(c['first_success'], st['iterations'])} | "
-                         f"{_fmt_iters(c['converged'], st['iterations'])} | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
+                         f"{_fmt_iters(c['converged'], st['iterations'])}{sel} | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
                          f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
     return lines
 
