@@ -7,6 +7,9 @@
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
+  "Table I, ours (opspace) on peg, the full protocol (3 seeds x 100 trials), action weight 1e-4, this 2-core CPU (session 16, mujoco 4.2.0, AVX-512; the training seeds and evaluation trials of the H100 run below)=$r/table1_peg_opspace_cpu_session16_full_protocol_aw1e-4.json" \
+  "-The same training runs evaluated with each seed's best training iteration (--select best: highest sample success, then lowest sample cost; the same evaluation trials) (session 16)=$r/table1_peg_opspace_cpu_session16_full_protocol_aw1e-4_select_best.json" \
+  "-Table I, ours (opspace) on peg and gear, the full protocol (3 seeds x 100 trials), action weight 1e-4, one H100 (session 16; JAX 0.11.2, mujoco 4.2.0; the physics ran with JAX's default TF32 matmuls on the GPU, fixed after this run in commit 0acea61 and not re-measured)=$r/table1_peg_gear_opspace_h100_session16_full_protocol_aw1e-4.json" \
   "Table I, ours (opspace) on mesh trained as a residual on the scripted press-and-search strategy with its jam relief (session 15: jam_moment 1 N m, jam_lift 2 N; --search twist, cost points axis, action weight 1e-4), this 2-core CPU (session 15, mujoco 4.2.0, AVX-512; 2 seeds x 50 trials, <= 10 iterations)=$r/table1_mesh_opspace_cpu_session15_search_jam.json" \
   "The same with the F/T-augmented state (ours, F/T-augmented), mesh (session 15)=$r/table1_mesh_opspace-ft_cpu_session15_search_jam.json" \
   "-The scripted strategy with the jam relief alone: the same settings with 0 iterations (the residual's initial controller is zero), the same evaluation trials (session 15)=$r/table1_mesh_opspace_cpu_session15_search_jam_iteration0.json" \
