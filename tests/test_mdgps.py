@@ -451,14 +451,12 @@ def test_train_step_compiles_once(mdgps_run):
 def test_train_step_traces_at_full_matmul_precision(mdgps_run):
     """Every matrix product of the train step lowers with HIGHEST precision (no TF32 on an
     NVIDIA GPU); JAX's default lowers them as DEFAULT."""
-    import re
+    from _hlo import dot_precisions
 
     _, _, step, states, _ = mdgps_run
-    text = step.lower(states[0], jax.random.key(1)).as_text()
-    dots = [ln for ln in text.splitlines() if "stablehlo.dot_general" in ln]
-    assert len(dots) > 10
-    precs = {m.groups() if (m := re.search(r"precision = \[(\w+), (\w+)\]", ln)) else None for ln in dots}
-    assert precs == {("HIGHEST", "HIGHEST")}
+    precs = dot_precisions(step.lower(states[0], jax.random.key(1)).as_text())
+    assert len(precs) > 10
+    assert set(precs) == {("HIGHEST", "HIGHEST")}
 
 
 def test_mdgps_reaches_lqr_optimum_and_network_matches(mdgps_run):

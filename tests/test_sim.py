@@ -27,6 +27,7 @@ from mujoco import mjx
 import jax
 import jax.numpy as jnp
 
+from _hlo import dot_precisions
 from vicjax.sim import TASKS, build, load_task, mjcf_path, scripted
 from vicjax.sim.env import Condition, host_tcp_jacobian, make_env
 from vicjax.types import Samples
@@ -324,15 +325,6 @@ def test_point_jacobians_match_mujoco(env):
     np.testing.assert_allclose(J, np.concatenate(ref), atol=2e-5)
 
 
-def _dot_precisions(hlo_text: str) -> set:
-    """The ``precision = [lhs, rhs]`` pairs of every ``stablehlo.dot_general`` in ``hlo_text``."""
-    import re
-
-    dots = [ln for ln in hlo_text.splitlines() if "stablehlo.dot_general" in ln]
-    assert dots, "no dot_general in the lowered program"
-    return {m.groups() if (m := re.search(r"precision = \[(\w+), (\w+)\]", ln)) else None for ln in dots}
-
-
 def test_physics_traces_at_full_matmul_precision(task):
     """Every matrix product of a rollout (MJX physics, the opspace torque law, the state's
     kinematics), of ``x0_mean``, ``point_jacobians_at`` and the torque baseline's
@@ -342,16 +334,16 @@ def test_physics_traces_at_full_matmul_precision(task):
     cond = env.default_condition()
     zero = lambda p, x, ft, t, e: jnp.zeros(6)  # noqa: E731
     rollout = jax.jit(lambda k: env.rollout(zero, None, k, 2, cond)).lower(jax.random.key(0)).as_text()
-    assert _dot_precisions(rollout) == {("HIGHEST", "HIGHEST")}
-    assert _dot_precisions(env._x0_fn.lower(cond.q0).as_text()) == {("HIGHEST", "HIGHEST")}
-    assert _dot_precisions(jax.jit(env.point_jacobians_at).lower(cond.q0).as_text()) == {("HIGHEST", "HIGHEST")}
+    assert set(dot_precisions(rollout)) == {("HIGHEST", "HIGHEST")}
+    assert set(dot_precisions(env._x0_fn.lower(cond.q0).as_text())) == {("HIGHEST", "HIGHEST")}
+    assert set(dot_precisions(jax.jit(env.point_jacobians_at).lower(cond.q0).as_text())) == {("HIGHEST", "HIGHEST")}
     torque = make_env(task, control="torque", T=2)
     lowered = jax.jit(torque.init_controller).lower(torque.default_condition()).as_text()
-    assert _dot_precisions(lowered) == {("HIGHEST", "HIGHEST")}
+    assert set(dot_precisions(lowered)) == {("HIGHEST", "HIGHEST")}
     # the check itself tells the two apart
     with jax.default_matmul_precision("default"):
         plain = jax.jit(lambda a: a @ a).lower(jnp.ones((3, 3))).as_text()
-    assert _dot_precisions(plain) == {("DEFAULT", "DEFAULT")}
+    assert set(dot_precisions(plain)) == {("DEFAULT", "DEFAULT")}
 
 
 @pytest.mark.parametrize("offset", [(0.01, 0, 0), (0, 0.02, 0), (-0.05, 0, 0), (0.035, -0.035, 0)])

@@ -403,7 +403,7 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
                          f"{np.array2string(succ, precision=2)}, {dt:.1f} s" + (" (incl. compile)" if i == 0 else ""))
             if done.all():
                 break
-    if best and step is not None and settings.iterations > 0:
+    if best:  # without a step or an iteration, best_state is still the initial state
         state = best_state
     jax.block_until_ready(state)
     return {"state": state, "history": history, "first_success": first, "converged": conv,
@@ -491,7 +491,7 @@ def _cell_record(kind, task, method, policy, settings, train, per_seed_eval, off
            "seeds": list(range(settings.seed, settings.seed + S)), "trials_per_seed": settings.trials,
            "first_success": train["first_success"], "converged": train["converged"],
            "iterations_run": train["iterations_run"], "history": train["history"],
-           "selected": train.get("selected", [None] * S),
+           "selected": train["selected"],
            "train_s": train["train_s"], "first_step_s": train["first_step_s"], "eval_s": t_eval,
            "eval": {}}
     for off, succ in zip(offsets, per_seed_eval):
