@@ -49,6 +49,11 @@ the shipped scenes are not changed by this script):
   start), so a GPU step has no host round trip for the loop's predicate: the variants
   say what the loop costs at small batches (the train step's 4 rollouts) and what it
   does to penetration (min dist column).
+- ``mcp_tol1e-6``, ``mcp_tol1e-5``, ``mcp_tol1e-4``: ``mcp`` with the Newton solver's
+  ``tolerance`` (MuJoCo's default, and the scenes', 1e-8) raised: the loop stops once an
+  iteration improves the cost, or the gradient is, below it (every lane of the batch), so
+  the variants say how many of the 6 iterations a float32 step needs and what fewer cost in
+  penetration.
 - ``shipped``: the model files as shipped (``mjcf/README.md``: the baseline's solver with
   ``max_contact_points``, i.e. ``mcp``).
 
@@ -107,6 +112,9 @@ VARIANTS = {
     "best": dict(_SOLVER3, max_contact_points="task"),
     "mcp_it2ls4": dict(iterations=2, ls_iterations=4, max_contact_points="task"),
     "mcp_it1ls4": dict(iterations=1, ls_iterations=4, max_contact_points="task"),
+    "mcp_tol1e-6": dict(tolerance=1e-6, max_contact_points="task"),
+    "mcp_tol1e-5": dict(tolerance=1e-5, max_contact_points="task"),
+    "mcp_tol1e-4": dict(tolerance=1e-4, max_contact_points="task"),
     "shipped": None,
 }
 
