@@ -173,6 +173,36 @@ def test_search_runs_the_scripted_strategy_under_a_residual(task):
         env_p.rollout(pol, params, key, 2, cs, 1.0)
 
 
+def test_peg_search_strategy_finds_an_offset_hole(task):
+    """``peg``'s scripted strategy (``gearset.STRATEGY["peg"]``, what ``search="twist"`` runs
+    under the residual): with the hole 1 mm off the nominal one (not told; the spoked tip's
+    radial clearance is 0.35 mm) its spiral seats the peg, where the same strategy without
+    the search rests on the face beside the hole; under the default randomisation it seats
+    all four trials (measured: 254 of 256, benchmarks/README.md "Session 17"). One program
+    (T = 100, 4 cases x 2 samples, vmapped)."""
+    from vicjax.sim import gearset
+
+    env = make_env(task, control="opspace", T=100)
+    cond = env.default_condition()
+    pol, strat = gearset.task_strategy(env, cond)
+    _, straight = gearset.task_strategy(env, cond, search=False)
+    assert float(strat.spiral) == 1.0 and float(strat.k_lat) == 2000.0
+    off = cond._replace(plate_offset=cond.plate_offset + jnp.array([0.0007, -0.0007, 0.0], jnp.float32))  # 1 mm
+    nominal, default = env.nominal_variation(), env.default_variation()
+    params = _stack([strat, straight, strat, strat])
+    conds = _stack([off, off, cond, cond])
+    var = _stack([nominal, nominal, default, default])
+    keys = jax.random.split(jax.random.key(11), 4)
+    run = jax.jit(jax.vmap(lambda p, c, v, k: env.rollout_info(pol, p, k, 2, c, 1.0, v)))
+    s, info = jax.block_until_ready(run(params, conds, var, keys))
+    ok = np.asarray(s.success)
+    depth = -np.asarray(info.tip_local[..., -1, 2])
+    assert ok[0].all() and np.all(depth[0] >= env.task.spec.success_depth), depth
+    assert not ok[1].any() and np.all(depth[1] < 1e-3), depth  # on the face, < 1 mm deep
+    assert ok[2:].all(), depth[2:]
+    assert np.asarray(info.min_dist).min() > -1e-3  # no part passes through another
+
+
 # -------------------------------------------------------------------------- rollouts ---
 @pytest.fixture(scope="module")
 def env(task):

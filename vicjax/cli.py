@@ -83,8 +83,8 @@ class TrainArgs:
     tool axis) or axis (the tool-centre point and a point along the tool axis: blind to that turn, for square
     and mesh, whose work piece stands at an unknown angle). Default: vicjax.cost.CostConfig's, plane."""
     search: Optional[Literal["twist"]] = None
-    """Beyond the paper: twist = the task's scripted press-and-search strategy (a descending impedance, the yaw
-    sweep of square/mesh, released at the measured depth) runs in the operational-space controller, and what is
+    """Beyond the paper: twist = the task's scripted press-and-search strategy (a descending impedance, the lateral
+    spiral of peg/gear, the yaw sweep of square/mesh, released at the measured depth) runs in the operational-space controller, and what is
     learned is a residual wrench added to it (vicjax.sim.MJXEnv.search). opspace methods only. Default: off."""
     goal_relative: bool = False
     """The learned controllers act on the state relative to their condition's goal (joint angles minus the

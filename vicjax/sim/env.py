@@ -257,9 +257,9 @@ class MJXEnv:
       search: ``None`` (the default: the policy's action is the whole wrench, as in the
         paper) or ``"twist"`` (``opspace`` only; beyond the paper): the task's scripted
         press-and-search strategy (:func:`vicjax.sim.gearset.task_strategy`: an impedance
-        descending onto the goal, a yaw sweep for ``square``/``mesh``, released at the
-        measured depth) runs inside the controller, and the policy's action is a residual
-        wrench added to it. The samples record the residual (what the policy chose), the
+        descending onto the goal, a lateral spiral for ``peg``/``gear`` and a yaw sweep for
+        ``square``/``mesh``, released at the measured depth) runs inside the controller, and
+        the policy's action is a residual wrench added to it. The samples record the residual (what the policy chose), the
         initial controller's constant action is zero (the strategy presses), and the
         strategy's parameters travel in :attr:`Condition.search` (made by
         :meth:`make_condition`). A learner then sees the strategy as part of the plant: it

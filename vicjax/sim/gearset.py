@@ -666,6 +666,13 @@ class TwistParams(NamedTuple):
 # part +-40 deg; +-25 deg at 40 deg/s about +-17 deg). Faster approach (30 mm/s, 0.2 s
 # settle) leaves time for a full sweep of the 5 s episode.
 STRATEGY = {
+    # peg: a spiral of 0.5 mm pitch (the spoked tip's radial clearance is 0.35 mm) at 10 mm/s, held
+    # with 2 kN/m: with the default 1 kN/m the part sticks on the face beside the bore (3 N press,
+    # friction 0.3) and 38 of 48 trials seat, with 2 kN/m 48/48 and 254/256 (seeds 0 and 1 of
+    # benchmarks/README.md, "Session 17"); "in" is 1 mm past the entrance: the strategy sees the
+    # tip through the nominal grasp, 0.2 mm std off in depth, so a smaller threshold stops the
+    # search of a part still on the face
+    "peg": dict(spiral=True, pitch=0.0005, speed=0.01, k_lat=2000.0, insert_depth=0.001),
     "gear": dict(press=4.0, insert_force=8.0, spiral=True, twist=False, pitch=0.0004, speed=0.003),
     # square: the lateral gain holds the socket over the shaft against the misaligned
     # contact, which tips the socket over a corner of the shaft (1-1.5 mm off with 1000
