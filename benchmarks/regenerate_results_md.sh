@@ -7,6 +7,8 @@
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
+  "Table I, ours (opspace) on peg trained as a residual on its scripted press-and-search strategy (new in session 17: a 0.5 mm-pitch spiral held with 2 kN/m; --search twist, cost points plane, action weight 1e-4), the full protocol (3 seeds x 100 trials), one H200 (session 17; JAX 0.11.2, mujoco 4.2.0)=$r/table1_peg_opspace_h200_session17_full_protocol_search.json" \
+  "-The peg strategy alone: the same settings with 0 iterations (the residual's initial controller is zero), the same evaluation trials (session 17)=$r/table1_peg_opspace_h200_session17_full_protocol_search_iteration0.json" \
   "Table I, ours (opspace) on mesh trained as a residual on the scripted press-and-search strategy with its jam relief (--search twist, cost points axis, action weight 1e-4), the full protocol (3 seeds x 100 trials), one H200 (session 17; JAX 0.11.2, mujoco 4.2.0, commit 7c20708)=$r/table1_mesh_opspace_h200_session17_full_protocol_search_jam.json" \
   "Table I, ours (opspace) on square, the same settings (--search twist, cost points axis, action weight 1e-4), the full protocol (3 seeds x 100 trials), one H200 (session 17)=$r/table1_square_opspace_h200_session17_full_protocol_search.json" \
   "Table I, ours (opspace) on peg and gear, the full protocol (3 seeds x 100 trials), action weight 1e-4, one H100 with every matmul at full float32 precision (session 17; JAX 0.11.2, mujoco 4.2.0, commit 7c20708; the training seeds and evaluation trials of the CPU runs below)=$r/table1_peg_gear_opspace_h100_session17_full_protocol_aw1e-4_fullprec.json" \
