@@ -21,8 +21,9 @@ interval.
     python benchmarks/bench_mjx_success.py --quick --out /tmp/s.json     # CPU: 4 trials
     python benchmarks/bench_mjx_success.py --trials 64 --out succ.json   # GPU
 
-``--variants JSON``: a paired sweep of the gear-set strategy's parameters instead
-(``gear`` / ``square`` / ``mesh``, ``force`` strategy, ``default`` randomisation): a JSON
+``--variants JSON``: a paired sweep of the task strategy's parameters instead (the tasks
+of :data:`vicjax.sim.gearset.STRATEGY`: ``peg``, ``gear``, ``square``, ``mesh``; the strategy
+``search="twist"`` runs, :func:`vicjax.sim.gearset.task_strategy`, ``default`` randomisation): a JSON
 list of keyword overrides of :func:`vicjax.sim.gearset.task_strategy` (SI units; a key
 ending in ``_deg`` is given in degrees, e.g. ``yaw_amp_deg``), every variant on the same
 trials (one compiled program, the strategy's parameters are its argument), each reported
@@ -113,8 +114,10 @@ def run_variants(tasks, variants, n: int, seed: int):
     rows = []
     for name in tasks:
         if name not in gearset.STRATEGY:
-            raise SystemExit(f"--variants applies to the gear-set tasks {sorted(gearset.STRATEGY)}, not {name!r}")
-        env, pol, _ = strategy(load_task(name), "force")
+            raise SystemExit(f"--variants applies to the tasks with a search strategy {sorted(gearset.STRATEGY)}, "
+                             f"not {name!r}")
+        env = make_env(load_task(name), control="opspace", T=100)
+        pol = gearset.make_twist_policy(env.dt_control)  # task_strategy's (peg's "force" row is spiral_search)
         cond, var = env.default_condition(), env.default_variation()
         fn = jax.jit(lambda p, k, env=env, pol=pol, cond=cond, var=var: env.rollout_info(pol, p, k, n, cond, 0.0, var)[0].success)
         key = jax.random.key(seed)
