@@ -7,6 +7,7 @@
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
+  "Table I, ours (opspace) on peg trained as a residual on its scripted press-and-search strategy (--search twist, cost points plane, action weight 1e-4), the full protocol (3 seeds x 100 trials), this 2-core CPU (session 17, mujoco 4.2.0, AVX-512; the training seeds and evaluation trials of the H200 run below)=$r/table1_peg_opspace_cpu_session17_full_protocol_search.json" \
   "Table I, ours (opspace) on peg trained as a residual on its scripted press-and-search strategy (new in session 17: a 0.5 mm-pitch spiral held with 2 kN/m; --search twist, cost points plane, action weight 1e-4), the full protocol (3 seeds x 100 trials), one H200 (session 17; JAX 0.11.2, mujoco 4.2.0)=$r/table1_peg_opspace_h200_session17_full_protocol_search.json" \
   "-The peg strategy alone: the same settings with 0 iterations (the residual's initial controller is zero), the same evaluation trials (session 17)=$r/table1_peg_opspace_h200_session17_full_protocol_search_iteration0.json" \
   "Table I, ours (opspace) on mesh trained as a residual on the scripted press-and-search strategy with its jam relief (--search twist, cost points axis, action weight 1e-4), the full protocol (3 seeds x 100 trials), one H200 (session 17; JAX 0.11.2, mujoco 4.2.0, commit 7c20708)=$r/table1_mesh_opspace_h200_session17_full_protocol_search_jam.json" \
