@@ -282,6 +282,39 @@ def test_evaluator_tells_the_controller_only_when_asked():
         E.Settings(table2_tell_controller="yes")
 
 
+def test_evaluators_of_a_cell_share_trials_and_compile_once():
+    """The rows of a cell (``run_cell``'s evaluators of one trained state) share an
+    ``inputs_cache``: a told trial's IK is solved once per ``(offset, seed)`` for all rows,
+    the results are those of evaluators without the cache, and each evaluator compiles once
+    (ahead of time, in threads beside the other rows) for every offset and seed."""
+    import concurrent.futures
+
+    S, trials, off = 2, 6, 0.02
+    calls = []
+
+    def eval_condition(state, o, tell_controller=False):
+        calls.append(tell_controller)
+        return jnp.asarray(state.conditions[0] - jnp.asarray(o, jnp.float32))
+
+    job = SimpleNamespace(config={"task": "linear"}, env=_FakeEnv(), eval_condition=eval_condition,
+                          policy=lambda st, which: ((lambda p: p), jnp.zeros(())), retarget=lambda p, c: p)
+    state = _FakeState(jnp.zeros((S, 1, 3)))
+    alone = [E.make_evaluator(job, state, w, trials, tell_controller=True)(off, 1000) for w in ("lg", "nn")]
+    assert len(calls) == 2 * S * trials
+    calls.clear()
+    cache = {}
+    evs = [E.make_evaluator(job, state, w, trials, tell_controller=True, inputs_cache=cache) for w in ("lg", "nn")]
+    evs[0].inputs(off, 1000)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        exes = list(pool.map(lambda ev: ev.compile(off, 1000), evs))
+    shared = [ev(off, 1000) for ev in evs]
+    assert len(calls) == S * trials and len(cache) == 1  # one IK per trial for both rows
+    for a, b in zip(alone, shared):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(evs[0](0.0, 1001), evs[1](0.0, 1001))  # other trials: the same program
+    assert len(cache) == 2 and all(ev.compile() is exe for ev, exe in zip(evs, exes))
+
+
 # ------------------------------------------------------------------ the runner end to end (linear test system)
 
 # the linear runs keep the cost's default action weight (REDUCED's 1e-4 is for peg), written out so that

@@ -41,6 +41,7 @@ Example:
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import datetime
 import json
@@ -433,7 +434,8 @@ def _seed(tree, s):
     return jax.tree.map(lambda a: a[s], tree)
 
 
-def make_evaluator(job, state, which: str, trials: int, tell_controller: bool = False):
+def make_evaluator(job, state, which: str, trials: int, tell_controller: bool = False,
+                   inputs_cache: dict | None = None):
     """A compiled evaluator of one trained cell: ``evaluate(offset_m, seed) -> [S] successes``.
 
     ``tell_controller``: how a trial's plate offset reaches the condition: ``False``,
@@ -441,11 +443,18 @@ def make_evaluator(job, state, which: str, trials: int, tell_controller: bool = 
     tell_controller=True)`` (a fresh condition for the moved plate, IK re-solved per trial
     on the host).
 
-    ``state`` carries a seed axis ``S``. All seeds and trials run in one jitted, vmapped call
-    (compiled once; every offset reuses it). Trial ``j`` of seed ``s`` has its own key and,
-    with an offset, direction (from ``fold_in(key(seed), s)``): distinct across seeds (so the
-    ``S * trials`` pooled trials are distinct trials, also for a plan that ignores the seed),
-    the same for every policy and cell (paired comparisons).
+    ``state`` carries a seed axis ``S``. All seeds and trials run in one vmapped call,
+    compiled ahead of time once (the first call, or ``evaluate.compile(offset_m, seed)``;
+    every offset reuses it). Trial ``j`` of seed ``s`` has its own key and, with an offset,
+    direction (from ``fold_in(key(seed), s)``): distinct across seeds (so the ``S * trials``
+    pooled trials are distinct trials, also for a plan that ignores the seed), the same for
+    every policy and cell (paired comparisons).
+
+    ``inputs_cache``: a dict shared by the evaluators of one trained state (the rows of a
+    cell): the trials' keys and conditions of an ``(offset_m, seed)`` are made once (with
+    ``tell_controller`` that is ``S * trials`` host IK solves) and reused by every row.
+    ``evaluate.compile`` may run in a thread, beside other rows' compiles; fill the cache
+    first (``evaluate.inputs(offset_m, seed)``), as :func:`run_cell` does.
     """
     S = jax.tree.leaves(state)[0].shape[0]
     policy_fn, _ = job.policy(_seed(state, 0), which)
@@ -453,30 +462,47 @@ def make_evaluator(job, state, which: str, trials: int, tell_controller: bool = 
     nominal = jax.tree.map(lambda a: a[0, 0], state.conditions)
     state0 = _seed(state, 0)
     env = job.env
+    cache = {} if inputs_cache is None else inputs_cache
+    exe = []
 
     def condition(o):
         if tell_controller:
             return job.eval_condition(state0, o, tell_controller=True)
         return moved_condition(job, nominal, o)
 
-    @jax.jit
     def run(p, keys, conds):
         # a goal-relative controller is bound to each trial's goal (job.retarget; a no-op otherwise)
         one = lambda pp, k, c: env.rollout(policy_fn, job.retarget(pp, c), k, 1, c, noise_scale=0.0).success[0]  # noqa: E731
         return jax.vmap(lambda pp, ks, cs: jax.vmap(lambda k, c: one(pp, k, c))(ks, cs))(p, keys, conds)
 
+    def inputs(offset_m: float, seed: int):
+        """``(keys [S, trials], conds [S, trials, ...])`` of the trials at ``offset_m`` (cached)."""
+        key = (float(offset_m), int(seed), S, int(trials), bool(tell_controller))
+        if key not in cache:
+            keys, conds = [], []
+            for s in range(S):
+                kdir, ktrial = jax.random.split(jax.random.fold_in(jax.random.key(seed), s))
+                angles = np.asarray(jax.random.uniform(kdir, (trials,), minval=0.0, maxval=2 * math.pi))
+                offs = offset_m * np.stack([np.cos(angles), np.sin(angles), np.zeros(trials)], 1)
+                conds.append(jax.tree.map(lambda *xs: jnp.stack(xs), *[condition(o) for o in offs]))
+                keys.append(jax.random.split(ktrial, trials))
+            cache[key] = (jnp.stack(keys), jax.tree.map(lambda *xs: jnp.stack(xs), *conds))
+        return cache[key]
+
+    def compile(offset_m: float = 0.0, seed: int = 0):
+        """Compile the evaluation program (once) for the shapes of these trials."""
+        if not exe:
+            keys, conds = inputs(offset_m, seed)
+            exe.append(jax.jit(run).lower(params, keys, conds).compile())
+        return exe[0]
+
     def evaluate(offset_m: float, seed: int):
-        keys, conds = [], []
-        for s in range(S):
-            kdir, ktrial = jax.random.split(jax.random.fold_in(jax.random.key(seed), s))
-            angles = np.asarray(jax.random.uniform(kdir, (trials,), minval=0.0, maxval=2 * math.pi))
-            offs = offset_m * np.stack([np.cos(angles), np.sin(angles), np.zeros(trials)], 1)
-            conds.append(jax.tree.map(lambda *xs: jnp.stack(xs), *[condition(o) for o in offs]))
-            keys.append(jax.random.split(ktrial, trials))
-        conds = jax.tree.map(lambda *xs: jnp.stack(xs), *conds)
-        succ = np.asarray(run(params, jnp.stack(keys), conds))  # [S, trials]
+        keys, conds = inputs(offset_m, seed)
+        succ = np.asarray(compile(offset_m, seed)(params, keys, conds))  # [S, trials]
         return succ.sum(1).astype(int)
 
+    evaluate.inputs = inputs
+    evaluate.compile = compile
     return evaluate
 
 
@@ -533,12 +559,19 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
     train = train_seeds(job, settings, progress)
     out = []
     told = settings.table2_tell_controller and kind in ("table2", "beyond")
-    for which in (evaluate_policies or [policy]):
-        which_eval = "lg" if which == "lg" or method == "kinematic" else "nn"
+    rows, cache = list(evaluate_policies or [policy]), {}
+    t0 = time.perf_counter()
+    evs = [make_evaluator(job, train["state"], "lg" if which == "lg" or method == "kinematic" else "nn",
+                          settings.trials, tell_controller=told, inputs_cache=cache) for which in rows]
+    if len(evs) > 1:  # the rows' programs compile at once (XLA compiles outside the GIL), on shared trials
+        evs[0].inputs(offsets[0], settings.eval_seed)
+        with concurrent.futures.ThreadPoolExecutor(len(evs)) as pool:
+            list(pool.map(lambda ev: ev.compile(offsets[0], settings.eval_seed), evs))
+    t_shared = time.perf_counter() - t0
+    for which, ev in zip(rows, evs):
         t0 = time.perf_counter()
-        ev = make_evaluator(job, train["state"], which_eval, settings.trials, tell_controller=told)
         results = [ev(off, settings.eval_seed) for off in offsets]
-        t_eval = time.perf_counter() - t0
+        t_eval = t_shared + time.perf_counter() - t0  # a row's evaluation time includes the shared compile
         rec = _cell_record(kind, task, method, which, settings, train, results, list(offsets), t_eval, conditions,
                            controller_told=told)
         rates = ", ".join(f"{o * 100:g} cm: {rec['eval'][f'{o:g}']['successes']}/{rec['eval'][f'{o:g}']['trials']}"
