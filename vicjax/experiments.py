@@ -541,7 +541,9 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
 
     ``evaluate_policies``: which controllers of the trained state to evaluate (default:
     ``[policy]``; ``"lg"`` evaluates the local controller of condition 0, anything else the
-    network). Each Table II row is its own training run, as in the paper.
+    network): Table II's network and iLQG rows are one training run, as in the paper. The
+    rows share their trials (:func:`make_evaluator`'s ``inputs_cache``) and their programs
+    compile at once, in threads; a row's ``eval_s`` includes that shared compile.
 
     Returns:
       one record per evaluated policy (see ``_cell_record``).
