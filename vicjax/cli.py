@@ -84,8 +84,9 @@ class TrainArgs:
     and mesh, whose work piece stands at an unknown angle). Default: vicjax.cost.CostConfig's, plane."""
     search: Optional[Literal["twist"]] = None
     """Beyond the paper: twist = the task's scripted press-and-search strategy (a descending impedance, the lateral
-    spiral of peg/gear, the yaw sweep of square/mesh, released at the measured depth) runs in the operational-space controller, and what is
-    learned is a residual wrench added to it (vicjax.sim.MJXEnv.search). opspace methods only. Default: off."""
+    spiral of peg/gear, the yaw sweep of square/mesh, released at the measured depth) runs in the
+    operational-space controller, and what is learned is a residual wrench added to it (vicjax.sim.MJXEnv.search).
+    opspace methods only. Default: off."""
     goal_relative: bool = False
     """The learned controllers act on the state relative to their condition's goal (joint angles minus the
     goal's, tool points minus their targets, as the paper's GPS framework measures the points): the network

@@ -489,7 +489,7 @@ def make_evaluator(job, state, which: str, trials: int, tell_controller: bool = 
             cache[key] = (jnp.stack(keys), jax.tree.map(lambda *xs: jnp.stack(xs), *conds))
         return cache[key]
 
-    def compile(offset_m: float = 0.0, seed: int = 0):
+    def compiled(offset_m: float = 0.0, seed: int = 0):
         """Compile the evaluation program (once) for the shapes of these trials."""
         if not exe:
             keys, conds = inputs(offset_m, seed)
@@ -498,11 +498,11 @@ def make_evaluator(job, state, which: str, trials: int, tell_controller: bool = 
 
     def evaluate(offset_m: float, seed: int):
         keys, conds = inputs(offset_m, seed)
-        succ = np.asarray(compile(offset_m, seed)(params, keys, conds))  # [S, trials]
+        succ = np.asarray(compiled(offset_m, seed)(params, keys, conds))  # [S, trials]
         return succ.sum(1).astype(int)
 
     evaluate.inputs = inputs
-    evaluate.compile = compile
+    evaluate.compile = compiled
     return evaluate
 
 

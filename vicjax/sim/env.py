@@ -259,9 +259,10 @@ class MJXEnv:
         press-and-search strategy (:func:`vicjax.sim.gearset.task_strategy`: an impedance
         descending onto the goal, a lateral spiral for ``peg``/``gear`` and a yaw sweep for
         ``square``/``mesh``, released at the measured depth) runs inside the controller, and
-        the policy's action is a residual wrench added to it. The samples record the residual (what the policy chose), the
-        initial controller's constant action is zero (the strategy presses), and the
-        strategy's parameters travel in :attr:`Condition.search` (made by
+        the policy's action is a residual wrench added to it. The samples record the
+        residual (what the policy chose), the initial controller's constant action is zero
+        (the strategy presses), and the strategy's parameters travel in
+        :attr:`Condition.search` (made by
         :meth:`make_condition`). A learner then sees the strategy as part of the plant: it
         supplies the depth-triggered switching that the local linear-Gaussian controllers
         cannot represent.
