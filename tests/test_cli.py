@@ -164,6 +164,41 @@ def test_cost_points_and_search_options(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
+def test_action_limit_option(tmp_path, capsys):
+    import copy
+
+    import tyro
+
+    from vicjax import jobs
+
+    args = tyro.cli(cli.TrainArgs, args=["--action-limit", "20", "2"])
+    assert args.action_limit == (20.0, 2.0) and tyro.cli(cli.TrainArgs, args=[]).action_limit is None
+    job = jobs.build_job(task="peg", policy="lg", action_limit=args.action_limit, iterations=1)
+    assert job.env.action_limit == (20.0,) * 3 + (2.0,) * 3
+    assert job.config["resolved"]["env"]["action_limit"] == [20.0] * 3 + [2.0] * 3
+    back = jobs.job_from_config(job.config)
+    assert back.env.action_limit == job.env.action_limit and back.config == job.config
+    older = copy.deepcopy(job.config)  # saved before the setting existed: loads as trained (no limit)
+    del older["resolved"]["env"]["action_limit"]
+    assert jobs.job_from_config(older).env.action_limit is None
+    assert jobs.resolve_action_limit([50.0], "gear", "torque") == (50.0,) * 7
+    assert jobs.resolve_action_limit(range(1, 7), "mesh", "opspace-ft") == (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+    assert jobs.resolve_action_limit(None, "linear", "kinematic") is None
+    for bad, match in (([20.0], "takes 2 numbers \\(force N, moment N m\\) or 6"), ([20.0, 0.0], "positive finite"),
+                       ([20.0, float("nan")], "positive finite"), ("big", "list of positive numbers")):
+        with pytest.raises(ValueError, match=match):
+            jobs.build_job(task="peg", action_limit=bad)
+    with pytest.raises(ValueError, match="takes 1 number \\(every joint torque, N m\\) or 7"):
+        jobs.build_job(task="peg", method="torque", action_limit=[1.0, 2.0])
+    for kw in (dict(task="linear"), dict(task="peg", method="kinematic")):
+        with pytest.raises(ValueError, match="use it with --method opspace, opspace-ft, torque or torque-ft"):
+            jobs.build_job(action_limit=[20.0, 2.0], **kw)
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--task", "peg", "--action-limit", "20", "-2", "--out", str(tmp_path / "a")])
+    assert e.value.code == 1 and "--action-limit bounds must be positive finite numbers" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+
+
 def test_goal_relative_option(tmp_path, capsys):
     import copy
 

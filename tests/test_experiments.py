@@ -180,6 +180,17 @@ def test_cost_points_and_search_settings():
     md = E.results_markdown({**E.merge_results(st, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
                                                                    "host_cpus": 2, "jax": "x"}})
     assert "cost points axis (default plane)" in md and "residual on the task's scripted press-and-search" in md
+    # the commanded-wrench limit: ours only, recorded, read back, said in the settings line, validated
+    lim = dataclasses.replace(st, action_limit=[20, 2])
+    assert lim.action_limit == (20.0, 2.0) and E.settings_from_dict(E.settings_to_dict(lim)) == lim
+    assert E.same_settings(old, E.FULL) and not E.same_settings(E.settings_to_dict(lim), st)
+    assert [E.cell_action_limit(lim, m) for m in ("kinematic", "torque", "opspace-ft")] == [None, None, (20.0, 2.0)]
+    md = E.results_markdown({**E.merge_results(lim, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
+                                                                    "host_cpus": 2, "jax": "x"}})
+    assert "ours' commanded wrench limited to 20 N / 2 N m" in md
+    for bad in ((20.0,), (20.0, -1.0)):
+        with pytest.raises(ValueError, match="action_limit"):
+            dataclasses.replace(E.FULL, action_limit=bad)
     # goal-relative controllers: recorded, read back, said in the settings line, refused unless a bool
     g = dataclasses.replace(st, goal_relative=True)
     assert E.settings_from_dict(E.settings_to_dict(g)) == g

@@ -148,6 +148,22 @@ def test_bad_env_arguments(task):
         make_env(task, control="torque", search="twist")
 
 
+def test_action_limit_clips_what_the_controller_sees_and_the_samples_record(task):
+    """``MJXEnv(action_limit=...)``: a wrench beyond the limit is applied, and recorded, as its
+    clipped value: the rollout of a policy commanding 100 N equals (bitwise, one program) that of
+    a policy commanding the clipped 20 N, and its samples hold the clipped action."""
+    lim = (20.0, 20.0, 20.0, 2.0, 2.0, 2.0)
+    env = make_env(task, T=4, action_limit=lim)
+    cond = env.default_condition()
+    big = jnp.array([100.0, -100.0, 5.0, 10.0, -10.0, 0.5], jnp.float32)
+    clipped = jnp.array([20.0, -20.0, 5.0, 2.0, -2.0, 0.5], jnp.float32)
+    run = jax.jit(jax.vmap(lambda u: env.rollout(lambda p, x, ft, t, eps: p, u, jax.random.key(0), 1, cond, 0.0)))
+    s = run(jnp.stack([big, clipped]))
+    np.testing.assert_array_equal(np.asarray(s.u[0]), np.broadcast_to(np.asarray(clipped), s.u[0].shape))
+    np.testing.assert_array_equal(np.asarray(s.x[0]), np.asarray(s.x[1]))
+    assert np.all(np.isfinite(np.asarray(s.x)))
+
+
 def test_search_runs_the_scripted_strategy_under_a_residual(task):
     """``MJXEnv(search="twist")``: a zero residual reproduces the scripted strategy's rollout
     (to float32 rounding), the samples record the residual, the initial controller's constant action is

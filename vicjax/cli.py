@@ -26,7 +26,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal, Optional, Tuple
 
 import tyro
 
@@ -87,6 +87,13 @@ class TrainArgs:
     spiral of peg/gear, the yaw sweep of square/mesh, released at the measured depth) runs in the
     operational-space controller, and what is learned is a residual wrench added to it (vicjax.sim.MJXEnv.search).
     opspace methods only. Default: off."""
+    action_limit: Optional[Tuple[float, ...]] = None
+    """Bounds on what the learned controller commands, clipped before the controller sees it (and recorded
+    clipped, so the dynamics fit sees what was applied): with --method opspace / opspace-ft a wrench limit, 2
+    numbers (force N, moment N m; e.g. --action-limit 20 2) or 6; with torque / torque-ft 1 number (N m, every
+    joint) or 7. With --search it bounds the learned residual. Contains the runaway samples of a C-step that
+    raised the feedback gains too far (benchmarks/README.md, session 10). Default: off (the joints' torque
+    limits only)."""
     goal_relative: bool = False
     """The learned controllers act on the state relative to their condition's goal (joint angles minus the
     goal's, tool points minus their targets, as the paper's GPS framework measures the points): the network
@@ -204,7 +211,7 @@ def train_main(argv: list[str] | None = None) -> None:
             task=args.task, method=args.method, policy=args.policy, iterations=args.iterations,
             rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
             action_weight=args.action_weight, action_ref=args.action_ref, cost_points=args.cost_points,
-            search=args.search, goal_relative=args.goal_relative,
+            search=args.search, goal_relative=args.goal_relative, action_limit=args.action_limit,
         )
         from vicjax import sharding
 

@@ -125,6 +125,10 @@ class Settings:
         the state relative to their condition's goal (``vicjax-train --goal-relative``): with
         ``table2_tell_controller`` they follow the told goal; with one training condition the
         same training run.
+      action_limit: ``None`` or the commanded-wrench limit of the operational-space cells
+        (ours): 2 numbers (force N, moment N m) or 6 (``vicjax-train --action-limit``,
+        ``vicjax.jobs.resolve_action_limit``); the kinematic and torque baselines are
+        unaffected (the joints' torque limits bound theirs).
       select: which of a seed's controllers is evaluated: ``"last"`` (default, the paper's:
         the controllers after the last iteration, or after convergence) or ``"best"``: the
         ones that were rolled out at the iteration with the highest sample success, the
@@ -158,6 +162,7 @@ class Settings:
     search: str | None = None
     goal_relative: bool = False
     select: str = "last"
+    action_limit: tuple[float, ...] | None = None
 
     def __post_init__(self):
         from vicjax import jobs
@@ -189,6 +194,9 @@ class Settings:
         jobs.check_action_ref(self.action_ref, "action_ref")
         jobs.check_cost_points(self.cost_points, "cost_points")
         jobs.check_search(self.search, "search")
+        if self.action_limit is not None:
+            object.__setattr__(self, "action_limit", tuple(float(v) for v in self.action_limit))
+            jobs.resolve_action_limit(self.action_limit, "peg", "opspace", "action_limit")
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -535,6 +543,14 @@ def cell_search(settings: Settings, method: str) -> str | None:
     return settings.search if jobs.METHODS[method][0] == "opspace" else None
 
 
+def cell_action_limit(settings: Settings, method: str) -> tuple | None:
+    """``settings.action_limit`` for a cell of ``method``: a commanded-wrench limit, so it
+    applies to the operational-space methods (ours) only."""
+    from vicjax import jobs
+
+    return settings.action_limit if jobs.METHODS[method][0] == "opspace" else None
+
+
 def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings, offsets: Sequence[float],
              conditions: int = 1, progress: Callable[[str], None] | None = None, evaluate_policies=None) -> list[dict]:
     """Train one cell (all seeds at once) and evaluate it at ``offsets`` (m).
@@ -555,7 +571,8 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
                          rollouts=settings.rollouts, seed=settings.seed, seeds=settings.seeds, conditions=conditions,
                          action_weight=settings.action_weight, action_ref=settings.action_ref,
                          cost_points=settings.cost_points, search=cell_search(settings, method),
-                         goal_relative=settings.goal_relative and method != "kinematic")
+                         goal_relative=settings.goal_relative and method != "kinematic",
+                         action_limit=cell_action_limit(settings, method))
     say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
@@ -764,6 +781,16 @@ def _sci(v: float) -> str:
 _ACTION_REF_WORDS = {"init": "the initial controller's action (preload)", "zero": "zero"}
 
 
+def _limit_words(limit) -> str:
+    """``(F, F, F, M, M, M)`` -> ``'F N / M N m'``; other wrench limits listed."""
+    from vicjax.jobs import resolve_action_limit
+
+    lim = resolve_action_limit(limit, "peg", "opspace", "action_limit")
+    if len(set(lim[:3])) == 1 and len(set(lim[3:])) == 1:
+        return f"{lim[0]:g} N / {lim[3]:g} N m"
+    return "(" + ", ".join(f"{v:g}" for v in lim) + ") N, N m"
+
+
 def results_markdown(results: dict, title: str | None = None) -> str:
     """Markdown tables of one results dict (Table I, Table II, beyond), paper numbers side by side."""
     from vicjax.cost import CostConfig
@@ -787,6 +814,8 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               + ("; ours trained as a residual on the task's scripted press-and-search strategy (search "
                  f"{st['search']})" if st.get("search") is not None else "")
               + ("; learned controllers act on the state relative to the goal (goal-relative)" if st.get("goal_relative") else "")
+              + (f"; ours' commanded wrench limited to {_limit_words(st['action_limit'])}"
+                 if st.get("action_limit") is not None else "")
               + ("; each seed evaluated with the controllers of its best training iteration (select best: highest "
                  "sample success, then lowest sample cost)" if st.get("select", "last") == "best" else "")
               + ". Rates are pooled over "

@@ -129,8 +129,54 @@ def check_search(search, name: str = "--search") -> None:
     _check_choice(search, SEARCHES, name, " (or left out)")
 
 
+def resolve_action_limit(action_limit, task: str, method: str, name: str = "--action-limit") -> tuple | None:
+    """The per-action bounds ``[dU]`` of ``action_limit`` for ``task`` / ``method``, or ``None``.
+
+    The limit clips what the learned controller commands before the controller sees it
+    (:attr:`vicjax.sim.MJXEnv.action_limit`): with ``--method opspace`` / ``opspace-ft`` a
+    commanded-wrench limit, given as 2 numbers (force in N for the three forces, moment in
+    N m for the three moments) or 6; with ``torque`` / ``torque-ft`` joint torques (N m),
+    1 number for every joint or 7. With ``search`` it bounds the learned residual, not the
+    scripted wrench. ``None`` (the default) leaves the action unbounded but for the joints'
+    torque limits.
+
+    Returns:
+      ``None``, or a tuple of ``dU`` (6 or 7) positive floats.
+
+    Raises:
+      ValueError: (naming ``name``) a non-positive or non-finite bound, the wrong count, or a
+        task / method without such an action (``linear``, ``kinematic``).
+    """
+    if action_limit is None:
+        return None
+    try:
+        lim = tuple(float(v) for v in action_limit)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a list of positive numbers, got {action_limit!r}") from None
+    if not lim or not all(math.isfinite(v) and v > 0 for v in lim):
+        raise ValueError(f"{name} bounds must be positive finite numbers, got {list(action_limit)}")
+    if task == "linear" or method == "kinematic":
+        raise ValueError(f"{name} bounds the wrench or joint torques an MJX task's learned controller commands: "
+                         f"use it with --method opspace, opspace-ft, torque or torque-ft on {', '.join(MJX_TASKS)}, "
+                         f"not --task {task} --method {method}")
+    control = METHODS[method][0]
+    if control == "opspace":
+        if len(lim) == 2:
+            return (lim[0],) * 3 + (lim[1],) * 3
+        if len(lim) == 6:
+            return lim
+        raise ValueError(f"{name} with --method {method} takes 2 numbers (force N, moment N m) or 6 (Fx Fy Fz Mx My "
+                         f"Mz), got {len(lim)}")
+    if len(lim) == 1:
+        return lim * 7
+    if len(lim) == 7:
+        return lim
+    raise ValueError(f"{name} with --method {method} takes 1 number (every joint torque, N m) or 7, got {len(lim)}")
+
+
 def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None,
-              cost_points=None, search=None, goal_relative=False):
+              cost_points=None, search=None, goal_relative=False,
+              action_limit=None):
     if not isinstance(goal_relative, bool):
         raise ValueError(f"--goal-relative must be True or False, got {goal_relative!r}")
     if goal_relative and method == "kinematic":
@@ -146,6 +192,7 @@ def _validate(task, method, policy, iterations, rollouts, seeds, conditions, act
         raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
     if policy not in POLICIES:
         raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+    resolve_action_limit(action_limit, task, method)
     if task == "linear" and method not in ("opspace", "kinematic"):
         raise ValueError("the linear test system has one action space (a force): use --method opspace or kinematic")
     if search is not None and (task == "linear" or METHODS[method][0] != "opspace"):
@@ -173,7 +220,7 @@ def _stack(conds):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *conds)
 
 
-def _make_env(task: str, method: str, search: str | None = None):
+def _make_env(task: str, method: str, search: str | None = None, action_limit: tuple | None = None):
     if task == "linear":
         from vicjax.envs import LinearPointMass
 
@@ -183,7 +230,8 @@ def _make_env(task: str, method: str, search: str | None = None):
     if task not in sim.TASKS:
         raise ValueError(f"task {task!r} is not available in this vicjax (available: {', '.join(sorted(sim.TASKS))})")
     control, state = METHODS[method]
-    return sim.make_env(task, control=control, state=state, search=search)
+    return sim.make_env(task, control=control, state=state, search=search,
+                        action_limit=resolve_action_limit(action_limit, task, method))
 
 
 def _offset_condition(env, task: str, offset) -> Any:
@@ -442,7 +490,7 @@ def _kinematic_plan(env, task: str, conds, M: int):
 def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", iterations: int = 10,
               rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1,
               action_weight: float | None = None, action_ref: str | None = None, cost_points: str | None = None,
-              search: str | None = None, goal_relative: bool = False) -> Job:
+              search: str | None = None, goal_relative: bool = False, action_limit=None) -> Job:
     """The job for these command-line choices (see ``vicjax-train --help``).
 
     ``action_weight``: the cost's action penalty ``w_u`` (``vicjax.cost.CostConfig``;
@@ -462,14 +510,17 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
     trained on ``x - x*(cond)``, ``vicjax.policy.PolicyConfig.goal_relative``; ``Job.policy``
     returns ``vicjax.mdgps.GoalRelative`` parameters, which ``Job.retarget`` binds to a moved
     goal), recorded in ``config["resolved"]["mdgps"]["policy"]`` and read back from there;
-    not with ``kinematic``.
+    not with ``kinematic``. ``action_limit``: ``None`` or bounds on what the learned
+    controller commands (:func:`resolve_action_limit`: 2 or 6 numbers for a wrench, 1 or 7
+    for joint torques; ``vicjax.sim.MJXEnv.action_limit``), recorded in
+    ``config["resolved"]["env"]`` and read back from there.
 
     Raises:
       ValueError: an unknown or unsupported choice, naming the option.
     """
     _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight, action_ref, cost_points,
-              search, goal_relative)
-    env = _make_env(task, method, search)
+              search, goal_relative, action_limit)
+    env = _make_env(task, method, search, action_limit)
     conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
     from vicjax.run import to_jsonable
 
@@ -516,9 +567,11 @@ def job_from_config(config: dict) -> Job:
         for field, option in (("action_weight", "action_weight"), ("action_ref", "action_ref"), ("points", "cost_points")):
             if field in cost:
                 choices[option] = cost[field]
-        search = ((config.get("resolved") or {}).get("env") or {}).get("search")
-        if search is not None:
-            choices["search"] = search
+        env_rec = (config.get("resolved") or {}).get("env") or {}
+        if env_rec.get("search") is not None:
+            choices["search"] = env_rec["search"]
+        if env_rec.get("action_limit") is not None:
+            choices["action_limit"] = env_rec["action_limit"]
         pol = ((config.get("resolved") or {}).get("mdgps") or {}).get("policy") or {}
         if pol.get("goal_relative") is not None:
             choices["goal_relative"] = pol["goal_relative"]
@@ -533,4 +586,5 @@ def job_from_config(config: dict) -> Job:
     return job
 
 
-__all__ = ["ACTION_REFS", "COST_POINTS", "SEARCHES", "Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job", "job_from_config"]
+__all__ = ["ACTION_REFS", "COST_POINTS", "SEARCHES", "Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job",
+           "job_from_config", "resolve_action_limit"]
