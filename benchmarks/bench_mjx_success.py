@@ -2,9 +2,10 @@
 
 For every task, ``--trials`` rollouts (T = 100 control steps, 5 s) of
 
-- ``force``: the scripted force-based strategy of an ``opspace`` env (``peg``:
-  :func:`vicjax.sim.scripted.spiral_search`; ``gear``/``square``/``mesh``:
-  :func:`vicjax.sim.gearset.task_strategy`), mean action;
+- ``force``: the task's scripted press-and-search strategy in an ``opspace`` env
+  (:func:`vicjax.sim.gearset.task_strategy`, the strategy ``--search twist`` trains on; for
+  ``peg`` since session 18: before, the older :func:`vicjax.sim.scripted.spiral_search`, whose
+  0.2 mm "inserted" threshold stops the search of a part still on the face), mean action;
 - ``kinematic``: the kinematics-only baseline of a ``joint_pd`` env (``peg``:
   :func:`vicjax.sim.scripted.kinematic_baseline`; the others:
   :func:`vicjax.sim.gearset.waypoint_baseline`),
@@ -74,7 +75,7 @@ def strategy(task, kind: str):
     name = task.spec.name
     if kind == "force":
         env = make_env(task, control="opspace", T=100)
-        pol, p = scripted.spiral_search(env) if name == "peg" else gearset.task_strategy(env)
+        pol, p = gearset.task_strategy(env)
     else:
         env = make_env(task, control="joint_pd", T=100)
         pol, p = scripted.kinematic_baseline(env) if name == "peg" else gearset.waypoint_baseline(env)
@@ -117,7 +118,7 @@ def run_variants(tasks, variants, n: int, seed: int):
             raise SystemExit(f"--variants applies to the tasks with a search strategy {sorted(gearset.STRATEGY)}, "
                              f"not {name!r}")
         env = make_env(load_task(name), control="opspace", T=100)
-        pol = gearset.make_twist_policy(env.dt_control)  # task_strategy's (peg's "force" row is spiral_search)
+        pol = gearset.make_twist_policy(env.dt_control)  # task_strategy's, as the "force" rows
         cond, var = env.default_condition(), env.default_variation()
         fn = jax.jit(lambda p, k, env=env, pol=pol, cond=cond, var=var: env.rollout_info(pol, p, k, n, cond, 0.0, var)[0].success)
         key = jax.random.key(seed)

@@ -88,6 +88,13 @@ def spiral_search(env: MJXEnv, cond: Condition | None = None, *, press: float = 
                   offset=(0.0, 0.0), spiral: bool = True):
     """``(policy_fn, params)`` of the press / spiral-search / insert strategy for ``env``.
 
+    A physics workload of the tests and the rollout benchmarks, kept as it is so their
+    figures stay comparable; the tasks' strategies are :func:`vicjax.sim.gearset.task_strategy`
+    (``peg``'s is a spiral too). Known flaw: the default ``insert_depth`` (0.2 mm past the
+    entrance) is met by a part still on the face whenever the grasp puts its tip deeper than
+    the kinematics believe (grasp std 0.2 mm in z); the search then stops (``task_strategy``'s
+    threshold is 1 mm).
+
     Args:
       env: an ``opspace`` :class:`MJXEnv`.
       cond: the condition (default: ``env.default_condition()``).
