@@ -2,7 +2,9 @@
 
 Run first: vicjax-train --task gear --policy nn-ft-first --goal-relative --action-weight 1e-4 --seeds 2
   --iterations 5 --keep 12 --no-progress --no-plots --out /tmp/b/rw_train   (this 2-core CPU)
-then: python benchmarks/results/runaway_gear_cpu_session18.py /tmp/b/rw_train (output: the .txt beside it)."""
+then: python benchmarks/results/runaway_gear_cpu_session18.py /tmp/b/rw_train (output: the .txt beside it).
+Environment ITERS / LSITERS: replay with other Newton / line-search iteration caps; TC: a geom solref time
+constant (the explicit contact pairs override it, so it changes nothing)."""
 import json, sys
 import vicjax  # noqa
 import jax, jax.numpy as jnp, numpy as np
@@ -26,6 +28,14 @@ key = jax.random.split(rk, 4)[2]
 k_model, k_sense, k_eps = jax.random.split(key, 3)
 var = env.default_variation()
 model, q0 = env._trial_model(k_model, cond, var)
+import os
+if os.environ.get("ITERS"):
+    model = model.replace(opt=model.opt.replace(iterations=int(os.environ["ITERS"]), ls_iterations=int(os.environ.get("LSITERS", "8"))))
+if os.environ.get("TC"):
+    import numpy as _np
+    gs = _np.asarray(model.geom_solref).copy(); gs[:, 0] = float(os.environ["TC"])
+    model = model.replace(geom_solref=jnp.asarray(gs, model.geom_solref.dtype))
+print("opt iterations", model.opt.iterations, "ls", model.opt.ls_iterations, "solref0", _np.asarray(model.geom_solref)[0] if os.environ.get("TC") else "shipped")
 d = env._initial_data(model, q0, env.work_angles(k_model, var))
 arm, gains = env.arm, env.gains
 @jax.jit
@@ -38,7 +48,7 @@ def fwd(d):
 m = env.task.mj_model
 def gname(i): return mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, int(i))
 np.set_printoptions(precision=4, suppress=True, linewidth=220)
-for t in range(7):
+for t in range(9):
     x = np.asarray(env.observe(d, jnp.zeros(6)))
     print(f"t={t} obs tcp {x[14:17]} recorded {X[t, 14:17]}")
     for s in range(env.n_substeps):
