@@ -54,6 +54,10 @@ the shipped scenes are not changed by this script):
   iteration improves the cost, or the gradient is, below it (every lane of the batch), so
   the variants say how many of the 6 iterations a float32 step needs and what fewer cost in
   penetration.
+- ``mcp_it8``, ``mcp_it12``: ``mcp`` with the Newton cap raised to 8 / 12 iterations
+  (session 18: at a first contact of many coincident box-box points 6 iterations leave
+  the forces far from converged and kick the part off; 8 nearly, 12 fully converge,
+  ``results/runaway_gear_cpu_session18.txt``): what the fix costs.
 - ``shipped``: the model files as shipped (``mjcf/README.md``: the baseline's solver with
   ``max_contact_points``, i.e. ``mcp``).
 
@@ -115,6 +119,8 @@ VARIANTS = {
     "mcp_tol1e-6": dict(tolerance=1e-6, max_contact_points="task"),
     "mcp_tol1e-5": dict(tolerance=1e-5, max_contact_points="task"),
     "mcp_tol1e-4": dict(tolerance=1e-4, max_contact_points="task"),
+    "mcp_it8": dict(iterations=8, max_contact_points="task"),
+    "mcp_it12": dict(iterations=12, max_contact_points="task"),
     "shipped": None,
 }
 
