@@ -127,7 +127,7 @@ class Settings:
         same training run.
       action_limit: ``None`` or the commanded-wrench limit of the operational-space cells
         (ours): 2 numbers (force N, moment N m) or 6 (``vicjax-train --action-limit``,
-        ``vicjax.jobs.resolve_action_limit``); the kinematic and torque baselines are
+        ``vicjax.jobs.wrench_limit``); the kinematic and torque baselines are
         unaffected (the joints' torque limits bound theirs).
       select: which of a seed's controllers is evaluated: ``"last"`` (default, the paper's:
         the controllers after the last iteration, or after convergence) or ``"best"``: the
@@ -196,7 +196,7 @@ class Settings:
         jobs.check_search(self.search, "search")
         if self.action_limit is not None:
             object.__setattr__(self, "action_limit", tuple(float(v) for v in self.action_limit))
-            jobs.resolve_action_limit(self.action_limit, "peg", "opspace", "action_limit")
+            jobs.wrench_limit(self.action_limit, "action_limit")
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -535,20 +535,23 @@ def _cell_record(kind, task, method, policy, settings, train, per_seed_eval, off
     return rec
 
 
+def _ours_only(value, method: str):
+    """``value`` for a cell of an operational-space method (ours), ``None`` for the others."""
+    from vicjax import jobs
+
+    return value if jobs.METHODS[method][0] == "opspace" else None
+
+
 def cell_search(settings: Settings, method: str) -> str | None:
     """``settings.search`` for a cell of ``method``: it applies to the operational-space
     methods (ours) only; the kinematic and torque baselines have no wrench to add it to."""
-    from vicjax import jobs
-
-    return settings.search if jobs.METHODS[method][0] == "opspace" else None
+    return _ours_only(settings.search, method)
 
 
 def cell_action_limit(settings: Settings, method: str) -> tuple | None:
     """``settings.action_limit`` for a cell of ``method``: a commanded-wrench limit, so it
     applies to the operational-space methods (ours) only."""
-    from vicjax import jobs
-
-    return settings.action_limit if jobs.METHODS[method][0] == "opspace" else None
+    return _ours_only(settings.action_limit, method)
 
 
 def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings, offsets: Sequence[float],
@@ -783,9 +786,9 @@ _ACTION_REF_WORDS = {"init": "the initial controller's action (preload)", "zero"
 
 def _limit_words(limit) -> str:
     """``(F, F, F, M, M, M)`` -> ``'F N / M N m'``; other wrench limits listed."""
-    from vicjax.jobs import resolve_action_limit
+    from vicjax.jobs import wrench_limit
 
-    lim = resolve_action_limit(limit, "peg", "opspace", "action_limit")
+    lim = wrench_limit(limit, "action_limit")
     if len(set(lim[:3])) == 1 and len(set(lim[3:])) == 1:
         return f"{lim[0]:g} N / {lim[3]:g} N m"
     return "(" + ", ".join(f"{v:g}" for v in lim) + ") N, N m"

@@ -129,16 +129,46 @@ def check_search(search, name: str = "--search") -> None:
     _check_choice(search, SEARCHES, name, " (or left out)")
 
 
+def _positive_bounds(action_limit, name: str) -> tuple:
+    """``action_limit`` as a tuple of floats; ``ValueError`` (naming ``name``) unless all are positive and finite."""
+    try:
+        lim = tuple(float(v) for v in action_limit)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a list of positive numbers, got {action_limit!r}") from None
+    if not lim or not all(math.isfinite(v) and v > 0 for v in lim):
+        raise ValueError(f"{name} bounds must be positive finite numbers, got {list(action_limit)}")
+    return lim
+
+
+def wrench_limit(action_limit, name: str = "--action-limit", context: str = "") -> tuple | None:
+    """The ``[6]`` commanded-wrench bounds ``(Fx, Fy, Fz, Mx, My, Mz)`` of ``action_limit``:
+    2 numbers (force N for the three forces, moment N m for the three moments) or 6; ``None``
+    stays ``None``.
+
+    Raises:
+      ValueError: (naming ``name``, then ``context``) a non-positive or non-finite bound, or
+        neither 2 nor 6 numbers.
+    """
+    if action_limit is None:
+        return None
+    lim = _positive_bounds(action_limit, name)
+    if len(lim) == 2:
+        return (lim[0],) * 3 + (lim[1],) * 3
+    if len(lim) == 6:
+        return lim
+    raise ValueError(f"{name}{context} takes 2 numbers (force N, moment N m) or 6 (Fx Fy Fz Mx My Mz), got {len(lim)}")
+
+
 def resolve_action_limit(action_limit, task: str, method: str, name: str = "--action-limit") -> tuple | None:
     """The per-action bounds ``[dU]`` of ``action_limit`` for ``task`` / ``method``, or ``None``.
 
     The limit clips what the learned controller commands before the controller sees it
     (:attr:`vicjax.sim.MJXEnv.action_limit`): with ``--method opspace`` / ``opspace-ft`` a
-    commanded-wrench limit, given as 2 numbers (force in N for the three forces, moment in
-    N m for the three moments) or 6; with ``torque`` / ``torque-ft`` joint torques (N m),
-    1 number for every joint or 7. With ``search`` it bounds the learned residual, not the
-    scripted wrench. ``None`` (the default) leaves the action unbounded but for the joints'
-    torque limits.
+    commanded-wrench limit (:func:`wrench_limit`: 2 numbers, force in N for the three forces
+    and moment in N m for the three moments, or 6); with ``torque`` / ``torque-ft`` joint
+    torques (N m), 1 number for every joint or 7. With ``search`` it bounds the learned
+    residual, not the scripted wrench. ``None`` (the default) leaves the action unbounded but
+    for the joints' torque limits.
 
     Returns:
       ``None``, or a tuple of ``dU`` (6 or 7) positive floats.
@@ -149,24 +179,13 @@ def resolve_action_limit(action_limit, task: str, method: str, name: str = "--ac
     """
     if action_limit is None:
         return None
-    try:
-        lim = tuple(float(v) for v in action_limit)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a list of positive numbers, got {action_limit!r}") from None
-    if not lim or not all(math.isfinite(v) and v > 0 for v in lim):
-        raise ValueError(f"{name} bounds must be positive finite numbers, got {list(action_limit)}")
+    lim = _positive_bounds(action_limit, name)
     if task == "linear" or method == "kinematic":
         raise ValueError(f"{name} bounds the wrench or joint torques an MJX task's learned controller commands: "
                          f"use it with --method opspace, opspace-ft, torque or torque-ft on {', '.join(MJX_TASKS)}, "
                          f"not --task {task} --method {method}")
-    control = METHODS[method][0]
-    if control == "opspace":
-        if len(lim) == 2:
-            return (lim[0],) * 3 + (lim[1],) * 3
-        if len(lim) == 6:
-            return lim
-        raise ValueError(f"{name} with --method {method} takes 2 numbers (force N, moment N m) or 6 (Fx Fy Fz Mx My "
-                         f"Mz), got {len(lim)}")
+    if METHODS[method][0] == "opspace":
+        return wrench_limit(lim, name, f" with --method {method}")
     if len(lim) == 1:
         return lim * 7
     if len(lim) == 7:
@@ -175,8 +194,7 @@ def resolve_action_limit(action_limit, task: str, method: str, name: str = "--ac
 
 
 def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None,
-              cost_points=None, search=None, goal_relative=False,
-              action_limit=None):
+              cost_points=None, search=None, goal_relative=False, action_limit=None):
     if not isinstance(goal_relative, bool):
         raise ValueError(f"--goal-relative must be True or False, got {goal_relative!r}")
     if goal_relative and method == "kinematic":
@@ -587,4 +605,4 @@ def job_from_config(config: dict) -> Job:
 
 
 __all__ = ["ACTION_REFS", "COST_POINTS", "SEARCHES", "Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job",
-           "job_from_config", "resolve_action_limit"]
+           "job_from_config", "resolve_action_limit", "wrench_limit"]
