@@ -92,6 +92,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--action-limit", type=float, nargs="+", default=None, metavar="BOUND",
                    help="ours (the opspace cells): limit the learned controller's commanded wrench, 2 numbers (force N, "
                         "moment N m, e.g. 20 2) or 6 (vicjax-train --action-limit; default: off)")
+    p.add_argument("--solver-iterations", type=int, default=None, metavar="N",
+                   help="the physics' Newton solver cap for every cell (vicjax-train --solver-iterations; default: "
+                        "the scenes' own, 6)")
     p.add_argument("--select", choices=("last", "best"), default=None,
                    help="which controllers of each seed are evaluated: last (after the last iteration or convergence; "
                         "the paper's) or best (those rolled out at the iteration with the highest sample success, then "
@@ -126,7 +129,8 @@ def settings_from(args) -> "object":
     kw = {}
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
                  "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight",
-                 "action_ref", "cost_points", "search", "goal_relative", "select", "action_limit"):
+                 "action_ref", "cost_points", "search", "goal_relative", "select", "action_limit",
+                 "solver_iterations"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v

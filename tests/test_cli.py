@@ -164,6 +164,39 @@ def test_cost_points_and_search_options(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
+def test_solver_iterations_option(tmp_path, capsys):
+    """``--solver-iterations N``: the physics' Newton cap of every rollout, on the host model and
+    its MJX copy, recorded in the run's task spec and read back; refused with a message that
+    names the option for a bad count or the linear system."""
+    import copy
+
+    import tyro
+
+    from vicjax import jobs
+
+    args = tyro.cli(cli.TrainArgs, args=["--solver-iterations", "8"])
+    assert args.solver_iterations == 8 and tyro.cli(cli.TrainArgs, args=[]).solver_iterations is None
+    job = jobs.build_job(task="gear", policy="lg", solver_iterations=args.solver_iterations, iterations=1)
+    assert job.env.task.mj_model.opt.iterations == 8 and int(job.env.task.model.opt.iterations) == 8
+    assert job.config["resolved"]["env"]["task_spec"]["solver_iterations"] == 8
+    back = jobs.job_from_config(job.config)
+    assert back.env.task.mj_model.opt.iterations == 8 and back.config == job.config
+    plain = jobs.build_job(task="gear", policy="lg", iterations=1)
+    assert plain.env.task.mj_model.opt.iterations == 6 and plain.env.task.spec.solver_iterations == 0
+    older = copy.deepcopy(plain.config)  # saved before the setting existed: the scene's own cap
+    del older["resolved"]["env"]["task_spec"]["solver_iterations"]
+    assert jobs.job_from_config(older).env.task.mj_model.opt.iterations == 6
+    for bad in (0, -1, 101, 2.5, True):
+        with pytest.raises(ValueError, match="--solver-iterations must be an integer from 1 to 100"):
+            jobs.build_job(task="peg", solver_iterations=bad)
+    with pytest.raises(ValueError, match="--solver-iterations sets the MuJoCo physics' Newton cap"):
+        jobs.build_job(task="linear", solver_iterations=8)
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--task", "peg", "--solver-iterations", "0", "--out", str(tmp_path / "a")])
+    assert e.value.code == 1 and "--solver-iterations must be an integer from 1 to 100" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+
+
 def test_action_limit_option(tmp_path, capsys):
     import copy
 

@@ -201,6 +201,18 @@ def test_cost_points_and_search_settings():
     assert "relative to the goal (goal-relative)" in md
     with pytest.raises(ValueError, match="goal_relative must be True or False"):
         dataclasses.replace(E.FULL, goal_relative=1)
+    # the physics' Newton cap: every cell, recorded, read back, said in the settings line, validated
+    n8 = dataclasses.replace(st, solver_iterations=8)
+    assert E.settings_from_dict(E.settings_to_dict(n8)) == n8 and not E.same_settings(E.settings_to_dict(n8), st)
+    assert E.same_settings(old, E.FULL)  # a results file from before the setting: the scenes' own cap
+    md = E.results_markdown({**E.merge_results(n8, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
+                                                                   "host_cpus": 2, "jax": "x"}})
+    assert "physics Newton solver capped at 8 iterations per step (the scenes' own: 6)" in md
+    assert "Newton solver capped" not in E.results_markdown({**E.merge_results(st, []), "machine": {
+        "device_kind": "cpu", "platform": "cpu", "devices": 1, "host_cpus": 2, "jax": "x"}})
+    for bad in (0, -3, 2.5, True, 101):
+        with pytest.raises(ValueError, match="solver_iterations must be an integer from 1 to 100"):
+            dataclasses.replace(E.FULL, solver_iterations=bad)
 
 
 def _fake_results(settings, groups, tag):

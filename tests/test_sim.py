@@ -118,6 +118,17 @@ def test_unknown_parameter():
         load_task("peg", hole_size=3)
 
 
+def test_solver_iterations_override():
+    """``TaskSpec.solver_iterations``: 0 keeps the file's Newton cap (6), N sets it on the host
+    model and its MJX copy; anything else is refused with a message naming the field."""
+    assert load_task("peg").mj_model.opt.iterations == 6
+    t = load_task("peg", solver_iterations=12)
+    assert t.mj_model.opt.iterations == 12 and int(t.model.opt.iterations) == 12 and t.spec.solver_iterations == 12
+    for bad in (-1, 101, 2.5, True, "8"):
+        with pytest.raises(ValueError, match="solver_iterations must be an integer from 1 to 100"):
+            load_task("peg", solver_iterations=bad)
+
+
 def test_missing_and_malformed_model(tmp_path):
     with pytest.raises(FileNotFoundError, match="not found"):
         load_task("peg", path=tmp_path / "nope.xml")

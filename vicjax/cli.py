@@ -94,6 +94,11 @@ class TrainArgs:
     joint) or 7. With --search it bounds the learned residual. Contains the runaway samples of a C-step that
     raised the feedback gains too far (benchmarks/README.md, session 10). Default: off (the joints' torque
     limits only)."""
+    solver_iterations: Optional[int] = None
+    """The physics' Newton solver cap, iterations per 2 ms step, for every rollout (training and the saved run's
+    evaluations): 8 keeps a first contact of many coincident box-box points (the gear's bore on its shaft) from
+    kicking the part off, which a float32 step stopped at 6 can do, rarely (benchmarks/README.md, session 18).
+    MJX tasks only. Default: the scene's own, 6."""
     goal_relative: bool = False
     """The learned controllers act on the state relative to their condition's goal (joint angles minus the
     goal's, tool points minus their targets, as the paper's GPS framework measures the points): the network
@@ -212,6 +217,7 @@ def train_main(argv: list[str] | None = None) -> None:
             rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
             action_weight=args.action_weight, action_ref=args.action_ref, cost_points=args.cost_points,
             search=args.search, goal_relative=args.goal_relative, action_limit=args.action_limit,
+            solver_iterations=args.solver_iterations,
         )
         from vicjax import sharding
 

@@ -129,6 +129,9 @@ class Settings:
         (ours): 2 numbers (force N, moment N m) or 6 (``vicjax-train --action-limit``,
         ``vicjax.jobs.wrench_limit``); the kinematic and torque baselines are
         unaffected (the joints' torque limits bound theirs).
+      solver_iterations: ``None`` (the scenes' own Newton cap, 6) or the physics' Newton
+        iterations per step for every cell, baselines included (``vicjax-train
+        --solver-iterations``, ``vicjax.sim.TaskSpec.solver_iterations``).
       select: which of a seed's controllers is evaluated: ``"last"`` (default, the paper's:
         the controllers after the last iteration, or after convergence) or ``"best"``: the
         ones that were rolled out at the iteration with the highest sample success, the
@@ -163,6 +166,7 @@ class Settings:
     goal_relative: bool = False
     select: str = "last"
     action_limit: tuple[float, ...] | None = None
+    solver_iterations: int | None = None
 
     def __post_init__(self):
         from vicjax import jobs
@@ -197,6 +201,7 @@ class Settings:
         if self.action_limit is not None:
             object.__setattr__(self, "action_limit", tuple(float(v) for v in self.action_limit))
             jobs.wrench_limit(self.action_limit, "action_limit")
+        jobs.check_solver_iterations(self.solver_iterations, "solver_iterations")
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -575,7 +580,8 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
                          action_weight=settings.action_weight, action_ref=settings.action_ref,
                          cost_points=settings.cost_points, search=cell_search(settings, method),
                          goal_relative=settings.goal_relative and method != "kinematic",
-                         action_limit=cell_action_limit(settings, method))
+                         action_limit=cell_action_limit(settings, method),
+                         solver_iterations=settings.solver_iterations)
     say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
@@ -819,6 +825,8 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               + ("; learned controllers act on the state relative to the goal (goal-relative)" if st.get("goal_relative") else "")
               + (f"; ours' commanded wrench limited to {_limit_words(st['action_limit'])}"
                  if st.get("action_limit") is not None else "")
+              + (f"; physics Newton solver capped at {st['solver_iterations']} iterations per step (the scenes' "
+                 "own: 6)" if st.get("solver_iterations") is not None else "")
               + ("; each seed evaluated with the controllers of its best training iteration (select best: highest "
                  "sample success, then lowest sample cost)" if st.get("select", "last") == "best" else "")
               + ". Rates are pooled over "

@@ -91,7 +91,7 @@ def _action_labels(env, method: str, task: str) -> list[str]:
 
 
 ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "mdgps.cost.points": "plane", "env.action_limit": None,
-                  "env.search": None, "mdgps.policy.goal_relative": False}
+                  "env.search": None, "mdgps.policy.goal_relative": False, "env.task_spec.solver_iterations": 0}
 """Resolved settings (flattened keys below ``config["resolved"]``) added after runs were
 saved without them, with the value those runs were trained with: ``job_from_config`` and
 ``--resume`` treat an absent one as that value (``vicjax.run.config_diff``)."""
@@ -121,6 +121,18 @@ def check_cost_points(cost_points, name: str = "--cost-points") -> None:
     """Raise ``ValueError`` (naming ``name``) unless ``cost_points`` is ``None``, ``"plane"`` or
     ``"axis"`` (what the cost's point terms measure, ``vicjax.cost.CostConfig.points``)."""
     _check_choice(cost_points, COST_POINTS, name)
+
+
+def check_solver_iterations(solver_iterations, name: str = "--solver-iterations") -> None:
+    """Raise ``ValueError`` (naming ``name``) unless ``solver_iterations`` is ``None`` or an
+    integer from 1 to ``vicjax.sim.tasks.MAX_SOLVER_ITERATIONS`` (the physics' Newton cap,
+    ``vicjax.sim.TaskSpec.solver_iterations``)."""
+    from vicjax.sim.tasks import MAX_SOLVER_ITERATIONS
+
+    n = solver_iterations
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_SOLVER_ITERATIONS):
+        raise ValueError(f"{name} must be an integer from 1 to {MAX_SOLVER_ITERATIONS} (Newton iterations per "
+                         f"physics step; the scenes' own: 6), got {n!r}")
 
 
 def check_search(search, name: str = "--search") -> None:
@@ -194,7 +206,7 @@ def resolve_action_limit(action_limit, task: str, method: str, name: str = "--ac
 
 
 def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None,
-              cost_points=None, search=None, goal_relative=False, action_limit=None):
+              cost_points=None, search=None, goal_relative=False, action_limit=None, solver_iterations=None):
     if not isinstance(goal_relative, bool):
         raise ValueError(f"--goal-relative must be True or False, got {goal_relative!r}")
     if goal_relative and method == "kinematic":
@@ -211,6 +223,10 @@ def _validate(task, method, policy, iterations, rollouts, seeds, conditions, act
     if policy not in POLICIES:
         raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {policy!r}")
     resolve_action_limit(action_limit, task, method)
+    check_solver_iterations(solver_iterations)
+    if solver_iterations is not None and task == "linear":
+        raise ValueError("--solver-iterations sets the MuJoCo physics' Newton cap; the linear test system has no "
+                         "physics: use it with an MJX task")
     if task == "linear" and method not in ("opspace", "kinematic"):
         raise ValueError("the linear test system has one action space (a force): use --method opspace or kinematic")
     if search is not None and (task == "linear" or METHODS[method][0] != "opspace"):
@@ -238,7 +254,8 @@ def _stack(conds):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *conds)
 
 
-def _make_env(task: str, method: str, search: str | None = None, action_limit: tuple | None = None):
+def _make_env(task: str, method: str, search: str | None = None, action_limit: tuple | None = None,
+              solver_iterations: int | None = None):
     if task == "linear":
         from vicjax.envs import LinearPointMass
 
@@ -248,7 +265,8 @@ def _make_env(task: str, method: str, search: str | None = None, action_limit: t
     if task not in sim.TASKS:
         raise ValueError(f"task {task!r} is not available in this vicjax (available: {', '.join(sorted(sim.TASKS))})")
     control, state = METHODS[method]
-    return sim.make_env(task, control=control, state=state, search=search,
+    loaded = sim.load_task(task, solver_iterations=solver_iterations) if solver_iterations else task
+    return sim.make_env(loaded, control=control, state=state, search=search,
                         action_limit=resolve_action_limit(action_limit, task, method))
 
 
@@ -508,7 +526,8 @@ def _kinematic_plan(env, task: str, conds, M: int):
 def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", iterations: int = 10,
               rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1,
               action_weight: float | None = None, action_ref: str | None = None, cost_points: str | None = None,
-              search: str | None = None, goal_relative: bool = False, action_limit=None) -> Job:
+              search: str | None = None, goal_relative: bool = False, action_limit=None,
+              solver_iterations: int | None = None) -> Job:
     """The job for these command-line choices (see ``vicjax-train --help``).
 
     ``action_weight``: the cost's action penalty ``w_u`` (``vicjax.cost.CostConfig``;
@@ -531,14 +550,18 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
     not with ``kinematic``. ``action_limit``: ``None`` or bounds on what the learned
     controller commands (:func:`resolve_action_limit`: 2 or 6 numbers for a wrench, 1 or 7
     for joint torques; ``vicjax.sim.MJXEnv.action_limit``), recorded in
-    ``config["resolved"]["env"]`` and read back from there.
+    ``config["resolved"]["env"]`` and read back from there. ``solver_iterations``: ``None``
+    (the scene's own cap, 6) or the physics' Newton iterations per step for every rollout
+    (``vicjax.sim.TaskSpec.solver_iterations``: 8 keeps a first contact of many box-box points
+    from kicking the part off), MJX tasks only, recorded in
+    ``config["resolved"]["env"]["task_spec"]`` and read back from there.
 
     Raises:
       ValueError: an unknown or unsupported choice, naming the option.
     """
     _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight, action_ref, cost_points,
-              search, goal_relative, action_limit)
-    env = _make_env(task, method, search, action_limit)
+              search, goal_relative, action_limit, solver_iterations)
+    env = _make_env(task, method, search, action_limit, solver_iterations)
     conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
     from vicjax.run import to_jsonable
 
@@ -590,6 +613,8 @@ def job_from_config(config: dict) -> Job:
             choices["search"] = env_rec["search"]
         if env_rec.get("action_limit") is not None:
             choices["action_limit"] = env_rec["action_limit"]
+        if (env_rec.get("task_spec") or {}).get("solver_iterations"):
+            choices["solver_iterations"] = env_rec["task_spec"]["solver_iterations"]
         pol = ((config.get("resolved") or {}).get("mdgps") or {}).get("policy") or {}
         if pol.get("goal_relative") is not None:
             choices["goal_relative"] = pol["goal_relative"]
@@ -605,4 +630,4 @@ def job_from_config(config: dict) -> Job:
 
 
 __all__ = ["ACTION_REFS", "COST_POINTS", "SEARCHES", "Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job",
-           "job_from_config", "resolve_action_limit", "wrench_limit"]
+           "job_from_config", "check_solver_iterations", "resolve_action_limit", "wrench_limit"]

@@ -22,6 +22,10 @@ from vicjax._mjx import mjx
 ARM_JOINTS = tuple(f"j{i}" for i in range(7))
 
 
+#: Largest accepted :attr:`TaskSpec.solver_iterations` (MuJoCo's own default cap).
+MAX_SOLVER_ITERATIONS: int = 100
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """Static description of one assembly task.
@@ -60,6 +64,12 @@ class TaskSpec:
         no response to pushing (the fitted dynamics are flat there), so iLQG cannot learn
         to push where a late entry needs it; the KL bound keeps what the first controller
         did where the data says nothing.
+      solver_iterations: the cap on MuJoCo's Newton solver iterations per physics step
+        (``mjModel.opt.iterations``); ``0`` (the default): the model file's (6 in the shipped
+        scenes). At a first contact of many coincident box-box points a float32 step stopped
+        at 6 iterations can leave an impulse of hundreds of newtons that throws the part off
+        (``benchmarks/README.md``, session 18: a rare runaway sample of the ``gear`` task);
+        8 gives a nearly converged step there. More iterations cost time in contact on a GPU.
     """
 
     name: str
@@ -80,6 +90,7 @@ class TaskSpec:
     loop_task_kp: tuple = ()
     loop_kn: float = 0.0
     init_wrench: tuple = ()
+    solver_iterations: int = 0
 
     def __post_init__(self):
         w = tuple(float(v) for v in self.init_wrench)
@@ -87,6 +98,12 @@ class TaskSpec:
             raise ValueError(f"TaskSpec {self.name!r}: init_wrench must be 6 finite numbers (Fx, Fy, Fz in N; "
                              f"Mx, My, Mz in N m) or empty, got {self.init_wrench}")
         object.__setattr__(self, "init_wrench", w)
+        n = self.solver_iterations
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_SOLVER_ITERATIONS:
+            raise ValueError(f"TaskSpec {self.name!r}: solver_iterations must be an integer from 1 to "
+                             f"{MAX_SOLVER_ITERATIONS} (Newton iterations per physics step), or 0 for the model "
+                             f"file's, got {n!r}")
+        object.__setattr__(self, "solver_iterations", int(n))
 
 
 TASKS: dict[str, TaskSpec] = {}
@@ -184,6 +201,9 @@ class Task:
 def task_from_model(spec: TaskSpec, mj_model: mujoco.MjModel) -> Task:
     """Resolve names of ``mj_model`` into a :class:`Task` and put it on the device.
 
+    A non-zero ``spec.solver_iterations`` is written into ``mj_model.opt.iterations`` first
+    (the host model and its device copy then agree).
+
     Raises:
       ValueError: a required joint/site/body/sensor is missing from the model.
     """
@@ -210,6 +230,8 @@ def task_from_model(spec: TaskSpec, mj_model: mujoco.MjModel) -> Task:
         act_lim.append(float(rng[1]))
     work = tuple(int(mj_model.jnt_qposadr[j]) for j in range(mj_model.njnt)
                  if j not in jids and mj_model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE)
+    if spec.solver_iterations:
+        mj_model.opt.iterations = spec.solver_iterations
     try:
         model = mjx.put_model(mj_model)
     except NotImplementedError as e:
