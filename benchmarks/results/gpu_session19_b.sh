@@ -1,0 +1,11 @@
+# Table II told, goal-relative, full protocol, with the physics' Newton cap at 8 (session 19).
+# XLA_FLAGS: pass FLAGS=... in the environment (the command-buffer flags if the probe showed a gain).
+set -x
+nvidia-smi --query-gpu=name --format=csv
+XLA_FLAGS="${FLAGS:-}" timeout 575 python3 benchmarks/experiments.py --no-table1 --table2 --no-beyond --tell-controller \
+  --goal-relative --action-weight 1e-4 --seeds 3 --trials 100 --solver-iterations 8 --workers 2 --out $OUT/t2_it8 \
+  > $OUT/t2_it8.log 2>&1
+echo rc $?
+cp $OUT/t2_it8/results.json $OUT/t2_it8_results.json 2>/dev/null
+find $OUT -maxdepth 3 | head -30
+tail -30 $OUT/t2_it8.log
