@@ -7,5 +7,6 @@ XLA_FLAGS="${FLAGS:-}" timeout 575 python3 benchmarks/experiments.py --no-table1
   > $OUT/t2_it8.log 2>&1
 echo rc $?
 cp $OUT/t2_it8/results.json $OUT/t2_it8_results.json 2>/dev/null
+for d in $OUT/t2_it8/cells/*; do for f in $d/*; do cp "$f" "$OUT/$(basename "$d" | tr -c 'A-Za-z0-9_.\n-' '_')_$(basename "$f")"; done; done
 find $OUT -maxdepth 3 | head -30
 tail -30 $OUT/t2_it8.log
