@@ -282,3 +282,28 @@ def test_plots_write_pngs(tmp_path):
     for p in paths:
         data = Path(p).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_runaway_seeds_flags_only_a_far_costlier_last_iteration():
+    """``runaway_seeds``: the last iteration against each seed's median of the earlier ones
+    (single runs and a seed axis), nothing on short histories, missing or non-finite costs."""
+    from vicjax import cli
+    from vicjax.run import runaway_seeds
+
+    single = [{"iteration": i, "cost_mean": c} for i, c in enumerate([0.6, 0.4, 0.35])]
+    assert runaway_seeds(single) == []
+    assert runaway_seeds(single + [{"iteration": 3, "cost_mean": 3.4}]) == []  # 9.7x the median 0.4
+    flag = runaway_seeds(single + [{"iteration": 3, "cost_mean": 97.0}])
+    assert flag == [{"iteration": 3, "seed": 0, "cost": 97.0, "median": 0.4}]
+    assert runaway_seeds(single[:2] + [{"iteration": 2, "cost_mean": 97.0}], min_history=3) == []
+    assert runaway_seeds(single[:2] + [{"iteration": 2, "cost_mean": 97.0}])[0]["median"] == pytest.approx(0.5)
+    assert runaway_seeds(single + [{"iteration": 3, "cost_mean": 5.0}], factor=5.0)[0]["cost"] == 5.0
+    rows = [{"iteration": i, "cost_mean": float(np.mean(c)), "per_seed": {"cost_mean": np.array(c)}}
+            for i, c in enumerate([[0.4, 0.76], [0.34, 0.37], [0.37, 0.41], [0.36, 194.0]])]
+    flag = runaway_seeds(rows)
+    assert [(f["seed"], f["cost"]) for f in flag] == [(1, 194.0)] and flag[0]["median"] == pytest.approx(0.41)
+    assert runaway_seeds(rows[:3] + [{**rows[3], "per_seed": {"cost_mean": np.array([0.3, np.nan])}}]) == []
+    assert runaway_seeds(rows[:3] + [{"iteration": 3, "success_rate": 1.0}]) == []
+    words = cli._runaway_words(flag[0], first_seed=5)
+    assert words.startswith("warning: iteration 3: seed 6's samples cost 194, 473x its median 0.41")
+    assert "--solver-iterations 8" in words

@@ -261,6 +261,12 @@ def _train_with_progress(run, job, args: TrainArgs, mesh=None):
 
     iterations = job.config["iterations"]
     seeds = job.config["seeds"] if job.config["seeds"] > 1 else None
+    seen: list[dict] = []
+
+    def runaway_lines(row) -> list[str]:
+        seen.append(row)
+        return [_runaway_words(r, job.config["seed"]) for r in R.runaway_seeds(seen)]
+
     if not args.progress:
         def report(row):
             print(
@@ -268,6 +274,8 @@ def _train_with_progress(run, job, args: TrainArgs, mesh=None):
                 f"{_fmt(row.get('success_rate'), '.2f')}, kl {_fmt(row.get('kl'), '.3g')}, {row['wall_s']:.1f} s",
                 flush=True,
             )
+            for line in runaway_lines(row):
+                print(line, flush=True)
 
         return R.train_loop(run, job.init, job.step, seed=job.config["seed"], iterations=iterations, seeds=seeds,
                             resume=args.resume, keep=args.keep, on_iteration=report, mesh=mesh)
@@ -287,11 +295,22 @@ def _train_with_progress(run, job, args: TrainArgs, mesh=None):
                 cost=_fmt(row.get("cost_mean"), ".4g"), success=_fmt(row.get("success_rate"), ".2f"),
                 kl=_fmt(row.get("kl"), ".3g"),
             )
+            for line in runaway_lines(row):
+                progress.console.print(line, markup=False)
 
         result = R.train_loop(run, job.init, job.step, seed=job.config["seed"], iterations=iterations, seeds=seeds,
                               resume=args.resume, keep=args.keep, on_iteration=update, mesh=mesh)
         progress.update(bar, completed=iterations, description="training")
     return result
+
+
+def _runaway_words(flag: dict, first_seed: int) -> str:
+    """The warning line of one ``vicjax.run.runaway_seeds`` entry."""
+    return (f"warning: iteration {flag['iteration']}: seed {first_seed + flag['seed']}'s samples cost "
+            f"{flag['cost']:.4g}, {flag['cost'] / flag['median']:.0f}x its median {flag['median']:.3g} so far: a "
+            "runaway iteration (the next one usually recovers; a run that ends on one keeps its controllers). "
+            "Causes and containments: --solver-iterations 8 (a contact kick), --action-limit (benchmarks/README.md, "
+            "sessions 10 and 18)")
 
 
 def _first_seed(tree, seeds: int):

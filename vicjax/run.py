@@ -628,6 +628,49 @@ def reduce_metrics(metrics: Mapping, seeds: int | None) -> dict:
     return row
 
 
+RUNAWAY_FACTOR: float = 10.0
+"""``runaway_seeds``' default: an iteration whose mean sample cost exceeds this many times
+the seed's median over its earlier iterations is flagged."""
+
+
+def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_history: int = 2) -> list[dict]:
+    """The seeds whose last iteration in ``rows`` cost far more than their earlier ones.
+
+    A runaway iteration (``benchmarks/README.md``, sessions 10 and 18: a C-step whose
+    feedback gains grew too far, or a contact impulse that kicked the part off) shows as a
+    mean sample cost tens to hundreds of times the seed's usual one; the next iteration
+    usually recovers, but a run that ends on one keeps its controllers.
+
+    Args:
+      rows: metrics rows (``reduce_metrics``) in iteration order, each with ``cost_mean``
+        (a scalar) or ``per_seed["cost_mean"]`` (``[S]``, runs of several seeds).
+      factor: flag a seed whose last ``cost_mean`` exceeds ``factor`` times the median of
+        its earlier ones.
+      min_history: earlier iterations needed before a seed can be flagged.
+
+    Returns:
+      one ``{"iteration", "seed" (index in the seed axis, 0 for a single run), "cost",
+      "median"}`` per flagged seed; empty when none is (or a cost is missing / not finite:
+      a NaN cost is the train step's own error, not this check's).
+    """
+
+    def costs(row):
+        ps = row.get("per_seed") or {}
+        v = ps.get("cost_mean", row.get("cost_mean"))
+        return None if v is None else np.atleast_1d(np.asarray(v, dtype=float))
+
+    if len(rows) <= min_history:
+        return []
+    last, hist = costs(rows[-1]), [costs(r) for r in rows[:-1]]
+    if last is None or any(h is None or h.shape != last.shape for h in hist):
+        return []
+    med = np.median(np.stack(hist), axis=0)
+    return [{"iteration": int(rows[-1].get("iteration", len(rows) - 1)), "seed": i, "cost": float(c),
+             "median": float(m)}
+            for i, (c, m) in enumerate(zip(last, med))
+            if np.isfinite(c) and np.isfinite(m) and m > 0 and c > factor * m]
+
+
 @dataclasses.dataclass
 class LoopResult:
     """What ``train_loop`` returns.
@@ -898,6 +941,7 @@ __all__ = [
     "policy_action_stats",
     "prepare_run_dir",
     "proportion_ci",
+    "runaway_seeds",
     "reduce_metrics",
     "restore_final",
     "success_summary",
