@@ -597,3 +597,19 @@ def test_results_markdown_leaves_out_tables_a_run_did_not_plan():
     st = dataclasses.replace(E.FULL, tasks=(), methods=(), table2=False, beyond=True)
     md = E.results_markdown(_summary_results(st, [("beyond", "gear", "opspace", "nn", {0.0: (1, 2)})]))
     assert "(Table I: not in these settings.)" in md and "**Beyond the paper**" in md and "**Table II**" not in md
+
+
+def test_results_markdown_lists_runaway_iterations_per_seed():
+    """The per-cell tables' runaways column: the 1-based iterations that
+    ``vicjax.run.runaway_iterations`` flags in each seed's training history."""
+    res = _summary_results(E.FULL, [("table1", "gear", "opspace", "lg", {0.0: (9, 10)}),
+                                    ("table2", "gear", "opspace", "nn", {0.0: (5, 5)}),
+                                    ("beyond", "gear", "opspace", "nn", {0.0: (3, 4)})])
+    costs = [[0.4, 0.35, 0.36, 0.34], [0.76, 0.37, 0.41, 180.3], [0.4, 0.5, 51.0, 0.3]]
+    for c in res["cells"]:
+        c["history"] = [[{"cost": x, "success": 1.0} for x in seed] for seed in costs]
+    md = E.results_markdown(res)
+    assert md.count("runaways: the iterations whose samples cost over 10 times") == 3
+    rows = [line for line in md.splitlines() if "| -/4/3 |" in line]
+    assert len(rows) == 3 and rows[0].startswith("| opspace | gear |"), md
+    assert E._fmt_runaways({"history": [[{"cost": 0.4, "success": 1.0}] * 5]}) == "-" and E._fmt_runaways({}) == "-"

@@ -307,3 +307,17 @@ def test_runaway_seeds_flags_only_a_far_costlier_last_iteration():
     words = cli._runaway_words(flag[0], first_seed=5)
     assert words.startswith("warning: iteration 3: seed 6's samples cost 194, 473x its median 0.41")
     assert "--solver-iterations 8" in words
+
+
+def test_runaway_iterations_of_one_history():
+    """``runaway_iterations``: each iteration against the median of the earlier finite ones."""
+    from vicjax.run import runaway_iterations
+
+    h = [0.76, 0.37, 0.41, 0.34, 0.36, 0.63, 0.56, 0.35, 0.6, 180.3]  # session 18, Table II seed 1
+    assert runaway_iterations(h) == [9]
+    assert runaway_iterations([0.37, 0.53, 0.62, 0.42, 0.34, 0.32, 510.1, 0.31, 0.27, 0.47]) == [6]
+    assert runaway_iterations([50.0, 0.4, 0.4, 0.4]) == []  # the median, not the mean, of the history
+    assert runaway_iterations([0.4, 9.0, 0.4, 0.4]) == []  # too little history at iteration 1
+    assert runaway_iterations([0.4, 0.4, np.nan, 0.4, 9.0]) == [4]
+    assert runaway_iterations([0.4, 0.4, 3.0], factor=5.0) == [2] and runaway_iterations([0.4, 0.4, 3.0]) == []
+    assert runaway_iterations([]) == [] and runaway_iterations([0.0, 0.0, 1.0]) == []

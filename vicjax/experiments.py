@@ -773,6 +773,20 @@ def _fmt_iters(v: Sequence[int | None], budget: int) -> str:
     return "/".join("-" if x is None else str(x) for x in v) if v else "-"
 
 
+def _fmt_runaways(cell: dict) -> str:
+    """Per seed, the 1-based iterations of ``cell``'s training history that ran away
+    (``vicjax.run.runaway_iterations``), ``'-'`` for none: ``'-/10/7'``."""
+    from vicjax.run import runaway_iterations
+
+    hist = cell.get("history") or []
+    return "/".join(",".join(str(t + 1) for t in runaway_iterations([h["cost"] for h in seed])) or "-"
+                    for seed in hist) or "-"
+
+
+RUNAWAY_WORDS = ("runaways: the iterations whose samples cost over 10 times the seed's median so far "
+                 "(`vicjax.run.runaway_iterations`; '-': none)")
+
+
 def _find(results: dict, table: str, task: str, method: str, policy: str | None = None, conditions: int = 1):
     for c in results["cells"]:
         if (c["table"], c["task"], c["method"], c["conditions"]) == (table, task, method, conditions) and (
@@ -870,21 +884,23 @@ def _table1_lines(results: dict, st: dict) -> list[str]:
                 row.append(f"{_fmt_rate(e)}; seeds {seeds}%; paper {paper}")
         lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(row) + " |")
     lines += ["", "Iterations to first successful training sample / to convergence, per seed ('-': not reached "
-              f"within {st['iterations']}), training wall time (incl. compile) and evaluation time:", "",
-              "| method | task | first success | convergence | train s | eval s | cell s |", "|---|---|---|---|---|---|---|"]
+              f"within {st['iterations']}), {RUNAWAY_WORDS}, training wall time (incl. compile) and evaluation time:", "",
+              "| method | task | first success | convergence | runaways | train s | eval s | cell s |",
+              "|---|---|---|---|---|---|---|---|"]
     for m in TABLE1_METHODS:
         for t in tasks:
             c = _find(results, "table1", t, m)
             if c is None:
                 continue
             if m == "kinematic":
-                lines.append(f"| {m} | {t} | (nothing learned) | - | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
+                lines.append(f"| {m} | {t} | (nothing learned) | - | - | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
                              f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
                 continue
             sel = c.get("selected") or []
             sel = f" (selected: {'/'.join('-' if v is None else str(v) for v in sel)})" if any(v is not None for v in sel) else ""
             lines.append(f"| {m} | {t} | {_fmt_iters(c['first_success'], st['iterations'])} | "
-                         f"{_fmt_iters(c['converged'], st['iterations'])}{sel} | {c['train_s']:.1f} | {c['eval_s']:.1f} | "
+                         f"{_fmt_iters(c['converged'], st['iterations'])}{sel} | {_fmt_runaways(c)} | {c['train_s']:.1f} | "
+                         f"{c['eval_s']:.1f} | "
                          f"{c.get('cell_wall_s', c['wall_s']):.1f} |")
     return lines
 
@@ -894,9 +910,10 @@ def _table2_lines(results: dict, st: dict, offs: tuple) -> list[str]:
     lines += ["", f"**Table II** (task `{st['table2_task']}`, trained with the base fixed, base moved in a random "
               "horizontal direction; " + ("the controller is TOLD (IK re-solved for the moved plate: start, position-loop "
               "target and cost target move with it)" if st.get("table2_tell_controller") else "the controller is not told")
-              + "; 0 cm = the trained position; the iLQG row is the local controller the network was trained with)", "",
-              "| policy | " + " | ".join(f"{o * 100:g} cm" for o in offs) + " | first success | convergence | cell s |",
-              "|---|" + "---|" * (len(offs) + 3)]
+              + "; 0 cm = the trained position; the iLQG row is the local controller the network was trained with; "
+              + RUNAWAY_WORDS + ")", "",
+              "| policy | " + " | ".join(f"{o * 100:g} cm" for o in offs) + " | first success | convergence | runaways | cell s |",
+              "|---|" + "---|" * (len(offs) + 4)]
     for p in TABLE2_POLICIES:
         c = _find(results, "table2", st["table2_task"], "opspace", p)
         paper = PAPER_TABLE2[p]
@@ -906,8 +923,8 @@ def _table2_lines(results: dict, st: dict, offs: tuple) -> list[str]:
             e = None if c is None else c["eval"].get(f"{o:g}")
             cells.append(("not run" + ("" if st["table2"] else " (table2 off in these settings)") if e is None
                           else _fmt_rate(e)) + f"; paper {pp}")
-        tail = ("- | - | -" if c is None else f"{_fmt_iters(c['first_success'], 0)} | {_fmt_iters(c['converged'], 0)} | "
-                f"{c.get('cell_wall_s', c['wall_s']):.1f}")
+        tail = ("- | - | - | -" if c is None else f"{_fmt_iters(c['first_success'], 0)} | {_fmt_iters(c['converged'], 0)} | "
+                f"{_fmt_runaways(c)} | {c.get('cell_wall_s', c['wall_s']):.1f}")
         lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(cells) + f" | {tail} |")
     return lines
 
@@ -916,16 +933,17 @@ def _beyond_lines(results: dict, st: dict, offs: tuple) -> list[str]:
     lines = []
     boffs = tuple(dict.fromkeys(tuple(offs) + tuple(st["beyond_offsets"])))
     lines += ["", f"**Beyond the paper**: task `{st['table2_task']}`, trained on {st['beyond_conditions']} base "
-              "positions at once (nominal + a 2 cm circle)", "",
-              "| policy | " + " | ".join(f"{o * 100:g} cm" for o in boffs) + " | cell s |", "|---|" + "---|" * (len(boffs) + 1)]
+              f"positions at once (nominal + a 2 cm circle; {RUNAWAY_WORDS})", "",
+              "| policy | " + " | ".join(f"{o * 100:g} cm" for o in boffs) + " | runaways | cell s |",
+              "|---|" + "---|" * (len(boffs) + 2)]
     for p in ("lg", "nn"):
         c = _find(results, "beyond", st["table2_task"], "opspace", p, st["beyond_conditions"])
         if c is None:
             lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(
-                "not run" + ("" if st["beyond"] else " (beyond off in these settings)") for _ in boffs) + " | - |")
+                "not run" + ("" if st["beyond"] else " (beyond off in these settings)") for _ in boffs) + " | - | - |")
             continue
         lines.append(f"| {POLICY_LABELS[p]} | " + " | ".join(_fmt_rate(c["eval"].get(f"{o:g}")) for o in boffs)
-                     + f" | {c.get('cell_wall_s', c['wall_s']):.1f} |")
+                     + f" | {_fmt_runaways(c)} | {c.get('cell_wall_s', c['wall_s']):.1f} |")
     return lines
 
 

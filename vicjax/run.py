@@ -633,25 +633,38 @@ RUNAWAY_FACTOR: float = 10.0
 the seed's median over its earlier iterations is flagged."""
 
 
-def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_history: int = 2) -> list[dict]:
-    """The seeds whose last iteration in ``rows`` cost far more than their earlier ones.
+def runaway_iterations(cost: Sequence[float], factor: float = RUNAWAY_FACTOR, min_history: int = 2) -> list[int]:
+    """0-based iterations of one seed's ``[I]`` mean sample costs that cost more than
+    ``factor`` times the median of the earlier ones (at least ``min_history`` of them).
 
     A runaway iteration (``benchmarks/README.md``, sessions 10 and 18: a C-step whose
-    feedback gains grew too far, or a contact impulse that kicked the part off) shows as a
-    mean sample cost tens to hundreds of times the seed's usual one; the next iteration
-    usually recovers, but a run that ends on one keeps its controllers.
+    feedback gains grew too far, or a contact impulse that kicked the part off) costs tens
+    to hundreds of times the seed's usual iteration; the next one usually recovers, but a run
+    that ends on one keeps its controllers. Non-finite costs are never flagged (a NaN is the
+    train step's own error) and do not enter the medians.
+    """
+    c = np.asarray(cost, dtype=float).reshape(-1)
+    out = []
+    for t in range(min_history, c.size):
+        prev = c[:t][np.isfinite(c[:t])]
+        if prev.size >= min_history and np.isfinite(c[t]):
+            m = float(np.median(prev))
+            if m > 0 and c[t] > factor * m:
+                out.append(t)
+    return out
+
+
+def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_history: int = 2) -> list[dict]:
+    """The seeds whose last iteration in ``rows`` is a runaway (:func:`runaway_iterations`).
 
     Args:
       rows: metrics rows (``reduce_metrics``) in iteration order, each with ``cost_mean``
         (a scalar) or ``per_seed["cost_mean"]`` (``[S]``, runs of several seeds).
-      factor: flag a seed whose last ``cost_mean`` exceeds ``factor`` times the median of
-        its earlier ones.
-      min_history: earlier iterations needed before a seed can be flagged.
+      factor, min_history: as :func:`runaway_iterations`.
 
     Returns:
       one ``{"iteration", "seed" (index in the seed axis, 0 for a single run), "cost",
-      "median"}`` per flagged seed; empty when none is (or a cost is missing / not finite:
-      a NaN cost is the train step's own error, not this check's).
+      "median"}`` per flagged seed; empty when none is, or a row lacks its costs.
     """
 
     def costs(row):
@@ -659,16 +672,18 @@ def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_h
         v = ps.get("cost_mean", row.get("cost_mean"))
         return None if v is None else np.atleast_1d(np.asarray(v, dtype=float))
 
-    if len(rows) <= min_history:
+    series = [costs(r) for r in rows]
+    if len(rows) <= min_history or any(c is None for c in series) or any(c.shape != series[-1].shape for c in series):
         return []
-    last, hist = costs(rows[-1]), [costs(r) for r in rows[:-1]]
-    if last is None or any(h is None or h.shape != last.shape for h in hist):
-        return []
-    med = np.median(np.stack(hist), axis=0)
-    return [{"iteration": int(rows[-1].get("iteration", len(rows) - 1)), "seed": i, "cost": float(c),
-             "median": float(m)}
-            for i, (c, m) in enumerate(zip(last, med))
-            if np.isfinite(c) and np.isfinite(m) and m > 0 and c > factor * m]
+    series = np.stack(series)
+    last = len(rows) - 1
+    out = []
+    for i in range(series.shape[1]):
+        if last in runaway_iterations(series[:, i], factor, min_history):
+            prev = series[:last, i]
+            out.append({"iteration": int(rows[-1].get("iteration", last)), "seed": i, "cost": float(series[last, i]),
+                        "median": float(np.median(prev[np.isfinite(prev)]))})
+    return out
 
 
 @dataclasses.dataclass
@@ -941,6 +956,7 @@ __all__ = [
     "policy_action_stats",
     "prepare_run_dir",
     "proportion_ci",
+    "runaway_iterations",
     "runaway_seeds",
     "reduce_metrics",
     "restore_final",
