@@ -7,6 +7,8 @@
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
+  "-Table I, ours (opspace) on gear with the physics' Newton cap given explicitly as the scenes' own 6 (--solver-iterations 6), 2 seeds x 32 trials, action weight 1e-4, this 2-core CPU (session 19, mujoco 4.2.0, AVX-512; the baseline of the next section, run just before it)=$r/table1_gear_opspace_cpu_session19_aw1e-4_solver6.json" \
+  "-The same with the cap raised to 8 (--solver-iterations 8; the same seeds and evaluation trials; session 19)=$r/table1_gear_opspace_cpu_session19_aw1e-4_solver8.json" \
   "Table II, task gear, controller told, goal-relative controllers (--goal-relative), action weight 1e-4, the full protocol (3 seeds x 100 trials per offset): the network, its iLQG controller and the first-layer ablation, one H200 (session 18; JAX 0.11.2, mujoco 4.2.0; the two cells in 2 worker processes at once, 407 s in all)=$r/table2_gear_h200_session18_told_goalrel_aw1e-4_full_protocol.json" \
   "Table I, the baselines (iLQG torque, iLQG torque F/T-augmented) and ours with the F/T-augmented state on square and mesh with ours' settings there (ours rows trained on the scripted strategy, --search twist; cost points axis, action weight 1e-4), the full protocol (3 seeds x 100 trials), one H200 (session 18; the six cells in 6 worker processes at once, 421 s in all)=$r/table1_square_mesh_baselines_opspace-ft_h200_session18_full_protocol_search_axis.json" \
   "Table I, kinematics only on square and mesh (cost points axis), the full protocol (3 seeds x 100 trials), one H200 (session 18; 2 worker processes, 94 s)=$r/table1_square_mesh_kinematic_h200_session18_full_protocol_axis.json" \
