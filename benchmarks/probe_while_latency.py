@@ -1,8 +1,9 @@
 """Per-iteration cost of XLA while loops on this device (a probe for XLA_FLAGS choices).
 
 A lax.scan of ``steps`` steps whose body runs a data-dependent while_loop of ``inner``
-trips (like MJX's Newton solver) around a small matmul, at batch 4. Prints the time
-per scan step and per while trip. Run it under different ``XLA_FLAGS`` to compare,
+trips (like MJX's Newton solver) around a small matmul, at batch 4. Prints one JSON line:
+the time per scan step for each trip count (the cost of a trip is the difference between
+rows). Run it under different ``XLA_FLAGS`` to compare,
 e.g. ``--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``.
 """
 import argparse

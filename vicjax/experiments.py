@@ -783,8 +783,13 @@ def _fmt_runaways(cell: dict) -> str:
                     for seed in hist) or "-"
 
 
-RUNAWAY_WORDS = ("runaways: the iterations whose samples cost over 10 times the seed's median so far "
-                 "(`vicjax.run.runaway_iterations`; '-': none)")
+def _runaway_words() -> str:
+    """What the tables' runaways column means (the factor from ``vicjax.run.RUNAWAY_FACTOR``)."""
+    from vicjax.run import RUNAWAY_FACTOR
+
+    return (f"runaways: the iterations whose samples cost over {RUNAWAY_FACTOR:g} times the seed's median so far "
+            "(`vicjax.run.runaway_iterations`; '-': none)")
+
 
 
 def _find(results: dict, table: str, task: str, method: str, policy: str | None = None, conditions: int = 1):
@@ -884,7 +889,7 @@ def _table1_lines(results: dict, st: dict) -> list[str]:
                 row.append(f"{_fmt_rate(e)}; seeds {seeds}%; paper {paper}")
         lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(row) + " |")
     lines += ["", "Iterations to first successful training sample / to convergence, per seed ('-': not reached "
-              f"within {st['iterations']}), {RUNAWAY_WORDS}, training wall time (incl. compile) and evaluation time:", "",
+              f"within {st['iterations']}), {_runaway_words()}, training wall time (incl. compile) and evaluation time:", "",
               "| method | task | first success | convergence | runaways | train s | eval s | cell s |",
               "|---|---|---|---|---|---|---|---|"]
     for m in TABLE1_METHODS:
@@ -911,7 +916,7 @@ def _table2_lines(results: dict, st: dict, offs: tuple) -> list[str]:
               "horizontal direction; " + ("the controller is TOLD (IK re-solved for the moved plate: start, position-loop "
               "target and cost target move with it)" if st.get("table2_tell_controller") else "the controller is not told")
               + "; 0 cm = the trained position; the iLQG row is the local controller the network was trained with; "
-              + RUNAWAY_WORDS + ")", "",
+              + _runaway_words() + ")", "",
               "| policy | " + " | ".join(f"{o * 100:g} cm" for o in offs) + " | first success | convergence | runaways | cell s |",
               "|---|" + "---|" * (len(offs) + 4)]
     for p in TABLE2_POLICIES:
@@ -933,7 +938,7 @@ def _beyond_lines(results: dict, st: dict, offs: tuple) -> list[str]:
     lines = []
     boffs = tuple(dict.fromkeys(tuple(offs) + tuple(st["beyond_offsets"])))
     lines += ["", f"**Beyond the paper**: task `{st['table2_task']}`, trained on {st['beyond_conditions']} base "
-              f"positions at once (nominal + a 2 cm circle; {RUNAWAY_WORDS})", "",
+              f"positions at once (nominal + a 2 cm circle; {_runaway_words()})", "",
               "| policy | " + " | ".join(f"{o * 100:g} cm" for o in boffs) + " | runaways | cell s |",
               "|---|" + "---|" * (len(boffs) + 2)]
     for p in ("lg", "nn"):

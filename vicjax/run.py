@@ -633,6 +633,18 @@ RUNAWAY_FACTOR: float = 10.0
 the seed's median over its earlier iterations is flagged."""
 
 
+def _earlier_median(c: np.ndarray, t: int, min_history: int) -> float | None:
+    """Median of the finite ``c[:t]``, or ``None`` with fewer than ``min_history`` of them."""
+    prev = c[:t][np.isfinite(c[:t])]
+    return float(np.median(prev)) if prev.size >= min_history else None
+
+
+def _is_runaway(c: np.ndarray, t: int, factor: float, min_history: int) -> float | None:
+    """The earlier median when ``c[t]`` is a runaway (:func:`runaway_iterations`), else ``None``."""
+    m = _earlier_median(c, t, min_history) if t >= min_history and np.isfinite(c[t]) else None
+    return m if m is not None and m > 0 and c[t] > factor * m else None
+
+
 def runaway_iterations(cost: Sequence[float], factor: float = RUNAWAY_FACTOR, min_history: int = 2) -> list[int]:
     """0-based iterations of one seed's ``[I]`` mean sample costs that cost more than
     ``factor`` times the median of the earlier ones (at least ``min_history`` of them).
@@ -644,14 +656,7 @@ def runaway_iterations(cost: Sequence[float], factor: float = RUNAWAY_FACTOR, mi
     train step's own error) and do not enter the medians.
     """
     c = np.asarray(cost, dtype=float).reshape(-1)
-    out = []
-    for t in range(min_history, c.size):
-        prev = c[:t][np.isfinite(c[:t])]
-        if prev.size >= min_history and np.isfinite(c[t]):
-            m = float(np.median(prev))
-            if m > 0 and c[t] > factor * m:
-                out.append(t)
-    return out
+    return [t for t in range(c.size) if _is_runaway(c, t, factor, min_history) is not None]
 
 
 def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_history: int = 2) -> list[dict]:
@@ -679,10 +684,10 @@ def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_h
     last = len(rows) - 1
     out = []
     for i in range(series.shape[1]):
-        if last in runaway_iterations(series[:, i], factor, min_history):
-            prev = series[:last, i]
+        m = _is_runaway(series[:, i], last, factor, min_history)
+        if m is not None:
             out.append({"iteration": int(rows[-1].get("iteration", last)), "seed": i, "cost": float(series[last, i]),
-                        "median": float(np.median(prev[np.isfinite(prev)]))})
+                        "median": m})
     return out
 
 
