@@ -95,6 +95,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--solver-iterations", type=int, default=None, metavar="N",
                    help="the physics' Newton solver cap for every cell (vicjax-train --solver-iterations; default: "
                         "the scenes' own, 6)")
+    p.add_argument("--reject-outliers", type=float, default=None, metavar="F",
+                   help="leave training samples costing over F times their iteration's median out of what it learns "
+                        "from, every learning cell (vicjax-train --reject-outliers; default: off)")
     p.add_argument("--select", choices=("last", "best"), default=None,
                    help="which controllers of each seed are evaluated: last (after the last iteration or convergence; "
                         "the paper's) or best (those rolled out at the iteration with the highest sample success, then "
@@ -130,7 +133,7 @@ def settings_from(args) -> "object":
     for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
                  "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight",
                  "action_ref", "cost_points", "search", "goal_relative", "select", "action_limit",
-                 "solver_iterations"):
+                 "solver_iterations", "reject_outliers"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v

@@ -197,6 +197,42 @@ def test_solver_iterations_option(tmp_path, capsys):
     assert not (tmp_path / "a").exists()
 
 
+def test_reject_outliers_option(tmp_path, capsys):
+    """``--reject-outliers F``: MDGPSConfig.outlier_factor, recorded in the run's resolved mdgps
+    settings and read back (a run saved before the option loads with it off); refused with a
+    message naming the option for a bad factor or with --method kinematic; the iteration line
+    says how many samples were left out."""
+    import copy
+
+    import tyro
+
+    from vicjax import jobs
+
+    args = tyro.cli(cli.TrainArgs, args=["--reject-outliers", "10"])
+    assert args.reject_outliers == 10.0 and tyro.cli(cli.TrainArgs, args=[]).reject_outliers is None
+    job = jobs.build_job(task="linear", reject_outliers=args.reject_outliers, iterations=1)
+    assert job.mdgps_config.outlier_factor == 10.0 and job.config["resolved"]["mdgps"]["outlier_factor"] == 10.0
+    back = jobs.job_from_config(job.config)
+    assert back.mdgps_config.outlier_factor == 10.0 and back.config == job.config
+    plain = jobs.build_job(task="linear", iterations=1)
+    assert plain.mdgps_config.outlier_factor == 0.0
+    older = copy.deepcopy(plain.config)  # saved before the option existed
+    del older["resolved"]["mdgps"]["outlier_factor"]
+    assert jobs.job_from_config(older).mdgps_config.outlier_factor == 0.0
+    for bad in (1.0, 0.5, -3, float("inf"), "ten"):
+        with pytest.raises(ValueError, match="--reject-outliers must be"):
+            jobs.build_job(task="linear", reject_outliers=bad)
+    with pytest.raises(ValueError, match="--method kinematic learns nothing"):
+        jobs.build_job(task="linear", method="kinematic", reject_outliers=10)
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(["--task", "linear", "--reject-outliers", "1", "--out", str(tmp_path / "a")])
+    assert e.value.code == 1 and "--reject-outliers must be 0 (off) or a finite multiple > 1" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    assert cli._rejected_words({"rejected": 0.0}) == "" and cli._rejected_words({}) == ""
+    assert cli._rejected_words({"rejected": 1.0}) == ", 1 runaway sample left out"
+    assert cli._rejected_words({"rejected": 1.5, "per_seed": {"rejected": [1.0, 2.0]}}) == ", 3 runaway samples left out"
+
+
 def test_action_limit_option(tmp_path, capsys):
     import copy
 

@@ -196,3 +196,27 @@ def test_axis_points_config_errors():
         CostConfig(points="four")
     with pytest.raises(ValueError, match="leave them None with points='axis'"):
         CostConfig(points="axis", point_weights=(1.0,) * 9)
+
+
+def test_expansion_with_weights_leaves_samples_out(x64):
+    """quadratic_expansion(weights=...): weight 0 drops a sample (a NaN one too) from the averages, exactly
+    the expansion of the others; a function of the per-sample costs picks the weights; all-ones weights
+    are the unweighted expansion to rounding; the per-sample costs are every sample's."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(4, T, dX)) * 0.3
+    u = rng.normal(size=(4, T, dU))
+    step_cost = make_step_cost(CFG, rng.normal(size=dX) * 0.1, IDX, T)
+    x_bad = x.copy()
+    x_bad[1, 2:] = np.nan
+    keep = jnp.array([1.0, 0.0, 1.0, 1.0])
+    qc, cc, ls = quadratic_expansion(step_cost, x_bad, u, keep)
+    qr, cr, _ = quadratic_expansion(step_cost, x[[0, 2, 3]], u[[0, 2, 3]])
+    np.testing.assert_allclose(np.asarray(qc.Cm), np.asarray(qr.Cm), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(qc.cv), np.asarray(qr.cv), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(cc), np.asarray(cr), rtol=1e-12, atol=1e-14)
+    assert ls.shape == (4, T) and np.isnan(np.asarray(ls)[1]).any()
+    by_cost = quadratic_expansion(step_cost, x_bad, u, lambda c: jnp.isfinite(jnp.sum(c, -1)).astype(c.dtype))
+    np.testing.assert_array_equal(np.asarray(by_cost[0].Cm), np.asarray(qc.Cm))
+    plain, ones = quadratic_expansion(step_cost, x, u), quadratic_expansion(step_cost, x, u, jnp.ones(4))
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(ones)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-15)

@@ -424,3 +424,72 @@ def test_vmap_over_conditions_matches_one_by_one():
         np.testing.assert_allclose(np.asarray(dyn.Fm[c]), np.asarray(d.Fm), rtol=1e-3, atol=1e-4)
         np.testing.assert_allclose(np.asarray(dyn.cov[c]), np.asarray(d.cov), rtol=1e-3, atol=1e-6)
         assert _is_pd(dyn.cov[c]) and _is_pd(dyn.x0_cov[c])
+
+
+# ------------------------------------------------------------------ sample weights (runaway rejection)
+
+
+def test_zero_weight_leaves_a_sample_out_and_integer_weights_repeat_it_float64(x64):
+    """fit_dynamics(weights=...): 0/1 weights are the NumPy reference's fit of the kept rollouts
+    alone (a left-out rollout may hold NaN), a weight of 2 is the rollout given twice, all-ones
+    weights are the unweighted fit to rounding."""
+    sys_ = LGSystem(4, 2, 8, seed=1)
+    prior, _ = _fitted_prior(sys_, 20)
+    # with the prior 5 rollouts (one left out); without it 12 (two left out: plain regression
+    # of 6 inputs needs more than 4 rollouts to be well-conditioned, as the test above)
+    for n, out, p, p_np in ((5, [2], prior, _np_prior(prior)), (12, [2, 7], None, None)):
+        x, u = sys_.rollouts(n)
+        x_bad, u_bad = x.copy(), u.copy()
+        x_bad[out[0], 3:] = np.nan
+        u_bad[out[-1], 5] = 1e30
+        keep = np.ones(n)
+        keep[out] = 0.0
+        dyn = fit_dynamics(x_bad, u_bad, p, weights=keep)
+        ref = _np_fit_dynamics(x[keep > 0], u[keep > 0], p_np)
+        for name, a, b in zip(dyn._fields, dyn, ref):
+            assert _rel(a, b) <= 1e-9, (name, _rel(a, b))
+    x, u = sys_.rollouts(5)
+    twice = fit_dynamics(x, u, prior, weights=np.array([2.0, 1, 1, 1, 1]))
+    ref2 = _np_fit_dynamics(np.concatenate([x[:1], x]), np.concatenate([u[:1], u]), _np_prior(prior))
+    for name, a, b in zip(twice._fields, twice, ref2):
+        assert _rel(a, b) <= 1e-9, (name, _rel(a, b))
+    ones = fit_dynamics(x, u, prior, weights=np.ones(5))
+    for name, a, b in zip(ones._fields, ones, fit_dynamics(x, u, prior)):
+        assert _rel(a, b) <= 1e-12, (name, _rel(a, b))
+
+
+def test_bad_weights_raise_clear_errors():
+    sys_ = LGSystem(3, 2, 6, seed=2)
+    x, u = sys_.rollouts(4)
+    with pytest.raises(ValueError, match="weights"):
+        fit_dynamics(x, u, weights=np.ones(3))
+    with pytest.raises(ValueError, match="at least 2 above 0"):
+        fit_dynamics(x, u, weights=np.array([1.0, 0, 0, 0]))
+    with pytest.raises(ValueError, match="non-negative"):
+        fit_dynamics(x, u, weights=np.array([1.0, 1, -1, 1]))
+    x_bad = x.copy()
+    x_bad[0, 1] = np.nan
+    with pytest.raises(ValueError, match="x"):  # a kept rollout must be finite
+        fit_dynamics(x_bad, u, weights=np.array([1.0, 1, 0, 1]))
+    fit_dynamics(x_bad, u, weights=np.array([0.0, 1, 1, 1]))  # a left-out one need not be
+
+
+def test_ring_buffer_writes_only_the_kept_rollouts():
+    from vicjax.dynamics import buffer_add_core
+
+    buf = buffer_init(5, 3, 2, 1)
+    x = np.arange(4, dtype=np.float32)[:, None, None] * np.ones((4, 3, 2), np.float32) + 1
+    x[1] = np.nan  # a runaway
+    keep = jnp.array([True, False, True, True])
+    b = jax.jit(buffer_add_core)(buf, jnp.asarray(x), jnp.zeros((4, 3, 1)), keep)
+    assert int(b.count) == 3 and int(b.index) == 3
+    assert np.asarray(b.x)[:3, 0, 0].tolist() == [1.0, 3.0, 4.0] and np.all(np.asarray(b.x)[3:] == 0)
+    b = jax.jit(buffer_add_core)(b, jnp.asarray(x + 10), jnp.zeros((4, 3, 1)), keep)  # wraps around
+    assert int(b.count) == 5 and int(b.index) == 1
+    assert np.asarray(b.x)[:, 0, 0].tolist() == [14.0, 3.0, 4.0, 11.0, 13.0]
+    assert np.all(np.isfinite(np.asarray(b.x)))
+    # all kept: the same buffer as without a mask
+    full = jnp.ones(4, bool)
+    for a, c in zip(buffer_add_core(buf, jnp.asarray(x), jnp.zeros((4, 3, 1)), full),
+                    buffer_add_core(buf, jnp.asarray(x), jnp.zeros((4, 3, 1)))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))

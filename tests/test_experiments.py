@@ -213,6 +213,16 @@ def test_cost_points_and_search_settings():
     for bad in (0, -3, 2.5, True, 101):
         with pytest.raises(ValueError, match="solver_iterations must be an integer from 1 to 100"):
             dataclasses.replace(E.FULL, solver_iterations=bad)
+    # runaway-sample rejection: recorded, read back, said in the settings line, validated
+    r10 = dataclasses.replace(st, reject_outliers=10.0)
+    assert E.settings_from_dict(E.settings_to_dict(r10)) == r10 and not E.same_settings(E.settings_to_dict(r10), st)
+    assert E.same_settings(old, E.FULL)
+    md = E.results_markdown({**E.merge_results(r10, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
+                                                                    "host_cpus": 2, "jax": "x"}})
+    assert "training samples costing over 10x their iteration's median left out" in md
+    for bad in (1.0, -2, "x", float("inf")):
+        with pytest.raises(ValueError, match="reject_outliers must be"):
+            dataclasses.replace(E.FULL, reject_outliers=bad)
 
 
 def _fake_results(settings, groups, tag):

@@ -29,6 +29,7 @@ from vicjax.mdgps import (
     make_train,
     select_reference,
     network_policy_fn,
+    outlier_mask,
     replay_add,
     s_step,
     s_step_data,
@@ -414,6 +415,9 @@ def test_config_validation():
         MDGPSConfig(init_action_std=(1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="ref_fallback_ratio"):
         MDGPSConfig(ref_fallback_ratio=1.0)
+    for bad in (1.0, 0.5, -2.0):
+        with pytest.raises(ValueError, match="outlier_factor"):
+            MDGPSConfig(outlier_factor=bad)
 
 
 # ------------------------------------------------------------------ the train step
@@ -590,3 +594,64 @@ def test_traj_opt_variant_with_two_conditions_reaches_lqr_optimum():
         opt = expected_cost(K_opt, k_opt)
         lg_cost = expected_cost(np.asarray(state.local.K[c], np.float64), np.asarray(state.local.k[c], np.float64))
         assert lg_cost <= 1.03 * opt, (c, lg_cost, opt)
+
+
+# ------------------------------------------------------------------ runaway samples left out
+
+
+def test_outlier_mask():
+    m = lambda c, f=10.0: np.asarray(outlier_mask(jnp.asarray(c, jnp.float32), f)).tolist()  # noqa: E731
+    assert m([0.3, 0.35, 0.4, 1100.0]) == [True, True, True, False]  # a runaway: 3000x the median
+    assert m([0.3, 0.35, 0.4, 1.5]) == [True, True, True, True]  # an ordinary failure: 4x
+    assert m([0.3, np.nan, 0.4, np.inf]) == [True, False, True, False]  # non-finite: out
+    assert m([0.3, 0.35, 900.0, 1100.0]) == [True, True, True, True]  # half ran away: the median is no reference
+    assert m([0.3, np.nan, np.nan, np.inf]) == [True, True, True, True]  # < 2 left: keep all (the fit needs 2)
+    assert m([1.0, 1.2, 2.0, 3.0], 1.5) == [True, True, True, False]
+
+
+def _run_steps(cfg, n, conds=None):
+    init, step = make_train(cfg, ENV, conditions=conds)
+    state = init(jax.random.key(0))
+    rows = []
+    for i in range(n):
+        state, m = step(state, jax.random.key(100 + i))
+        rows.append(jax.device_get(m))
+    return state, rows
+
+
+def test_outlier_rejection_that_rejects_nothing_changes_nothing():
+    """traj_opt and MDGPS with the S-step replay (the MJX jobs' setting): with a factor no sample
+    exceeds, one train step from the same state gives the local controllers of outlier_factor = 0
+    to float32 rounding (unit-weighted means instead of plain ones; over several iterations
+    rounding differences grow, as between any two compilations)."""
+    for extra in (dict(algorithm="traj_opt"), dict(sgd_steps=200, sstep_replay=3)):
+        base = MDGPSConfig(**{**BASE, **extra})
+        s_mid, _ = _run_steps(base, 2)
+        outs = []
+        for cfg in (base, dataclasses.replace(base, outlier_factor=1e6)):
+            _, step = make_train(cfg, ENV)
+            outs.append(step(s_mid, jax.random.key(7)))
+        (s0, m0), (s1, m1) = outs
+        assert float(m1["rejected"]) == 0.0 and float(m0["rejected"]) == 0.0
+        assert float(m1["cost_mean"]) == float(m0["cost_mean"])  # the same rollouts
+        for a, b in ((s1.local.K, s0.local.K), (s1.local.k, s0.local.k), (s1.local.cov, s0.local.cov)):
+            a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+            assert np.linalg.norm(a - b) <= 2e-3 * np.linalg.norm(b), (extra, np.linalg.norm(a - b) / np.linalg.norm(b))
+        np.testing.assert_array_equal(np.asarray(s1.buffer.x), np.asarray(s0.buffer.x))
+
+
+def test_outlier_rejection_in_the_train_step():
+    """A factor just above 1 leaves out every sample costing > 1.01x its iteration's median: the
+    train step still learns (finite, cost down, the network fitted on the kept rows), the buffer
+    holds only kept rollouts, and the metric counts what was left out."""
+    cfg = MDGPSConfig(**{**BASE, "sgd_steps": 300, "sstep_replay": 2, "outlier_factor": 1.01})
+    state, rows = _run_steps(cfg, 5)
+    rejected = [int(r["rejected"]) for r in rows]
+    assert all(0 <= n <= 2 for n in rejected) and sum(rejected) >= 4, rejected
+    assert int(state.buffer.count[0]) == min(5 * 4 - sum(rejected), cfg.buffer_size)
+    for r in rows:
+        assert bool(r["cstep_ok"]) and np.isfinite(r["policy_loss"]) and np.isfinite(r["cost_mean"])
+        costs = np.asarray(r["cost_samples"])
+        assert int(np.sum(costs > 1.01 * np.median(costs))) == int(r["rejected"])
+    assert rows[-1]["cost_mean"] < 0.5 * rows[0]["cost_mean"], [float(r["cost_mean"]) for r in rows]
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(state.policy))

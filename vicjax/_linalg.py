@@ -130,3 +130,12 @@ def full_precision(fn):
             return fn(*args, **kwargs)
 
     return wrapped
+
+
+def sample_mean(a: jax.Array, weights: jax.Array | None = None) -> jax.Array:
+    """Mean of ``a [N, ...]`` over its first axis, optionally with sample ``weights [N]``
+    (``sum_n w_n a_n / sum_n w_n``; rows of weight 0 are left out whatever they hold, NaN too)."""
+    if weights is None:
+        return jnp.mean(a, 0)
+    w = weights.astype(a.dtype).reshape((-1,) + (1,) * (a.ndim - 1))
+    return jnp.sum(w * jnp.where(w > 0, a, 0.0), 0) / jnp.sum(w)

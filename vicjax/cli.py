@@ -99,6 +99,13 @@ class TrainArgs:
     evaluations): 8 keeps a first contact of many coincident box-box points (the gear's bore on its shaft) from
     kicking the part off, which a float32 step stopped at 6 can do, rarely (benchmarks/README.md, session 18).
     MJX tasks only. Default: the scene's own, 6."""
+    reject_outliers: Optional[float] = None
+    """Leave runaway samples out of what each training iteration learns from: a sample costing more than this
+    multiple of the median of its iteration's samples (or not finite) is kept out of the cost expansion, the
+    dynamics fit, the transition buffer of its prior, the policy linearisation and the S-step; it still counts in
+    the reported cost and success, and each iteration's line says how many were left out (e.g. --reject-outliers
+    10; vicjax.mdgps.MDGPSConfig.outlier_factor; benchmarks/README.md, session 20). Default: off (the reference
+    learns from every sample)."""
     goal_relative: bool = False
     """The learned controllers act on the state relative to their condition's goal (joint angles minus the
     goal's, tool points minus their targets, as the paper's GPS framework measures the points): the network
@@ -217,7 +224,7 @@ def train_main(argv: list[str] | None = None) -> None:
             rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
             action_weight=args.action_weight, action_ref=args.action_ref, cost_points=args.cost_points,
             search=args.search, goal_relative=args.goal_relative, action_limit=args.action_limit,
-            solver_iterations=args.solver_iterations,
+            solver_iterations=args.solver_iterations, reject_outliers=args.reject_outliers,
         )
         from vicjax import sharding
 
@@ -271,7 +278,8 @@ def _train_with_progress(run, job, args: TrainArgs, mesh=None):
         def report(row):
             print(
                 f"iteration {row['iteration']}: cost {_fmt(row.get('cost_mean'), '.4g')}, success "
-                f"{_fmt(row.get('success_rate'), '.2f')}, kl {_fmt(row.get('kl'), '.3g')}, {row['wall_s']:.1f} s",
+                f"{_fmt(row.get('success_rate'), '.2f')}, kl {_fmt(row.get('kl'), '.3g')}, {row['wall_s']:.1f} s"
+                + _rejected_words(row),
                 flush=True,
             )
             for line in runaway_lines(row):
@@ -304,13 +312,26 @@ def _train_with_progress(run, job, args: TrainArgs, mesh=None):
     return result
 
 
+def _rejected_words(row: dict) -> str:
+    """``", 1 runaway sample left out"`` for an iteration whose ``rejected`` metric (summed over
+    seeds) is positive (``--reject-outliers``), else ``""``."""
+    import numpy as np
+
+    ps = row.get("per_seed") or {}
+    n = np.sum(np.asarray(ps["rejected"])) if "rejected" in ps else row.get("rejected")
+    if n is None or not np.isfinite(float(n)) or int(round(float(n))) <= 0:
+        return ""
+    n = int(round(float(n)))
+    return f", {n} runaway sample{'s' if n != 1 else ''} left out"
+
+
 def _runaway_words(flag: dict, first_seed: int) -> str:
     """The warning line of one ``vicjax.run.runaway_seeds`` entry."""
     return (f"warning: iteration {flag['iteration']}: seed {first_seed + flag['seed']}'s samples cost "
             f"{flag['cost']:.4g}, {flag['cost'] / flag['median']:.0f}x its median {flag['median']:.3g} so far: a "
             "runaway iteration (the next one usually recovers; a run that ends on one keeps its controllers). "
-            "Causes and containments: --solver-iterations 8 (a contact kick), --action-limit (benchmarks/README.md, "
-            "sessions 10 and 18)")
+            "Causes and containments: --reject-outliers 10 (keeps it out of what the next controllers learn from), "
+            "--solver-iterations 8 (a contact kick), --action-limit (benchmarks/README.md, sessions 10, 18 and 20)")
 
 
 def _first_seed(tree, seeds: int):

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vicjax._checks import check_shape
+from vicjax._linalg import sample_mean
 from vicjax.types import QuadraticCost
 
 Ramp = Literal["constant", "linear", "quadratic", "final_only"]
@@ -241,7 +242,7 @@ def trajectory_costs(step_cost, x, u):
     return f(x, u, ts)
 
 
-def quadratic_expansion(step_cost, x, u) -> tuple[QuadraticCost, jax.Array, jax.Array]:
+def quadratic_expansion(step_cost, x, u, weights=None) -> tuple[QuadraticCost, jax.Array, jax.Array]:
     """Second-order expansion of the cost along samples, averaged over samples.
 
     About each sample ``y_s = [x_{s,t}; u_{s,t}]`` the exact expansion is
@@ -254,10 +255,13 @@ def quadratic_expansion(step_cost, x, u) -> tuple[QuadraticCost, jax.Array, jax.
       step_cost: ``l(x [dX], u [dU], t) -> scalar`` (e.g. from ``make_step_cost``).
       x: ``[N, T, dX]`` sampled states.
       u: ``[N, T, dU]`` sampled actions.
+      weights: optional ``[N]`` sample weights of the average, or a function
+        ``costs [N, T] -> weights [N]`` (the MDGPS train step's outlier rule); a sample of
+        weight 0 is left out whatever it holds (``vicjax._linalg.sample_mean``).
 
     Returns:
       ``(QuadraticCost(Cm [T, dX+dU, dX+dU], cv [T, dX+dU]), cc [T], costs [N, T])`` with
-      ``costs`` the actual per-sample step costs.
+      ``costs`` the actual per-sample step costs (of every sample).
     """
     dims = check_shape("x", x, ("N", "T", "dX"))
     check_shape("u", u, ("N", "T", "dU"), dims)
@@ -277,7 +281,9 @@ def quadratic_expansion(step_cost, x, u) -> tuple[QuadraticCost, jax.Array, jax.
     Hy = jnp.einsum("ntij,ntj->nti", Hs, y)
     cv = gs - Hy
     cc = ls - jnp.sum(gs * y, -1) + 0.5 * jnp.sum(y * Hy, -1)
-    return QuadraticCost(Cm=jnp.mean(Hs, 0), cv=jnp.mean(cv, 0)), jnp.mean(cc, 0), ls
+    w = weights(ls) if callable(weights) else weights
+    mean = lambda a: sample_mean(a, w)  # noqa: E731
+    return QuadraticCost(Cm=mean(Hs), cv=mean(cv)), mean(cc), ls
 
 
 __all__ = [

@@ -86,7 +86,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vicjax._checks import check_finite, check_shape
-from vicjax._linalg import full_precision, robust_cholesky, symmetrise
+from vicjax._linalg import full_precision, robust_cholesky, sample_mean, symmetrise
 from vicjax.gmm import GMM, _log_joint, gmm_unfitted, gmm_refit_core
 from vicjax.types import LinearGaussianDynamics
 
@@ -128,12 +128,18 @@ class ConditionalGaussian(NamedTuple):
     chol: jax.Array
 
 
-def _joint_stats(y: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Sample mean ``[T, D]`` and biased covariance ``[T, D, D]`` of ``y [N, T, D]``."""
-    n = y.shape[0]
-    mean = jnp.mean(y, axis=0)
-    diff = y - mean
-    emp = jnp.einsum("ntd,nte->tde", diff, diff) / n
+def _joint_stats(y: jax.Array, weights: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """Sample mean ``[T, D]`` and biased covariance ``[T, D, D]`` of ``y [N, T, D]``
+    (``weights [N]``: per-sample weights, 0 leaves a sample out; ``sample_mean``)."""
+    if weights is None:
+        n = y.shape[0]
+        mean = jnp.mean(y, axis=0)
+        diff = y - mean
+        emp = jnp.einsum("ntd,nte->tde", diff, diff) / n
+        return mean, symmetrise(emp)
+    mean = sample_mean(y, weights)
+    diff = jnp.where(weights[:, None, None] > 0, y - mean, 0.0)
+    emp = sample_mean(diff[..., :, None] * diff[..., None, :], weights)
     return mean, symmetrise(emp)
 
 
@@ -143,12 +149,19 @@ def conditional_gaussian_core(
     outputs: jax.Array,
     prior: NIWPrior | None = None,
     ridge: float | jax.Array = 1e-6,
+    weights: jax.Array | None = None,
 ) -> ConditionalGaussian:
-    """``conditional_gaussian_fit`` without boundary checks (for use inside ``jit``)."""
+    """``conditional_gaussian_fit`` without boundary checks (for use inside ``jit``).
+
+    ``weights``: optional ``[N]`` non-negative sample weights (``N`` in the formulas becomes
+    their sum; a sample of weight 0 is left out, whatever it holds, so 0/1 weights give the
+    fit of the kept samples alone)."""
     n, t, d_in = inputs.shape
     d_out = outputs.shape[-1]
     y = jnp.concatenate([inputs, outputs], axis=-1)
-    mean, emp = _joint_stats(y)
+    mean, emp = _joint_stats(y, weights)
+    if weights is not None:
+        n = jnp.sum(weights.astype(y.dtype))
     if prior is None:
         sigma = emp
     else:
@@ -288,18 +301,28 @@ def buffer_init(capacity: int, T: int, dX: int, dU: int, dtype=None) -> Transiti
     )
 
 
-def buffer_add_core(buffer: TransitionBuffer, x: jax.Array, u: jax.Array) -> TransitionBuffer:
-    """``buffer_add`` without boundary checks (for use inside ``jit``)."""
+def buffer_add_core(buffer: TransitionBuffer, x: jax.Array, u: jax.Array, keep: jax.Array | None = None) -> TransitionBuffer:
+    """``buffer_add`` without boundary checks (for use inside ``jit``).
+
+    ``keep``: optional ``[N]`` bool: only those rollouts are written (in order, as if the
+    others were absent: the ring advances by their number)."""
     m = buffer.x.shape[0]
     if x.shape[0] > m:  # static: only the newest M fit
         x, u = x[-m:], u[-m:]
+        keep = None if keep is None else keep[-m:]
     n = x.shape[0]
-    rows = (buffer.index + jnp.arange(n)) % m
+    if keep is None:
+        rows = (buffer.index + jnp.arange(n)) % m
+        added = n
+    else:
+        k = keep.astype(jnp.int32)
+        added = jnp.sum(k)
+        rows = jnp.where(keep, (buffer.index + jnp.cumsum(k) - 1) % m, m)  # row m: dropped
     return TransitionBuffer(
-        buffer.x.at[rows].set(x.astype(buffer.x.dtype)),
-        buffer.u.at[rows].set(u.astype(buffer.u.dtype)),
-        jnp.minimum(buffer.count + n, m).astype(jnp.int32),
-        ((buffer.index + n) % m).astype(jnp.int32),
+        buffer.x.at[rows].set(x.astype(buffer.x.dtype), mode="drop"),
+        buffer.u.at[rows].set(u.astype(buffer.u.dtype), mode="drop"),
+        jnp.minimum(buffer.count + added, m).astype(jnp.int32),
+        ((buffer.index + added) % m).astype(jnp.int32),
     )
 
 
@@ -500,7 +523,8 @@ def update_prior(
 
 
 @full_precision
-def niw_prior_from_gmm(gmm: GMM, points: jax.Array, strength: float | jax.Array = 1.0) -> NIWPrior:
+def niw_prior_from_gmm(gmm: GMM, points: jax.Array, strength: float | jax.Array = 1.0,
+                       weights: jax.Array | None = None) -> NIWPrior:
     """The reference's per-step NIW prior from a GMM, evaluated at each step's samples.
 
     For each ``t``: cluster weights are the mean responsibilities of ``points[:, t]``;
@@ -514,15 +538,24 @@ def niw_prior_from_gmm(gmm: GMM, points: jax.Array, strength: float | jax.Array 
       gmm: mixture over ``D``-dimensional points.
       points: ``[N, T, D]`` query points (each step's samples).
       strength: prior strength (scalar).
+      weights: optional ``[N]`` sample weights of the mean responsibilities (0 leaves a
+        sample out, whatever it holds; ``None``: all 1).
 
     Returns:
       ``NIWPrior`` with ``mu0 [T, D]``, ``Phi [T, D, D]``, ``m [T]``, ``n0 [T]``.
     """
     n, t, d = points.shape
+    if weights is not None:
+        points = jnp.where(weights[:, None, None] > 0, points, 0.0)
     # All N*T query points in one batched E-step, then per-step mean responsibilities.
     lj = _log_joint(gmm, points.reshape(n * t, d)).reshape(n, t, -1)  # [N, T, K]
     log_r = lj - jax.nn.logsumexp(lj, axis=-1, keepdims=True)
-    c = jnp.exp(jax.nn.logsumexp(log_r, axis=0) - jnp.log(n))  # [T, K]
+    if weights is None:
+        c = jnp.exp(jax.nn.logsumexp(log_r, axis=0) - jnp.log(n))  # [T, K]
+    else:
+        w = weights.astype(points.dtype)
+        log_w = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)[:, None, None]
+        c = jnp.exp(jax.nn.logsumexp(log_r + log_w, axis=0) - jnp.log(jnp.sum(w)))
     c = jnp.where(gmm.active[None, :], c, 0.0)
     mu0 = c @ gmm.means  # [T, D]
     # Phi_t = sum_k c_tk (Sigma_k + (mu_k - mu0_t)(mu_k - mu0_t)^T)
@@ -545,17 +578,18 @@ def niw_prior_from_gmm(gmm: GMM, points: jax.Array, strength: float | jax.Array 
 
 
 @full_precision
-def dynamics_niw_prior(prior: DynamicsPrior, x: jax.Array, u: jax.Array) -> NIWPrior:
+def dynamics_niw_prior(prior: DynamicsPrior, x: jax.Array, u: jax.Array, weights: jax.Array | None = None) -> NIWPrior:
     """Per-step NIW prior for the dynamics fit of ``x [N, T, dX]``, ``u [N, T, dU]``.
 
     ``niw_prior_from_gmm`` at ``[x_t, u_t, x_{t+1}]`` for ``t = 0 .. T-2``, with
-    ``m = n0 = Phi = 0`` if the prior is not fitted yet. No boundary checks.
+    ``m = n0 = Phi = 0`` if the prior is not fitted yet (``weights [N]``: as there).
+    No boundary checks.
 
     Returns:
       ``NIWPrior`` over ``D = 2 dX + dU`` with ``T - 1`` steps.
     """
     pts = jnp.concatenate([x[:, :-1], u[:, :-1], x[:, 1:]], axis=-1)
-    niw = niw_prior_from_gmm(prior.gmm, pts, prior.strength)
+    niw = niw_prior_from_gmm(prior.gmm, pts, prior.strength, weights)
     on = prior.fitted.astype(pts.dtype)
     return NIWPrior(niw.mu0, niw.Phi * on, niw.m * on, niw.n0 * on)
 
@@ -568,17 +602,27 @@ def fit_dynamics_core(
     *,
     ridge: float = 1e-6,
     initial_state_var: float = 1e-6,
+    weights: jax.Array | None = None,
 ) -> LinearGaussianDynamics:
     """``fit_dynamics`` without boundary checks (for use inside ``jit``)."""
     n, t, dx = x.shape
+    if weights is not None:  # a left-out sample may hold anything (a runaway's NaN too)
+        keep = weights[:, None, None] > 0
+        x, u = jnp.where(keep, x, 0.0), jnp.where(keep, u, 0.0)
     inputs = jnp.concatenate([x[:, :-1], u[:, :-1]], axis=-1)
     outputs = x[:, 1:]
-    niw = None if prior is None else dynamics_niw_prior(prior, x, u)
-    fit = conditional_gaussian_core(inputs, outputs, niw, ridge)
+    niw = None if prior is None else dynamics_niw_prior(prior, x, u, weights)
+    fit = conditional_gaussian_core(inputs, outputs, niw, ridge, weights)
     pad = lambda a: jnp.concatenate([a, a[-1:]], axis=0)  # noqa: E731  (step T-1 repeats T-2)
     x0 = x[:, 0]
-    x0_mean = jnp.mean(x0, axis=0)
-    v = jnp.diag(jnp.maximum(jnp.var(x0, axis=0), initial_state_var))
+    if weights is None:
+        x0_mean = jnp.mean(x0, axis=0)
+        v = jnp.diag(jnp.maximum(jnp.var(x0, axis=0), initial_state_var))
+    else:
+        x0_mean = sample_mean(x0, weights)
+        dev = jnp.where(weights[:, None] > 0, x0 - x0_mean, 0.0)
+        v = jnp.diag(jnp.maximum(sample_mean(dev * dev, weights), initial_state_var))
+        n = jnp.sum(weights.astype(x.dtype))
     if prior is None:
         x0_cov = v
     else:
@@ -603,6 +647,7 @@ def fit_dynamics(
     *,
     ridge: float = 1e-6,
     initial_state_var: float = 1e-6,
+    weights: jax.Array | None = None,
 ) -> LinearGaussianDynamics:
     """Fit time-varying linear-Gaussian dynamics to ``N`` rollouts (the reference's ``fit``).
 
@@ -613,6 +658,12 @@ def fit_dynamics(
         ``None`` is ridge-regularised regression.
       ridge: added to the ``[x, u]`` block of each step's joint covariance (1e-6).
       initial_state_var: floor on the initial-state variance (the reference's 1e-6).
+      weights: optional ``[N]`` non-negative sample weights, at least two of them > 0:
+        ``N`` in the formulas becomes their sum and the means and scatter matrices (and
+        the prior's responsibilities) are weighted, so 0/1 weights give the fit of the
+        kept rollouts alone; a rollout of weight 0 may hold non-finite values (the
+        MDGPS train step leaves its runaway samples out this way,
+        ``MDGPSConfig.outlier_factor``).
 
     Returns:
       ``LinearGaussianDynamics`` with ``Fm [T, dX, dX+dU]``, ``fv [T, dX]``,
@@ -630,7 +681,18 @@ def fit_dynamics(
       >>> fit_dynamics(x, u).Fm.shape
       (5, 3, 5)
     """
-    dims = _check_samples(x=x, u=u)
+    if weights is not None:
+        d = check_shape("x", x, ["N", "T", "dX"])
+        check_shape("u", u, ["N", "T", "dU"], d)
+        w = np.asarray(weights, float)
+        check_shape("weights", w, [d["N"]])
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0) and np.sum(w > 0) >= 2):
+            raise ValueError(f"weights: need finite, non-negative sample weights with at least 2 above 0, got {w.tolist()}")
+        keep = w > 0
+        _check_samples(x=np.asarray(x)[keep], u=np.asarray(u)[keep])  # left-out rollouts may hold anything
+        dims = {"T": np.shape(x)[1]}
+    else:
+        dims = _check_samples(x=x, u=u)
     if dims["T"] < 2:
         raise ValueError(f"x, u: need at least T=2 steps to fit a transition, got T={dims['T']}")
     dx, du = np.shape(x)[-1], np.shape(u)[-1]
@@ -640,7 +702,8 @@ def fit_dynamics(
         check_shape("prior.gmm.means (D = 2 dX + dU)", prior.gmm.means, [None, 2 * dx + du])
         check_shape("prior.x0_mean", prior.x0_mean, [dx])
         check_shape("prior.x0_var", prior.x0_var, [dx])
-    return _fit_dynamics_jit(jnp.asarray(x), jnp.asarray(u), prior, ridge=ridge, initial_state_var=initial_state_var)
+    return _fit_dynamics_jit(jnp.asarray(x), jnp.asarray(u), prior, ridge=ridge, initial_state_var=initial_state_var,
+                             weights=None if weights is None else jnp.asarray(weights, jnp.asarray(x).dtype))
 
 
 __all__ = [

@@ -132,6 +132,10 @@ class Settings:
       solver_iterations: ``None`` (the scenes' own Newton cap, 6) or the physics' Newton
         iterations per step for every cell, baselines included (``vicjax-train
         --solver-iterations``, ``vicjax.sim.TaskSpec.solver_iterations``).
+      reject_outliers: ``None`` (off, the reference) or the factor of
+        ``vicjax.mdgps.MDGPSConfig.outlier_factor`` for every learning cell (``vicjax-train
+        --reject-outliers``): a training sample costing more than this multiple of its
+        iteration's median is left out of what that iteration learns from.
       select: which of a seed's controllers is evaluated: ``"last"`` (default, the paper's:
         the controllers after the last iteration, or after convergence) or ``"best"``: the
         ones that were rolled out at the iteration with the highest sample success, the
@@ -167,6 +171,7 @@ class Settings:
     select: str = "last"
     action_limit: tuple[float, ...] | None = None
     solver_iterations: int | None = None
+    reject_outliers: float | None = None
 
     def __post_init__(self):
         from vicjax import jobs
@@ -202,6 +207,7 @@ class Settings:
             object.__setattr__(self, "action_limit", tuple(float(v) for v in self.action_limit))
             jobs.wrench_limit(self.action_limit, "action_limit")
         jobs.check_solver_iterations(self.solver_iterations, "solver_iterations")
+        jobs.check_reject_outliers(self.reject_outliers, "reject_outliers")
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -581,7 +587,8 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
                          cost_points=settings.cost_points, search=cell_search(settings, method),
                          goal_relative=settings.goal_relative and method != "kinematic",
                          action_limit=cell_action_limit(settings, method),
-                         solver_iterations=settings.solver_iterations)
+                         solver_iterations=settings.solver_iterations,
+                         reject_outliers=settings.reject_outliers if method != "kinematic" else None)
     say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
@@ -846,6 +853,8 @@ def results_markdown(results: dict, title: str | None = None) -> str:
                  if st.get("action_limit") is not None else "")
               + (f"; physics Newton solver capped at {st['solver_iterations']} iterations per step (the scenes' "
                  "own: 6)" if st.get("solver_iterations") is not None else "")
+              + (f"; training samples costing over {st['reject_outliers']:g}x their iteration's median left out of "
+                 "what it learns from (reject outliers)" if st.get("reject_outliers") else "")
               + ("; each seed evaluated with the controllers of its best training iteration (select best: highest "
                  "sample success, then lowest sample cost)" if st.get("select", "last") == "best" else "")
               + ". Rates are pooled over "

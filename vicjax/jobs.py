@@ -91,7 +91,8 @@ def _action_labels(env, method: str, task: str) -> list[str]:
 
 
 ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "mdgps.cost.points": "plane", "env.action_limit": None,
-                  "env.search": None, "mdgps.policy.goal_relative": False, "env.task_spec.solver_iterations": 0}
+                  "env.search": None, "mdgps.policy.goal_relative": False, "env.task_spec.solver_iterations": 0,
+                  "mdgps.outlier_factor": 0.0}
 """Resolved settings (flattened keys below ``config["resolved"]``) added after runs were
 saved without them, with the value those runs were trained with: ``job_from_config`` and
 ``--resume`` treat an absent one as that value (``vicjax.run.config_diff``)."""
@@ -139,6 +140,19 @@ def check_search(search, name: str = "--search") -> None:
     """Raise ``ValueError`` (naming ``name``) unless ``search`` is ``None`` or one of
     ``vicjax.sim.env.SEARCHES`` (``MJXEnv.search``)."""
     _check_choice(search, SEARCHES, name, " (or left out)")
+
+
+def check_reject_outliers(factor, name: str = "--reject-outliers") -> None:
+    """Raise ``ValueError`` (naming ``name``) unless ``factor`` is ``None``, ``0`` (off) or a
+    number > 1 (``vicjax.mdgps.MDGPSConfig.outlier_factor``)."""
+    if factor is None:
+        return
+    try:
+        f = float(factor)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {factor!r}") from None
+    if not (f == 0 or (f > 1 and math.isfinite(f))):
+        raise ValueError(f"{name} must be 0 (off) or a finite multiple > 1 of the median sample cost (e.g. 10), got {factor}")
 
 
 def _positive_bounds(action_limit, name: str) -> tuple:
@@ -206,7 +220,8 @@ def resolve_action_limit(action_limit, task: str, method: str, name: str = "--ac
 
 
 def _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight=None, action_ref=None,
-              cost_points=None, search=None, goal_relative=False, action_limit=None, solver_iterations=None):
+              cost_points=None, search=None, goal_relative=False, action_limit=None, solver_iterations=None,
+              reject_outliers=None):
     if not isinstance(goal_relative, bool):
         raise ValueError(f"--goal-relative must be True or False, got {goal_relative!r}")
     if goal_relative and method == "kinematic":
@@ -224,6 +239,10 @@ def _validate(task, method, policy, iterations, rollouts, seeds, conditions, act
         raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {policy!r}")
     resolve_action_limit(action_limit, task, method)
     check_solver_iterations(solver_iterations)
+    check_reject_outliers(reject_outliers)
+    if reject_outliers and (method == "kinematic"):
+        raise ValueError("--reject-outliers leaves runaway samples out of what a training iteration learns from; "
+                         "--method kinematic learns nothing")
     if solver_iterations is not None and task == "linear":
         raise ValueError("--solver-iterations sets the MuJoCo physics' Newton cap; the linear test system has no "
                          "physics: use it with an MJX task")
@@ -285,7 +304,8 @@ def _offset_condition(env, task: str, offset) -> Any:
 
 
 def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | None = None,
-                  action_ref: str | None = None, cost_points: str | None = None, goal_relative: bool = False):
+                  action_ref: str | None = None, cost_points: str | None = None, goal_relative: bool = False,
+                  reject_outliers: float | None = None):
     from vicjax.cost import CostConfig
     from vicjax.mdgps import MDGPSConfig
     from vicjax.policy import PolicyConfig
@@ -304,6 +324,8 @@ def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | 
         cost_kw["points"] = cost_points
     if cost_kw:
         kw["cost"] = dataclasses.replace(CostConfig(), **cost_kw)
+    if reject_outliers:
+        kw["outlier_factor"] = float(reject_outliers)
     return MDGPSConfig(
         algorithm="traj_opt" if policy == "lg" else "mdgps",
         num_samples=rollouts,
@@ -527,7 +549,7 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
               rollouts: int = 4, seed: int = 0, seeds: int = 1, conditions: int = 1,
               action_weight: float | None = None, action_ref: str | None = None, cost_points: str | None = None,
               search: str | None = None, goal_relative: bool = False, action_limit=None,
-              solver_iterations: int | None = None) -> Job:
+              solver_iterations: int | None = None, reject_outliers: float | None = None) -> Job:
     """The job for these command-line choices (see ``vicjax-train --help``).
 
     ``action_weight``: the cost's action penalty ``w_u`` (``vicjax.cost.CostConfig``;
@@ -554,13 +576,16 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
     (the scene's own cap, 6) or the physics' Newton iterations per step for every rollout
     (``vicjax.sim.TaskSpec.solver_iterations``: 8 keeps a first contact of many box-box points
     from kicking the part off), MJX tasks only, recorded in
-    ``config["resolved"]["env"]["task_spec"]`` and read back from there.
+    ``config["resolved"]["env"]["task_spec"]`` and read back from there. ``reject_outliers``:
+    ``None`` / ``0`` (off) or the factor of ``vicjax.mdgps.MDGPSConfig.outlier_factor`` (a
+    sample costing more than this multiple of its iteration's median is left out of what the
+    iteration learns from), recorded in ``config["resolved"]["mdgps"]`` and read back from there.
 
     Raises:
       ValueError: an unknown or unsupported choice, naming the option.
     """
     _validate(task, method, policy, iterations, rollouts, seeds, conditions, action_weight, action_ref, cost_points,
-              search, goal_relative, action_limit, solver_iterations)
+              search, goal_relative, action_limit, solver_iterations, reject_outliers)
     env = _make_env(task, method, search, action_limit, solver_iterations)
     conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
     from vicjax.run import to_jsonable
@@ -579,7 +604,7 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
         return Job(to_jsonable(config), env, init, None, None, _action_labels(env, method, task))
     from vicjax.mdgps import make_train
 
-    mcfg = _mdgps_config(task, policy, rollouts, action_weight, action_ref, cost_points, goal_relative)
+    mcfg = _mdgps_config(task, policy, rollouts, action_weight, action_ref, cost_points, goal_relative, reject_outliers)
     init, step = make_train(mcfg, env, conds)
     config = {**choices, "resolved": {"env": _env_record(env), "mdgps": mcfg, "condition_offsets": _offsets(conditions)}}
     return Job(to_jsonable(config), env, init, step, mcfg, _action_labels(env, method, task))
@@ -615,6 +640,8 @@ def job_from_config(config: dict) -> Job:
             choices["action_limit"] = env_rec["action_limit"]
         if (env_rec.get("task_spec") or {}).get("solver_iterations"):
             choices["solver_iterations"] = env_rec["task_spec"]["solver_iterations"]
+        if (((config.get("resolved") or {}).get("mdgps") or {}).get("outlier_factor") or 0) > 0:
+            choices["reject_outliers"] = config["resolved"]["mdgps"]["outlier_factor"]
         pol = ((config.get("resolved") or {}).get("mdgps") or {}).get("policy") or {}
         if pol.get("goal_relative") is not None:
             choices["goal_relative"] = pol["goal_relative"]
@@ -630,4 +657,4 @@ def job_from_config(config: dict) -> Job:
 
 
 __all__ = ["ACTION_REFS", "COST_POINTS", "SEARCHES", "Job", "KinematicState", "METHODS", "MJX_TASKS", "POLICIES", "TASKS", "build_job",
-           "job_from_config", "check_solver_iterations", "resolve_action_limit", "wrench_limit"]
+           "job_from_config", "check_reject_outliers", "check_solver_iterations", "resolve_action_limit", "wrench_limit"]

@@ -88,7 +88,7 @@ from jax import lax
 from vicjax import dynamics as dyn_lib
 from vicjax import ilqg
 from vicjax._checks import check_shape, check_tree_finite
-from vicjax._linalg import full_precision
+from vicjax._linalg import full_precision, sample_mean
 from vicjax.cost import CostConfig, make_target_cost, quadratic_expansion
 from vicjax.dynamics import DynamicsPrior, NIWPrior, TransitionBuffer
 from vicjax.policy import PolicyConfig, PolicyParams, fit_standardisation, init_policy, kl_loss, make_net, make_policy_fn, policy_mean
@@ -150,6 +150,20 @@ class MDGPSConfig:
         ``peg``), that condition's C-step is taken against the previous local controller
         instead (a trajectory-optimisation step) and the step multiplier is left unchanged;
         ``metrics["ref_fallback"]`` counts it. ``inf`` disables the safeguard.
+      outlier_factor: runaway-sample rejection (not in the reference; ``0``, the default,
+        is off): a sample whose total cost is not finite or exceeds ``outlier_factor``
+        times the median of its condition's samples of the iteration (``outlier_mask``)
+        is left out of everything the iteration learns from: the cost expansion, the
+        dynamics fit and its prior's responsibilities, the transition buffer (so the GMM
+        prior never sees it), the policy linearisation and the S-step (its rows get a zero
+        precision, which also keeps it out of the S-step replay); it still counts in the
+        reported costs and success. ``metrics["rejected"]`` counts such samples. A runaway
+        is a sample whose controller loop went unstable or whose part a contact kicked off
+        (benchmarks/README.md, sessions 10, 18 and 20): its states are far from every other
+        sample, so one of four wrecks the fit of the next controllers. An iteration that
+        rejects nothing computes what ``0`` does up to rounding (weighted means with unit
+        weights), except that the S-step of a run without replay (``sstep_replay = 1``)
+        shuffles through its validity mask. Must be ``0`` or ``> 1``.
     """
 
     algorithm: Algorithm = "mdgps"
@@ -176,6 +190,7 @@ class MDGPSConfig:
     policy_prior: Literal["jacobian", "pooled", "none"] = "pooled"
     cstep_max_rounds: int = 12
     ref_fallback_ratio: float = 2.0
+    outlier_factor: float = 0.0
 
     def __post_init__(self):
         if self.algorithm not in ("mdgps", "traj_opt"):
@@ -196,6 +211,9 @@ class MDGPSConfig:
             raise ValueError(f"MDGPSConfig.init_action_std must be positive, got {self.init_action_std}")
         if not self.ref_fallback_ratio > 1:
             raise ValueError(f"MDGPSConfig.ref_fallback_ratio must be > 1 (inf disables it), got {self.ref_fallback_ratio}")
+        if not (self.outlier_factor == 0 or self.outlier_factor > 1):
+            raise ValueError(f"MDGPSConfig.outlier_factor must be 0 (off) or > 1 (a multiple of the median sample "
+                             f"cost), got {self.outlier_factor}")
         if self.policy_prior_strength < 0:
             raise ValueError(f"MDGPSConfig.policy_prior_strength must be >= 0, got {self.policy_prior_strength}")
 
@@ -398,13 +416,32 @@ def select_reference(ref: LinearGaussianPolicy, prev_local: LinearGaussianPolicy
     return chosen, jnp.where(fallback, prev_cost, ref_cost), fallback
 
 
-def policy_prior(jac, x, mu, strength, var_floor: float = 1e-6) -> NIWPrior:
+def outlier_mask(costs: jax.Array, factor: float | jax.Array) -> jax.Array:
+    """Which samples of one condition an iteration learns from (``MDGPSConfig.outlier_factor``).
+
+    Args:
+      costs: ``[N]`` total costs of the condition's samples (non-negative, as every vicjax
+        cost is).
+      factor: the multiple of the median cost beyond which a sample is a runaway (> 1).
+
+    Returns:
+      ``keep [N]`` bool: finite and ``<= factor * median`` (the median of the finite
+      costs). Where fewer than two samples would be kept (a fit needs two) all are kept.
+    """
+    finite = jnp.isfinite(costs)
+    med = jnp.nanmedian(jnp.where(finite, costs, jnp.nan))
+    keep = finite & (costs <= factor * med)
+    return jnp.where(jnp.sum(keep.astype(jnp.int32)) >= 2, keep, jnp.ones_like(keep))
+
+
+def policy_prior(jac, x, mu, strength, var_floor: float = 1e-6, weights=None) -> NIWPrior:
     """The Jacobian NIW prior of the policy linearisation (one condition).
 
     Args:
       jac: ``[N, T, dU, dX]`` network Jacobians ``d mu / d x`` at the samples.
       x: ``[N, T, dX]`` states; mu: ``[N, T, dU]`` network mean actions.
       strength: ``m = n0``.
+      weights: optional ``[N]`` sample weights of the means (``vicjax._linalg.sample_mean``).
 
     Returns:
       ``NIWPrior`` over ``[x; u]`` (``T`` steps): ``mu0 = [mean x_t; mean mu_t]``,
@@ -413,37 +450,50 @@ def policy_prior(jac, x, mu, strength, var_floor: float = 1e-6) -> NIWPrior:
     """
     N, T, dX = x.shape
     dU = mu.shape[-1]
-    Kj = jnp.mean(jac, 0)
-    sx = jnp.var(x.reshape(N * T, dX), 0) + var_floor
+    Kj = sample_mean(jac, weights)
+    if weights is None:
+        sx = jnp.var(x.reshape(N * T, dX), 0) + var_floor
+    else:
+        xm = jnp.mean(sample_mean(x, weights), 0)
+        dev = jnp.where(weights[:, None, None] > 0, x - xm, 0.0)
+        sx = jnp.mean(sample_mean(dev * dev, weights), 0) + var_floor
     Sx = jnp.diag(sx)
     KS = Kj * sx[None, None, :]  # [T, dU, dX] = Kj Sx
     top = jnp.concatenate([jnp.broadcast_to(Sx, (T, dX, dX)), jnp.swapaxes(KS, -1, -2)], -1)
     bot = jnp.concatenate([KS, jnp.einsum("tux,tvx->tuv", KS, Kj) + var_floor * jnp.eye(dU, dtype=x.dtype)], -1)
     Phi = strength * jnp.concatenate([top, bot], -2)
-    mu0 = jnp.concatenate([jnp.mean(x, 0), jnp.mean(mu, 0)], -1)
+    mu0 = jnp.concatenate([sample_mean(x, weights), sample_mean(mu, weights)], -1)
     s = jnp.full((T,), strength, x.dtype)
     return NIWPrior(mu0, Phi, s, s)
 
 
-def pooled_policy_prior(x, mu, strength, var_floor: float = 1e-6) -> NIWPrior:
+def pooled_policy_prior(x, mu, strength, var_floor: float = 1e-6, weights=None) -> NIWPrior:
     """A one-cluster version of the reference's GMM policy prior (one condition).
 
     The joint Gaussian of ``[x; mu]`` pooled over all samples and steps of the
     condition, as the same prior for every step: ``mu0`` its mean, ``Phi = strength * cov``
     (+ ``var_floor I``), ``m = n0 = strength``. It carries the network's total dependence
-    on the state (through the F/T reading too), averaged over time.
+    on the state (through the F/T reading too), averaged over time. ``weights``: optional
+    ``[N]`` sample weights (0 leaves a sample out).
     """
     N, T, dX = x.shape
     y = jnp.concatenate([x, mu], -1).reshape(N * T, -1)
-    mean = jnp.mean(y, 0)
-    d = y - mean
-    cov = d.T @ d / (N * T) + var_floor * jnp.eye(y.shape[-1], dtype=y.dtype)
+    if weights is None:
+        mean = jnp.mean(y, 0)
+        d = y - mean
+        cov = d.T @ d / (N * T)
+    else:
+        w = jnp.repeat(weights, T).astype(y.dtype)  # [N T], sample-major as y
+        mean = sample_mean(y, w)
+        d = jnp.where(w[:, None] > 0, y - mean, 0.0)
+        cov = (d * w[:, None]).T @ d / jnp.sum(w)
+    cov = cov + var_floor * jnp.eye(y.shape[-1], dtype=y.dtype)
     s = jnp.full((T,), strength, x.dtype)
     return NIWPrior(jnp.broadcast_to(mean, (T,) + mean.shape), strength * jnp.broadcast_to(cov, (T,) + cov.shape), s, s)
 
 
 def linearise_policy(net, params: PolicyParams, x, ft, prior_strength: float, prior: str = "jacobian",
-                     goal=None) -> LinearGaussianPolicy:
+                     goal=None, weights=None) -> LinearGaussianPolicy:
     """Linear-Gaussian fit of the network along one condition's samples.
 
     Per step ``t``: prior-regularised regression (``vicjax.dynamics.conditional_gaussian_core``,
@@ -457,30 +507,37 @@ def linearise_policy(net, params: PolicyParams, x, ft, prior_strength: float, pr
       prior_strength: strength of the Jacobian prior (0: plain regression).
       goal: ``None``, or ``[dX]``: the network sees ``x - goal`` (``PolicyConfig.goal_relative``);
         the fit is still a controller of the absolute state ``x``.
+      weights: optional ``[N]`` sample weights (0 leaves a sample out, whatever it holds;
+        ``MDGPSConfig.outlier_factor``).
 
     Returns:
       ``LinearGaussianPolicy`` ``p_ref`` with leaves ``[T, ...]``.
     """
     N, T, dX = x.shape
+    if weights is not None:
+        x = jnp.where(weights[:, None, None] > 0, x, 0.0)
+        ft = jnp.where(weights[:, None, None] > 0, ft, 0.0)
     shift = jnp.zeros((dX,), x.dtype) if goal is None else jnp.asarray(goal, x.dtype)
     mean = lambda xx, ff: policy_mean(net, params, xx - shift, ff)  # noqa: E731
     mu = mean(x, ft)
     niw = None
     if prior_strength > 0 and prior == "jacobian":
         jac = jax.vmap(jax.vmap(jax.jacfwd(mean)))(x, ft)
-        niw = policy_prior(jac, x, mu, prior_strength)
+        niw = policy_prior(jac, x, mu, prior_strength, weights=weights)
     elif prior_strength > 0 and prior == "pooled":
-        niw = pooled_policy_prior(x, mu, prior_strength)
+        niw = pooled_policy_prior(x, mu, prior_strength, weights=weights)
     ridge = jnp.zeros((T,), x.dtype).at[0].set(1e-8)
-    fit = dyn_lib.conditional_gaussian_core(x, mu, niw, ridge)
+    fit = dyn_lib.conditional_gaussian_core(x, mu, niw, ridge, weights)
     return make_lg_policy(fit.F, fit.f, fit.cov + jnp.diag(params.var))
 
 
-def s_step_data(local: LinearGaussianPolicy, samples: Samples, goals=None):
+def s_step_data(local: LinearGaussianPolicy, samples: Samples, goals=None, keep=None):
     """S-step targets from local controllers ``[M, T, ...]`` and samples ``[M, N, T, .]``.
 
     ``goals``: ``None``, or ``[M, dX]`` the conditions' goal states: the network's input is
     then ``x - goals[m]`` (``PolicyConfig.goal_relative``); the targets stay ``K_t x + k_t``.
+    ``keep``: optional ``[M, N]`` bool: the rows of the other samples are zeros, precision
+    too (``s_step_valid`` leaves them out).
 
     Returns:
       ``(x [B, dX], ft [B, 6], u_target [B, dU], prec [B, dU, dU])`` with ``B = M N T``:
@@ -492,7 +549,19 @@ def s_step_data(local: LinearGaussianPolicy, samples: Samples, goals=None):
     prec = jnp.broadcast_to(local.inv_cov[:, None], (M, N, T, dU, dU))
     flat = lambda a: a.reshape((M * N * T,) + a.shape[3:])  # noqa: E731
     x_in = samples.x if goals is None else samples.x - goals[:, None, None].astype(samples.x.dtype)
-    return flat(x_in), flat(samples.ft), flat(u_tgt), flat(prec)
+    ft = samples.ft
+    if keep is not None:
+        zero = lambda a: jnp.where(keep.reshape(M, N, *(1,) * (a.ndim - 2)), a, 0.0)  # noqa: E731
+        x_in, ft, u_tgt, prec = zero(x_in), zero(ft), zero(u_tgt), zero(prec)
+    return flat(x_in), flat(ft), flat(u_tgt), flat(prec)
+
+
+def s_step_valid(data, valid=None):
+    """``valid [B]`` of S-step ``data``: the rows with a non-zero precision (a local
+    controller's precision is PD, so only rows zeroed by ``s_step_data(keep=...)`` or
+    unwritten replay slots have none), and'ed with ``valid`` if given."""
+    real = jnp.trace(data[3], axis1=-2, axis2=-1) > 0
+    return real if valid is None else valid & real
 
 
 def s_step(net, optimizer, params: PolicyParams, opt_state, data, key, steps: int, batch_size: int, weight_decay: float,
@@ -706,15 +775,21 @@ def make_train(config: MDGPSConfig, env, conditions=None):
 
         # 2. cost expansion along the samples
         refs = None if u_refs is None else u_refs.astype(samples.u.dtype)  # None: an empty pytree under vmap
+        # (with MDGPSConfig.outlier_factor: runaway samples are left out of everything learnt below)
+        reject = config.outlier_factor > 0
+        keep_fn = (lambda ls: outlier_mask(jnp.sum(ls, -1), config.outlier_factor)) if reject else None
         qcost, cc, costs = jax.vmap(
-            lambda x, u, g, r: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g, r), x, u))(
+            lambda x, u, g, r: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g, r), x, u, keep_fn))(
             samples.x, samples.u, targets.astype(samples.x.dtype), refs)
+        keep = jax.vmap(keep_fn)(costs) if reject else None  # [M, N]
+        weights = None if keep is None else keep.astype(samples.x.dtype)
 
         # 3. dynamics: buffer, GMM prior, per-step fit
-        buffer = jax.vmap(dyn_lib.buffer_add_core)(state.buffer, samples.x, samples.u)
+        buffer = jax.vmap(dyn_lib.buffer_add_core)(state.buffer, samples.x, samples.u, keep)
         prior = jax.vmap(lambda p, b, k: dyn_lib.update_prior_core(p, b, k, **dyn_kw))(
             state.dyn_prior, buffer, jax.random.split(k_prior, M))
-        dynamics = jax.vmap(dyn_lib.fit_dynamics_core)(samples.x, samples.u, prior)
+        dynamics = jax.vmap(lambda x, u, p, w: dyn_lib.fit_dynamics_core(x, u, p, weights=w))(
+            samples.x, samples.u, prior, weights)
 
         policy, opt_state = state.policy, state.opt_state
         if mdgps:
@@ -729,9 +804,9 @@ def make_train(config: MDGPSConfig, env, conditions=None):
                 lambda p, o: (p, o),
                 policy, opt_state)
             # 5. linearise the network along the samples
-            lin = lambda x, ft, g=None: linearise_policy(net, policy, x, ft, config.policy_prior_strength,  # noqa: E731
-                                                         config.policy_prior, g)
-            ref = jax.vmap(lin)(samples.x, samples.ft, *(() if goals is None else (goals,)))
+            lin = lambda x, ft, w, g=None: linearise_policy(net, policy, x, ft, config.policy_prior_strength,  # noqa: E731
+                                                            config.policy_prior, g, w)
+            ref = jax.vmap(lin)(samples.x, samples.ft, weights, *(() if goals is None else (goals,)))
         else:
             ref = state.local
 
@@ -759,9 +834,11 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         # 8. S-step
         replay = state.replay
         if mdgps:
-            data, valid = s_step_data(local, samples, goals), None
+            data, valid = s_step_data(local, samples, goals, keep), None
             if replay is not None:  # this and the previous iterations' data, each with its own targets
                 replay, data, valid = replay_add(replay, data, state.iteration)
+            if reject:  # a rejected sample's rows have no precision (in the replay too)
+                valid = s_step_valid(data, valid)
             policy, opt_state, loss = s_step(net, optimizer, policy, opt_state, data, k_sgd1,
                                              config.sgd_steps, config.batch_size, config.policy.weight_decay, valid)
         else:
@@ -790,6 +867,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             "expected_cost": jnp.mean(actual),
             "predicted_cost": jnp.mean(predicted),
             "success_samples": samples.success.reshape(-1).astype(total.dtype),
+            "rejected": (jnp.sum(~keep) if reject else jnp.zeros((), jnp.int32)).astype(total.dtype),
         }
         if rinfo is not None:
             metrics["final_tip_samples"] = rinfo.tip_local[:, :, -1].reshape(M * N, 3)
@@ -815,10 +893,12 @@ __all__ = [
     "make_lg_policy",
     "make_train",
     "network_policy_fn",
+    "outlier_mask",
     "policy_prior",
     "replay_add",
     "s_step",
     "s_step_data",
+    "s_step_valid",
     "select_reference",
     "step_size",
 ]
