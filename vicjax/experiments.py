@@ -360,7 +360,8 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
     """Train ``settings.seeds`` seeds of ``job`` at once, each until convergence or the budget.
 
     Returns:
-      ``{"state": batched state [S, ...], "history": [S][I] {"cost", "success"},
+      ``{"state": batched state [S, ...], "history": [S][I] {"cost", "success"} (and
+      "rejected", the samples left out, where ``--reject-outliers`` left any out),
       "first_success": [S], "converged": [S], "iterations_run": [S], "selected": [S],
       "train_s", "first_step_s"}`` (``first_step_s`` includes compilation). With
       ``settings.select == "best"`` each seed's ``state`` is the one whose controllers were
@@ -398,6 +399,7 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
             new, metrics = step(state, keys)
             cost = np.asarray(metrics["cost_mean"], float)
             succ = np.asarray(metrics["success_rate"], float)
+            rej = np.asarray(metrics["rejected"], float) if "rejected" in metrics else np.zeros(S)
             if best:  # the controllers just rolled out are those of ``state`` (before the update)
                 improved = np.zeros(S, bool)
                 for s in range(S):
@@ -411,7 +413,8 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
             for s in range(S):
                 if done[s]:
                     continue
-                history[s].append({"cost": float(cost[s]), "success": float(succ[s])})
+                history[s].append({"cost": float(cost[s]), "success": float(succ[s]),
+                                   **({"rejected": int(rej[s])} if rej[s] > 0 else {})})
                 f, c = convergence([h["success"] for h in history[s]], [h["cost"] for h in history[s]],
                                    settings.rel_cost_tol, settings.window)
                 first[s], conv[s] = f, c
@@ -420,7 +423,8 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
             first_step_s = dt if first_step_s is None else first_step_s
             if progress:
                 progress(f"    iteration {i + 1}: cost {np.array2string(cost, precision=4)}, sample success "
-                         f"{np.array2string(succ, precision=2)}, {dt:.1f} s" + (" (incl. compile)" if i == 0 else ""))
+                         f"{np.array2string(succ, precision=2)}, {dt:.1f} s" + (" (incl. compile)" if i == 0 else "")
+                         + (f", runaway samples left out {rej.astype(int).tolist()}" if rej.any() else ""))
             if done.all():
                 break
     if best:  # without a step or an iteration, best_state is still the initial state
