@@ -7,6 +7,8 @@
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" --from \
+  "-Table II, task gear, controller told, goal-relative controllers (--goal-relative), action weight 1e-4, runaway training samples left out (--reject-outliers 10), this 2-core CPU (session 20, mujoco 4.2.0, AVX-512; seeds 0-1, 2 seeds x 16 trials per offset, the first-layer ablation included: the protocol and evaluation trials of session 14's run below; no sample was left out)=$r/table2_gear_cpu_session20_told_goalrel_aw1e-4_reject10.json" \
+  "-The same with the physics' Newton cap at 8 (--solver-iterations 8) and no rejection (session 20; the network's seed 1 ran away at iterations 8-10)=$r/table2_gear_cpu_session20_told_goalrel_aw1e-4_solver8.json" \
   "-Table I, ours (opspace) on gear with the physics' Newton cap given explicitly as the scenes' own 6 (--solver-iterations 6), 2 seeds x 32 trials, action weight 1e-4, this 2-core CPU (session 19, mujoco 4.2.0, AVX-512; the baseline of the next section, run just before it)=$r/table1_gear_opspace_cpu_session19_aw1e-4_solver6.json" \
   "-The same with the cap raised to 8 (--solver-iterations 8; the same seeds and evaluation trials; session 19)=$r/table1_gear_opspace_cpu_session19_aw1e-4_solver8.json" \
   "Table II, task gear, controller told, goal-relative controllers (--goal-relative), action weight 1e-4, the full protocol (3 seeds x 100 trials per offset): the network, its iLQG controller and the first-layer ablation, one H200 (session 18; JAX 0.11.2, mujoco 4.2.0; the two cells in 2 worker processes at once, 407 s in all)=$r/table2_gear_h200_session18_told_goalrel_aw1e-4_full_protocol.json" \
