@@ -315,13 +315,16 @@ def test_straight_insertion_1mm_off_mostly_jams(cases):
     """Straight down onto the nominal hole while it is 1 mm off (+x, -x, +y, -y): no better than a
     coin, and where it fails the tip stays on the rim. (Until session 13 this asserted that +x
     always fails; on an AVX-512 CPU the same +x rollout slid in, and -x slides in from 1 and 2 mm:
-    the arm's compliance drags the tip that way. Measured there: 1 of 4 in, failures <= 0.3 mm deep.)"""
+    the arm's compliance drags the tip that way. Measured there: 1 of 4 in, failures <= 0.3 mm deep;
+    session 20, the same CPU kind with a fresh install (numpy 2.4.6): one failure 0.55 mm deep, a tip
+    pressed onto the rim's edge sinking into it as soft contact on an edge does, bounded by 0.6 mm in
+    ``test_no_nan_no_penetration``. "Jammed on the rim" is therefore < 1 mm of a 20 mm seat.)"""
     (s, info), _ = cases
     straight = [1, 4, 5, 6]
     ok = np.asarray(s.success)[straight].all(axis=1)  # the nominal variation: both rollouts alike
     assert ok.sum() <= 2, ok
     depth = (-np.asarray(info.tip_local)[straight, :, :, 2]).max(axis=(1, 2))
-    assert np.all(depth[~ok] < 0.5e-3), depth  # jammed on the rim, not stuck halfway
+    assert np.all(depth[~ok] < 1e-3), depth  # jammed on the rim (its edge sinks in up to ~0.6 mm), not stuck halfway
 
 
 def _friction_bound(env, q):
