@@ -616,7 +616,7 @@ def _run_steps(cfg, n, conds=None):
     for i in range(n):
         state, m = step(state, jax.random.key(100 + i))
         rows.append(jax.device_get(m))
-    return state, rows
+    return state, rows, step
 
 
 def test_outlier_rejection_that_rejects_nothing_changes_nothing():
@@ -626,12 +626,9 @@ def test_outlier_rejection_that_rejects_nothing_changes_nothing():
     rounding differences grow, as between any two compilations)."""
     for extra in (dict(algorithm="traj_opt"), dict(sgd_steps=200, sstep_replay=3)):
         base = MDGPSConfig(**{**BASE, **extra})
-        s_mid, _ = _run_steps(base, 2)
-        outs = []
-        for cfg in (base, dataclasses.replace(base, outlier_factor=1e6)):
-            _, step = make_train(cfg, ENV)
-            outs.append(step(s_mid, jax.random.key(7)))
-        (s0, m0), (s1, m1) = outs
+        s_mid, _, step0 = _run_steps(base, 2)
+        _, step1 = make_train(dataclasses.replace(base, outlier_factor=1e6), ENV)
+        (s0, m0), (s1, m1) = (step(s_mid, jax.random.key(7)) for step in (step0, step1))
         assert float(m1["rejected"]) == 0.0 and float(m0["rejected"]) == 0.0
         assert float(m1["cost_mean"]) == float(m0["cost_mean"])  # the same rollouts
         for a, b in ((s1.local.K, s0.local.K), (s1.local.k, s0.local.k), (s1.local.cov, s0.local.cov)):
@@ -645,7 +642,7 @@ def test_outlier_rejection_in_the_train_step():
     train step still learns (finite, cost down, the network fitted on the kept rows), the buffer
     holds only kept rollouts, and the metric counts what was left out."""
     cfg = MDGPSConfig(**{**BASE, "sgd_steps": 300, "sstep_replay": 2, "outlier_factor": 1.01})
-    state, rows = _run_steps(cfg, 5)
+    state, rows, _ = _run_steps(cfg, 5)
     rejected = [int(r["rejected"]) for r in rows]
     assert all(0 <= n <= 2 for n in rejected) and sum(rejected) >= 4, rejected
     assert int(state.buffer.count[0]) == min(5 * 4 - sum(rejected), cfg.buffer_size)

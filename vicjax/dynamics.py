@@ -137,9 +137,10 @@ def _joint_stats(y: jax.Array, weights: jax.Array | None = None) -> tuple[jax.Ar
         diff = y - mean
         emp = jnp.einsum("ntd,nte->tde", diff, diff) / n
         return mean, symmetrise(emp)
-    mean = sample_mean(y, weights)
-    diff = jnp.where(weights[:, None, None] > 0, y - mean, 0.0)
-    emp = sample_mean(diff[..., :, None] * diff[..., None, :], weights)
+    w = weights.astype(y.dtype)
+    mean = sample_mean(y, w)
+    diff = jnp.where(w[:, None, None] > 0, y - mean, 0.0)
+    emp = jnp.einsum("n,ntd,nte->tde", w, diff, diff) / jnp.sum(w)  # no [N, T, D, D] temporary
     return mean, symmetrise(emp)
 
 

@@ -240,7 +240,7 @@ def _validate(task, method, policy, iterations, rollouts, seeds, conditions, act
     resolve_action_limit(action_limit, task, method)
     check_solver_iterations(solver_iterations)
     check_reject_outliers(reject_outliers)
-    if reject_outliers and (method == "kinematic"):
+    if reject_outliers and method == "kinematic":
         raise ValueError("--reject-outliers leaves runaway samples out of what a training iteration learns from; "
                          "--method kinematic learns nothing")
     if solver_iterations is not None and task == "linear":
@@ -629,7 +629,8 @@ def job_from_config(config: dict) -> Job:
     if config["method"] == "kinematic":
         choices["iterations"] = 10  # resolved to 0 and policy lg either way
     else:
-        cost = ((config.get("resolved") or {}).get("mdgps") or {}).get("cost") or {}
+        mdgps_rec = (config.get("resolved") or {}).get("mdgps") or {}
+        cost = mdgps_rec.get("cost") or {}
         for field, option in (("action_weight", "action_weight"), ("action_ref", "action_ref"), ("points", "cost_points")):
             if field in cost:
                 choices[option] = cost[field]
@@ -640,9 +641,9 @@ def job_from_config(config: dict) -> Job:
             choices["action_limit"] = env_rec["action_limit"]
         if (env_rec.get("task_spec") or {}).get("solver_iterations"):
             choices["solver_iterations"] = env_rec["task_spec"]["solver_iterations"]
-        if (((config.get("resolved") or {}).get("mdgps") or {}).get("outlier_factor") or 0) > 0:
-            choices["reject_outliers"] = config["resolved"]["mdgps"]["outlier_factor"]
-        pol = ((config.get("resolved") or {}).get("mdgps") or {}).get("policy") or {}
+        if (mdgps_rec.get("outlier_factor") or 0) > 0:
+            choices["reject_outliers"] = mdgps_rec["outlier_factor"]
+        pol = mdgps_rec.get("policy") or {}
         if pol.get("goal_relative") is not None:
             choices["goal_relative"] = pol["goal_relative"]
     job = build_job(**choices)
