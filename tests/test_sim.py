@@ -169,10 +169,30 @@ def test_action_limit_clips_what_the_controller_sees_and_the_samples_record(task
     big = jnp.array([100.0, -100.0, 5.0, 10.0, -10.0, 0.5], jnp.float32)
     clipped = jnp.array([20.0, -20.0, 5.0, 2.0, -2.0, 0.5], jnp.float32)
     run = jax.jit(jax.vmap(lambda u: env.rollout(lambda p, x, ft, t, eps: p, u, jax.random.key(0), 1, cond, 0.0)))
-    s = run(jnp.stack([big, clipped]))
+    us = jnp.stack([big, clipped])
+    traced = run.trace(us)
+    # the rollout's two scans (T control steps, n_substeps physics steps) start with every carry
+    # batched (vicjax.sim.env._batched_like), so vmap batches each body once, not 3-4 times
+    scans = {e.params["length"]: e for e in _eqns(traced.jaxpr.jaxpr) if e.primitive.name == "scan"}
+    for length in (env.T, env.n_substeps):
+        e = scans[length]
+        carry = e.invars[e.params["num_consts"]: e.params["num_consts"] + e.params["num_carry"]]
+        assert carry and all(v.aval.shape[:2] == (2, 1) for v in carry), [v.aval.str_short() for v in carry]
+    s = traced.lower().compile()(us)
     np.testing.assert_array_equal(np.asarray(s.u[0]), np.broadcast_to(np.asarray(clipped), s.u[0].shape))
     np.testing.assert_array_equal(np.asarray(s.x[0]), np.asarray(s.x[1]))
     assert np.all(np.isfinite(np.asarray(s.x)))
+
+
+def _eqns(jaxpr):
+    """Every equation of ``jaxpr`` and of the jaxprs nested in its equations' parameters."""
+    for e in jaxpr.eqns:
+        yield e
+        for v in e.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else [v]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    yield from _eqns(inner)
 
 
 def test_search_runs_the_scripted_strategy_under_a_residual(task):

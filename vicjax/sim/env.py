@@ -542,7 +542,7 @@ class MJXEnv:
                     mind = jnp.minimum(mind, jnp.min(dist))
                 return (d, ft_sum + self.ft_reading(model, d), mind), None
 
-            init = (d, jnp.zeros(6, d.qpos.dtype), jnp.asarray(1.0, d.qpos.dtype))
+            init = _batched_like((d, jnp.zeros(6, d.qpos.dtype), jnp.asarray(1.0, d.qpos.dtype)), u_cmd)
             (d, ft_sum, mind), _ = jax.lax.scan(substep, init, None, length=self.n_substeps)
             d = mjx.com_pos(model, mjx.kinematics(model, d))
             meas = ft_sum / self.n_substeps + noise_t
@@ -550,7 +550,7 @@ class MJXEnv:
             return (d, ft_next), (x, u, ft, tip, tilt, mind)
 
         (d, _), (xs, us, fts, tips, tilts, minds) = jax.lax.scan(
-            control_step, (d, jnp.zeros(6)), (jnp.arange(self.T, dtype=jnp.int32), sense_noise, eps_all))
+            control_step, _batched_like((d, jnp.zeros(6)), q0, params, eps_all), (jnp.arange(self.T, dtype=jnp.int32), sense_noise, eps_all))
         tip_f, tilt_f = self._tip_in_goal(d)
         samples = Samples(x=xs, u=us, ft=fts, success=self.success(tip_f, tilt_f))
         info = RolloutInfo(
@@ -617,6 +617,26 @@ class MJXEnv:
           ``ft [N, T, 6]`` (the filtered reading the policy saw at t), ``success [N]``.
         """
         return self.rollout_info(policy_fn, params, key, num_samples, cond, noise_scale)[0]
+
+
+def _batched_like(tree, *refs):
+    """``tree`` with its values unchanged, but batched under ``jax.vmap`` wherever a leaf of ``refs`` is.
+
+    ``lax.scan``'s batching rule finds which carries are batched by a fixpoint: it batches
+    the body with the carries batched so far, promotes those that come out batched and
+    repeats, and every round re-batches the whole body (here every MJX physics step of a
+    control step). ``mjx.make_data``'s state starts with most leaves constant, so a rollout
+    took three to four rounds per ``vmap`` level (measured: 1, 19, 58 then 61 of the outer
+    body's 711 inputs batched); with every carry batched from the start it takes one. The
+    ``peg`` train step traces in 16.6 s instead of 21.8 s on a 2-core CPU (``benchmarks/README.md``,
+    session 21). ``select(p, a, a)`` is ``a`` whatever ``p`` (XLA folds it), so only the
+    carries' batching changes, not a value.
+    """
+    flags = [jnp.all(leaf.ravel()[:1] == leaf.ravel()[:1]) for leaf in jax.tree.leaves(refs)
+             if getattr(leaf, "size", 0) and not jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)]
+    same = functools.reduce(jnp.logical_and, flags, jnp.asarray(True))
+    # lax.select, not jnp.where, which returns a zero-size leaf as it is (then unbatched)
+    return jax.tree.map(lambda a: jax.lax.select(jnp.broadcast_to(same, jnp.shape(a)), a, a), tree)
 
 
 def _axis_angle_quat(rv: jax.Array) -> jax.Array:
