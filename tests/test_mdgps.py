@@ -620,21 +620,22 @@ def _run_steps(cfg, n, conds=None):
 
 
 def test_outlier_rejection_that_rejects_nothing_changes_nothing():
-    """traj_opt and MDGPS with the S-step replay (the MJX jobs' setting): with a factor no sample
-    exceeds, one train step from the same state gives the local controllers of outlier_factor = 0
-    to float32 rounding (unit-weighted means instead of plain ones; over several iterations
-    rounding differences grow, as between any two compilations)."""
-    for extra in (dict(algorithm="traj_opt"), dict(sgd_steps=200, sstep_replay=3)):
-        base = MDGPSConfig(**{**BASE, **extra})
-        s_mid, _, step0 = _run_steps(base, 2)
-        _, step1 = make_train(dataclasses.replace(base, outlier_factor=1e6), ENV)
-        (s0, m0), (s1, m1) = (step(s_mid, jax.random.key(7)) for step in (step0, step1))
-        assert float(m1["rejected"]) == 0.0 and float(m0["rejected"]) == 0.0
-        assert float(m1["cost_mean"]) == float(m0["cost_mean"])  # the same rollouts
-        for a, b in ((s1.local.K, s0.local.K), (s1.local.k, s0.local.k), (s1.local.cov, s0.local.cov)):
-            a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-            assert np.linalg.norm(a - b) <= 2e-3 * np.linalg.norm(b), (extra, np.linalg.norm(a - b) / np.linalg.norm(b))
-        np.testing.assert_array_equal(np.asarray(s1.buffer.x), np.asarray(s0.buffer.x))
+    """MDGPS with the S-step replay (the MJX jobs' setting): with a factor no sample exceeds, one
+    train step from the same state gives the local controllers of outlier_factor = 0 to float32
+    rounding (unit-weighted means instead of plain ones; over several iterations rounding
+    differences grow, as between any two compilations). Every weighted piece (cost expansion,
+    buffer, prior, dynamics fit, policy linearisation, S-step) is on this path; ``traj_opt`` uses
+    a subset of them (no linearisation, no S-step), so it is not compiled a second time here."""
+    base = MDGPSConfig(**{**BASE, "sgd_steps": 200, "sstep_replay": 3})
+    s_mid, _, step0 = _run_steps(base, 2)
+    _, step1 = make_train(dataclasses.replace(base, outlier_factor=1e6), ENV)
+    (s0, m0), (s1, m1) = (step(s_mid, jax.random.key(7)) for step in (step0, step1))
+    assert float(m1["rejected"]) == 0.0 and float(m0["rejected"]) == 0.0
+    assert float(m1["cost_mean"]) == float(m0["cost_mean"])  # the same rollouts
+    for a, b in ((s1.local.K, s0.local.K), (s1.local.k, s0.local.k), (s1.local.cov, s0.local.cov)):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        assert np.linalg.norm(a - b) <= 2e-3 * np.linalg.norm(b), np.linalg.norm(a - b) / np.linalg.norm(b)
+    np.testing.assert_array_equal(np.asarray(s1.buffer.x), np.asarray(s0.buffer.x))
 
 
 def test_outlier_rejection_in_the_train_step():

@@ -159,31 +159,6 @@ def test_bad_env_arguments(task):
         make_env(task, control="torque", search="twist")
 
 
-def test_action_limit_clips_what_the_controller_sees_and_the_samples_record(task):
-    """``MJXEnv(action_limit=...)``: a wrench beyond the limit is applied, and recorded, as its
-    clipped value: the rollout of a policy commanding 100 N equals (bitwise, one program) that of
-    a policy commanding the clipped 20 N, and its samples hold the clipped action."""
-    lim = (20.0, 20.0, 20.0, 2.0, 2.0, 2.0)
-    env = make_env(task, T=4, action_limit=lim)
-    cond = env.default_condition()
-    big = jnp.array([100.0, -100.0, 5.0, 10.0, -10.0, 0.5], jnp.float32)
-    clipped = jnp.array([20.0, -20.0, 5.0, 2.0, -2.0, 0.5], jnp.float32)
-    run = jax.jit(jax.vmap(lambda u: env.rollout(lambda p, x, ft, t, eps: p, u, jax.random.key(0), 1, cond, 0.0)))
-    us = jnp.stack([big, clipped])
-    traced = run.trace(us)
-    # the rollout's two scans (T control steps, n_substeps physics steps) start with every carry
-    # batched (vicjax.sim.env._batched_like), so vmap batches each body once, not 3-4 times
-    scans = {e.params["length"]: e for e in _eqns(traced.jaxpr.jaxpr) if e.primitive.name == "scan"}
-    for length in (env.T, env.n_substeps):
-        e = scans[length]
-        carry = e.invars[e.params["num_consts"]: e.params["num_consts"] + e.params["num_carry"]]
-        assert carry and all(v.aval.shape[:2] == (2, 1) for v in carry), [v.aval.str_short() for v in carry]
-    s = traced.lower().compile()(us)
-    np.testing.assert_array_equal(np.asarray(s.u[0]), np.broadcast_to(np.asarray(clipped), s.u[0].shape))
-    np.testing.assert_array_equal(np.asarray(s.x[0]), np.asarray(s.x[1]))
-    assert np.all(np.isfinite(np.asarray(s.x)))
-
-
 def _eqns(jaxpr):
     """Every equation of ``jaxpr`` and of the jaxprs nested in its equations' parameters."""
     for e in jaxpr.eqns:
@@ -195,25 +170,68 @@ def _eqns(jaxpr):
                     yield from _eqns(inner)
 
 
-def test_search_runs_the_scripted_strategy_under_a_residual(task):
+LIMIT = (20.0, 20.0, 20.0, 2.0, 2.0, 2.0)
+
+
+@pytest.fixture(scope="module")
+def residual_run(task):
+    """ONE rollout program for the action-limit and search tests (each MJX program costs ~30-45 s
+    to compile on the 2-core CPU): ``search="twist"`` with ``action_limit=LIMIT``, T = 4, 2 mean-action
+    samples per policy, vmapped over three constant residuals: 100 N (beyond the limit), its
+    clipped value, and zero (the scripted strategy alone)."""
+    env = make_env(task, search="twist", T=4, action_limit=LIMIT)
+    cond = env.default_condition()
+    big = jnp.array([100.0, -100.0, 5.0, 10.0, -10.0, 0.5], jnp.float32)
+    clipped = jnp.array([20.0, -20.0, 5.0, 2.0, -2.0, 0.5], jnp.float32)
+    us = jnp.stack([big, clipped, jnp.zeros(6, jnp.float32)])
+    run = jax.jit(jax.vmap(lambda u: env.rollout(lambda p, x, ft, t, eps: p + 0.1 * eps, u, jax.random.key(3), 2,
+                                                 cond, 0.0)))
+    traced = run.trace(us)
+    return env, cond, clipped, traced, jax.block_until_ready(traced.lower().compile()(us))
+
+
+def test_rollout_scans_start_batched(residual_run):
+    """The rollout's two scans (T control steps, n_substeps physics steps) start with every carry
+    batched (``vicjax.sim.env._batched_like``), so ``vmap`` batches each MJX body once, not 3-4
+    times (the fixpoint of ``lax.scan``'s batching rule)."""
+    env, _, _, traced, _ = residual_run
+    scans = {e.params["length"]: e for e in _eqns(traced.jaxpr.jaxpr) if e.primitive.name == "scan"}
+    for length in (env.T, env.n_substeps):
+        e = scans[length]
+        carry = e.invars[e.params["num_consts"]: e.params["num_consts"] + e.params["num_carry"]]
+        assert carry and all(v.aval.shape[:2] == (3, 2) for v in carry), [v.aval.str_short() for v in carry]
+
+
+def test_action_limit_clips_what_the_controller_sees_and_the_samples_record(task, residual_run):
+    """``MJXEnv(action_limit=...)``: a wrench beyond the limit is applied, and recorded, as its
+    clipped value: the rollout of a policy commanding 100 N equals (bitwise, one program) that of
+    a policy commanding the clipped 20 N, and its samples hold the clipped action."""
+    assert make_env(task, action_limit=LIMIT).action_limit == LIMIT
+    _, _, clipped, _, s = residual_run
+    np.testing.assert_array_equal(np.asarray(s.u[0]), np.broadcast_to(np.asarray(clipped), s.u[0].shape))
+    np.testing.assert_array_equal(np.asarray(s.x[0]), np.asarray(s.x[1]))
+    assert np.all(np.isfinite(np.asarray(s.x)))
+
+
+def test_search_runs_the_scripted_strategy_under_a_residual(task, residual_run):
     """``MJXEnv(search="twist")``: a zero residual reproduces the scripted strategy's rollout
-    (to float32 rounding), the samples record the residual, the initial controller's constant action is
-    zero, and a condition made by another environment is refused."""
+    (to float32 rounding; the action limit bounds the residual only), the samples record the
+    residual, the initial controller's constant action is zero, and a condition made by another
+    environment is refused."""
     from vicjax.sim import gearset
 
-    env_s = make_env(task, search="twist", T=4)
+    env_s, cs, _, _, s = residual_run
     env_p = make_env(task, T=4)
-    cs, cp = env_s.default_condition(), env_p.default_condition()
+    cp = env_p.default_condition()
     assert isinstance(cs.search, gearset.TwistParams) and cp.search is None
     assert np.all(np.asarray(env_s.init_controller(cs)[1]) == 0)
     assert np.any(np.asarray(env_p.init_controller(cp)[1]) != 0)  # peg's contact preload, without the search
     pol, params = gearset.task_strategy(env_p, cp)
     key = jax.random.key(3)
     scripted_run = jax.jit(lambda k: env_p.rollout(pol, params, k, 2, cp, 1.0))(key)
-    residual = jax.jit(lambda k, c: env_s.rollout(lambda p, x, ft, t, eps: 0.1 * eps, None, k, 2, c, 0.0))(key, cs)
     # two programs, so float32 rounding may differ (seen: 1e-8); without the strategy the arm drifts by mm
-    np.testing.assert_allclose(np.asarray(residual.x), np.asarray(scripted_run.x), rtol=0, atol=1e-5)
-    assert np.all(np.asarray(residual.u) == 0) and np.abs(np.asarray(scripted_run.u)).max() > 1.0
+    np.testing.assert_allclose(np.asarray(s.x[2]), np.asarray(scripted_run.x), rtol=0, atol=1e-5)
+    assert np.all(np.asarray(s.u[2]) == 0) and np.abs(np.asarray(scripted_run.u)).max() > 1.0
     with pytest.raises(ValueError, match="has no search parameters"):
         env_s.rollout(pol, params, key, 2, cp, 1.0)
     with pytest.raises(ValueError, match="carries search parameters"):

@@ -582,6 +582,7 @@ class MJXEnv:
         check_shape("cond.q0", cond.q0, (7,))
         check_shape("cond.q_star", cond.q_star, (7,))
         check_shape("cond.points_target", cond.points_target, (9,))
+        self._search_fn(cond)  # a condition of another environment (search / no search): refused before any work
 
     @full_precision
     def rollout_info(self, policy_fn: PolicyFn, params, key: jax.Array, num_samples: int, cond: Condition,
