@@ -36,7 +36,9 @@ def test_ci_runs_exactly_the_readme_test_command_and_it_executes_the_notebooks()
     assert "--nbmake" in pytest_args and "tests" in pytest_args and "notebooks" in pytest_args
     assert '"not' in pytest_args and 'slow"' in pytest_args
     deps = (ROOT / "pyproject.toml").read_text().split("dev = [", 1)[1].split("]", 1)[0]
-    assert "nbmake" in deps  # the dev extra installs the plugin the command needs
+    assert "nbmake" in deps  # the dev extra installs the plugins the command needs
+    if "-n" in pytest_args:
+        assert "pytest-xdist" in deps
 
 
 def test_there_are_the_four_notebooks():
