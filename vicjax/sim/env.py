@@ -629,7 +629,7 @@ def _batched_like(tree, *refs):
     control step). ``mjx.make_data``'s state starts with most leaves constant, so a rollout
     took three to four rounds per ``vmap`` level (measured: 1, 19, 58 then 61 of the outer
     body's 711 inputs batched); with every carry batched from the start it takes one. The
-    ``peg`` train step traces in 16.6 s instead of 21.8 s on a 2-core CPU (``benchmarks/README.md``,
+    ``peg`` train step traces in 13.6 s instead of 21.8 s on a 2-core CPU (``benchmarks/README.md``,
     session 21). ``select(p, a, a)`` is ``a`` whatever ``p`` (XLA folds it), so only the
     carries' batching changes, not a value.
     """
