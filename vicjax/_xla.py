@@ -20,6 +20,14 @@ CPUs with at most :data:`SMALL_CPU_CORES` cores vicjax also adds
 ``--xla_cpu_multi_thread_eigen=false`` (costs up to ~2x on a 2-core CPU), and it sets
 ``OPENBLAS_NUM_THREADS=1`` unless the user set it (only effective if NumPy/SciPy were not
 loaded yet).
+
+On GPUs XLA's default kernels are not run-to-run reproducible (atomic reductions; measured
+on an H200 with jaxlib 0.11.2: two runs of the same beyond-the-paper job with the same seed
+parted at iteration 2, 0.4151 vs 0.4149). vicjax therefore adds
+``--xla_gpu_deterministic_ops=true`` (:data:`GPU_FLAGS`; XLA:CPU ignores it), for the jaxlib
+releases known to accept it (:data:`GPU_FLAG_JAXLIB`); with it, one `peg` train step called
+twice on the same state gave bit-identical states (H200, session 23). Set
+``VICJAX_GPU_DETERMINISTIC=0`` to trade that for XLA's faster non-deterministic kernels.
 """
 
 from __future__ import annotations
@@ -44,6 +52,14 @@ def cpu_flags(cores: int | None = None) -> dict[str, str]:
 #: Newest (major, minor) jaxlib release whose XLA accepts :data:`CPU_FLAGS`.
 FLAG_JAXLIB_MAX: tuple[int, int] = (0, 10)
 
+#: Reproducible GPU kernels (no atomics); only read by XLA's GPU backends.
+GPU_FLAGS: dict[str, str] = {"--xla_gpu_deterministic_ops": "true"}
+
+#: (oldest, newest) (major, minor) jaxlib releases whose XLA was seen to accept :data:`GPU_FLAGS`
+#: (0.10.2 on the CPU, 0.11.2 on the GPU machine); outside it they are not added, since XLA
+#: aborts on a flag it does not know.
+GPU_FLAG_JAXLIB: tuple[tuple[int, int], tuple[int, int]] = ((0, 10), (0, 11))
+
 
 def jaxlib_version() -> tuple[int, int] | None:
     """(major, minor) of the installed jaxlib, read without importing it; None if unknown."""
@@ -60,6 +76,23 @@ def flags_supported(version: tuple[int, int] | None = None) -> bool:
     """Whether the installed (or given) jaxlib accepts :data:`CPU_FLAGS`."""
     version = jaxlib_version() if version is None else version
     return version is not None and version <= FLAG_JAXLIB_MAX
+
+
+def gpu_flags_supported(version: tuple[int, int] | None = None) -> bool:
+    """Whether the installed (or given) jaxlib is known to accept :data:`GPU_FLAGS`."""
+    version = jaxlib_version() if version is None else version
+    return version is not None and GPU_FLAG_JAXLIB[0] <= version <= GPU_FLAG_JAXLIB[1]
+
+
+def wanted_flags(version: tuple[int, int] | None = None, cores: int | None = None,
+                 gpu_deterministic: bool = True) -> dict[str, str]:
+    """Every flag vicjax would add for this jaxlib ``version`` and CPU ``cores`` (default: this machine's)."""
+    out: dict[str, str] = {}
+    if flags_supported(version):
+        out.update(cpu_flags(cores))
+    if gpu_deterministic and gpu_flags_supported(version):
+        out.update(GPU_FLAGS)
+    return out
 
 
 def merged_xla_flags(current: str | None, extra: dict[str, str] = CPU_FLAGS) -> str:
@@ -91,21 +124,25 @@ def _backends_started() -> bool:
 
 
 def apply() -> None:
-    """Merge vicjax's CPU flags into ``os.environ['XLA_FLAGS']`` (idempotent)."""
+    """Merge vicjax's CPU and GPU flags into ``os.environ['XLA_FLAGS']`` (idempotent)."""
     if os.environ.get("VICJAX_KEEP_XLA_FLAGS", "") not in ("", "0"):
         return
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    if not flags_supported():
+    deterministic = os.environ.get("VICJAX_GPU_DETERMINISTIC", "1").strip().lower() not in ("0", "false", "no", "off")
+    extra = wanted_flags(gpu_deterministic=deterministic)
+    if not extra:
         return
-    new = merged_xla_flags(os.environ.get("XLA_FLAGS"), cpu_flags())
+    new = merged_xla_flags(os.environ.get("XLA_FLAGS"), extra)
     if new == os.environ.get("XLA_FLAGS", ""):
         return
     if _backends_started():
+        added = sorted(set(new.split()) - set(os.environ.get("XLA_FLAGS", "").split()))
+        why = ("MJX will be very slow on the CPU. " if any("fusion_emitters" in a for a in added)
+               else "GPU runs will not be bit-reproducible. ")
         warnings.warn(
-            "vicjax was imported after JAX had started its backends, so "
-            "XLA_FLAGS=--xla_cpu_use_fusion_emitters=false could not take effect; "
-            "MJX will be very slow on the CPU. Import vicjax before running any JAX "
-            "computation, or export XLA_FLAGS yourself.",
+            f"vicjax was imported after JAX had started its backends, so XLA_FLAGS {' '.join(added)} "
+            f"could not take effect; {why}Import vicjax before running any JAX computation, or "
+            "export XLA_FLAGS yourself.",
             RuntimeWarning,
             stacklevel=3,
         )
