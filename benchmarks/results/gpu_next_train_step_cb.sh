@@ -7,5 +7,5 @@
 set -x
 nvidia-smi --query-gpu=name --format=csv,noheader
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
-XLA_FLAGS="" timeout 280 python3 benchmarks/bench_train_step.py --env peg --reps 2 --out $OUT/ts_default.json > $OUT/ts_default.log 2>&1; tail -15 $OUT/ts_default.log
-XLA_FLAGS="$CB" timeout 280 python3 benchmarks/bench_train_step.py --env peg --reps 2 --out $OUT/ts_cb.json > $OUT/ts_cb.log 2>&1; tail -15 $OUT/ts_cb.log
+XLA_FLAGS="" timeout 285 python3 benchmarks/bench_train_step.py --env peg --reps 2 --out $OUT/ts_default.json > $OUT/ts_default.log 2>&1; tail -15 $OUT/ts_default.log
+XLA_FLAGS="$CB" timeout 285 python3 benchmarks/bench_train_step.py --env peg --reps 2 --out $OUT/ts_cb.json > $OUT/ts_cb.log 2>&1; tail -15 $OUT/ts_cb.log

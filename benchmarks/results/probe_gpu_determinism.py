@@ -1,0 +1,48 @@
+"""Is one `peg` train step bit-reproducible on this machine? (session 23 probe)
+
+Calls the compiled train step twice on the same state and key in one process and compares every
+leaf of the new state and metrics, then the rollout alone twice. Run under different XLA_FLAGS
+(e.g. --xla_gpu_deterministic_ops=true) to see which setting makes it reproducible.
+    python benchmarks/results/probe_gpu_determinism.py
+"""
+import json
+import os
+import time
+
+import vicjax  # noqa: F401  (XLA flags first)
+
+import jax
+import numpy as np
+
+from vicjax.mdgps import MDGPSConfig, lg_policy_fn, make_train
+from vicjax.sim import make_env
+
+
+def diff(a, b):
+    keep = lambda x: not jax.dtypes.issubdtype(getattr(x, "dtype", np.float64), jax.dtypes.prng_key)
+    la = [x for x in jax.tree.leaves(a) if keep(x)]
+    lb = [x for x in jax.tree.leaves(b) if keep(x)]
+    fl = [(np.asarray(x, np.float64), np.asarray(y, np.float64)) for x, y in zip(la, lb)
+          if np.issubdtype(np.asarray(x).dtype, np.floating)]
+    same = [np.array_equal(x, y, equal_nan=True) for x, y in fl]
+    d = [0.0 if s_ else float(np.nanmax(np.abs(x - y), initial=np.inf)) for (x, y), s_ in zip(fl, same)]
+    return {"leaves": len(d), "differing": sum(not s_ for s_ in same), "max_abs": max(d) if d else 0.0}
+
+
+env = make_env("peg", T=100)
+cfg = MDGPSConfig()
+init, step = make_train(cfg, env)
+state = init(jax.random.key(0))
+t0 = time.perf_counter()
+s1, m1 = jax.block_until_ready(step(state, jax.random.key(1)))
+t1 = time.perf_counter()
+s2, m2 = jax.block_until_ready(step(state, jax.random.key(1)))
+out = {"xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind,
+       "first_call_s": t1 - t0, "second_call_s": time.perf_counter() - t1,
+       "step_state": diff(s1, s2), "step_metrics": diff(m1, m2)}
+roll = jax.jit(lambda lg, k, c: jax.vmap(lambda l_, k_, c_: env.rollout(lg_policy_fn, l_, k_, cfg.num_samples, c_))(
+    lg, jax.random.split(k, state.eta.shape[0]), c))
+r1 = jax.block_until_ready(roll(state.local, jax.random.key(3), state.conditions))
+r2 = jax.block_until_ready(roll(state.local, jax.random.key(3), state.conditions))
+out["rollout"] = diff(r1, r2)
+print(json.dumps(out))
