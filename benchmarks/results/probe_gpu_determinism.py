@@ -3,8 +3,10 @@
 Calls the compiled train step twice on the same state and key in one process and compares every
 leaf of the new state and metrics, then the rollout alone twice. Run under different XLA_FLAGS
 (e.g. --xla_gpu_deterministic_ops=true) to see which setting makes it reproducible.
-    python benchmarks/results/probe_gpu_determinism.py
+    python benchmarks/results/probe_gpu_determinism.py [--save FILE.npz]
+(--save writes the first call's state and metrics, to compare two processes.)
 """
+import argparse
 import json
 import os
 import time
@@ -29,6 +31,10 @@ def diff(a, b):
     return {"leaves": len(d), "differing": sum(not s_ for s_ in same), "max_abs": max(d) if d else 0.0}
 
 
+ap = argparse.ArgumentParser()
+ap.add_argument("--save")
+args = ap.parse_args()
+
 env = make_env("peg", T=100)
 cfg = MDGPSConfig()
 init, step = make_train(cfg, env)
@@ -46,3 +52,7 @@ r1 = jax.block_until_ready(roll(state.local, jax.random.key(3), state.conditions
 r2 = jax.block_until_ready(roll(state.local, jax.random.key(3), state.conditions))
 out["rollout"] = diff(r1, r2)
 print(json.dumps(out))
+if args.save:
+    leaves = [np.asarray(x) for x in jax.tree.leaves((s1, m1, r1))
+              if not jax.dtypes.issubdtype(getattr(x, "dtype", np.float64), jax.dtypes.prng_key)]
+    np.savez(args.save, **{f"a{i}": x for i, x in enumerate(leaves)})
