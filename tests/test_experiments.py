@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import statistics
 from types import SimpleNamespace
 from typing import NamedTuple
@@ -378,6 +379,7 @@ def test_runner_bookkeeping(linear_results, tmp_path):
     # the versions and the CPU that a simulated figure depends on are recorded and shown
     mach = res["machine"]
     assert mach["mujoco"] == mujoco.__version__ and mach["jax"] == jax.__version__ and isinstance(mach["cpu"], str)
+    assert mach["xla_flags"] == os.environ.get("XLA_FLAGS", "")  # e.g. whether GPU kernels were deterministic
     head = E.results_markdown(res).splitlines()[0]
     assert f"JAX {jax.__version__}, MuJoCo {mujoco.__version__};" in head and (not mach["cpu"] or mach["cpu"] in head)
     kin, ours = cells

@@ -312,13 +312,18 @@ def _cpu_model() -> str:
 
 
 def machine() -> dict:
-    """The device and host this process runs on (and the MuJoCo and JAX versions)."""
+    """The device and host this process runs on (and the MuJoCo and JAX versions).
+
+    ``xla_flags`` is the process's ``XLA_FLAGS`` (with vicjax's additions, ``vicjax._xla``): on
+    a GPU it says whether the run had deterministic kernels (``--xla_gpu_deterministic_ops``).
+    """
     import mujoco
 
     d = jax.devices()[0]
     return {"platform": d.platform, "device_kind": getattr(d, "device_kind", d.platform),
             "devices": jax.device_count(), "host_cpus": os.cpu_count(), "python": platform.python_version(),
-            "jax": jax.__version__, "mujoco": mujoco.__version__, "cpu": _cpu_model(), "host": platform.node()}
+            "jax": jax.__version__, "mujoco": mujoco.__version__, "cpu": _cpu_model(), "host": platform.node(),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 # ------------------------------------------------------------------------------ training
