@@ -8,6 +8,7 @@ pytree state going through the real machinery.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import NamedTuple
 
@@ -105,6 +106,9 @@ def test_run_dir_new_refuse_force_resume(tmp_path):
     run = R.prepare_run_dir(d, CONFIG)
     doc = json.loads(run.config_path.read_text())
     assert doc["vicjax_run"] == 1 and doc["config"] == CONFIG and run.read_config() == CONFIG
+    # what the numbers depend on besides the configuration
+    assert doc["jax_version"] == jax.__version__ and doc["xla_flags"] == os.environ.get("XLA_FLAGS", "")
+    assert doc["device"] == jax.devices()[0].device_kind
     (d / "metrics.jsonl").write_text('{"iteration": 0}\n')
 
     with pytest.raises(R.RunError, match="already holds a run.*--resume.*--force"):

@@ -294,11 +294,17 @@ def prepare_run_dir(
 
 
 def _write_config(run: RunDir, config: Mapping) -> None:
+    """``config.json``: the configuration, and what the numbers depend on besides it: the vicjax and
+    JAX versions, the device and the process's ``XLA_FLAGS`` (e.g. whether GPU kernels were
+    deterministic, ``vicjax._xla``). Only ``config`` is compared on ``--resume``."""
     import vicjax
 
+    dev = jax.devices()[0]
     write_json_atomic(
         run.config_path,
-        {"vicjax_run": RUN_FORMAT, "vicjax_version": vicjax.__version__, "jax_version": jax.__version__, "config": config},
+        {"vicjax_run": RUN_FORMAT, "vicjax_version": vicjax.__version__, "jax_version": jax.__version__,
+         "device": getattr(dev, "device_kind", dev.platform), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+         "config": config},
     )
 
 
