@@ -4,7 +4,7 @@ Calls the compiled train step twice on the same state and key in one process and
 leaf of the new state and metrics, then the rollout alone twice. Run under different XLA_FLAGS
 (e.g. --xla_gpu_deterministic_ops=true) to see which setting makes it reproducible.
     python benchmarks/results/probe_gpu_determinism.py [--save FILE.npz]
-(--save writes the first call's state and metrics, to compare two processes.)
+(--save writes the first call's state and metrics and the first rollout, to compare two processes.)
 """
 import argparse
 import json
@@ -20,14 +20,26 @@ from vicjax.mdgps import MDGPSConfig, lg_policy_fn, make_train
 from vicjax.sim import make_env
 
 
+def leaves(tree):
+    """The leaves of ``tree`` other than PRNG keys (which NumPy cannot hold)."""
+    return [x for x in jax.tree.leaves(tree)
+            if not jax.dtypes.issubdtype(getattr(x, "dtype", np.float64), jax.dtypes.prng_key)]
+
+
+def _max_abs_diff(x, y):
+    """Largest |x - y| over the positions where x and y differ (inf where one side is not finite)."""
+    eq = (x == y) | (np.isnan(x) & np.isnan(y))
+    with np.errstate(invalid="ignore"):  # inf - inf where both sides hold the same inf
+        d = np.where(eq, 0.0, np.abs(x - y))
+    return float(np.max(np.nan_to_num(d, nan=np.inf), initial=0.0))
+
+
 def diff(a, b):
-    keep = lambda x: not jax.dtypes.issubdtype(getattr(x, "dtype", np.float64), jax.dtypes.prng_key)
-    la = [x for x in jax.tree.leaves(a) if keep(x)]
-    lb = [x for x in jax.tree.leaves(b) if keep(x)]
+    la, lb = leaves(a), leaves(b)
     fl = [(np.asarray(x, np.float64), np.asarray(y, np.float64)) for x, y in zip(la, lb)
           if np.issubdtype(np.asarray(x).dtype, np.floating)]
     same = [np.array_equal(x, y, equal_nan=True) for x, y in fl]
-    d = [0.0 if s_ else float(np.nanmax(np.abs(x - y), initial=np.inf)) for (x, y), s_ in zip(fl, same)]
+    d = [0.0 if s_ else _max_abs_diff(x, y) for (x, y), s_ in zip(fl, same)]
     return {"leaves": len(d), "differing": sum(not s_ for s_ in same), "max_abs": max(d) if d else 0.0}
 
 
@@ -53,6 +65,4 @@ r2 = jax.block_until_ready(roll(state.local, jax.random.key(3), state.conditions
 out["rollout"] = diff(r1, r2)
 print(json.dumps(out))
 if args.save:
-    leaves = [np.asarray(x) for x in jax.tree.leaves((s1, m1, r1))
-              if not jax.dtypes.issubdtype(getattr(x, "dtype", np.float64), jax.dtypes.prng_key)]
-    np.savez(args.save, **{f"a{i}": x for i, x in enumerate(leaves)})
+    np.savez(args.save, **{f"a{i}": np.asarray(x) for i, x in enumerate(leaves((s1, m1, r1)))})
