@@ -521,7 +521,7 @@ class MJXEnv:
         sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std
         eps_all = jax.random.normal(k_eps, (self.T, self.dU)) * noise_scale
         arm, control, gains = self.arm, self.control, self.gains
-        search_fn = self._search_fn(cond)
+        search_fn = self._search_fn()
 
         def control_step(carry, inp):
             d, ft = carry
@@ -561,16 +561,20 @@ class MJXEnv:
         )
         return samples, info
 
-    def _search_fn(self, cond: Condition):
-        """The scripted strategy's ``policy_fn`` for ``search``, or None without one."""
-        if self.search is None:
-            if cond.search is not None:
-                raise ValueError("the condition carries search parameters but the environment has search=None: "
-                                 "make the condition with this environment's make_condition")
-            return None
-        if cond.search is None:
+    def _check_search(self, cond: Condition) -> None:
+        """Refuse a condition made by an environment with other search settings."""
+        if self.search is None and cond.search is not None:
+            raise ValueError("the condition carries search parameters but the environment has search=None: "
+                             "make the condition with this environment's make_condition")
+        if self.search is not None and cond.search is None:
             raise ValueError(f"the environment has search={self.search!r} but the condition has no search "
                              "parameters: make it with this environment's make_condition (or default_condition)")
+
+    def _search_fn(self):
+        """The scripted strategy's ``policy_fn`` for ``search``, or None without one (the
+        condition's match is checked by :meth:`_check`)."""
+        if self.search is None:
+            return None
         from vicjax.sim import gearset
 
         return gearset.make_twist_policy(self.dt_control)
@@ -582,7 +586,7 @@ class MJXEnv:
         check_shape("cond.q0", cond.q0, (7,))
         check_shape("cond.q_star", cond.q_star, (7,))
         check_shape("cond.points_target", cond.points_target, (9,))
-        self._search_fn(cond)  # a condition of another environment (search / no search): refused before any work
+        self._check_search(cond)  # a condition of another environment (search / no search): refused before any work
 
     @full_precision
     def rollout_info(self, policy_fn: PolicyFn, params, key: jax.Array, num_samples: int, cond: Condition,
