@@ -26,8 +26,10 @@ on an H200 with jaxlib 0.11.2: two runs of the same beyond-the-paper job with th
 parted at iteration 2, 0.4151 vs 0.4149). vicjax therefore adds
 ``--xla_gpu_deterministic_ops=true`` (:data:`GPU_FLAGS`; XLA:CPU ignores it), for the jaxlib
 releases known to accept it (:data:`GPU_FLAG_JAXLIB`); with it, one `peg` train step called
-twice on the same state gave bit-identical states (H200, session 23). Set
-``VICJAX_GPU_DETERMINISTIC=0`` to trade that for XLA's faster non-deterministic kernels.
+twice on the same state gave bit-identical states (H200, session 23), and two processes gave
+bit-identical first steps (H100, session 24). It costs ~25% of the GPU train step (`peg`, H100:
+4.53-4.61 s against 3.65 s per step). Set ``VICJAX_GPU_DETERMINISTIC=0`` to trade that for XLA's
+faster non-deterministic kernels.
 """
 
 from __future__ import annotations

@@ -4,7 +4,9 @@ Calls the compiled train step twice on the same state and key in one process and
 leaf of the new state and metrics, then the rollout alone twice. Run under different XLA_FLAGS
 (e.g. --xla_gpu_deterministic_ops=true) to see which setting makes it reproducible.
     python benchmarks/results/probe_gpu_determinism.py [--save FILE.npz]
-(--save writes the first call's state and metrics and the first rollout, to compare two processes.)
+(--save writes the first call's state and metrics and the first rollout, to compare two processes;
+--calls N times N - 1 calls after the compiling one, which all must match the first; --no-rollout
+skips the rollout part. The JSON line is printed after the step part and again after the rollout part.)
 """
 import argparse
 import json
@@ -45,7 +47,11 @@ def diff(a, b):
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--save")
+ap.add_argument("--calls", type=int, default=2, help="train-step calls on the same state (>= 2; the first compiles)")
+ap.add_argument("--no-rollout", action="store_true", help="skip the rollout-alone comparison")
 args = ap.parse_args()
+if args.calls < 2:
+    ap.error("--calls must be >= 2 (the first call compiles)")
 
 env = make_env("peg", T=100)
 cfg = MDGPSConfig()
@@ -54,15 +60,24 @@ state = init(jax.random.key(0))
 t0 = time.perf_counter()
 s1, m1 = jax.block_until_ready(step(state, jax.random.key(1)))
 t1 = time.perf_counter()
-s2, m2 = jax.block_until_ready(step(state, jax.random.key(1)))
+times = []
+for _ in range(args.calls - 1):  # every later call must reproduce the first
+    t = time.perf_counter()
+    s2, m2 = jax.block_until_ready(step(state, jax.random.key(1)))
+    times.append(time.perf_counter() - t)
 out = {"xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind,
-       "first_call_s": t1 - t0, "second_call_s": time.perf_counter() - t1,
+       "first_call_s": t1 - t0, "second_call_s": times[0], "later_calls_s": times, "best_call_s": min(times),
        "step_state": diff(s1, s2), "step_metrics": diff(m1, m2)}
+print(json.dumps(out), flush=True)
+if args.no_rollout:
+    if args.save:
+        np.savez(args.save, **{f"a{i}": np.asarray(x) for i, x in enumerate(leaves((s1, m1)))})
+    raise SystemExit(0)
 roll = jax.jit(lambda lg, k, c: jax.vmap(lambda l_, k_, c_: env.rollout(lg_policy_fn, l_, k_, cfg.num_samples, c_))(
     lg, jax.random.split(k, state.eta.shape[0]), c))
 r1 = jax.block_until_ready(roll(state.local, jax.random.key(3), state.conditions))
 r2 = jax.block_until_ready(roll(state.local, jax.random.key(3), state.conditions))
 out["rollout"] = diff(r1, r2)
-print(json.dumps(out))
+print(json.dumps(out), flush=True)
 if args.save:
     np.savez(args.save, **{f"a{i}": np.asarray(x) for i, x in enumerate(leaves((s1, m1, r1)))})
