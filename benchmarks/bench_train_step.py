@@ -1,6 +1,6 @@
 """Wall time of one MDGPS train step (``vicjax.mdgps.make_train``), split into its stages.
 
-    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--out FILE.json]
+    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--no-stages] [--out FILE.json]
 
 For each environment: the compile time of the whole train step (first call: trace, lower,
 compile, run once) and its steady-state wall time (median of ``--reps`` calls after
@@ -11,6 +11,9 @@ expansion, dynamics (buffer, GMM prior refit, per-step fit), policy linearisatio
 run separately add up to about the whole step (XLA fuses across stage boundaries in the
 step). Device-agnostic: runs on ``jax.devices()[0]``. ``--quick``: T = 20 and 300 SGD
 steps (a smoke test); full size is the paper's (T = 100, 4 rollouts, 3000 SGD steps).
+``--no-stages`` times the whole step only (the stages' own compiles double the run's time:
+on an H100 the full ``peg`` run takes more than 270 s). Each figure is printed (to stderr, flushed)
+as soon as it is measured, so a run stopped by a time limit still shows what it got.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import argparse
 import json
 import platform
 import statistics
+import sys
 import time
 
 import vicjax  # noqa: F401  (XLA flags first)
@@ -42,13 +46,28 @@ def _time(fn, *args, reps=3):
     return statistics.median(ts), out
 
 
-def bench_env(name, env, cfg, reps):
+def _say(name, what, seconds):
+    print(f"[{name}] {what}: {seconds:.3f} s", file=sys.stderr, flush=True)
+
+
+STAGES = ("rollout_s", "cost_s", "dynamics_s", "linearise_s", "cstep_s", "sstep_s")
+
+
+def bench_env(name, env, cfg, reps, stages=True):
+    """Compile time, median step time and (``stages``) per-stage times of one train step, in seconds."""
     init, step = make_train(cfg, env)
     state = init(jax.random.key(0))
     t0 = time.perf_counter()
     state1, m = jax.block_until_ready(step(state, jax.random.key(1)))
     compile_s = time.perf_counter() - t0
+    _say(name, "compile (first call)", compile_s)
     step_s, _ = _time(step, state1, jax.random.key(2), reps=reps)
+    _say(name, f"step (median of {reps})", step_s)
+    row = {"env": name, "T": env.T, "dX": env.dX, "dU": env.dU, "num_samples": cfg.num_samples,
+           "conditions": state1.eta.shape[0], "sgd_steps": cfg.sgd_steps, "algorithm": cfg.algorithm,
+           "compile_s": compile_s, "step_s": step_s, **{k: None for k in STAGES}, "cstep_passes": None}
+    if not stages:
+        return row
 
     # stages, with the inputs of iteration 1
     st = state1
@@ -57,6 +76,7 @@ def bench_env(name, env, cfg, reps):
     roll = jax.jit(lambda lg, k, c: jax.vmap(lambda l_, k_, c_: env.rollout(lg_policy_fn, l_, k_, N, c_))(
         lg, jax.random.split(k, M), c))
     t_roll, samples = _time(roll, st.local, jax.random.key(3), st.conditions, reps=reps)
+    _say(name, "rollouts", t_roll)
     cost = make_target_cost(cfg.cost, env.point_index, dX, T)
     target = jnp.asarray(env.target_x, samples.x.dtype)
     expand = jax.jit(jax.vmap(lambda x, u: quadratic_expansion(lambda a, b, t: cost(a, b, t, target), x, u)))
@@ -86,12 +106,9 @@ def bench_env(name, env, cfg, reps):
         t_s, _ = _time(ss, st.policy, st.opt_state, s_step_data(local, samples), jax.random.key(5), reps=reps)
     else:
         t_s = 0.0
-    return {
-        "env": name, "T": T, "dX": dX, "dU": env.dU, "num_samples": N, "conditions": M, "sgd_steps": cfg.sgd_steps,
-        "algorithm": cfg.algorithm, "compile_s": compile_s, "step_s": step_s, "rollout_s": t_roll, "cost_s": t_cost,
-        "dynamics_s": t_dyn, "linearise_s": t_lin, "cstep_s": t_c, "sstep_s": t_s,
-        "cstep_passes": int(jnp.max(info.passes)),
-    }
+    row.update(rollout_s=t_roll, cost_s=t_cost, dynamics_s=t_dyn, linearise_s=t_lin, cstep_s=t_c, sstep_s=t_s,
+               cstep_passes=int(jnp.max(info.passes)))
+    return row
 
 
 def main():
@@ -99,6 +116,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small sizes (T=20, 300 SGD steps)")
     ap.add_argument("--env", choices=["peg", "linear", "both"], default="both")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--no-stages", action="store_true", help="time the whole step only (skip the per-stage split)")
     ap.add_argument("--out", help="write results (and device, jax version) to this JSON file")
     args = ap.parse_args()
     T = 20 if args.quick else 100
@@ -106,17 +124,17 @@ def main():
     rows = []
     if args.env in ("linear", "both"):
         from vicjax.envs import LinearPointMass
-        rows.append(bench_env("linear", LinearPointMass(T=T), cfg, args.reps))
+        rows.append(bench_env("linear", LinearPointMass(T=T), cfg, args.reps, not args.no_stages))
     if args.env in ("peg", "both"):
         from vicjax.sim import make_env
-        rows.append(bench_env("peg", make_env("peg", T=T), cfg, args.reps))
+        rows.append(bench_env("peg", make_env("peg", T=T), cfg, args.reps, not args.no_stages))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}")
     cols = ["env", "T", "dX", "dU", "compile_s", "step_s", "rollout_s", "cost_s", "dynamics_s", "linearise_s", "cstep_s", "sstep_s"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:
-        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
+        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else "-" if r[c] is None else str(r[c]) for c in cols) + " |")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__,
