@@ -54,6 +54,10 @@ the shipped scenes are not changed by this script):
   iteration improves the cost, or the gradient is, below it (every lane of the batch), so
   the variants say how many of the 6 iterations a float32 step needs and what fewer cost in
   penetration.
+- ``shipped_fixed``: the shipped model with ``MJXEnv.solver_fixed_trips`` (session 24,
+  :mod:`vicjax._newton`): the same Newton iterations with a trip count fixed at compile
+  time, so the step has no data-dependent loop (results equal to rounding; always the
+  full 6 iterations).
 - ``mcp_it8``, ``mcp_it12``: ``mcp`` with the Newton cap raised to 8 / 12 iterations
   (session 18: at a first contact of many coincident box-box points 6 iterations leave
   the forces far from converged and kick the part off; 8 nearly, 12 fully converge,
@@ -122,7 +126,10 @@ VARIANTS = {
     "mcp_it8": dict(iterations=8, max_contact_points="task"),
     "mcp_it12": dict(iterations=12, max_contact_points="task"),
     "shipped": None,
+    "shipped_fixed": None,
 }
+# Variants that keep the shipped model and change the environment instead.
+ENV_OPTIONS = {"shipped_fixed": dict(solver_fixed_trips=True)}
 
 _CONE = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 _SOLVER = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
@@ -287,7 +294,7 @@ def run_all(jobs, stages, T: int, repeats: int, reps: int, workers: int, progres
 
     def env_of(task, var, T_):
         if (task, var, T_) not in envs:
-            envs[task, var, T_] = make_env(variant_task(task, var), control="opspace", T=T_)
+            envs[task, var, T_] = make_env(variant_task(task, var), control="opspace", T=T_, **ENV_OPTIONS.get(var, {}))
         return envs[task, var, T_]
 
     thunks, starts = {}, {}

@@ -92,7 +92,7 @@ def _action_labels(env, method: str, task: str) -> list[str]:
 
 ADDED_SETTINGS = {"mdgps.cost.action_ref": "zero", "mdgps.cost.points": "plane", "env.action_limit": None,
                   "env.search": None, "mdgps.policy.goal_relative": False, "env.task_spec.solver_iterations": 0,
-                  "mdgps.outlier_factor": 0.0}
+                  "mdgps.outlier_factor": 0.0, "env.solver_fixed_trips": False}
 """Resolved settings (flattened keys below ``config["resolved"]``) added after runs were
 saved without them, with the value those runs were trained with: ``job_from_config`` and
 ``--resume`` treat an absent one as that value (``vicjax.run.config_diff``)."""

@@ -1,0 +1,121 @@
+"""vicjax._newton: MJX's constraint solve with a fixed trip count agrees with MJX's own."""
+import mujoco
+import numpy as np
+import pytest
+
+import vicjax  # noqa: F401  (XLA flags first)
+import jax
+import jax.numpy as jnp
+
+from vicjax import _newton
+from vicjax._mjx import mjx
+
+# Two boxes resting on a plane and on each other, slightly interpenetrating, and a capsule
+# falling onto the plane: many contacts, a few Newton iterations to converge.
+SCENE = """
+<mujoco>
+  <option timestep="0.002" solver="{solver}" iterations="{iterations}" ls_iterations="8" cone="pyramidal"/>
+  <worldbody>
+    <geom type="plane" size="1 1 0.1"/>
+    <body pos="0 0 0.099"><freejoint/><geom type="box" size="0.1 0.1 0.1" mass="1"/></body>
+    <body pos="0.02 0.01 0.297"><freejoint/><geom type="box" size="0.1 0.08 0.1" mass="0.5"/></body>
+    <body pos="0.4 0 0.05"><freejoint/><geom type="capsule" size="0.05" fromto="0 -0.1 0 0 0.1 0" mass="0.3"/></body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _model(solver="Newton", iterations=6):
+    return mujoco.MjModel.from_xml_string(SCENE.format(solver=solver, iterations=iterations))
+
+
+def _batch(m):
+    """Three states: at rest in contact, pushed (qvel), and with a random velocity kick."""
+    d0 = mjx.make_data(m)
+    rng = np.random.default_rng(0)
+    qvel = np.zeros((3, m.nv), np.float32)
+    qvel[1, 2] = -0.5
+    qvel[2] = rng.normal(0, 0.3, m.nv)
+    return jax.vmap(lambda v: d0.replace(qvel=jnp.asarray(v)))(qvel)
+
+
+@pytest.mark.parametrize("solver,iterations", [("Newton", 6), ("Newton", 2), ("CG", 8)])
+def test_fixed_trip_step_matches_mjx(solver, iterations):
+    m = mjx.put_model(_model(solver, iterations))
+    d = _batch(m)
+
+    def run(d):  # a few steps, so warm starts and contacts change
+        return jax.lax.fori_loop(0, 4, lambda _, d: mjx.step(m, d), d)
+
+    stock = jax.jit(jax.vmap(run))(d)
+    with _newton.fixed_trip_solver():
+        fixed_fn = jax.jit(jax.vmap(run))
+        fixed = fixed_fn(d)
+    for name in ("qacc", "qvel", "qpos", "qfrc_constraint"):
+        a, b = np.asarray(getattr(stock, name)), np.asarray(getattr(fixed, name))
+        assert np.all(np.isfinite(b)), name
+        # the same iterations in another program: equal up to float32 rounding
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, float(np.max(np.abs(a)))), err_msg=name)
+    # the solver really ran in contact: non-zero constraint forces on every state
+    assert np.all(np.max(np.abs(np.asarray(fixed.qfrc_constraint)), axis=-1) > 1e-3)
+
+
+def test_fixed_trip_solver_restores_mjx_and_is_a_noop_when_disabled():
+    from mujoco.mjx._src import solver
+    original = solver.solve
+    with _newton.fixed_trip_solver(False):
+        assert solver.solve is original
+    with _newton.fixed_trip_solver():
+        assert solver.solve is _newton.solve_fixed_trips
+        with _newton.fixed_trip_solver():  # re-entrant
+            assert solver.solve is _newton.solve_fixed_trips
+        assert solver.solve is _newton.solve_fixed_trips
+    assert solver.solve is original
+    with pytest.raises(ZeroDivisionError):
+        with _newton.fixed_trip_solver():
+            1 / 0
+    assert solver.solve is original
+
+
+def test_unsupported_mjx_version_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(_newton, "_mjx_version", lambda: "9.9.1")
+    with pytest.raises(RuntimeError, match=r"mujoco-mjx 9\.9\.1.*solver_fixed_trips=False"):
+        with _newton.fixed_trip_solver():
+            pass
+    from vicjax.sim import make_env
+    with pytest.raises(RuntimeError, match="solver_fixed_trips"):
+        make_env("peg", T=2, solver_fixed_trips=True)
+
+
+def test_env_option_is_checked():
+    from vicjax.sim import make_env
+    with pytest.raises(ValueError, match="solver_fixed_trips must be True or False"):
+        make_env("peg", T=2, solver_fixed_trips="yes")
+    assert make_env("peg", T=2, solver_fixed_trips=True).solver_fixed_trips is True
+
+
+def _primitives(jaxpr, out=None):
+    """Names of every primitive in ``jaxpr`` and its sub-jaxprs (scan / cond / while bodies)."""
+    out = [] if out is None else out
+    for eqn in jaxpr.eqns:
+        out.append(eqn.primitive.name)
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    _primitives(inner, out)
+    return out
+
+
+def test_env_rollout_has_no_data_dependent_loop_with_fixed_trips():
+    from vicjax.mdgps import init_local_controller, lg_policy_fn
+    from vicjax.sim import make_env
+    counts = {}
+    for fixed in (False, True):
+        env = make_env("peg", T=1, solver_fixed_trips=fixed)
+        cond = env.make_condition()
+        lg = init_local_controller(env, cond, 1, 1.0)
+        jaxpr = jax.make_jaxpr(lambda k: env.rollout(lg_policy_fn, lg, k, 2, cond))(jax.random.key(0))
+        counts[fixed] = _primitives(jaxpr.jaxpr).count("while")
+    assert counts[False] >= 1  # MJX's Newton loop
+    assert counts[True] == 0, counts
