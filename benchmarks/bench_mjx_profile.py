@@ -57,7 +57,7 @@ the shipped scenes are not changed by this script):
 - ``shipped_fixed``: the shipped model with ``MJXEnv.solver_fixed_trips`` (session 24,
   :mod:`vicjax._newton`): the same Newton iterations with a trip count fixed at compile
   time, so the step has no data-dependent loop (results equal to rounding; always the
-  full 6 iterations).
+  full 6 iterations); ``shipped_unrolled``: the same with the trips unrolled.
 - ``mcp_it8``, ``mcp_it12``: ``mcp`` with the Newton cap raised to 8 / 12 iterations
   (session 18: at a first contact of many coincident box-box points 6 iterations leave
   the forces far from converged and kick the part off; 8 nearly, 12 fully converge,
@@ -127,9 +127,10 @@ VARIANTS = {
     "mcp_it12": dict(iterations=12, max_contact_points="task"),
     "shipped": None,
     "shipped_fixed": None,
+    "shipped_unrolled": None,
 }
 # Variants that keep the shipped model and change the environment instead.
-ENV_OPTIONS = {"shipped_fixed": dict(solver_fixed_trips=True)}
+ENV_OPTIONS = {"shipped_fixed": dict(solver_fixed_trips=True), "shipped_unrolled": dict(solver_fixed_trips="unrolled")}
 
 _CONE = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 _SOLVER = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}

@@ -39,8 +39,9 @@ def _batch(m):
     return jax.vmap(lambda v: d0.replace(qvel=jnp.asarray(v)))(qvel)
 
 
-@pytest.mark.parametrize("solver,iterations", [("Newton", 6), ("Newton", 2), ("CG", 8)])
-def test_fixed_trip_step_matches_mjx(solver, iterations):
+@pytest.mark.parametrize("solver,iterations,mode", [("Newton", 6, True), ("Newton", 2, True), ("CG", 8, True),
+                                                    ("Newton", 6, "unrolled")])
+def test_fixed_trip_step_matches_mjx(solver, iterations, mode):
     m = mjx.put_model(_model(solver, iterations))
     d = _batch(m)
 
@@ -48,7 +49,7 @@ def test_fixed_trip_step_matches_mjx(solver, iterations):
         return jax.lax.fori_loop(0, 4, lambda _, d: mjx.step(m, d), d)
 
     stock = jax.jit(jax.vmap(run))(d)
-    with _newton.fixed_trip_solver():
+    with _newton.fixed_trip_solver(mode):
         fixed_fn = jax.jit(jax.vmap(run))
         fixed = fixed_fn(d)
     for name in ("qacc", "qvel", "qpos", "qfrc_constraint"):
@@ -71,6 +72,14 @@ def test_fixed_trip_solver_restores_mjx_and_is_a_noop_when_disabled():
             assert solver.solve is _newton.solve_fixed_trips
         assert solver.solve is _newton.solve_fixed_trips
     assert solver.solve is original
+    with _newton.fixed_trip_solver("unrolled"):
+        assert solver.solve is not original
+    assert solver.solve is original
+    for bad in ("scan", 1, 0, None):
+        with pytest.raises(ValueError, match="mode must be one of"):
+            with _newton.fixed_trip_solver(bad):
+                pass
+    assert solver.solve is original
     with pytest.raises(ZeroDivisionError):
         with _newton.fixed_trip_solver():
             1 / 0
@@ -89,9 +98,11 @@ def test_unsupported_mjx_version_is_a_clear_error(monkeypatch):
 
 def test_env_option_is_checked():
     from vicjax.sim import make_env
-    with pytest.raises(ValueError, match="solver_fixed_trips must be True or False"):
-        make_env("peg", T=2, solver_fixed_trips="yes")
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match="solver_fixed_trips must be False, True or 'unrolled'"):
+            make_env("peg", T=2, solver_fixed_trips=bad)
     assert make_env("peg", T=2, solver_fixed_trips=True).solver_fixed_trips is True
+    assert make_env("peg", T=2, solver_fixed_trips="unrolled").solver_fixed_trips == "unrolled"
 
 
 def _primitives(jaxpr, out=None):

@@ -54,12 +54,14 @@ def check_supported() -> None:
             f"Turn the option off (solver_fixed_trips=False) or install mujoco-mjx {SUPPORTED[-1]}.x.")
 
 
-def solve_fixed_trips(m, d):
+def solve_fixed_trips(m, d, unroll: bool = False):
     """MJX's constraint solve with exactly ``m.opt.iterations`` trips (see the module docstring).
 
     Args:
       m: an ``mjx.Model`` (JAX backend), Newton or CG solver.
       d: an ``mjx.Data`` after the smooth dynamics (what ``mjx`` passes to ``solver.solve``).
+      unroll: unroll the trips into straight-line code (no loop at all; a longer program that
+        XLA may fuse across iterations) instead of a ``lax.scan``.
 
     Returns:
       ``d`` with ``qacc``, ``qfrc_constraint`` and the constraint forces set, as
@@ -105,32 +107,43 @@ def solve_fixed_trips(m, d):
         new = iterate(c)
         return jax.tree.map(lambda a, b: jnp.where(go, a, b), new, c), None
 
-    ctx, _ = jax.lax.scan(trip, ctx, None, length=int(m.opt.iterations))
+    ctx, _ = jax.lax.scan(trip, ctx, None, length=int(m.opt.iterations), unroll=bool(unroll))
     return d.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc,
                            "_impl.efc_force": ctx.efc_force})
 
 
+def _solve_unrolled(m, d):
+    """:func:`solve_fixed_trips` with the trips unrolled (a named function: MJX scopes it by name)."""
+    return solve_fixed_trips(m, d, unroll=True)
+
+
+MODES = (False, True, "unrolled")
+
+
 @contextlib.contextmanager
-def fixed_trip_solver(enabled: bool = True):
+def fixed_trip_solver(mode: bool | str = True):
     """Within the block, ``mjx.step`` / ``mjx.forward`` *traced* there use :func:`solve_fixed_trips`.
 
-    The switch acts at trace time (MJX's forward pass looks the solver up when it is traced),
-    so wrap the call that is traced inside ``jit``, not the call of the compiled function.
-    ``enabled=False`` is a no-op (for ``with fixed_trip_solver(flag):``). Re-entrant; other
-    threads tracing MJX at the same time would see the switch too, so it holds a lock.
+    ``mode``: ``True`` (a ``lax.scan`` of the trips), ``"unrolled"`` (straight-line trips) or
+    ``False`` (a no-op, for ``with fixed_trip_solver(flag):``). The switch acts at trace time
+    (MJX's forward pass looks the solver up when it is traced), so wrap the call that is traced
+    inside ``jit``, not the call of the compiled function. Re-entrant; other threads tracing
+    MJX at the same time would see the switch too, so it holds a lock.
     """
-    if not enabled:
+    if mode not in MODES or (mode is not False and not isinstance(mode, (bool, str))):
+        raise ValueError(f"fixed_trip_solver mode must be one of {MODES}, got {mode!r}")
+    if mode is False:
         yield
         return
     check_supported()
     from mujoco.mjx._src import solver
     with _lock:
         original = solver.solve
-        solver.solve = solve_fixed_trips
+        solver.solve = solve_fixed_trips if mode is True else _solve_unrolled
         try:
             yield
         finally:
             solver.solve = original
 
 
-__all__ = ["SUPPORTED", "check_supported", "fixed_trip_solver", "solve_fixed_trips"]
+__all__ = ["MODES", "SUPPORTED", "check_supported", "fixed_trip_solver", "solve_fixed_trips"]

@@ -272,7 +272,8 @@ class MJXEnv:
         iterations with a trip count fixed at compile time (:mod:`vicjax._newton`; results
         equal to float rounding, more arithmetic), so no loop of the physics step reads a
         predicate back to the host: an experiment for the latency-bound batch-4 step on a GPU
-        (issue #5; ``benchmarks/README.md``, session 24). Needs a mujoco-mjx version listed in
+        (issue #5; ``benchmarks/README.md``, session 24). ``"unrolled"``: the same with the
+        trips unrolled into straight-line code. Needs a mujoco-mjx version listed in
         ``vicjax._newton.SUPPORTED``.
     """
 
@@ -286,12 +287,13 @@ class MJXEnv:
     gains: Any = None
     action_limit: tuple | None = None
     search: str | None = None
-    solver_fixed_trips: bool = False
+    solver_fixed_trips: bool | str = False
 
     def __post_init__(self):
-        if not isinstance(self.solver_fixed_trips, bool):
-            raise ValueError(f"solver_fixed_trips must be True or False, got {self.solver_fixed_trips!r}")
-        if self.solver_fixed_trips:
+        if not any(self.solver_fixed_trips is m or (isinstance(m, str) and self.solver_fixed_trips == m)
+                   for m in _newton.MODES):
+            raise ValueError(f"solver_fixed_trips must be False, True or 'unrolled', got {self.solver_fixed_trips!r}")
+        if self.solver_fixed_trips is not False:
             _newton.check_supported()
         if self.control not in ctl.CONTROLLERS:
             raise ValueError(f"unknown controller {self.control!r}; known: {', '.join(ctl.CONTROLLERS)}")
