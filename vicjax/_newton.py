@@ -1,24 +1,25 @@
 """A fixed-trip-count driver for MJX's constraint solver (opt-in; aimed at GPUs).
 
 MJX's ``solver.solve`` runs its Newton (or CG) iterations in a ``lax.while_loop`` that stops
-at ``opt.iterations`` or when the cost stops improving, and inside each iteration it gates
-two rarely needed branches behind one-trip ``while_loop``s ("while gates"). On a GPU every
-trip of a data-dependent while loop reads its predicate back to the host, so a batch-4
-physics step is a chain of small kernels and host round trips (``benchmarks/README.md``,
-sessions 5 and 17: ~0.17 ms per Newton iteration, the solver as long as the rest of the
-fused step). :func:`solve_fixed_trips` computes the same iterations with a trip count known
-at compile time: a ``lax.scan`` of exactly ``opt.iterations`` trips, each applying one
-solver iteration only where MJX's stopping test still says "go on" (a converged problem
-stays as it is, as in the while loop), and the gated branches taken as ``lax.cond`` (a
-select under ``vmap``). Every loop left in the step then has a static trip count.
+at ``opt.iterations`` or when the cost stops improving. On a GPU every trip of a
+data-dependent while loop reads its predicate back to the host, so a batch-4 physics step is
+a chain of small kernels and host round trips (``benchmarks/README.md``, sessions 5 and 17:
+~0.17 ms per Newton iteration, the solver as long as the rest of the fused step). In vicjax's
+scenes this is the step's only data-dependent loop: the line search is already a
+fixed-length ``scan``, and MJX's other while loops and one-trip "while gates" belong to the
+tendon-capstan code, which the scenes do not use (here the gates are taken as ``lax.cond``,
+a select under ``vmap``). :func:`solve_fixed_trips` computes the same iterations with a trip
+count known at compile time: a ``lax.scan`` (or straight-line code) of exactly
+``opt.iterations`` trips, each applying one solver iteration only where MJX's stopping test
+still says "go on", so a converged problem stays as it is, as in the while loop.
 
 It is the same algorithm built from MJX's own pieces (``Context.create``, ``_linesearch``,
 ``_update_constraint``, ``_update_gradient``; private API of mujoco-mjx, checked against the
 versions in :data:`SUPPORTED`), so its results agree with ``mjx.step``'s to float rounding
-(``tests/test_sim.py``). It does more arithmetic than the while loop (always the full trip
-count, both sides of each gate), which on a CPU is slower; whether it pays on a GPU is
-measured in ``benchmarks/README.md``. Used through :func:`fixed_trip_solver` (a context
-manager around the tracing of ``mjx.step``), or ``TaskSpec.solver_fixed_trips``.
+(``tests/test_newton.py``). It does more arithmetic than the while loop (always the full trip
+count): on a CPU it is 15-26% slower; on a GPU it is not measured yet (``benchmarks/README.md``,
+session 24). Used through :func:`fixed_trip_solver` (a context manager around the tracing of
+``mjx.step``) or ``MJXEnv.solver_fixed_trips``.
 """
 
 from __future__ import annotations
