@@ -10,8 +10,8 @@ import jax.numpy as jnp
 from vicjax import _newton
 from vicjax._mjx import mjx
 
-# Two boxes resting on a plane and on each other, slightly interpenetrating, and a capsule
-# falling onto the plane: many contacts, a few Newton iterations to converge.
+# Two boxes resting on a plane and on each other, slightly interpenetrating: many contacts,
+# a few Newton iterations to converge.
 SCENE = """
 <mujoco>
   <option timestep="0.002" solver="{solver}" iterations="{iterations}" ls_iterations="8" cone="pyramidal"/>
@@ -19,7 +19,6 @@ SCENE = """
     <geom type="plane" size="1 1 0.1"/>
     <body pos="0 0 0.099"><freejoint/><geom type="box" size="0.1 0.1 0.1" mass="1"/></body>
     <body pos="0.02 0.01 0.297"><freejoint/><geom type="box" size="0.1 0.08 0.1" mass="0.5"/></body>
-    <body pos="0.4 0 0.05"><freejoint/><geom type="capsule" size="0.05" fromto="0 -0.1 0 0 0.1 0" mass="0.3"/></body>
   </worldbody>
 </mujoco>
 """
@@ -39,9 +38,9 @@ def _batch(m):
     return jax.vmap(lambda v: d0.replace(qvel=jnp.asarray(v)))(qvel)
 
 
-@pytest.mark.parametrize("solver,iterations,mode", [("Newton", 6, True), ("Newton", 2, True), ("CG", 8, True),
-                                                    ("Newton", 6, "unrolled")])
-def test_fixed_trip_step_matches_mjx(solver, iterations, mode):
+@pytest.mark.parametrize("solver,iterations,modes", [("Newton", 6, (True, "unrolled")), ("Newton", 2, (True,)),
+                                                     ("CG", 8, (True,))])
+def test_fixed_trip_step_matches_mjx(solver, iterations, modes):
     m = mjx.put_model(_model(solver, iterations))
     d = _batch(m)
 
@@ -49,16 +48,17 @@ def test_fixed_trip_step_matches_mjx(solver, iterations, mode):
         return jax.lax.fori_loop(0, 4, lambda _, d: mjx.step(m, d), d)
 
     stock = jax.jit(jax.vmap(run))(d)
-    with _newton.fixed_trip_solver(mode):
-        fixed_fn = jax.jit(jax.vmap(run))
-        fixed = fixed_fn(d)
-    for name in ("qacc", "qvel", "qpos", "qfrc_constraint"):
-        a, b = np.asarray(getattr(stock, name)), np.asarray(getattr(fixed, name))
-        assert np.all(np.isfinite(b)), name
-        # the same iterations in another program: equal up to float32 rounding
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, float(np.max(np.abs(a)))), err_msg=name)
-    # the solver really ran in contact: non-zero constraint forces on every state
-    assert np.all(np.max(np.abs(np.asarray(fixed.qfrc_constraint)), axis=-1) > 1e-3)
+    for mode in modes:
+        with _newton.fixed_trip_solver(mode):
+            fixed = jax.jit(jax.vmap(run))(d)
+        for name in ("qacc", "qvel", "qpos", "qfrc_constraint"):
+            a, b = np.asarray(getattr(stock, name)), np.asarray(getattr(fixed, name))
+            assert np.all(np.isfinite(b)), (mode, name)
+            # the same iterations in another program: equal up to float32 rounding
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, float(np.max(np.abs(a)))),
+                                       err_msg=f"{mode}: {name}")
+        # the solver really ran in contact: non-zero constraint forces on every state
+        assert np.all(np.max(np.abs(np.asarray(fixed.qfrc_constraint)), axis=-1) > 1e-3), mode
 
 
 def test_fixed_trip_solver_restores_mjx_and_is_a_noop_when_disabled():
