@@ -50,7 +50,7 @@ def check_supported() -> None:
     v = _mjx_version()
     if ".".join(v.split(".")[:2]) not in SUPPORTED:
         raise RuntimeError(
-            f"vicjax's fixed-trip solver (TaskSpec.solver_fixed_trips) is written against MJX's solver "
+            f"vicjax's fixed-trip solver (MJXEnv.solver_fixed_trips) is written against MJX's solver "
             f"internals of mujoco-mjx {', '.join(SUPPORTED)}.x; this environment has mujoco-mjx {v}. "
             f"Turn the option off (solver_fixed_trips=False) or install mujoco-mjx {SUPPORTED[-1]}.x.")
 
@@ -121,6 +121,11 @@ def _solve_unrolled(m, d):
 MODES = (False, True, "unrolled")
 
 
+def valid_mode(mode) -> bool:
+    """Whether ``mode`` is one of :data:`MODES` (the bools by identity: ``0`` and ``1`` are not)."""
+    return mode is False or mode is True or (isinstance(mode, str) and mode in MODES)
+
+
 @contextlib.contextmanager
 def fixed_trip_solver(mode: bool | str = True):
     """Within the block, ``mjx.step`` / ``mjx.forward`` *traced* there use :func:`solve_fixed_trips`.
@@ -131,7 +136,7 @@ def fixed_trip_solver(mode: bool | str = True):
     inside ``jit``, not the call of the compiled function. Re-entrant; other threads tracing
     MJX at the same time would see the switch too, so it holds a lock.
     """
-    if mode not in MODES or (mode is not False and not isinstance(mode, (bool, str))):
+    if not valid_mode(mode):
         raise ValueError(f"fixed_trip_solver mode must be one of {MODES}, got {mode!r}")
     if mode is False:
         yield
@@ -147,4 +152,4 @@ def fixed_trip_solver(mode: bool | str = True):
             solver.solve = original
 
 
-__all__ = ["MODES", "SUPPORTED", "check_supported", "fixed_trip_solver", "solve_fixed_trips"]
+__all__ = ["MODES", "SUPPORTED", "check_supported", "fixed_trip_solver", "solve_fixed_trips", "valid_mode"]

@@ -290,8 +290,7 @@ class MJXEnv:
     solver_fixed_trips: bool | str = False
 
     def __post_init__(self):
-        if not any(self.solver_fixed_trips is m or (isinstance(m, str) and self.solver_fixed_trips == m)
-                   for m in _newton.MODES):
+        if not _newton.valid_mode(self.solver_fixed_trips):
             raise ValueError(f"solver_fixed_trips must be False, True or 'unrolled', got {self.solver_fixed_trips!r}")
         if self.solver_fixed_trips is not False:
             _newton.check_supported()
