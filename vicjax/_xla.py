@@ -27,7 +27,9 @@ parted at iteration 2, 0.4151 vs 0.4149). vicjax therefore adds
 ``--xla_gpu_deterministic_ops=true`` (:data:`GPU_FLAGS`; XLA:CPU ignores it), for the jaxlib
 releases known to accept it (:data:`GPU_FLAG_JAXLIB`); with it, one `peg` train step called
 twice on the same state gave bit-identical states (H200, session 23), and two processes gave
-bit-identical first steps (H100, session 24). It costs ~25% of the GPU train step (`peg`, H100:
+bit-identical first steps (H100, session 24) and bit-identical results over four chained
+training iterations, where without it two processes' mean sample costs were 1.35 and 1.82 by
+iteration 2 (H100, session 25). It costs ~25% of the GPU train step (`peg`, H100:
 4.53-4.61 s against 3.65 s per step). Set ``VICJAX_GPU_DETERMINISTIC=0`` to trade that for XLA's
 faster non-deterministic kernels.
 """

@@ -6,7 +6,10 @@ leaf of the new state and metrics, then the rollout alone twice. Run under diffe
     python benchmarks/results/probe_gpu_determinism.py [--save FILE.npz]
 (--save writes the first call's state and metrics and the first rollout, to compare two processes;
 --calls N times N - 1 calls after the compiling one, which all must match the first; --no-rollout
-skips the rollout part. The JSON line is printed after the step part and again after the rollout part.)
+skips the rollout part. The JSON line is printed after the step part and again after the rollout part.
+--chain N: instead, N chained training iterations from the initial state (keys 1..N), as a training run
+makes them; the per-iteration mean sample cost is printed and --save writes every iteration's metrics and
+the last state, to compare two processes over several iterations.)
 """
 import argparse
 import json
@@ -49,6 +52,7 @@ ap = argparse.ArgumentParser()
 ap.add_argument("--save")
 ap.add_argument("--calls", type=int, default=2, help="train-step calls on the same state (>= 2; the first compiles)")
 ap.add_argument("--no-rollout", action="store_true", help="skip the rollout-alone comparison")
+ap.add_argument("--chain", type=int, default=0, help="N chained iterations instead (see the docstring)")
 args = ap.parse_args()
 if args.calls < 2:
     ap.error("--calls must be >= 2 (the first call compiles)")
@@ -57,6 +61,19 @@ env = make_env("peg", T=100)
 cfg = MDGPSConfig()
 init, step = make_train(cfg, env)
 state = init(jax.random.key(0))
+if args.chain:
+    s, saved, costs = state, {}, []
+    for it in range(args.chain):
+        t = time.perf_counter()
+        s, m = jax.block_until_ready(step(s, jax.random.key(1 + it)))
+        costs.append(float(m["cost_mean"]))
+        print(json.dumps({"iteration": it, "s": round(time.perf_counter() - t, 3), "mean_cost": costs[-1]}),
+              flush=True)
+        saved.update({f"m{it}_{i}": np.asarray(x) for i, x in enumerate(leaves(m))})
+    saved.update({f"s_{i}": np.asarray(x) for i, x in enumerate(leaves(s))})
+    if args.save:
+        np.savez(args.save, **saved)
+    raise SystemExit(0)
 t0 = time.perf_counter()
 s1, m1 = jax.block_until_ready(step(state, jax.random.key(1)))
 t1 = time.perf_counter()

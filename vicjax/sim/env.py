@@ -272,7 +272,8 @@ class MJXEnv:
         iterations with a trip count fixed at compile time (:mod:`vicjax._newton`; results
         equal to float rounding, more arithmetic), so no loop of the physics step reads a
         predicate back to the host: an experiment for the latency-bound batch-4 step on a GPU
-        (issue #5; ``benchmarks/README.md``, session 24). ``"unrolled"``: the same with the
+        (issue #5), slower on both machines (H100 ``peg`` train step 5.19 s against 4.44 s;
+        ``benchmarks/README.md``, sessions 24-25). ``"unrolled"``: the same with the
         trips unrolled into straight-line code. Needs a mujoco-mjx version listed in
         ``vicjax._newton.SUPPORTED``.
     """
