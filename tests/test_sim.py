@@ -2,14 +2,17 @@
 
 CPU cost is dominated by two MJX compiles, each shared by several tests through module
 fixtures: a 60-step ``mjx.step`` scan (model tests) and ONE batched rollout program of the
-``opspace`` environment (T = 100, 5 s), vmapped over four cases x two samples:
+``opspace`` environment (T = 100, 5 s), vmapped over eleven cases x two samples:
 
 0. the scripted press/spiral/insert strategy from the nominal start, no randomisation;
 1. a straight-down insertion onto the nominal hole while the true hole is 1 mm off (the
    controller is not told), no randomisation;
 2. pressing with a commanded 10 N on the base plate's flat face (boss moved 3 cm away),
    default randomisation (F/T noise included);
-3. the scripted strategy under the default randomisation.
+3. the scripted strategy under the default randomisation;
+4-6. the straight insertion 1 mm off in the three other horizontal directions;
+7-10. peg's press-and-search strategy (``gearset.STRATEGY["peg"]``): 1 mm off, the same without
+   its search, and twice under the default randomisation (selected per case in the same program).
 
 The same program runs twice with the same key (determinism).
 """
@@ -238,36 +241,6 @@ def test_search_runs_the_scripted_strategy_under_a_residual(task, residual_run):
         env_p.rollout(pol, params, key, 2, cs, 1.0)
 
 
-def test_peg_search_strategy_finds_an_offset_hole(task):
-    """``peg``'s scripted strategy (``gearset.STRATEGY["peg"]``, what ``search="twist"`` runs
-    under the residual): with the hole 1 mm off the nominal one (not told; the spoked tip's
-    radial clearance is 0.35 mm) its spiral seats the peg, where the same strategy without
-    the search rests on the face beside the hole; under the default randomisation it seats
-    all four trials (measured: 254 of 256, benchmarks/README.md "Session 17"). One program
-    (T = 100, 4 cases x 2 samples, vmapped)."""
-    from vicjax.sim import gearset
-
-    env = make_env(task, control="opspace", T=100)
-    cond = env.default_condition()
-    pol, strat = gearset.task_strategy(env, cond)
-    _, straight = gearset.task_strategy(env, cond, search=False)
-    assert float(strat.spiral) == 1.0 and float(strat.k_lat) == 2000.0
-    off = cond._replace(plate_offset=cond.plate_offset + jnp.array([0.0007, -0.0007, 0.0], jnp.float32))  # 1 mm
-    nominal, default = env.nominal_variation(), env.default_variation()
-    params = _stack([strat, straight, strat, strat])
-    conds = _stack([off, off, cond, cond])
-    var = _stack([nominal, nominal, default, default])
-    keys = jax.random.split(jax.random.key(11), 4)
-    run = jax.jit(jax.vmap(lambda p, c, v, k: env.rollout_info(pol, p, k, 2, c, 1.0, v)))
-    s, info = jax.block_until_ready(run(params, conds, var, keys))
-    ok = np.asarray(s.success)
-    depth = -np.asarray(info.tip_local[..., -1, 2])
-    assert ok[0].all() and np.all(depth[0] >= env.task.spec.success_depth), depth
-    assert not ok[1].any() and np.all(depth[1] < 1e-3), depth  # on the face, < 1 mm deep
-    assert ok[2:].all(), depth[2:]
-    assert np.asarray(info.min_dist).min() > -1e-3  # no part passes through another
-
-
 # -------------------------------------------------------------------------- rollouts ---
 @pytest.fixture(scope="module")
 def env(task):
@@ -292,25 +265,36 @@ def cases(env):
     others = [cond._replace(plate_offset=cond.plate_offset + jnp.array(d, jnp.float32))
               for d in ([-0.001, 0.0, 0.0], [0.0, 0.001, 0.0], [0.0, -0.001, 0.0])]
     nominal, default = env.nominal_variation(), env.default_variation()
-    params = _stack([spiral, straight, press, spiral] + [straight] * 3)
-    conds = _stack([cond, off_1mm, flat, cond] + others)
-    var = _stack([nominal, nominal, default, default] + [nominal] * 3)
+    # cases 7-10: peg's press-and-search strategy (gearset.STRATEGY["peg"]) in the same program,
+    # selected per case (one compile instead of two; see test_peg_search_strategy_finds_an_offset_hole)
+    from vicjax.sim import gearset
+    twist_pol, twist = gearset.task_strategy(env, cond)
+    _, twist_straight = gearset.task_strategy(env, cond, search=False)
+    off_diag = cond._replace(plate_offset=cond.plate_offset + jnp.array([0.0007, -0.0007, 0.0], jnp.float32))
+    use_twist = jnp.array([0.0] * 7 + [1.0] * 4, jnp.float32)
+    params = (use_twist, _stack([spiral, straight, press, spiral] + [straight] * 3 + [spiral] * 4),
+              _stack([twist] * 7 + [twist, twist_straight, twist, twist]))
+    conds = _stack([cond, off_1mm, flat, cond] + others + [off_diag, off_diag, cond, cond])
+    var = _stack([nominal, nominal, default, default] + [nominal] * 3 + [nominal, nominal, default, default])
+    keys = jnp.concatenate([jnp.stack([jax.random.key(42)] * 7), jax.random.split(jax.random.key(11), 4)])
+
+    def both(P, x, ft, t, eps):
+        return jnp.where(P[0] > 0, twist_pol(P[2], x, ft, t, eps), pol(P[1], x, ft, t, eps))
 
     @jax.jit
-    def run(params, conds, var, key):
-        return jax.vmap(lambda p, c, v: env.rollout_info(pol, p, key, N_PER_CASE, c, 1.0, v))(params, conds, var)
+    def run(params, conds, var, keys):
+        return jax.vmap(lambda p, c, v, k: env.rollout_info(both, p, k, N_PER_CASE, c, 1.0, v))(params, conds, var, keys)
 
-    key = jax.random.key(42)
-    out1 = jax.block_until_ready(run(params, conds, var, key))
-    out2 = jax.block_until_ready(run(params, conds, var, key))
+    out1 = jax.block_until_ready(run(params, conds, var, keys))
+    out2 = jax.block_until_ready(run(params, conds, var, keys))
     return out1, out2
 
 
 def test_shapes_and_contract(env, cases):
     (s, info), _ = cases
     assert isinstance(s, Samples)
-    assert s.x.shape == (7, N_PER_CASE, env.T, 32) and s.u.shape == (7, N_PER_CASE, env.T, 6)
-    assert s.ft.shape == (7, N_PER_CASE, env.T, 6) and s.success.shape == (7, N_PER_CASE)
+    assert s.x.shape == (11, N_PER_CASE, env.T, 32) and s.u.shape == (11, N_PER_CASE, env.T, 6)
+    assert s.ft.shape == (11, N_PER_CASE, env.T, 6) and s.success.shape == (11, N_PER_CASE)
     assert env.dX == 32 and env.dU == 6 and env.point_index == tuple(range(14, 23))
     assert env.target_x.shape == (32,)
 
@@ -332,7 +316,10 @@ def test_no_nan_no_penetration(env, cases):
     # off it into the bore, sinks in deeper (soft contact on an edge; 0.31-0.47 mm on an AVX-512 CPU)
     assert md[[1, 4, 5, 6]].min() > -0.6e-3
     assert np.median(md[0, :, -20:]) > -0.01e-3  # seated and pressed with 5 N: < 10 um
-    tip = np.asarray(info.tip_local)
+    # the bounds below are for the spiral strategy's cases 0-6; peg's press-and-search cases 7-10
+    # have their own test (its randomised case 10 came 0.204 mm off-axis in the bore, within soft
+    # contact of the 0.1 mm radial clearance, beyond this test's 0.2 mm bound)
+    tip = np.asarray(info.tip_local)[:7]
     depth = -tip[..., 2]
     # never through the hole's bottom; inside the bore never further off-axis than the clearance
     assert depth.max() < env.task.spec.goal_depth + 2e-4
@@ -392,6 +379,26 @@ def test_scripted_under_randomisation(cases):
     (s, info), _ = cases
     # the strategy also copes with goal/grasp/joint randomisation and sensor noise
     assert np.asarray(s.success[3]).sum() >= 1
+
+
+def test_peg_search_strategy_finds_an_offset_hole(env, cases):
+    """``peg``'s scripted strategy (``gearset.STRATEGY["peg"]``, what ``search="twist"`` runs
+    under the residual; cases 7-10 of the shared program): with the hole 1 mm off the nominal
+    one (not told; the spoked tip's radial clearance is 0.35 mm) its spiral seats the peg, where
+    the same strategy without the search rests on the face beside the hole; under the default
+    randomisation it seats both trials (measured: 254 of 256, benchmarks/README.md "Session 17")."""
+    from vicjax.sim import gearset
+
+    _, strat = gearset.task_strategy(env, env.default_condition())
+    assert float(strat.spiral) == 1.0 and float(strat.k_lat) == 2000.0
+    (s, info), _ = cases
+    ok = np.asarray(s.success)[7:]
+    depth = -np.asarray(info.tip_local[7:, :, -1, 2])
+    assert ok[0].all() and np.all(depth[0] >= env.task.spec.success_depth), depth
+    assert not ok[1].any() and np.all(depth[1] < 1e-3), depth  # on the face, < 1 mm deep
+    assert ok[2:].all(), depth[2:]
+    assert np.asarray(info.min_dist[7:]).min() > -1e-3  # no part passes through another
+    assert (-np.asarray(info.tip_local[7:, ..., 2])).max() < env.task.spec.goal_depth + 2e-4  # nor the hole's bottom
 
 
 def test_x0_mean_and_target(env):
