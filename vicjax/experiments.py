@@ -626,6 +626,7 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
 
 
 def cell_id(rec: dict) -> str:
+    """The key that names one results cell: ``"table:task:method:policy:conditions"`` (resume matches on it)."""
     return f"{rec['table']}:{rec['task']}:{rec['method']}:{rec['policy']}:{rec['conditions']}"
 
 

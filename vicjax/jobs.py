@@ -385,6 +385,7 @@ class Job:
         return "nn" if self.has_network else "lg"
 
     def describe(self) -> str:
+        """One line saying what the job trains (task, method, policy, budget, conditions, seeds)."""
         c = self.config
         return (f"task {c['task']}, method {c['method']}, policy {c['policy']}, {c['iterations']} iterations x "
                 f"{c['rollouts']} rollouts, {c['conditions']} condition(s), seed {c['seed']}"

@@ -453,6 +453,7 @@ class Checkpointer:
         return sorted(self._manager.all_steps())
 
     def latest_step(self) -> int | None:
+        """The newest complete checkpoint's step, or ``None`` when there is none."""
         steps = self.steps()
         return steps[-1] if steps else None
 
@@ -525,6 +526,7 @@ class Checkpointer:
         return state, meta
 
     def close(self) -> None:
+        """Wait for pending saves and release the checkpoint manager."""
         self._manager.close()
 
 
