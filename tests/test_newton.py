@@ -38,8 +38,12 @@ def _batch(m):
     return jax.vmap(lambda v: d0.replace(qvel=jnp.asarray(v)))(qvel)
 
 
-@pytest.mark.parametrize("solver,iterations,modes", [("Newton", 6, (True, "unrolled")), ("Newton", 2, (True,)),
-                                                     ("CG", 8, (True,))])
+# Newton at the scenes' cap of 6 runs in CI; the cap-reached and CG cases (two more stock + fixed
+# compiles, ~45 s of a CI worker for an opt-in option measured slower on CPU and GPU) are `slow`.
+@pytest.mark.parametrize("solver,iterations,modes", [
+    ("Newton", 6, (True, "unrolled")),
+    pytest.param("Newton", 2, (True,), marks=pytest.mark.slow),
+    pytest.param("CG", 8, (True,), marks=pytest.mark.slow)])
 def test_fixed_trip_step_matches_mjx(solver, iterations, modes):
     m = mjx.put_model(_model(solver, iterations))
     d = _batch(m)
