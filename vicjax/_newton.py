@@ -19,8 +19,9 @@ versions in :data:`SUPPORTED`), so its results agree with ``mjx.step``'s to floa
 (``tests/test_newton.py``). It does more arithmetic than the while loop (always the full trip
 count): on a CPU it is 15-26% slower, and on a GPU too (one H100, the ``peg`` train step: 5.19 s
 against 4.44 s, unrolled 5.06 s; ``benchmarks/README.md``, sessions 24-25): the while loop usually
-stops before its cap, and the trips' host round trips cost less than the extra trips. Used through :func:`fixed_trip_solver` (a context manager around the tracing of
-``mjx.step``) or ``MJXEnv.solver_fixed_trips``.
+stops before its cap, and the trips' host round trips cost less than the extra trips. Used
+through :func:`fixed_trip_solver` (a context manager around the tracing of ``mjx.step``) or
+``MJXEnv.solver_fixed_trips``.
 """
 
 from __future__ import annotations

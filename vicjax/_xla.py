@@ -30,7 +30,7 @@ twice on the same state gave bit-identical states (H200, session 23), and two pr
 bit-identical first steps (H100, session 24) and bit-identical results over four chained
 training iterations, where without it two processes' mean sample costs were 1.35 and 1.82 by
 iteration 2 (H100, session 25). It costs ~25% of the GPU train step (`peg`, H100:
-4.53-4.61 s against 3.65 s per step). Set ``VICJAX_GPU_DETERMINISTIC=0`` to trade that for XLA's
+4.44-4.71 s against 3.63-3.94 s per step, sessions 24-25). Set ``VICJAX_GPU_DETERMINISTIC=0`` to trade that for XLA's
 faster non-deterministic kernels.
 """
 

@@ -62,12 +62,11 @@ cfg = MDGPSConfig()
 init, step = make_train(cfg, env)
 state = init(jax.random.key(0))
 if args.chain:
-    s, saved, costs = state, {}, []
+    s, saved = state, {}
     for it in range(args.chain):
         t = time.perf_counter()
         s, m = jax.block_until_ready(step(s, jax.random.key(1 + it)))
-        costs.append(float(m["cost_mean"]))
-        print(json.dumps({"iteration": it, "s": round(time.perf_counter() - t, 3), "mean_cost": costs[-1]}),
+        print(json.dumps({"iteration": it, "s": round(time.perf_counter() - t, 3), "mean_cost": float(m["cost_mean"])}),
               flush=True)
         saved.update({f"m{it}_{i}": np.asarray(x) for i, x in enumerate(leaves(m))})
     saved.update({f"s_{i}": np.asarray(x) for i, x in enumerate(leaves(s))})
