@@ -1,8 +1,10 @@
 """The simulated world: models, MJX rollouts, F/T sensing, feasibility of the peg task.
 
-CPU cost is dominated by two MJX compiles, each shared by several tests through module
-fixtures: a 60-step ``mjx.step`` scan (model tests) and ONE batched rollout program of the
-``opspace`` environment (T = 100, 5 s), vmapped over eleven cases x two samples:
+CPU cost is dominated by three MJX compiles, each shared by several tests through module
+fixtures: a 60-step ``mjx.step`` scan (model tests), a T = 4 program of the residual
+environment (``search="twist"``, ``action_limit``; run twice: determinism) and ONE batched
+rollout program of the ``opspace`` environment (T = 100, 5 s), vmapped over eleven cases x
+two samples:
 
 0. the scripted press/spiral/insert strategy from the nominal start, no randomisation;
 1. a straight-down insertion onto the nominal hole while the true hole is 1 mm off (the
@@ -12,15 +14,15 @@ fixtures: a 60-step ``mjx.step`` scan (model tests) and ONE batched rollout prog
 3. the scripted strategy under the default randomisation;
 4-6. the straight insertion 1 mm off in the three other horizontal directions;
 7-10. peg's press-and-search strategy (``gearset.STRATEGY["peg"]``): 1 mm off, the same without
-   its search, and twice under the default randomisation (selected per case in the same program).
-
-The same program runs twice with the same key (determinism).
+   its search, and twice under the default randomisation (selected per case in the same program);
+   case 7's first steps are also the reference of the residual environment's zero residual.
 """
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import mujoco
 import numpy as np
@@ -176,33 +178,45 @@ def _eqns(jaxpr):
 LIMIT = (20.0, 20.0, 20.0, 2.0, 2.0, 2.0)
 
 
+# peg's press-and-search case 7 of the shared ``cases`` program below: the hole this far off, not told
+OFF_DIAG = (0.0007, -0.0007, 0.0)
+
+
 @pytest.fixture(scope="module")
 def residual_run(task):
-    """ONE rollout program for the action-limit and search tests (each MJX program costs ~30-45 s
-    to compile on the 2-core CPU): ``search="twist"`` with ``action_limit=LIMIT``, T = 4, 2 mean-action
-    samples per policy, vmapped over three constant residuals: 100 N (beyond the limit), its
-    clipped value, and zero (the scripted strategy alone)."""
+    """ONE rollout program for the action-limit, search and determinism tests (each MJX program
+    costs ~55-70 s to compile on the 2-core CPU): ``search="twist"`` with ``action_limit=LIMIT``,
+    T = 4, 2 mean-action samples per case, vmapped over four cases: a constant residual of 100 N
+    (beyond the limit), its clipped value and zero (the scripted strategy alone), all three on
+    case 7's condition of ``cases`` (the hole ``OFF_DIAG`` off, no randomisation), and zero under
+    the default randomisation. The compiled program runs twice with the same inputs."""
     env = make_env(task, search="twist", T=4, action_limit=LIMIT)
     cond = env.default_condition()
+    cond = cond._replace(plate_offset=cond.plate_offset + jnp.array(OFF_DIAG, jnp.float32))
     big = jnp.array([100.0, -100.0, 5.0, 10.0, -10.0, 0.5], jnp.float32)
     clipped = jnp.array([20.0, -20.0, 5.0, 2.0, -2.0, 0.5], jnp.float32)
-    us = jnp.stack([big, clipped, jnp.zeros(6, jnp.float32)])
-    run = jax.jit(jax.vmap(lambda u: env.rollout(lambda p, x, ft, t, eps: p + 0.1 * eps, u, jax.random.key(3), 2,
-                                                 cond, 0.0)))
-    traced = run.trace(us)
-    return env, cond, clipped, traced, jax.block_until_ready(traced.lower().compile()(us))
+    us = jnp.stack([big, clipped, jnp.zeros(6, jnp.float32), jnp.zeros(6, jnp.float32)])
+    nominal = env.nominal_variation()
+    var = _stack([nominal] * 3 + [env.default_variation()])
+    run = jax.jit(jax.vmap(lambda u, v: env.rollout_info(lambda p, x, ft, t, eps: p + 0.1 * eps, u, jax.random.key(3), 2,
+                                                         cond, 0.0, v)[0]))
+    traced = run.trace(us, var)
+    lowered = traced.lower()
+    exe = lowered.compile()
+    out1, out2 = (jax.block_until_ready(exe(us, var)) for _ in range(2))
+    return SimpleNamespace(env=env, cond=cond, clipped=clipped, traced=traced, hlo=lowered.as_text(), s=out1, again=out2)
 
 
 def test_rollout_scans_start_batched(residual_run):
     """The rollout's two scans (T control steps, n_substeps physics steps) start with every carry
     batched (``vicjax.sim.env._batched_like``), so ``vmap`` batches each MJX body once, not 3-4
     times (the fixpoint of ``lax.scan``'s batching rule)."""
-    env, _, _, traced, _ = residual_run
+    env, traced = residual_run.env, residual_run.traced
     scans = {e.params["length"]: e for e in _eqns(traced.jaxpr.jaxpr) if e.primitive.name == "scan"}
     for length in (env.T, env.n_substeps):
         e = scans[length]
         carry = e.invars[e.params["num_consts"]: e.params["num_consts"] + e.params["num_carry"]]
-        assert carry and all(v.aval.shape[:2] == (3, 2) for v in carry), [v.aval.str_short() for v in carry]
+        assert carry and all(v.aval.shape[:2] == (4, 2) for v in carry), [v.aval.str_short() for v in carry]
 
 
 def test_action_limit_clips_what_the_controller_sees_and_the_samples_record(task, residual_run):
@@ -210,35 +224,50 @@ def test_action_limit_clips_what_the_controller_sees_and_the_samples_record(task
     clipped value: the rollout of a policy commanding 100 N equals (bitwise, one program) that of
     a policy commanding the clipped 20 N, and its samples hold the clipped action."""
     assert make_env(task, action_limit=LIMIT).action_limit == LIMIT
-    _, _, clipped, _, s = residual_run
+    clipped, s = residual_run.clipped, residual_run.s
     np.testing.assert_array_equal(np.asarray(s.u[0]), np.broadcast_to(np.asarray(clipped), s.u[0].shape))
     np.testing.assert_array_equal(np.asarray(s.x[0]), np.asarray(s.x[1]))
     assert np.all(np.isfinite(np.asarray(s.x)))
 
 
-def test_search_runs_the_scripted_strategy_under_a_residual(task, residual_run):
+def test_search_runs_the_scripted_strategy_under_a_residual(task, residual_run, cases):
     """``MJXEnv(search="twist")``: a zero residual reproduces the scripted strategy's rollout
-    (to float32 rounding; the action limit bounds the residual only), the samples record the
-    residual, the initial controller's constant action is zero, and a condition made by another
-    environment is refused."""
+    (case 7 of ``cases``: the strategy as the policy of the plain environment, same condition,
+    no randomisation; its first T = 4 steps, to float32 rounding: the action limit bounds the
+    residual only), the samples record the residual, the initial controller's constant action
+    is zero, and a condition made by another environment is refused."""
     from vicjax.sim import gearset
 
-    env_s, cs, _, _, s = residual_run
+    env_s, cs, s = residual_run.env, residual_run.cond, residual_run.s
     env_p = make_env(task, T=4)
     cp = env_p.default_condition()
     assert isinstance(cs.search, gearset.TwistParams) and cp.search is None
     assert np.all(np.asarray(env_s.init_controller(cs)[1]) == 0)
     assert np.any(np.asarray(env_p.init_controller(cp)[1]) != 0)  # peg's contact preload, without the search
     pol, params = gearset.task_strategy(env_p, cp)
-    key = jax.random.key(3)
-    scripted_run = jax.jit(lambda k: env_p.rollout(pol, params, k, 2, cp, 1.0))(key)
+    # the strategy the search environment runs is the one case 7 ran as a policy (T = 100)
+    _, case7 = gearset.task_strategy(make_env(task, T=100), cp)
+    jax.tree.map(np.testing.assert_array_equal, cs.search, params)
+    jax.tree.map(np.testing.assert_array_equal, params, case7)
+    sc, _ = cases
+    scripted = np.asarray(sc.x[7, :, :env_s.T])
     # two programs, so float32 rounding may differ (seen: 1e-8); without the strategy the arm drifts by mm
-    np.testing.assert_allclose(np.asarray(s.x[2]), np.asarray(scripted_run.x), rtol=0, atol=1e-5)
-    assert np.all(np.asarray(s.u[2]) == 0) and np.abs(np.asarray(scripted_run.u)).max() > 1.0
+    np.testing.assert_allclose(np.asarray(s.x[2]), scripted, rtol=0, atol=1e-5)
+    assert np.all(np.asarray(s.u[2]) == 0) and np.abs(np.asarray(sc.u[7, :, :env_s.T])).max() > 1.0
+    key = jax.random.key(3)
     with pytest.raises(ValueError, match="has no search parameters"):
         env_s.rollout(pol, params, key, 2, cp, 1.0)
     with pytest.raises(ValueError, match="carries search parameters"):
         env_p.rollout(pol, params, key, 2, cs, 1.0)
+
+
+def test_deterministic(residual_run):
+    """The same compiled rollout program, run twice with the same keys, gives bit-identical samples
+    (its fourth case draws the default randomisation: goal, grasp and joint errors, F/T noise)."""
+    a, b = residual_run.s, residual_run.again
+    assert not np.array_equal(np.asarray(a.x[3]), np.asarray(a.x[2]))  # the randomisation changed something
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 # -------------------------------------------------------------------------- rollouts ---
@@ -270,7 +299,7 @@ def cases(env):
     from vicjax.sim import gearset
     twist_pol, twist = gearset.task_strategy(env, cond)
     _, twist_straight = gearset.task_strategy(env, cond, search=False)
-    off_diag = cond._replace(plate_offset=cond.plate_offset + jnp.array([0.0007, -0.0007, 0.0], jnp.float32))
+    off_diag = cond._replace(plate_offset=cond.plate_offset + jnp.array(OFF_DIAG, jnp.float32))
     use_twist = jnp.array([0.0] * 7 + [1.0] * 4, jnp.float32)
     params = (use_twist, _stack([spiral, straight, press, spiral] + [straight] * 3 + [spiral] * 4),
               _stack([twist] * 7 + [twist, twist_straight, twist, twist]))
@@ -285,13 +314,11 @@ def cases(env):
     def run(params, conds, var, keys):
         return jax.vmap(lambda p, c, v, k: env.rollout_info(both, p, k, N_PER_CASE, c, 1.0, v))(params, conds, var, keys)
 
-    out1 = jax.block_until_ready(run(params, conds, var, keys))
-    out2 = jax.block_until_ready(run(params, conds, var, keys))
-    return out1, out2
+    return jax.block_until_ready(run(params, conds, var, keys))
 
 
 def test_shapes_and_contract(env, cases):
-    (s, info), _ = cases
+    s, info = cases
     assert isinstance(s, Samples)
     assert s.x.shape == (11, N_PER_CASE, env.T, 32) and s.u.shape == (11, N_PER_CASE, env.T, 6)
     assert s.ft.shape == (11, N_PER_CASE, env.T, 6) and s.success.shape == (11, N_PER_CASE)
@@ -299,14 +326,8 @@ def test_shapes_and_contract(env, cases):
     assert env.target_x.shape == (32,)
 
 
-def test_deterministic(cases):
-    a, b = cases
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-
-
 def test_no_nan_no_penetration(env, cases):
-    (s, info), _ = cases
+    s, info = cases
     for leaf in jax.tree.leaves((s, info)):
         assert np.all(np.isfinite(np.asarray(leaf)))
     # resting penetration is a few um; impacts (entering the bore at a few cm/s) reach ~0.2 mm
@@ -331,7 +352,7 @@ def test_no_nan_no_penetration(env, cases):
 
 
 def test_scripted_strategy_succeeds_from_nominal(cases):
-    (s, info), _ = cases
+    s, info = cases
     assert np.all(np.asarray(s.success[0]))
     assert np.asarray(-info.tip_local[0, :, -1, 2]).min() > 0.019  # seated: tip ~20 mm deep
 
@@ -344,7 +365,7 @@ def test_straight_insertion_1mm_off_mostly_jams(cases):
     session 20, the same CPU kind with a fresh install (numpy 2.4.6): one failure 0.55 mm deep, a tip
     pressed onto the rim's edge sinking into it as soft contact on an edge does, bounded by 0.6 mm in
     ``test_no_nan_no_penetration``. "Jammed on the rim" is therefore < 1 mm of a 20 mm seat.)"""
-    (s, info), _ = cases
+    s, info = cases
     straight = [1, 4, 5, 6]
     ok = np.asarray(s.success)[straight].all(axis=1)  # the nominal variation: both rollouts alike
     assert ok.sum() <= 2, ok
@@ -364,7 +385,7 @@ def test_press_reads_commanded_force(env, cases):
     reads Fz = +10 N, averaged over the last 2 s, within the joints' friction loss (static
     friction can hold that much of the command, ~1 N at the tool) plus 0.3 N (3 std of the
     filtered, averaged noise)."""
-    (s, info), _ = cases
+    s, info = cases
     ft = np.asarray(s.ft[2, :, -40:])  # [N, 40, 6]
     fz = ft[..., 2].mean(axis=1)
     bound = _friction_bound(env, np.asarray(env.default_condition().q_star))
@@ -376,7 +397,7 @@ def test_press_reads_commanded_force(env, cases):
 
 
 def test_scripted_under_randomisation(cases):
-    (s, info), _ = cases
+    s, info = cases
     # the strategy also copes with goal/grasp/joint randomisation and sensor noise
     assert np.asarray(s.success[3]).sum() >= 1
 
@@ -391,7 +412,7 @@ def test_peg_search_strategy_finds_an_offset_hole(env, cases):
 
     _, strat = gearset.task_strategy(env, env.default_condition())
     assert float(strat.spiral) == 1.0 and float(strat.k_lat) == 2000.0
-    (s, info), _ = cases
+    s, info = cases
     ok = np.asarray(s.success)[7:]
     depth = -np.asarray(info.tip_local[7:, :, -1, 2])
     assert ok[0].all() and np.all(depth[0] >= env.task.spec.success_depth), depth
@@ -430,16 +451,15 @@ def test_point_jacobians_match_mujoco(env):
     np.testing.assert_allclose(J, np.concatenate(ref), atol=2e-5)
 
 
-def test_physics_traces_at_full_matmul_precision(task):
-    """Every matrix product of a rollout (MJX physics, the opspace torque law, the state's
-    kinematics), of ``x0_mean``, ``point_jacobians_at`` and the torque baseline's
-    ``init_controller`` lowers with HIGHEST precision, so an NVIDIA GPU does not run them
-    in TF32. Lowering only (no compile); JAX's default lowers them as DEFAULT."""
-    env = make_env(task, T=2)
-    cond = env.default_condition()
-    zero = lambda p, x, ft, t, e: jnp.zeros(6)  # noqa: E731
-    rollout = jax.jit(lambda k: env.rollout(zero, None, k, 2, cond)).lower(jax.random.key(0)).as_text()
-    assert set(dot_precisions(rollout)) == {("HIGHEST", "HIGHEST")}
+def test_physics_traces_at_full_matmul_precision(task, residual_run):
+    """Every matrix product of a rollout (MJX physics, the opspace torque law and the scripted
+    strategy under the residual, the state's kinematics; ``residual_run``'s program), of
+    ``x0_mean``, ``point_jacobians_at`` and the torque baseline's ``init_controller`` lowers
+    with HIGHEST precision, so an NVIDIA GPU does not run them in TF32. Lowering only (no
+    compile); JAX's default lowers them as DEFAULT."""
+    env, cond = residual_run.env, residual_run.cond
+    assert len(dot_precisions(residual_run.hlo)) > 50
+    assert set(dot_precisions(residual_run.hlo)) == {("HIGHEST", "HIGHEST")}
     assert set(dot_precisions(env._x0_fn.lower(cond.q0).as_text())) == {("HIGHEST", "HIGHEST")}
     assert set(dot_precisions(jax.jit(env.point_jacobians_at).lower(cond.q0).as_text())) == {("HIGHEST", "HIGHEST")}
     torque = make_env(task, control="torque", T=2)
