@@ -256,13 +256,15 @@ def test_goal_relative_network_follows_a_moved_goal():
     fn = goal_relative_fn(network_policy_fn(cfg, env))
     params = GoalRelative(state.policy, jnp.zeros((env.dX,)), goal_state(env, unseen))
 
-    def cost(p, cond):
-        s = env.rollout(fn, p, jax.random.key(9), 64, cond, noise_scale=0.0)
-        sc = make_step_cost(QUAD_COST, np.asarray(goal_state(env, cond)), env.point_index, T)
-        return float(jnp.mean(jnp.sum(trajectory_costs(sc, s.x, s.u), -1)))
+    sc = make_step_cost(QUAD_COST, np.asarray(goal_state(env, unseen)), env.point_index, T)
 
-    told = cost(params, unseen)
-    stale = cost(retarget(params, goal_state(env, conds[1])), unseen)
+    @jax.jit  # one compile for both evaluations
+    def mean_cost(p):
+        s = env.rollout(fn, p, jax.random.key(9), 64, unseen, noise_scale=0.0)
+        return jnp.mean(jnp.sum(trajectory_costs(sc, s.x, s.u), -1))
+
+    told = float(mean_cost(params))
+    stale = float(mean_cost(retarget(params, goal_state(env, conds[1]))))
     print(f"LQR optimum {opt:.4f}; goal-relative network at an unseen goal {told:.4f}, bound to a training goal {stale:.4f}")
     assert told <= 1.10 * opt, (told, opt)
     assert stale > 3 * opt, (stale, opt)
@@ -534,8 +536,6 @@ def test_per_sample_metrics_follow_rollout_info():
     init, step = make_train(cfg, env, conditions=conds)
     state = init(jax.random.key(0))
     _, m = step(state, jax.random.key(3))
-    _, m_plain = make_train(cfg, ENV, conditions=conds)[1](state, jax.random.key(3))
-    np.testing.assert_array_equal(np.asarray(m["cost_samples"]), np.asarray(m_plain["cost_samples"]))
     N = cfg.num_samples
     assert m["final_tip_samples"].shape == (2 * N, 3) and m["final_tilt_samples"].shape == (2 * N,)
     # recompute condition 1's rollouts as the train step drew them
@@ -545,6 +545,10 @@ def test_per_sample_metrics_follow_rollout_info():
     np.testing.assert_allclose(np.asarray(m["final_tip_samples"][N:]), np.asarray(info1.tip_local[:, -1]), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(m["final_tilt_samples"][N:]), np.asarray(info1.tilt_deg[:, -1]), rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(m["success_samples"][N:]), np.asarray(s1.success, np.float32))
+    # and the sample costs are those of these rollouts
+    sc = make_step_cost(cfg.cost, env.target_x, env.point_index, env.T)
+    np.testing.assert_allclose(np.asarray(m["cost_samples"][N:]), np.asarray(trajectory_costs(sc, s1.x, s1.u)).sum(-1),
+                               rtol=1e-5)
 
 
 class _PushedEnv(LinearPointMass):
@@ -580,10 +584,12 @@ def test_train_step_measures_the_action_penalty_from_the_preload():
 
 
 def test_traj_opt_variant_with_two_conditions_reaches_lqr_optimum():
-    """iLQG alone (no network), through the same train step, two initial conditions at once (vmap)."""
+    """iLQG alone (no network), through the same train step, two initial conditions at once (vmap).
+    (On the linear system with ``rollout_info``: the program of the per-sample metrics test, one
+    compile for both.)"""
     cfg = MDGPSConfig(algorithm="traj_opt", **BASE)
     conds = jnp.array([[0.3, -0.2, 0.25], [-0.25, 0.3, 0.1]], jnp.float32)
-    init, step = make_train(cfg, ENV, conditions=conds)
+    init, step = make_train(cfg, _EnvWithInfo(T=T, x0_std=0.05), conditions=conds)
     state = init(jax.random.key(0))
     for i in range(6):
         state, m = step(state, jax.random.key(i))
@@ -619,15 +625,18 @@ def _run_steps(cfg, n, conds=None):
     return state, rows, step
 
 
-def test_outlier_rejection_that_rejects_nothing_changes_nothing():
-    """MDGPS with the S-step replay (the MJX jobs' setting): with a factor no sample exceeds, one
-    train step from the same state gives the local controllers of outlier_factor = 0 to float32
-    rounding (unit-weighted means instead of plain ones; over several iterations rounding
-    differences grow, as between any two compilations). Every weighted piece (cost expansion,
-    buffer, prior, dynamics fit, policy linearisation, S-step) is on this path; ``traj_opt`` uses
-    a subset of them (no linearisation, no S-step), so it is not compiled a second time here."""
-    base = MDGPSConfig(**{**BASE, "sgd_steps": 200, "sstep_replay": 3})
-    s_mid, _, step0 = _run_steps(base, 2)
+def test_outlier_rejection_that_rejects_nothing_changes_nothing(mdgps_run):
+    """MDGPS (``mdgps_run``'s train step and its state after 2 iterations): with a factor no
+    sample exceeds, one train step from the same state gives the local controllers of
+    outlier_factor = 0 to float32 rounding (unit-weighted means instead of plain ones; over
+    several iterations rounding differences grow, as between any two compilations). Every
+    weighted piece (cost expansion, buffer, prior, dynamics fit, policy linearisation, S-step)
+    is on this path; ``traj_opt`` uses a subset of them (no linearisation, no S-step), so it is
+    not compiled a second time here. The S-step replay's weighted rows (the MJX jobs' setting)
+    are checked with rejections in the next test. (With ``sstep_replay = 3`` in ``mdgps_run``
+    the shared run no longer reaches the LQR optimum within 5%: 14.6 against 13.1.)"""
+    base, _, step0, states, _ = mdgps_run
+    s_mid = states[2]
     _, step1 = make_train(dataclasses.replace(base, outlier_factor=1e6), ENV)
     (s0, m0), (s1, m1) = (step(s_mid, jax.random.key(7)) for step in (step0, step1))
     assert float(m1["rejected"]) == 0.0 and float(m0["rejected"]) == 0.0
