@@ -38,10 +38,12 @@ def _batch(m):
     return jax.vmap(lambda v: d0.replace(qvel=jnp.asarray(v)))(qvel)
 
 
-# Newton at the scenes' cap of 6 runs in CI; the cap-reached and CG cases (two more stock + fixed
-# compiles, ~45 s of a CI worker for an opt-in option measured slower on CPU and GPU) are `slow`.
+# Newton at the scenes' cap of 6 with the scan runs in CI; the unrolled loop, the cap-reached and CG
+# cases (one, two and two more compiles, ~60 s of a CI worker for an opt-in option measured slower on
+# CPU and GPU) are `slow`.
 @pytest.mark.parametrize("solver,iterations,modes", [
-    ("Newton", 6, (True, "unrolled")),
+    ("Newton", 6, (True,)),
+    pytest.param("Newton", 6, ("unrolled",), marks=pytest.mark.slow),
     pytest.param("Newton", 2, (True,), marks=pytest.mark.slow),
     pytest.param("CG", 8, (True,), marks=pytest.mark.slow)])
 def test_fixed_trip_step_matches_mjx(solver, iterations, modes):
@@ -123,14 +125,19 @@ def _primitives(jaxpr, out=None):
 
 
 def test_env_rollout_has_no_data_dependent_loop_with_fixed_trips():
+    """``peg``'s rollout with ``solver_fixed_trips=True`` traces without a while loop; MJX's own
+    step has one (its Newton loop; shown on the two-box scene, as tracing ``peg`` twice costs
+    ~20 s of a CI worker)."""
     from vicjax.mdgps import init_local_controller, lg_policy_fn
     from vicjax.sim import make_env
-    counts = {}
-    for fixed in (False, True):
-        env = make_env("peg", T=1, solver_fixed_trips=fixed)
-        cond = env.make_condition()
-        lg = init_local_controller(env, cond, 1, 1.0)
-        jaxpr = jax.make_jaxpr(lambda k: env.rollout(lg_policy_fn, lg, k, 2, cond))(jax.random.key(0))
-        counts[fixed] = _primitives(jaxpr.jaxpr).count("while")
-    assert counts[False] >= 1  # MJX's Newton loop
-    assert counts[True] == 0, counts
+    m = mjx.put_model(_model())
+    stock = jax.make_jaxpr(lambda d: mjx.step(m, d))(mjx.make_data(m))
+    with _newton.fixed_trip_solver():
+        fixed_step = jax.make_jaxpr(lambda d: mjx.step(m, d))(mjx.make_data(m))
+    assert _primitives(stock.jaxpr).count("while") >= 1  # MJX's Newton loop
+    assert _primitives(fixed_step.jaxpr).count("while") == 0
+    env = make_env("peg", T=1, solver_fixed_trips=True)
+    cond = env.make_condition()
+    lg = init_local_controller(env, cond, 1, 1.0)
+    jaxpr = jax.make_jaxpr(lambda k: env.rollout(lg_policy_fn, lg, k, 2, cond))(jax.random.key(0))
+    assert _primitives(jaxpr.jaxpr).count("while") == 0
