@@ -15,7 +15,7 @@ six; one rollout each, own keys), shared by the tests through a module fixture:
    work piece's start angle, unknown to the strategy: its yaw sweep searches it).
 
 CI (``-m "not slow"``) runs the ``gear`` program only (~110 s of compile + run on a 2-core
-CPU; ``square`` and ``mesh`` take ~130 s each): their models are checked and stepped once in
+CPU; ``square`` and ``mesh`` take ~130 s each): their models are checked and an MJX step traced in
 CI, their feasibility rollouts run with ``pytest -m slow tests/test_gearset.py``.
 The kinematics-only way-point baseline is checked on the host (IK reaches every way-point);
 its MJX rollouts are behind ``slow``.
@@ -64,12 +64,13 @@ def test_loads_in_mujoco_and_mjx(name):
     for a, b in zip(m.pair_geom1, m.pair_geom2):
         types = {int(m.geom_type[a]), int(m.geom_type[b])}
         assert types <= {int(box), int(cap)}, (m.geom(a).name, m.geom(b).name)
-    # MJX runs a step of it (``gear``: its rollouts in the ``cases`` fixture, in CI too, step it)
+    # MJX has a function for every part of the model: a step traces (``gear``: the ``cases`` fixture's
+    # rollouts run it in CI; ``square`` / ``mesh``: their ``slow`` rollouts; a compile here would cost ~20 s each)
     if name != "gear":
         from mujoco import mjx
 
-        d = jax.jit(mjx.step)(task.model, mjx.make_data(task.model))
-        assert np.all(np.isfinite(np.asarray(d.qpos)))
+        d = jax.eval_shape(mjx.step, task.model, mjx.make_data(task.model))
+        assert d.qpos.shape == (m.nq,) and d.qpos.dtype == jnp.float32
 
 
 def _apothem(m, prefix):
