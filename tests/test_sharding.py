@@ -129,7 +129,10 @@ needs_lapack_pool = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def check():
-    return _run_check("--parts=rollout,toy")
+    """ONE subprocess for the checks CI runs (each fresh JAX with 4 host devices costs seconds to
+    start): rollouts, the toy train step and, where LAPACK cannot deadlock, the iLQG train step
+    over sharded conditions."""
+    return _run_check("--parts=rollout,toy" + ("" if _lapack_pool_deadlock_risk() else ",train_lg"))
 
 
 def _assert_close(diffs: dict, tol: float, what: str):
@@ -182,11 +185,6 @@ def test_mesh_for_batch_one_device():
         vs.mesh_for_batch(None, 0)
 
 
-@pytest.fixture(scope="module")
-def train_check():
-    return _run_check("--parts=train_lg")
-
-
 @pytest.mark.slow  # CI checks shard_seeds on the toy step (test_train_wrappers_on_a_toy_train_step)
 @needs_lapack_pool
 def test_seeds_vmapped_and_sharded_equal():
@@ -197,15 +195,15 @@ def test_seeds_vmapped_and_sharded_equal():
 
 
 @needs_lapack_pool
-def test_train_step_over_sharded_conditions_equal(train_check):
+def test_train_step_over_sharded_conditions_equal(check):
     """iLQG alone (traj_opt): per-condition work, means over conditions in the metrics."""
-    assert train_check["train_lg_local_K_shape"][0] == 1
-    _assert_close(train_check["train_lg_metrics"], 1e-4, "train metrics (two iterations)")
+    assert check["train_lg_local_K_shape"][0] == 1
+    _assert_close(check["train_lg_metrics"], 1e-4, "train metrics (two iterations)")
     # the state goes through up to 100 EM iterations of the GMM prior and the eta search, which amplify
     # the float32 rounding of differently fused (sharded vs unsharded) programs. Seen on jaxlib 0.10.2 CPU:
     # 4.4e-4 on K (flax 0.12 / mujoco 4.0 era), 1.6e-3 on K and 3.5e-3 on the GMM's Cholesky factors
     # (2026-12-17, flax 0.12.8, numpy 2.4). A sharding bug (a wrong axis, a missing reduction) is O(1).
-    state = train_check["train_lg_state"]
+    state = check["train_lg_state"]
     gmm = {k: v for k, v in state.items() if k.startswith(".dyn_prior.gmm")}
     assert gmm, sorted(state)
     _assert_close(gmm, 1e-2, "GMM prior (two iterations of EM)")
