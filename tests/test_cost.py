@@ -87,7 +87,7 @@ def test_expansion_is_exact_second_order_taylor(x64):
     u = rng.normal(size=(1, T, dU))
     target = np.zeros(dX)
     step_cost = make_step_cost(CFG, target, IDX, T)
-    qc, cc, _ = quadratic_expansion(step_cost, x, u)
+    qc, cc, _ = jax.jit(quadratic_expansion, static_argnums=0)(step_cost, x, u)  # jitted: see the weights test
     t = T - 1
     y0 = np.concatenate([x[0, t], u[0, t]])
     quad = lambda y: 0.5 * y @ np.asarray(qc.Cm[t]) @ y + np.asarray(qc.cv[t]) @ y + float(cc[t])  # noqa: E731
@@ -112,6 +112,17 @@ def test_default_cost_is_the_reference_example():
     step_cost = make_step_cost(cfg, np.zeros(dX), IDX, T)
     g = jax.grad(step_cost)(jnp.zeros(dX, jnp.float32), jnp.zeros(dU, jnp.float32), T - 1)
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_point_indices_survive_a_float64_jit():
+    """The step cost jitted under ``jax.enable_x64``, then differentiated eagerly in float32 mode
+    (JAX 0.10.2 failed here with int64 point indices: see ``point_indices``)."""
+    step_cost = make_step_cost(CFG, np.zeros(dX), IDX, T)
+    assert point_indices(IDX, dX).dtype == np.int32
+    with jax.enable_x64(True):
+        jax.jit(step_cost, static_argnums=2)(np.zeros(dX), np.zeros(dU), 3)
+    g = jax.grad(make_step_cost(CFG, np.zeros(dX), IDX, T))(jnp.zeros(dX, jnp.float32), jnp.zeros(dU, jnp.float32), T - 1)
+    assert g.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(g)))
 
 
 def test_bad_input():
@@ -209,14 +220,18 @@ def test_expansion_with_weights_leaves_samples_out(x64):
     x_bad = x.copy()
     x_bad[1, 2:] = np.nan
     keep = jnp.array([1.0, 0.0, 1.0, 1.0])
-    qc, cc, ls = quadratic_expansion(step_cost, x_bad, u, keep)
-    qr, cr, _ = quadratic_expansion(step_cost, x[[0, 2, 3]], u[[0, 2, 3]])
+    # jitted (one compile per signature: 4 here, the all-ones call reuses the first) rather than
+    # dispatched op by op, which compiles every primitive of the Hessians on its own (~2x slower)
+    expand = jax.jit(quadratic_expansion, static_argnums=0)
+    by_fn = jax.jit(quadratic_expansion, static_argnums=(0, 3))
+    qc, cc, ls = expand(step_cost, x_bad, u, keep)
+    qr, cr, _ = expand(step_cost, x[[0, 2, 3]], u[[0, 2, 3]])
     np.testing.assert_allclose(np.asarray(qc.Cm), np.asarray(qr.Cm), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(np.asarray(qc.cv), np.asarray(qr.cv), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(np.asarray(cc), np.asarray(cr), rtol=1e-12, atol=1e-14)
     assert ls.shape == (4, T) and np.isnan(np.asarray(ls)[1]).any()
-    by_cost = quadratic_expansion(step_cost, x_bad, u, lambda c: jnp.isfinite(jnp.sum(c, -1)).astype(c.dtype))
+    by_cost = by_fn(step_cost, x_bad, u, lambda c: jnp.isfinite(jnp.sum(c, -1)).astype(c.dtype))
     np.testing.assert_array_equal(np.asarray(by_cost[0].Cm), np.asarray(qc.Cm))
-    plain, ones = quadratic_expansion(step_cost, x, u), quadratic_expansion(step_cost, x, u, jnp.ones(4))
+    plain, ones = expand(step_cost, x, u), expand(step_cost, x, u, jnp.ones(4))
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(ones)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-15)

@@ -157,13 +157,18 @@ def ramp_multiplier(ramp: Ramp, T: int, final_mult: float = 1.0) -> np.ndarray:
 
 
 def point_indices(point_index, dX: int) -> np.ndarray:
-    """The 9 state indices of the end-effector points, from a slice or a sequence."""
+    """The 9 state indices ``[9]`` (int32) of the end-effector points, from a slice or a sequence.
+
+    int32 in both JAX modes: with JAX 0.10.2, indexing with an int64 NumPy array inside a
+    function jitted under ``jax.enable_x64`` leaves a cached index computation behind that then
+    fails in float32 mode (``lax.add requires arguments to have the same dtypes, got int64,
+    int32``; ``tests/test_cost.py::test_point_indices_survive_a_float64_jit``)."""
     idx = np.arange(dX)[point_index] if isinstance(point_index, slice) else np.asarray(point_index, dtype=np.int64)
     if idx.shape != (9,):
         raise ValueError(f"point_index must select 9 state entries (3 points x 3), selects {idx.shape}")
     if idx.min() < 0 or idx.max() >= dX:
         raise ValueError(f"point_index {idx.tolist()} out of range for dX={dX}")
-    return idx
+    return idx.astype(np.int32)
 
 
 def _term_weights(config: CostConfig, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
