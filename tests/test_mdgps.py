@@ -477,9 +477,10 @@ def test_mdgps_reaches_lqr_optimum_and_network_matches(mdgps_run):
     # the network's mean actions match the final local controller's on the latter's rollouts
     cond = ENV.default_condition()
     lg = jax.tree.map(lambda a: a[0], final.local)
-    s = ENV.rollout(lg_policy_fn, lg, jax.random.key(7), 16, cond, noise_scale=0.0)
+    # jitted, not dispatched op by op (which compiles each rollout's scan body and every network op apart)
+    s = jax.jit(lambda p: ENV.rollout(lg_policy_fn, p, jax.random.key(7), 16, cond, noise_scale=0.0))(lg)
     net = make_net(cfg.policy, ENV.dU)
-    u_net = policy_mean(net, final.policy, s.x, s.ft)
+    u_net = jax.jit(lambda p, x, ft: policy_mean(net, p, x, ft))(final.policy, s.x, s.ft)
     scale = float(jnp.sqrt(jnp.mean(s.u**2)))
     rms = float(jnp.sqrt(jnp.mean((u_net - s.u) ** 2)))
     print(f"network vs local controller: rms {rms:.3f}, action rms {scale:.3f}")
@@ -488,8 +489,13 @@ def test_mdgps_reaches_lqr_optimum_and_network_matches(mdgps_run):
     assert rms < 0.35 * scale
     # and the network alone (mean action) is near-optimal too
     sc = make_step_cost(QUAD_COST, ENV.target_x, ENV.point_index, T)
-    s_nn = ENV.rollout(network_policy_fn(cfg, ENV), final.policy, jax.random.key(8), 64, cond, noise_scale=0.0)
-    nn_cost = float(jnp.mean(jnp.sum(trajectory_costs(sc, s_nn.x, s_nn.u), -1)))
+
+    @jax.jit
+    def nn_mean_cost(p):
+        s_nn = ENV.rollout(network_policy_fn(cfg, ENV), p, jax.random.key(8), 64, cond, noise_scale=0.0)
+        return jnp.mean(jnp.sum(trajectory_costs(sc, s_nn.x, s_nn.u), -1))
+
+    nn_cost = float(nn_mean_cost(final.policy))
     print(f"LQR optimum {opt:.4f}, local controller {lg_cost:.4f}, network {nn_cost:.4f}")
     assert nn_cost <= 1.10 * opt, (nn_cost, opt)
 
