@@ -631,26 +631,37 @@ def _run_steps(cfg, n, conds=None):
     return state, rows, step
 
 
+def _leaves(tree):
+    """Every leaf of ``tree`` as a NumPy array (PRNG keys as their key data)."""
+    out = []
+    for leaf in jax.tree.leaves(tree):
+        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        out.append(np.asarray(leaf))
+    return out
+
+
 def test_outlier_rejection_that_rejects_nothing_changes_nothing(mdgps_run):
     """MDGPS (``mdgps_run``'s train step and its state after 2 iterations): with a factor no
-    sample exceeds, one train step from the same state gives the local controllers of
-    outlier_factor = 0 to float32 rounding (unit-weighted means instead of plain ones; over
-    several iterations rounding differences grow, as between any two compilations). Every
+    sample exceeds, two train steps from the same state give exactly (bit for bit) the state
+    and metrics of outlier_factor = 0, whose path is the same weighted code with every sample
+    kept: a paired run with and without the option parts only at its first rejection. Every
     weighted piece (cost expansion, buffer, prior, dynamics fit, policy linearisation, S-step)
     is on this path; ``traj_opt`` uses a subset of them (no linearisation, no S-step), so it is
-    not compiled a second time here. The S-step replay's weighted rows (the MJX jobs' setting)
-    are checked with rejections in the next test. (With ``sstep_replay = 3`` in ``mdgps_run``
-    the shared run no longer reaches the LQR optimum within 5%: 14.6 against 13.1.)"""
+    not compiled a second time here. Rejections, with the S-step replay of the MJX jobs, are in
+    the next test. (Before session 26 the off path took plain means and the S-step its own
+    shuffle: the runs parted at the first iteration, by rounding, and drifted apart.)"""
     base, _, step0, states, _ = mdgps_run
-    s_mid = states[2]
     _, step1 = make_train(dataclasses.replace(base, outlier_factor=1e6), ENV)
-    (s0, m0), (s1, m1) = (step(s_mid, jax.random.key(7)) for step in (step0, step1))
-    assert float(m1["rejected"]) == 0.0 and float(m0["rejected"]) == 0.0
-    assert float(m1["cost_mean"]) == float(m0["cost_mean"])  # the same rollouts
-    for a, b in ((s1.local.K, s0.local.K), (s1.local.k, s0.local.k), (s1.local.cov, s0.local.cov)):
-        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-        assert np.linalg.norm(a - b) <= 2e-3 * np.linalg.norm(b), np.linalg.norm(a - b) / np.linalg.norm(b)
-    np.testing.assert_array_equal(np.asarray(s1.buffer.x), np.asarray(s0.buffer.x))
+    a = b = states[2]
+    for i in range(2):
+        (a, ma), (b, mb) = step0(a, jax.random.key(7 + i)), step1(b, jax.random.key(7 + i))
+        assert float(ma["rejected"]) == 0.0 and float(mb["rejected"]) == 0.0
+        assert sorted(ma) == sorted(mb)
+        for k in ma:
+            np.testing.assert_array_equal(np.asarray(mb[k]), np.asarray(ma[k]), err_msg=k)
+    for x, y in zip(_leaves(b), _leaves(a), strict=True):
+        np.testing.assert_array_equal(x, y)
 
 
 def test_outlier_rejection_in_the_train_step():

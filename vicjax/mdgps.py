@@ -160,10 +160,10 @@ class MDGPSConfig:
         reported costs and success. ``metrics["rejected"]`` counts such samples. A runaway
         is a sample whose controller loop went unstable or whose part a contact kicked off
         (benchmarks/README.md, sessions 10, 18 and 20): its states are far from every other
-        sample, so one of four wrecks the fit of the next controllers. An iteration that
-        rejects nothing computes what ``0`` does up to rounding (weighted means with unit
-        weights), except that the S-step of a run without replay (``sstep_replay = 1``)
-        shuffles through its validity mask. Must be ``0`` or ``> 1``.
+        sample, so one of four wrecks the fit of the next controllers. ``0`` runs the same
+        weighted code with every sample kept, so an iteration that rejects nothing computes
+        exactly what ``0`` does (bit for bit: a paired run with and without the option
+        parts only at its first rejection). Must be ``0`` or ``> 1``.
     """
 
     algorithm: Algorithm = "mdgps"
@@ -775,14 +775,21 @@ def make_train(config: MDGPSConfig, env, conditions=None):
 
         # 2. cost expansion along the samples
         refs = None if u_refs is None else u_refs.astype(samples.u.dtype)  # None: an empty pytree under vmap
-        # (with MDGPSConfig.outlier_factor: runaway samples are left out of everything learnt below)
+        # (with MDGPSConfig.outlier_factor: runaway samples are left out of everything learnt below).
+        # Off, every sample is kept through the same weighted code, so that the option changes nothing
+        # but which samples are kept: a run with it that leaves nothing out is the run without it, bit
+        # for bit. The barrier keeps XLA from folding the unit weights (it would, e.g., turn the
+        # weighted means' division by their sum into a multiplication by 1/N, which rounds otherwise).
         reject = config.outlier_factor > 0
-        keep_fn = (lambda ls: outlier_mask(jnp.sum(ls, -1), config.outlier_factor)) if reject else None
+        if reject:
+            keep_fn = lambda ls: outlier_mask(jnp.sum(ls, -1), config.outlier_factor)  # noqa: E731
+        else:
+            keep_fn = lambda ls: lax.optimization_barrier(jnp.ones(ls.shape[:1], bool))  # noqa: E731
         qcost, cc, costs = jax.vmap(
             lambda x, u, g, r: quadratic_expansion(lambda xx, uu, t: target_cost(xx, uu, t, g, r), x, u, keep_fn))(
             samples.x, samples.u, targets.astype(samples.x.dtype), refs)
-        keep = jax.vmap(keep_fn)(costs) if reject else None  # [M, N]
-        weights = None if keep is None else keep.astype(samples.x.dtype)
+        keep = jax.vmap(keep_fn)(costs)  # [M, N]
+        weights = keep.astype(samples.x.dtype)
 
         # 3. dynamics: buffer, GMM prior, per-step fit
         buffer = jax.vmap(dyn_lib.buffer_add_core)(state.buffer, samples.x, samples.u, keep)
@@ -837,8 +844,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             data, valid = s_step_data(local, samples, goals, keep), None
             if replay is not None:  # this and the previous iterations' data, each with its own targets
                 replay, data, valid = replay_add(replay, data, state.iteration)
-            if reject:  # a rejected sample's rows have no precision (in the replay too)
-                valid = s_step_valid(data, valid)
+            valid = s_step_valid(data, valid)  # a rejected sample's rows have no precision (in the replay too)
             policy, opt_state, loss = s_step(net, optimizer, policy, opt_state, data, k_sgd1,
                                              config.sgd_steps, config.batch_size, config.policy.weight_decay, valid)
         else:
@@ -867,7 +873,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             "expected_cost": jnp.mean(actual),
             "predicted_cost": jnp.mean(predicted),
             "success_samples": samples.success.reshape(-1).astype(total.dtype),
-            "rejected": (jnp.sum(~keep) if reject else jnp.zeros((), jnp.int32)).astype(total.dtype),
+            "rejected": jnp.sum(~keep).astype(total.dtype),
         }
         if rinfo is not None:
             metrics["final_tip_samples"] = rinfo.tip_local[:, :, -1].reshape(M * N, 3)

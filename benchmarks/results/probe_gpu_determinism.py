@@ -53,12 +53,14 @@ ap.add_argument("--save")
 ap.add_argument("--calls", type=int, default=2, help="train-step calls on the same state (>= 2; the first compiles)")
 ap.add_argument("--no-rollout", action="store_true", help="skip the rollout-alone comparison")
 ap.add_argument("--chain", type=int, default=0, help="N chained iterations instead (see the docstring)")
+ap.add_argument("--outlier-factor", type=float, default=0.0,
+                help="MDGPSConfig.outlier_factor (session 26: 0 and a factor that rejects nothing must agree bit for bit)")
 args = ap.parse_args()
 if args.calls < 2:
     ap.error("--calls must be >= 2 (the first call compiles)")
 
 env = make_env("peg", T=100)
-cfg = MDGPSConfig()
+cfg = MDGPSConfig(outlier_factor=args.outlier_factor)
 init, step = make_train(cfg, env)
 state = init(jax.random.key(0))
 if args.chain:
@@ -66,7 +68,8 @@ if args.chain:
     for it in range(args.chain):
         t = time.perf_counter()
         s, m = jax.block_until_ready(step(s, jax.random.key(1 + it)))
-        print(json.dumps({"iteration": it, "s": round(time.perf_counter() - t, 3), "mean_cost": float(m["cost_mean"])}),
+        print(json.dumps({"iteration": it, "s": round(time.perf_counter() - t, 3), "mean_cost": float(m["cost_mean"]),
+                          "rejected": float(m["rejected"])}),
               flush=True)
         saved.update({f"m{it}_{i}": np.asarray(x) for i, x in enumerate(leaves(m))})
     saved.update({f"s_{i}": np.asarray(x) for i, x in enumerate(leaves(s))})
