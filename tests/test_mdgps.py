@@ -645,7 +645,8 @@ def test_outlier_rejection_that_rejects_nothing_changes_nothing(mdgps_run):
     """MDGPS (``mdgps_run``'s train step and its state after 2 iterations): with a factor no
     sample exceeds, two train steps from the same state give exactly (bit for bit) the state
     and metrics of outlier_factor = 0, whose path is the same weighted code with every sample
-    kept: a paired run with and without the option parts only at its first rejection. Every
+    kept (on the MJX tasks the two programs' physics rounds apart anyway: see
+    ``MDGPSConfig.outlier_factor``). Every
     weighted piece (cost expansion, buffer, prior, dynamics fit, policy linearisation, S-step)
     is on this path; ``traj_opt`` uses a subset of them (no linearisation, no S-step), so it is
     not compiled a second time here. Rejections, with the S-step replay of the MJX jobs, are in

@@ -162,8 +162,10 @@ class MDGPSConfig:
         (benchmarks/README.md, sessions 10, 18 and 20): its states are far from every other
         sample, so one of four wrecks the fit of the next controllers. ``0`` runs the same
         weighted code with every sample kept, so an iteration that rejects nothing computes
-        exactly what ``0`` does (bit for bit: a paired run with and without the option
-        parts only at its first rejection). Must be ``0`` or ``> 1``.
+        what ``0`` does; bit for bit where XLA compiles the two programs alike (the linear
+        test system, ``tests/test_mdgps.py``), not on the MJX tasks, whose physics rounds
+        differently (~1e-8) in two different programs, which the contacts amplify (``peg`` on
+        the CPU: mean sample costs 2.11995 and 2.11983 at iteration 0). Must be ``0`` or ``> 1``.
     """
 
     algorithm: Algorithm = "mdgps"
@@ -777,8 +779,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         refs = None if u_refs is None else u_refs.astype(samples.u.dtype)  # None: an empty pytree under vmap
         # (with MDGPSConfig.outlier_factor: runaway samples are left out of everything learnt below).
         # Off, every sample is kept through the same weighted code, so that the option changes nothing
-        # but which samples are kept: a run with it that leaves nothing out is the run without it, bit
-        # for bit. The barrier keeps XLA from folding the unit weights (it would, e.g., turn the
+        # in the learning but which samples are kept (see MDGPSConfig.outlier_factor for where that is
+        # bit for bit). The barrier keeps XLA from folding the unit weights (it would, e.g., turn the
         # weighted means' division by their sum into a multiplication by 1/N, which rounds otherwise).
         reject = config.outlier_factor > 0
         if reject:
