@@ -646,11 +646,10 @@ def test_outlier_rejection_that_rejects_nothing_changes_nothing(mdgps_run):
     sample exceeds, two train steps from the same state give exactly (bit for bit) the state
     and metrics of outlier_factor = 0, whose path is the same weighted code with every sample
     kept (on the MJX tasks the two programs' physics rounds apart anyway: see
-    ``MDGPSConfig.outlier_factor``). Every
-    weighted piece (cost expansion, buffer, prior, dynamics fit, policy linearisation, S-step)
-    is on this path; ``traj_opt`` uses a subset of them (no linearisation, no S-step), so it is
-    not compiled a second time here. Rejections, with the S-step replay of the MJX jobs, are in
-    the next test. (Before session 26 the off path took plain means and the S-step its own
+    ``MDGPSConfig.outlier_factor``). Every weighted piece (cost expansion, buffer, prior,
+    dynamics fit, policy linearisation, S-step) is on this path; ``traj_opt`` uses a subset of
+    them (no linearisation, no S-step), so it is not compiled a second time here. Rejections,
+    with the S-step replay of the MJX jobs, are in the next test. (Before session 26 the off path took plain means and the S-step its own
     shuffle: the runs parted at the first iteration, by rounding, and drifted apart.)"""
     base, _, step0, states, _ = mdgps_run
     _, step1 = make_train(dataclasses.replace(base, outlier_factor=1e6), ENV)

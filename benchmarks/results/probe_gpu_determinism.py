@@ -54,7 +54,8 @@ ap.add_argument("--calls", type=int, default=2, help="train-step calls on the sa
 ap.add_argument("--no-rollout", action="store_true", help="skip the rollout-alone comparison")
 ap.add_argument("--chain", type=int, default=0, help="N chained iterations instead (see the docstring)")
 ap.add_argument("--outlier-factor", type=float, default=0.0,
-                help="MDGPSConfig.outlier_factor (session 26: 0 and a factor that rejects nothing must agree bit for bit)")
+                help="MDGPSConfig.outlier_factor (session 26 compared 0 with 10, which rejected nothing: on peg the two "
+                     "programs part from iteration 0, see MDGPSConfig.outlier_factor)")
 args = ap.parse_args()
 if args.calls < 2:
     ap.error("--calls must be >= 2 (the first call compiles)")
