@@ -15,7 +15,8 @@ One cell only (keys ``table:task:method:policy:conditions``)::
 
     python benchmarks/experiments.py --out runs/one --cells table1:gear:opspace:lg:1
 
-Reduced CPU/CI-sized setting (task peg, kinematics only vs ours, 2 seeds, 16 trials, 3 iterations, action weight 1e-4)::
+Reduced CPU/CI-sized setting (task peg, kinematics only vs ours with the published peg cell's
+settings: 2 seeds x 16 trials, 2 iterations, action weight 1e-4, --search twist; ~5 min on a 2-core CPU)::
 
     python benchmarks/experiments.py --reduced --out runs/experiments-reduced
 
@@ -56,7 +57,8 @@ def parse(argv=None) -> argparse.Namespace:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, default=None, help="output folder (results.json, results.md)")
     p.add_argument("--reduced", action="store_true",
-                   help="the CI-sized setting: task peg, kinematic vs opspace, 2 seeds x 16 trials, 3 iterations, action weight 1e-4, no Table II")
+                   help="the CI-sized setting: task peg, kinematic vs opspace, 2 seeds x 16 trials, 2 iterations, action weight "
+                        "1e-4, --search twist, no Table II")
     p.add_argument("--tasks", type=_tuple, default=None, help="comma-separated tasks (default: all four)")
     p.add_argument("--methods", type=_tuple, default=None, help="comma-separated Table I methods (default: all five)")
     p.add_argument("--table1-policy", default=None, help="controller of the Table I rows: lg (iLQG, the paper's) or nn")
@@ -83,9 +85,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--cost-points", choices=COST_POINTS, default=None,
                    help="what the cost's point terms measure for every cell: plane (the paper's three points) or axis "
                         "(blind to the turn about the tool axis) (default: vicjax.cost.CostConfig's, plane)")
-    p.add_argument("--search", choices=SEARCHES, default=None,
+    p.add_argument("--search", choices=SEARCHES + ("off",), default=None,
                    help="ours (the opspace cells) trains a residual wrench on the task's scripted press-and-search "
-                        "strategy (beyond the paper; default: off)")
+                        "strategy (beyond the paper); off: the plain learner (default: off, but twist with --reduced)")
     p.add_argument("--goal-relative", action=argparse.BooleanOptionalAction, default=None,
                    help="the learned controllers act on the state relative to their condition's goal: with "
                         "--tell-controller they follow the moved goal (default: off, the absolute state)")
@@ -136,7 +138,7 @@ def settings_from(args) -> "object":
                  "solver_iterations", "reject_outliers"):
         v = getattr(args, name)
         if v is not None:
-            kw[name] = v
+            kw[name] = None if (name, v) == ("search", "off") else v
     if args.no_table1:
         kw["tasks"], kw["methods"] = (), ()
     return dataclasses.replace(base, **kw)

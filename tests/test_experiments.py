@@ -4,7 +4,8 @@ Fast tests: the bookkeeping (convergence rule on hand-made histories, pooled cou
 Wilson interval against its closed form, the planned grid of the full setting, the moved
 condition keeps the controller's goal) and one end-to-end run of the runner on the linear
 test system (cells, trial counts, histories, JSON round trip, tables).
-Slow: the reduced setting on ``peg`` (ours vs kinematics only), which trains MJX tasks.
+The reduced setting on ``peg`` (MJX) is in ``test_experiments_peg.py``, a file of its own
+so that the test runner's per-file scheduling starts it beside these.
 """
 
 from __future__ import annotations
@@ -97,6 +98,16 @@ def test_planned_grid_of_full_and_reduced_settings():
     assert E.FULL.seeds >= 3 and E.FULL.trials >= 100 and E.FULL.iterations == 10 and E.FULL.rollouts == 4
     red = E.planned_cells(E.REDUCED)
     assert [(c[1], c[2]) for c in red] == [("peg", "kinematic"), ("peg", "opspace")]
+    # the reduced setting is the published peg cell of ours (search twist, action weight 1e-4), CI-sized
+    assert (E.REDUCED.search, E.REDUCED.action_weight, E.REDUCED.iterations, E.REDUCED.seeds, E.REDUCED.trials) == (
+        "twist", 1e-4, 2, 2, 16)
+    assert [E.cell_search(E.REDUCED, c[2]) for c in red] == [None, "twist"]
+    # the scripted search exists for the MJX tasks only: refused when a setting is made, not cells later
+    with pytest.raises(ValueError, match="operational-space cells of linear have none.*--search off"):
+        dataclasses.replace(E.REDUCED, tasks=("peg", "linear"))
+    with pytest.raises(ValueError, match="cells of linear have none"):
+        dataclasses.replace(E.FULL, tasks=(), methods=(), table2_task="linear", search="twist")
+    assert dataclasses.replace(E.REDUCED, tasks=("linear",), methods=("kinematic",)).search == "twist"  # no ours cell
     with pytest.raises(ValueError, match="unknown task"):
         dataclasses.replace(E.FULL, tasks=("pegg",))
     with pytest.raises(ValueError, match="unknown method"):
@@ -354,7 +365,7 @@ def test_evaluators_of_a_cell_share_trials_and_compile_once():
 # the linear runs keep the cost's default action weight (REDUCED's 1e-4 is for peg), written out so that
 # the --reduced command line below can name it
 LINEAR = dataclasses.replace(E.REDUCED, tasks=("linear",), methods=("kinematic", "opspace"), seeds=2, trials=5,
-                             iterations=2, action_weight=1e-3)
+                             iterations=2, action_weight=1e-3, search=None)
 
 
 @pytest.fixture(scope="module")
@@ -462,7 +473,8 @@ def test_parallel_workers_give_the_in_process_results(linear_results, tmp_path):
     res, _ = linear_results
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "experiments.py"
     cmd = [sys.executable, str(script), "--reduced", "--tasks", "linear", "--trials", str(LINEAR.trials),
-           "--iterations", str(LINEAR.iterations), "--action-weight", str(LINEAR.action_weight), "--workers", "2",
+           "--iterations", str(LINEAR.iterations), "--action-weight", str(LINEAR.action_weight), "--search", "off",
+           "--workers", "2",
            "--out", str(tmp_path)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
@@ -493,28 +505,6 @@ def test_parallel_workers_give_the_in_process_results(linear_results, tmp_path):
     kept = E.load_results(out2 / "results.json")
     assert [c["group"] for c in kept["cells"]] == ["table1:linear:opspace:lg:1"]
     assert kept["cells"][0]["eval"]["0"]["per_seed"] == res["cells"][1]["eval"]["0"]["per_seed"]
-
-
-# ------------------------------------------------------------------ the reduced setting on peg (MJX)
-
-
-@pytest.mark.slow
-def test_reduced_peg_ours_beats_kinematics_only():
-    """The paper's Table I claim for task 1 in the reduced setting (``E.REDUCED``: 2 seeds, 3
-    iterations, action weight 1e-4), evaluated on 2 x 32 trials.
-
-    Measured 2026-12-17 (session 9, 2-core CPU) with REDUCED's 2 x 16 trials: ours 30/32 vs
-    kinematics only 21/32, 446 s; on session 14's CPU the same run gave 29/32 vs 21/32, whose 95%
-    intervals touch ([0.76, 0.97] vs [0.48, 0.80]), hence 32 trials per seed here. With the
-    earlier setting (2 x 8 trials, the default action weight 1e-3) this failed in session 9: ours
-    12/16 vs 9/16; with 2 x 8 trials and 1e-4: 15/16 vs 9/16, still overlapping at 16 trials.
-    """
-    res = E.run_experiments(dataclasses.replace(E.REDUCED, trials=32), progress=print)
-    kin = next(c for c in res["cells"] if c["method"] == "kinematic")["eval"]["0"]
-    ours = next(c for c in res["cells"] if c["method"] == "opspace")["eval"]["0"]
-    assert kin["trials"] == ours["trials"] == E.REDUCED.seeds * 32
-    # a clear margin: the 95% intervals do not overlap
-    assert ours["ci95"][0] > kin["ci95"][1], (ours, kin)
 
 
 def test_committed_results_md_is_what_the_stored_results_generate(tmp_path):

@@ -203,6 +203,14 @@ class Settings:
         jobs.check_action_ref(self.action_ref, "action_ref")
         jobs.check_cost_points(self.cost_points, "cost_points")
         jobs.check_search(self.search, "search")
+        if self.search is not None:
+            ours = [t for t in self.tasks if any(jobs.METHODS[m][0] == "opspace" for m in self.methods)]
+            ours += [self.table2_task] if self.table2 or self.beyond else []  # their cells are opspace
+            bad = sorted({t for t in ours if t not in jobs.MJX_TASKS})
+            if bad:
+                raise ValueError(f"search={self.search!r} adds the scripted press-and-search wrench of an MJX task "
+                                 f"({', '.join(jobs.MJX_TASKS)}); the operational-space cells of {', '.join(bad)} "
+                                 "have none: leave search None (experiments.py --search off)")
         if self.action_limit is not None:
             object.__setattr__(self, "action_limit", tuple(float(v) for v in self.action_limit))
             jobs.wrench_limit(self.action_limit, "action_limit")
@@ -243,12 +251,16 @@ def same_settings(d: dict | None, settings: Settings) -> bool:
 FULL = Settings()
 """The paper's protocol with our statistics: 5 x 4 cells, 3 seeds, 100 trials, Table II, beyond."""
 
-REDUCED = Settings(tasks=("peg",), methods=("kinematic", "opspace"), seeds=2, trials=16, iterations=3,
-                   table2=False, beyond=False, action_weight=1e-4)
-"""The CI-sized setting: one task, ours against kinematics only, 2 seeds x 16 trials,
-3 iterations, the cost's action weight 1e-4 (with the default 1e-3 ours stalls short of
-seated in a fifth of the trials, benchmarks/README.md "Session 8"; the kinematics-only
-baseline does not use the cost)."""
+REDUCED = Settings(tasks=("peg",), methods=("kinematic", "opspace"), seeds=2, trials=16, iterations=2,
+                   table2=False, beyond=False, action_weight=1e-4, search="twist")
+"""The CI-sized setting: task 1 (``peg``), ours against kinematics only, 2 seeds x 16
+trials, 2 iterations, with the settings of the published Table I ``peg`` cell of ours
+(``benchmarks/RESULTS.md``: trained as a residual on the task's scripted press-and-search
+strategy, ``search="twist"``, cost action weight 1e-4; the kinematics-only baseline has no
+wrench to add it to and does not use the cost). On the 2-core CI CPU: ours 32/32 against
+kinematics only 21/32, 5-6 minutes from an empty compilation cache (benchmarks/README.md,
+sessions 26-27). Without the search (3 iterations) ours gave 30/32 and 29/32 (sessions 9 and
+14), 95% intervals that touch kinematics only's."""
 
 
 # ------------------------------------------------------------------------------ bookkeeping
