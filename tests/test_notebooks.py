@@ -110,3 +110,13 @@ def test_notebooks_use_the_persistent_compile_cache(path):
     assert enables, f"{path.name}: never enables the persistent compile cache"
     enable = min(enables)
     assert enable <= first_jax_work, f"{path.name}: compiles before enabling the persistent cache"
+
+
+def test_longest_first_order_names_files_that_are_run():
+    """conftest.LONGEST_FIRST (the test command's file order) names files of the test command."""
+    import conftest
+
+    assert len(set(conftest.LONGEST_FIRST)) == len(conftest.LONGEST_FIRST)
+    for path in conftest.LONGEST_FIRST:
+        assert (ROOT / path).is_file(), f"conftest.LONGEST_FIRST names {path}, which does not exist"
+        assert path.split("/")[0] in _readme_test_command().split(), path
