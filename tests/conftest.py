@@ -5,8 +5,9 @@
   (``$VICJAX_CACHE_DIR`` or ``~/.cache/vicjax/jax``), so MJX programs compiled by one
   test run are reused by the next.
 - The longest files run first (:data:`LONGEST_FIRST`): with ``-n 2 --dist loadfile`` each
-  file goes whole to one worker, in collection order, so a long file collected late runs
-  alone at the end while the other worker idles.
+  file goes whole to one worker, in collection order (``--no-loadscope-reorder`` in
+  ``pyproject.toml``: xdist would otherwise order the files by their number of tests), so a
+  long file handed out late runs alone at the end while the other worker idles.
 """
 
 from __future__ import annotations
@@ -19,19 +20,22 @@ import pytest
 vicjax.enable_compilation_cache()
 
 #: Test files (paths from the repository root) by their time in the README's test command from
-#: an empty compilation cache, longest first (the 2-core CI CPU, session 27; benchmarks/README.md).
+#: an empty compilation cache, longest first (sums of their tests' setup + call times with two
+#: workers on the 2-core CI CPU, session 27; benchmarks/README.md).
 #: Every other file keeps its place after these. An out-of-date entry only costs balance.
 LONGEST_FIRST = (
-    "tests/test_experiments_peg.py",
-    "tests/test_mdgps.py",
-    "tests/test_sim.py",
-    "tests/test_cli.py",
-    "tests/test_gearset.py",
-    "tests/test_experiments.py",
-    "notebooks/04_generalisation.ipynb",
-    "tests/test_sharding.py",
-    "notebooks/01_quickstart.ipynb",
-    "tests/test_newton.py",
+    "tests/test_experiments_peg.py",  # 294 s
+    "tests/test_mdgps.py",  # 270 s
+    "tests/test_sim.py",  # 189 s
+    "tests/test_gearset.py",  # 131 s
+    "tests/test_cli.py",  # 116 s
+    "tests/test_experiments.py",  # 111 s
+    "tests/test_sharding.py",  # 103 s
+    "tests/test_ilqg.py",  # 94 s
+    "notebooks/04_generalisation.ipynb",  # 86 s
+    "notebooks/01_quickstart.ipynb",  # 56 s
+    "tests/test_newton.py",  # 49 s
+    "tests/test_dynamics.py",  # 46 s
 )
 
 
