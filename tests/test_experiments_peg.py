@@ -9,28 +9,20 @@ the Wilson intervals (against their closed form), the iterations to first succes
 convergence (against the stored histories), the JSON round trip and the table.
 
 Measured on the 2-core CI CPU from an empty compilation cache: ours 32/32 [89, 100] against
-kinematics only 21/32 [48, 80], 295-372 s (sessions 26-27; the kinematics-only evaluation
-~90 s, ours' training ~100 s and evaluation ~105 s, each mostly tracing and compiling).
+kinematics only 21/32 [48, 80]; alone 295-372 s (sessions 26-27; the kinematics-only
+evaluation ~90 s, ours' training ~100 s and evaluation ~105 s, each mostly tracing and
+compiling), in the test command 276-451 s (451 s beside the other worker's compiles).
 Without the search (3 iterations) ours gave 30/32 and 29/32 (sessions 9 and 14), intervals
 that touch kinematics only's: not a clear margin at this size.
 """
 
 from __future__ import annotations
 
-import math
-import statistics
-
 import numpy as np
 import pytest
+from test_experiments import _wilson  # the closed form, written out there
 
 from vicjax import experiments as E
-
-
-def _wilson(k, n, z=statistics.NormalDist().inv_cdf(0.975)):
-    p = k / n
-    c = (p + z * z / (2 * n)) / (1 + z * z / n)
-    h = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, c - h), min(1.0, c + h)
 
 
 def test_reduced_peg_ours_beats_kinematics_only(tmp_path):
