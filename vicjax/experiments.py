@@ -204,9 +204,7 @@ class Settings:
         jobs.check_cost_points(self.cost_points, "cost_points")
         jobs.check_search(self.search, "search")
         if self.search is not None:
-            ours = [t for t in self.tasks if any(jobs.METHODS[m][0] == "opspace" for m in self.methods)]
-            ours += [self.table2_task] if self.table2 or self.beyond else []  # their cells are opspace
-            bad = sorted({t for t in ours if t not in jobs.MJX_TASKS})
+            bad = sorted({c[1] for c in planned_cells(self) if c[1] not in jobs.MJX_TASKS and cell_search(self, c[2])})
             if bad:
                 raise ValueError(f"search={self.search!r} adds the scripted press-and-search wrench of an MJX task "
                                  f"({', '.join(jobs.MJX_TASKS)}); the operational-space cells of {', '.join(bad)} "
@@ -246,21 +244,6 @@ def same_settings(d: dict | None, settings: Settings) -> bool:
         return settings_to_dict(settings_from_dict(d)) == settings_to_dict(settings)
     except (TypeError, ValueError):
         return False
-
-
-FULL = Settings()
-"""The paper's protocol with our statistics: 5 x 4 cells, 3 seeds, 100 trials, Table II, beyond."""
-
-REDUCED = Settings(tasks=("peg",), methods=("kinematic", "opspace"), seeds=2, trials=16, iterations=2,
-                   table2=False, beyond=False, action_weight=1e-4, search="twist")
-"""The CI-sized setting: task 1 (``peg``), ours against kinematics only, 2 seeds x 16
-trials, 2 iterations, with the settings of the published Table I ``peg`` cell of ours
-(``benchmarks/RESULTS.md``: trained as a residual on the task's scripted press-and-search
-strategy, ``search="twist"``, cost action weight 1e-4; the kinematics-only baseline has no
-wrench to add it to and does not use the cost). On the 2-core CI CPU: ours 32/32 against
-kinematics only 21/32, 5-6 minutes from an empty compilation cache (benchmarks/README.md,
-sessions 26-27). Without the search (3 iterations) ours gave 30/32 and 29/32 (sessions 9 and
-14), 95% intervals that touch kinematics only's."""
 
 
 # ------------------------------------------------------------------------------ bookkeeping
@@ -667,6 +650,21 @@ def planned_cells(settings: Settings) -> list[tuple]:
         offs = tuple(dict.fromkeys(offs2 + tuple(settings.beyond_offsets)))
         cells.append(("beyond", settings.table2_task, "opspace", "nn", settings.beyond_conditions, offs, ("nn", "lg")))
     return cells
+
+
+FULL = Settings()
+"""The paper's protocol with our statistics: 5 x 4 cells, 3 seeds, 100 trials, Table II, beyond."""
+
+REDUCED = Settings(tasks=("peg",), methods=("kinematic", "opspace"), seeds=2, trials=16, iterations=2,
+                   table2=False, beyond=False, action_weight=1e-4, search="twist")
+"""The CI-sized setting: task 1 (``peg``), ours against kinematics only, 2 seeds x 16
+trials, 2 iterations, with the settings of the published Table I ``peg`` cell of ours
+(``benchmarks/RESULTS.md``: trained as a residual on the task's scripted press-and-search
+strategy, ``search="twist"``, cost action weight 1e-4; the kinematics-only baseline has no
+wrench to add it to and does not use the cost). On the 2-core CI CPU: ours 32/32 against
+kinematics only 21/32, 5-6 minutes from an empty compilation cache (benchmarks/README.md,
+sessions 26-27). Without the search (3 iterations) ours gave 30/32 and 29/32 (sessions 9 and
+14), 95% intervals that touch kinematics only's."""
 
 
 def cell_key(cell: tuple) -> str:
