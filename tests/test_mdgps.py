@@ -632,13 +632,10 @@ def _run_steps(cfg, n, conds=None):
 
 
 def _leaves(tree):
-    """Every leaf of ``tree`` as a NumPy array (PRNG keys as their key data)."""
-    out = []
-    for leaf in jax.tree.leaves(tree):
-        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-            leaf = jax.random.key_data(leaf)
-        out.append(np.asarray(leaf))
-    return out
+    """Every leaf of ``tree`` as a NumPy array (PRNG keys as their key data, as checkpoints store them)."""
+    from vicjax.run import _to_storable
+
+    return [np.asarray(leaf) for leaf in jax.tree.leaves(_to_storable(tree))]
 
 
 def test_outlier_rejection_that_rejects_nothing_changes_nothing(mdgps_run):
