@@ -133,18 +133,17 @@ def test_log_likelihood_and_responsibilities_match_scipy(x64):
     np.testing.assert_allclose(r.sum(1), 1.0, rtol=1e-12)
 
 
+@pytest.mark.parametrize("per_cluster", [True, False])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_blocked_e_step_matches_scipy_far_from_the_origin(monkeypatch, dtype):
-    # The E-step runs over blocks of points (lax.map, padded last block) once N exceeds a
-    # block; 64-point blocks here (the floor), so 150 points take 3 blocks. Data and
-    # clusters sit 1e3 from the origin with unit spread: the shift by the mean of the
-    # means keeps float32 free of cancellation (unshifted, W y and W mu would be ~1e3 times z).
+def test_e_step_layouts_match_scipy_far_from_the_origin(dtype, per_cluster):
+    # Both GEMM layouts of the E-step (one cluster at a time: the CPU's; all clusters in
+    # one GEMM: the accelerators'). Data and clusters sit 1e3 from the origin with unit
+    # spread: the shift by the mean of the means keeps float32 free of cancellation
+    # (unshifted, W y and W mu would be ~1e3 times z).
     import vicjax.gmm as gmm_mod
 
-    monkeypatch.setattr(gmm_mod, "E_STEP_BLOCK_ELEMS", 1)
     rng = np.random.default_rng(11)
     k, d, n = 5, 6, 150
-    assert gmm_mod._e_step_block(n, k, d) == 64
     # Inputs rounded to the test's dtype first, so the float64 reference sees the same numbers.
     means = (1e3 + rng.standard_normal((k, d))).astype(dtype).astype(np.float64)
     a = rng.standard_normal((k, d, d))
@@ -153,12 +152,28 @@ def test_blocked_e_step_matches_scipy_far_from_the_origin(monkeypatch, dtype):
     y = (1e3 + rng.standard_normal((n, d))).astype(dtype).astype(np.float64)
     ref = np.stack([multivariate_normal(m, c).logpdf(y) for m, c in zip(means, covs)], 1)
     with jax.enable_x64(dtype == np.float64):
-        fn = jax.jit(gmm_mod._log_component_densities)
+        fn = jax.jit(lambda *a: gmm_mod._log_component_densities(*a, per_cluster=per_cluster))
         out = np.asarray(fn(*(jnp.asarray(v, dtype) for v in (means, chols, y))))
     assert out.shape == (n, k) and out.dtype == dtype
     # float32, measured: 1.1e-7 of max |log p| (3e-5 without the shift).
     tol = 1e-12 if dtype == np.float64 else 2e-6
     np.testing.assert_allclose(out, ref, rtol=0, atol=tol * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("per_cluster", [True, False])
+def test_weighted_scatter_layouts_match_numpy(x64, per_cluster):
+    import vicjax.gmm as gmm_mod
+
+    rng = np.random.default_rng(12)
+    k, d, n = 4, 5, 90
+    y = rng.standard_normal((n, d)) + 3.0
+    wn = rng.random((n, k))
+    wn[rng.random((n, k)) < 0.3] = 0.0  # zero weights (hard assignments, padding) included
+    means = rng.standard_normal((k, d))
+    ref = np.stack([((y - means[j]) * wn[:, j, None]).T @ (y - means[j]) for j in range(k)])
+    out = np.asarray(jax.jit(lambda *a: gmm_mod._weighted_scatter(*a, per_cluster=per_cluster))(
+        jnp.asarray(y), jnp.asarray(wn), jnp.asarray(means)))
+    np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-12)
 
 
 def test_zero_weight_rows_are_ignored(x64):

@@ -136,53 +136,54 @@ def gmm_unfitted(num_clusters: int, dim: int, dtype=None) -> GMM:
 # --------------------------------------------------------------------------- densities
 
 
-#: Points per block of the E-step (``_log_component_densities``) are chosen so that a
-#: block's ``[points, K * D]`` Mahalanobis intermediate holds about this many numbers:
-#: small enough to stay in cache (one unblocked pass over 9 900 points, K = 20, D = 70 ran
-#: 2-5x slower on the CPU, measured), large enough for an efficient GEMM.
-E_STEP_BLOCK_ELEMS: int = 1 << 19
+def _per_cluster(per_cluster: bool | None) -> bool:
+    """Whether the E- / M-step GEMMs run one cluster at a time (default: on the CPU).
 
-
-def _e_step_block(n: int, k: int, d: int) -> int:
-    """Points per E-step / M-step block (all ``n`` when they fit one block, or off the CPU).
-
-    Blocking is a CPU cache measure; on a GPU (JAX's default backend at trace time) one
-    block of all points keeps a single large GEMM instead of a sequential loop.
+    On the CPU one ``[N, D] @ [D, D]`` GEMM per cluster (a ``lax.map`` over ``K``) is
+    large enough in ``N`` for XLA to run it on several cores, and its ``[N, D]`` result
+    stays in cache: 1.25-1.6x faster than one ``[N, D] @ [D, K D]`` GEMM over blocks of
+    points for the E-step, and up to 1.35x for the scatter (measured at 1 980 and 9 900
+    points, K = 20, D = 70; ``benchmarks/README.md``, session 28). On a GPU one GEMM for
+    all clusters keeps the device busy instead of a sequential loop.
     """
-    if jax.default_backend() != "cpu":
-        return int(n)
-    return int(min(n, max(64, E_STEP_BLOCK_ELEMS // max(k * d, 1))))
+    if per_cluster is None:
+        return jax.default_backend() == "cpu"
+    return bool(per_cluster)
 
 
-def _log_component_densities(means: jax.Array, chols: jax.Array, y: jax.Array) -> jax.Array:
-    """``[N, K]`` ``log N(y_n | mu_k, L_k L_k^T)``; ``means [K,D]``, ``chols [K,D,D]``, ``y [N,D]``."""
+def _log_component_densities(means: jax.Array, chols: jax.Array, y: jax.Array,
+                             per_cluster: bool | None = None) -> jax.Array:
+    """``[N, K]`` ``log N(y_n | mu_k, L_k L_k^T)``; ``means [K,D]``, ``chols [K,D,D]``, ``y [N,D]``.
+
+    ``per_cluster``: the GEMM layout (:func:`_per_cluster`; ``None`` picks by backend).
+    Both layouts give the same numbers up to float rounding.
+    """
     n, d = y.shape
     k = means.shape[0]
     # z_nk = L_k^{-1} (y_n - mu_k) = W_k y'_n - b_k with the inverse *factors* W_k = L_k^{-1}
     # (one [K, D, D] triangular solve against I; the "precision Cholesky" of scikit-learn's
-    # GaussianMixture), y' = y - c and b_k = W_k (mu_k - c). All K clusters are one GEMM
-    # [N, D] @ [D, K D] (XLA runs GEMMs 4-20x faster than N-column triangular solves on the
-    # CPU), taken over blocks of points so the [N, K D] intermediate stays in cache. The
-    # shift c (the mean of the cluster means) keeps W y' and b of the size of z, so that
-    # float32 loses nothing to cancellation when the data sit far from the origin.
+    # GaussianMixture), y' = y - c and b_k = W_k (mu_k - c): GEMMs instead of N-column
+    # triangular solves (XLA runs GEMMs 4-20x faster on the CPU). The shift c (the mean of
+    # the cluster means) keeps W y' and b of the size of z, so that float32 loses nothing
+    # to cancellation when the data sit far from the origin.
     eye = jnp.broadcast_to(jnp.eye(d, dtype=y.dtype), chols.shape)
     chol_inv = jax.lax.linalg.triangular_solve(chols, eye, left_side=True, lower=True)  # [K, D, D]
     centre = jnp.mean(means, axis=0)
     b = jnp.einsum("kij,kj->ki", chol_inv, means - centre)  # [K, D]
-    w = chol_inv.reshape(k * d, d).T  # [D, K D]: column k D + i is row i of W_k
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chols, axis1=-2, axis2=-1)), axis=-1)  # [K]
     const = logdet + d * math.log(2.0 * math.pi)
+    yc = y - centre
+    if _per_cluster(per_cluster):
+        def one(wb):  # W_k [D, D], b_k [D] -> [N] squared Mahalanobis distances
+            z = yc @ wb[0].T - wb[1]
+            return jnp.sum(z * z, axis=-1)
 
-    def block(yb):  # [c, D] -> [c, K]
-        z = ((yb - centre) @ w).reshape(yb.shape[0], k, d) - b
-        return -0.5 * (jnp.sum(z * z, axis=-1) + const)
-
-    c = _e_step_block(n, k, d)
-    if c >= n:
-        return block(y)
-    nb = -(-n // c)
-    yb = jnp.concatenate([y, jnp.broadcast_to(centre, (nb * c - n, d))]).reshape(nb, c, d)
-    return jax.lax.map(block, yb).reshape(nb * c, k)[:n]
+        maha = jax.lax.map(one, (chol_inv, b)).T  # [N, K]
+    else:
+        w = chol_inv.reshape(k * d, d).T  # [D, K D]: column k D + i is row i of W_k
+        z = (yc @ w).reshape(n, k, d) - b
+        maha = jnp.sum(z * z, axis=-1)
+    return -0.5 * (maha + const)
 
 
 def _log_joint(gmm: GMM, y: jax.Array) -> jax.Array:
@@ -322,39 +323,28 @@ def _init(y, w, key, num_clusters: int, num_active, cov_floor: float) -> GMM:
     onehot = jax.nn.one_hot(jnp.argmin(dist, axis=1), k_all, dtype=y.dtype) * w[:, None]
     n_k = jnp.sum(onehot, axis=0)  # [K], >= the centre's own weight for a used cluster
     means = jnp.where(active[:, None], (onehot.T @ y) / jnp.maximum(n_k, 1e-30)[:, None], mean)
-    a = jnp.sqrt(onehot.T)[:, :, None] * (y[None, :, :] - means[:, None, :])  # [K, N, D]
-    scatter = jnp.swapaxes(a, -1, -2) @ a
+    scatter = _weighted_scatter(y, onehot, means)
     prior_n = d + 2.0
     covs = (scatter + prior_n * cov) / (n_k + prior_n)[:, None, None]
     covs, chols = _finalise_covs(covs, cov_floor)
     return GMM(log_weights, means, covs, chols, jnp.sum(w))
 
 
-def _weighted_scatter(y: jax.Array, wn: jax.Array, means: jax.Array) -> jax.Array:
-    """``[K, D, D]`` ``sum_n wn_nk (y_n - mu_k)(y_n - mu_k)^T``; ``y [N, D]``, ``wn [N, K]``, ``means [K, D]``.
+def _weighted_scatter(y: jax.Array, wn: jax.Array, means: jax.Array, per_cluster: bool | None = None) -> jax.Array:
+    """``[K, D, D]`` ``sum_n wn_nk (y_n - mu_k)(y_n - mu_k)^T``; ``y [N, D]``, ``wn [N, K] >= 0``, ``means [K, D]``.
 
-    The centred scatter as batched GEMMs in ``[K, N, D]`` layout (2x faster on the CPU than
-    the ``[N, K, D]`` einsum), accumulated over blocks of points like the E-step so that
-    the ``[K, block, D]`` operand stays in cache (~3x faster at 9 900 points, measured).
+    The centred scatter as GEMMs ``a_k' a_k`` with ``a_k = sqrt(wn_k) (y - mu_k)``: one
+    cluster at a time on the CPU, batched over clusters elsewhere (``per_cluster``, see
+    :func:`_per_cluster`).
     """
-    n, d = y.shape
-    k = means.shape[0]
+    if _per_cluster(per_cluster):
+        def one(args):  # wn_k [N], mu_k [D] -> [D, D]
+            a = jnp.sqrt(args[0])[:, None] * (y - args[1])
+            return a.T @ a
 
-    def scatter(yb, wb):  # [c, D], [c, K] -> [K, D, D]
-        a = jnp.sqrt(wb.T)[:, :, None] * (yb[None, :, :] - means[:, None, :])  # [K, c, D]
-        return jnp.swapaxes(a, -1, -2) @ a
-
-    c = _e_step_block(n, k, d)
-    if c >= n:
-        return scatter(y, wn)
-    nb = -(-n // c)
-    pad = nb * c - n  # padded points get zero weight
-    yb = jnp.concatenate([y, jnp.zeros((pad, d), y.dtype)]).reshape(nb, c, d)
-    wb = jnp.concatenate([wn, jnp.zeros((pad, k), wn.dtype)]).reshape(nb, c, k)
-    acc, _ = jax.lax.scan(
-        lambda acc, xs: (acc + scatter(*xs), None), jnp.zeros((k, d, d), y.dtype), (yb, wb)
-    )
-    return acc
+        return jax.lax.map(one, (wn.T, means))
+    a = jnp.sqrt(wn.T)[:, :, None] * (y[None, :, :] - means[:, None, :])  # [K, N, D]
+    return jnp.swapaxes(a, -1, -2) @ a
 
 
 def _m_step(y, w, log_r, active, cov_floor: float, reboot_threshold: float) -> GMM:
