@@ -141,10 +141,11 @@ def _per_cluster(per_cluster: bool | None) -> bool:
 
     On the CPU one ``[N, D] @ [D, D]`` GEMM per cluster (a ``lax.map`` over ``K``) is
     large enough in ``N`` for XLA to run it on several cores, and its ``[N, D]`` result
-    stays in cache: 1.25-1.6x faster than one ``[N, D] @ [D, K D]`` GEMM over blocks of
-    points for the E-step, and up to 1.35x for the scatter (measured at 1 980 and 9 900
-    points, K = 20, D = 70; ``benchmarks/README.md``, session 28). On a GPU one GEMM for
-    all clusters keeps the device busy instead of a sequential loop.
+    stays in cache: alone, 1.25-1.6x faster than one ``[N, D] @ [D, K D]`` GEMM over
+    blocks of points for the E-step and up to 1.35x for the scatter; whole GMM refits
+    5-10% (measured at 1 980 and 9 900 points, K = 20, D = 70; ``benchmarks/README.md``,
+    session 28). On a GPU one GEMM for all clusters keeps the device busy instead of a
+    sequential loop.
     """
     if per_cluster is None:
         return jax.default_backend() == "cpu"
