@@ -5,7 +5,7 @@ Prints markdown tables; ``--out FILE.json`` writes every figure with the machine
     python benchmarks/bench_cpu_limits.py            # full size (about a minute)
     python benchmarks/bench_cpu_limits.py --quick    # fewer repetitions
 
-Measured in one process, interleaved where compared:
+Measured in one process, in alternating hot loops where compared (``interleaved``):
 
 1. **Float32 throughput of one core**: a large GEMM under XLA (``jnp.dot``,
    ``[2048, 2048] @ [2048, 2048]``), the same in NumPy's BLAS with one thread, and the
@@ -61,16 +61,28 @@ from vicjax import ilqg  # noqa: E402
 from vicjax.dynamics import buffer_add, buffer_init, dynamics_prior_init, update_prior_core  # noqa: E402
 
 
-def interleaved(thunks, rounds):
-    """``{name: (min, median)}`` seconds of each blocked thunk over interleaved rounds."""
-    for f in thunks.values():
+def interleaved(thunks, rounds, block_s=0.02):
+    """``{name: (min, median)}`` seconds of each blocked thunk, in alternating hot loops.
+
+    Each round calls every thunk in turn, each in a block of back-to-back calls lasting
+    about ``block_s`` (at least one call), so a function is timed as a hot loop calls it
+    (caches and XLA's threads warm) while load changes still hit all of them alike.
+    Calling them strictly in turn instead (one call each) made the JAX programs 1.3-1.5x
+    slower after each NumPy call (measured here), and flattered the NumPy loop's ratio.
+    """
+    reps = {}
+    for k, f in thunks.items():
         f()
+        t0 = time.perf_counter()
+        f()
+        reps[k] = max(1, int(block_s / max(time.perf_counter() - t0, 1e-9)))
     times = {k: [] for k in thunks}
     for _ in range(rounds):
         for k, f in thunks.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t0)
+            for _ in range(reps[k]):
+                t0 = time.perf_counter()
+                f()
+                times[k].append(time.perf_counter() - t0)
     return {k: (min(v), statistics.median(v)) for k, v in times.items()}
 
 
@@ -281,8 +293,8 @@ def main(argv=None):
               f"in all ({peak[name + '_threads']:.1f} threads busy)")
 
     native, reason = build_native()
-    il = ilqg_section(20 if args.quick else 100, native, reason)
-    print("\nIssue #2: backward pass, T=100, dX=32, one problem (ms: median of interleaved calls, min in "
+    il = ilqg_section(6 if args.quick else 30, native, reason)
+    print("\nIssue #2: backward pass, T=100, dX=32, one problem (ms: median of the calls in alternating hot loops, min in "
           "brackets; the 20x budget and the speed-up from the minima)\n")
     print("| dU | NumPy reference (f64) | 20x budget | backward_pass auto (f32) | speed-up "
           "| pure-JAX floor: F'(VF) only | C floor (AVX2) | C floor, symmetric Q |")

@@ -23,8 +23,9 @@ Measured:
    <= 2x), cold (eta_init = 1) and warm started.
 4. (GPU, or ``--all``) the C-step vmapped over 64 problems.
 
-``--all`` adds the slower variants. Timings: median over interleaved (round-robin)
-calls after ``block_until_ready``, compilation excluded (reported separately, from
+``--all`` adds the slower variants. Timings: median over interleaved rounds of short hot
+loops (each function called back-to-back for ~20 ms per round, ``round_robin``) after
+``block_until_ready``, compilation excluded (reported separately, from
 ``jit(...).lower(...).compile()``). The functions are timed as users call them in a hot
 loop: under ``jax.jit`` (argument validation happens at trace time only). A variant that
 fails to compile or run (e.g. out of memory) is reported as failed; the run goes on.
@@ -61,22 +62,31 @@ from vicjax import ilqg  # noqa: E402
 from vicjax.types import LinearGaussianDynamics, QuadraticCost  # noqa: E402
 
 
-def round_robin(thunks, min_time=0.3, min_reps=3, max_reps=200):
-    """Median seconds of each blocked thunk, timed in interleaved rounds.
+def round_robin(thunks, min_time=0.3, min_reps=3, max_reps=200, block_s=0.02):
+    """Median seconds of each blocked thunk, timed in interleaved rounds of hot loops.
 
     Interleaving makes the comparison fair when the machine's load changes (the
-    development CPU is shared).
+    development CPU is shared). Within a round each thunk runs a block of back-to-back
+    calls lasting about ``block_s`` (at least one), as a hot loop calls it: calling the
+    thunks strictly in turn, one call each (this function before session 28), made every
+    JAX program 1.3-1.5x slower after each NumPy call (cold caches and XLA threads; measured
+    on the 2-core CPU), which understated the speed-ups over the NumPy loops.
     """
-    for f in thunks.values():
+    reps_per_block = {}
+    for k, f in thunks.items():
         f()
+        t0 = time.perf_counter()
+        f()
+        reps_per_block[k] = max(1, int(block_s / max(time.perf_counter() - t0, 1e-9)))
     times = {k: [] for k in thunks}
     start = time.perf_counter()
     reps = 0
     while reps < min_reps or (time.perf_counter() - start < min_time * len(thunks) and reps < max_reps):
         for k, f in thunks.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t0)
+            for _ in range(reps_per_block[k]):
+                t0 = time.perf_counter()
+                f()
+                times[k].append(time.perf_counter() - t0)
         reps += 1
     return {k: statistics.median(v) for k, v in times.items()}
 
