@@ -7,7 +7,7 @@ Prints markdown tables; ``--out FILE.json`` writes every figure with the machine
 
 Measured in one process, in alternating hot loops where compared (``interleaved``):
 
-1. **Float32 throughput of one core**: a large GEMM under XLA (``jnp.dot``,
+1. **Float32 GEMM throughput**, per core and on all cores: a large GEMM under XLA (``jnp.dot``,
    ``[2048, 2048] @ [2048, 2048]``), the same in NumPy's BLAS with one thread, and the
    E-step block GEMM of ``vicjax.gmm`` (``[370, 70] @ [70, 1400]``) under XLA.
 2. **Issue #2** (CPU backward pass, T = 100, dX = 32, dU = 6 and 7; target >= 20x the
@@ -55,34 +55,16 @@ sys.path.insert(0, str(HERE.parent / "tests"))
 sys.path.insert(0, str(HERE))
 import _ref_ilqg as R  # noqa: E402
 import bench_dynamics as BD  # noqa: E402
-from bench_ilqg import problem, to_jax  # noqa: E402
+from bench_ilqg import hot_loop_samples, problem, to_jax  # noqa: E402
 
 from vicjax import ilqg  # noqa: E402
 from vicjax.dynamics import buffer_add, buffer_init, dynamics_prior_init, update_prior_core  # noqa: E402
 
 
-def interleaved(thunks, rounds, block_s=0.02):
-    """``{name: (min, median)}`` seconds of each blocked thunk, in alternating hot loops.
-
-    Each round calls every thunk in turn, each in a block of back-to-back calls lasting
-    about ``block_s`` (at least one call), so a function is timed as a hot loop calls it
-    (caches and XLA's threads warm) while load changes still hit all of them alike.
-    Calling them strictly in turn instead (one call each) made the JAX programs 1.3-1.5x
-    slower after each NumPy call (measured here), and flattered the NumPy loop's ratio.
-    """
-    reps = {}
-    for k, f in thunks.items():
-        f()
-        t0 = time.perf_counter()
-        f()
-        reps[k] = max(1, int(block_s / max(time.perf_counter() - t0, 1e-9)))
-    times = {k: [] for k in thunks}
-    for _ in range(rounds):
-        for k, f in thunks.items():
-            for _ in range(reps[k]):
-                t0 = time.perf_counter()
-                f()
-                times[k].append(time.perf_counter() - t0)
+def interleaved(thunks, rounds):
+    """``{name: (min, median)}`` seconds of each blocked thunk over ``rounds`` rounds of
+    alternating hot loops (:func:`bench_ilqg.hot_loop_samples`)."""
+    times = hot_loop_samples(thunks, rounds, rounds)
     return {k: (min(v), statistics.median(v)) for k, v in times.items()}
 
 

@@ -62,15 +62,17 @@ from vicjax import ilqg  # noqa: E402
 from vicjax.types import LinearGaussianDynamics, QuadraticCost  # noqa: E402
 
 
-def round_robin(thunks, min_time=0.3, min_reps=3, max_reps=200, block_s=0.02):
-    """Median seconds of each blocked thunk, timed in interleaved rounds of hot loops.
+def hot_loop_samples(thunks, min_rounds, max_rounds, min_time=0.0, block_s=0.02):
+    """``{name: [seconds of each call]}`` of each blocked thunk, in interleaved rounds of hot loops.
 
     Interleaving makes the comparison fair when the machine's load changes (the
     development CPU is shared). Within a round each thunk runs a block of back-to-back
     calls lasting about ``block_s`` (at least one), as a hot loop calls it: calling the
-    thunks strictly in turn, one call each (this function before session 28), made every
+    thunks strictly in turn, one call each (``round_robin`` before session 28), made every
     JAX program 1.3-1.5x slower after each NumPy call (cold caches and XLA threads; measured
-    on the 2-core CPU), which understated the speed-ups over the NumPy loops.
+    on the 2-core CPU), which understated the speed-ups over the NumPy loops. Rounds run
+    until ``min_rounds`` are done and either ``min_time`` per thunk has passed or
+    ``max_rounds`` are done.
     """
     reps_per_block = {}
     for k, f in thunks.items():
@@ -80,14 +82,20 @@ def round_robin(thunks, min_time=0.3, min_reps=3, max_reps=200, block_s=0.02):
         reps_per_block[k] = max(1, int(block_s / max(time.perf_counter() - t0, 1e-9)))
     times = {k: [] for k in thunks}
     start = time.perf_counter()
-    reps = 0
-    while reps < min_reps or (time.perf_counter() - start < min_time * len(thunks) and reps < max_reps):
+    rounds = 0
+    while rounds < min_rounds or (time.perf_counter() - start < min_time * len(thunks) and rounds < max_rounds):
         for k, f in thunks.items():
             for _ in range(reps_per_block[k]):
                 t0 = time.perf_counter()
                 f()
                 times[k].append(time.perf_counter() - t0)
-        reps += 1
+        rounds += 1
+    return times
+
+
+def round_robin(thunks, min_time=0.3, min_reps=3, max_reps=200):
+    """Median seconds of each blocked thunk over :func:`hot_loop_samples`' rounds."""
+    times = hot_loop_samples(thunks, min_reps, max_reps, min_time)
     return {k: statistics.median(v) for k, v in times.items()}
 
 
