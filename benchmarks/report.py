@@ -1,0 +1,165 @@
+"""Print the benchmark tables of benchmarks/README.md from the JSON files the benchmarks wrote.
+
+    python benchmarks/report.py                      # every file in benchmarks/results/ it knows
+    python benchmarks/report.py results/dynamics_cpu.json ...   # only these files
+
+Each file is recognised by its name's prefix (the benchmark that wrote it): ``ilqg_``
+(``bench_ilqg.py``), ``cpu_limits_`` (``bench_cpu_limits.py``), ``dynamics_`` (``bench_dynamics.py``),
+``rollout_`` (``bench_rollout.py``), ``tasks_`` (``bench_tasks.py``), ``mjx_profile_``
+(``bench_mjx_profile.py``), ``train_step_`` (``bench_train_step.py``), ``while_latency_``
+(``probe_while_latency.py``), ``gpu_determinism_`` (``probe_gpu_determinism.py``). Each table
+is printed as Markdown under a heading that names the file and the machine in it. Needs only
+the standard library.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _ms(s):
+    return "-" if s is None else f"{1e3 * s:.2f}"
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def ilqg(d: dict) -> str:
+    """Backward pass, one problem (ms), each against the NumPy reference loop of its dU; batches; C-step."""
+    ref = {r["dU"]: r["time_s"] for r in d["single"] if r["impl"].startswith("NumPy reference")}
+    rows = [[r["dU"], r["impl"], r["dtype"], _ms(r["time_s"]), f"{ref[r['dU']] / r['time_s']:.1f}x"]
+            for r in d["single"] if r["dU"] in ref]
+    parts = ["backward pass, T = %d, dX = %d, one problem:" % (d["T"], d["dX"]), "",
+             _table(["dU", "implementation", "dtype", "ms", "vs NumPy reference"], rows)]
+    if d.get("batch"):
+        parts += ["", "batched (vmap), per batch:", "",
+                  _table(["dU", "implementation", "B", "ms"], [[r["dU"], r["impl"], r["B"], _ms(r["time_s"])]
+                                                               for r in d["batch"]])]
+    if d.get("cstep"):
+        parts += ["", "C-step (eta search to the KL step):", "",
+                  _table(["search", "start", "passes", "rounds", "ms"],
+                         [[r["search"], r["start"], r["passes"], r["rounds"], _ms(r["time_s"])] for r in d["cstep"]])]
+    return "\n".join(parts)
+
+
+def cpu_limits(d: dict) -> str:
+    """What the CPU delivers against what a 20x speed-up over the references would need."""
+    pk = d["peak"]
+    parts = [f"float32 GEMM 2048^3: NumPy 1 thread {pk['numpy_gemm_2048_1thread_gflops_wall']:.0f} GFlop/s, XLA "
+             f"{pk['xla_gemm_2048_gflops_wall']:.0f} GFlop/s on {pk['xla_gemm_2048_threads']:.1f} threads", "",
+             _table(["dU", "NumPy reference (f64), ms", "20x budget, ms", "backward_pass (auto, f32), ms", "speed-up",
+                     "the two products alone (XLA), ms", "the same in C, ms"],
+                    [[r["dU"], f"{r['numpy_reference_f64_min_ms']:.1f}", f"{r['budget_20x_reference_ms']:.2f}",
+                      f"{r['backward_pass_auto_f32_min_ms']:.2f}", f"{r['speedup_min']:.1f}x",
+                      f"{r['jax_dots_floor_f32_min_ms']:.2f}",
+                      "-" if r.get("c_dots_floor_f32_min_ms") is None else f"{r['c_dots_floor_f32_min_ms']:.2f}"]
+                     for r in d["ilqg"]]), "",
+             _table(["N", "points", "reference EM iteration, ms", "vicjax EM iteration, ms", "speed-up",
+                     "GFlop/s a 20x refit needs"],
+                    [[r["N"], r["points"], f"{r['ref_em_iter_ms']:.0f}", f"{r['jax_em_iter_ms']:.1f}",
+                      f"{r['em_speedup']:.1f}x", f"{r['gflops_for_20x_em']:.0f}"] for r in d["dynamics"]]),
+             "", "(minima over the rounds)"]
+    return "\n".join(parts)
+
+
+def dynamics(d: dict) -> str:
+    """fit_dynamics and a GMM refit against the NumPy reference."""
+    return _table(["N", "points", "fit (ms)", "reference fit (ms)", "speed-up", "refit (ms)", "reference refit (ms)",
+                   "speed-up"],
+                  [[r["N"], r["points"], _ms(r["fit_jax_s"]), _ms(r["fit_ref_s"]), f"{r['fit_speedup']:.0f}x",
+                    _ms(r["refit_jax_s"]), _ms(r["refit_ref_s"]), f"{r['refit_speedup']:.1f}x"] for r in d["rows"]])
+
+
+def rollout(d: dict) -> str:
+    """MJX rollouts against native MuJoCo on the host's threads (physics steps per second)."""
+    return _table(["kind", "batch", "start", "physics steps/s", "compile (s)"],
+                  [[r["kind"] + (f" ({r['threads']} threads)" if "threads" in r else ""), r["batch"],
+                    r.get("state", "-"), f"{r['steps_per_s']:,.0f}",
+                    "-" if r.get("compile_s") is None else f"{r['compile_s']:.0f}"] for r in d["rows"]])
+
+
+def tasks(d: dict) -> str:
+    return d["table"]
+
+
+def mjx_profile(d: dict) -> str:
+    return d["table"] + ("\n\n" + d["stage_table"] if d.get("stage_table") else "")
+
+
+def train_step(d: dict) -> str:
+    """One MDGPS train step (s) after its compile."""
+    return _table(["env", "samples", "conditions", "step (s)", "of it rollouts (s)", "compile (s)"],
+                  [[r["env"], r["num_samples"], r["conditions"], f"{r['step_s']:.2f}",
+                    "-" if r.get("rollout_s") is None else f"{r['rollout_s']:.2f}", f"{r['compile_s']:.0f}"]
+                   for r in d["results"]])
+
+
+def while_latency(lines: list[dict]) -> str:
+    """Per-step cost (us) of a data-dependent while loop of N trips, per XLA_FLAGS."""
+    inner = sorted({r["inner"] for ln in lines for r in ln["rows"]})
+    return _table(["XLA_FLAGS"] + [f"{n} trips (us/step)" for n in inner],
+                  [[ln["xla_flags"] or "(none)"] + [next((f"{r['us_per_step']:.0f}" for r in ln["rows"] if r["inner"] == n), "-")
+                                                     for n in inner] for ln in lines])
+
+
+def gpu_determinism(lines: list[dict]) -> str:
+    """The train step called repeatedly on the same state: time and leaves that differ from the first call."""
+    return _table(["XLA_FLAGS", "best call (s)", "state leaves differing", "metric leaves differing"],
+                  [[ln["xla_flags"] or "(none)", f"{ln['best_call_s']:.2f}",
+                    f"{ln['step_state']['differing']} of {ln['step_state']['leaves']}",
+                    f"{ln['step_metrics']['differing']} of {ln['step_metrics']['leaves']}"] for ln in lines])
+
+
+KINDS = {"ilqg_": ilqg, "cpu_limits_": cpu_limits, "dynamics_": dynamics, "rollout_": rollout, "tasks_": tasks,
+         "mjx_profile_": mjx_profile, "train_step_": train_step, "while_latency_": while_latency,
+         "gpu_determinism_": gpu_determinism}
+
+
+def machine(d) -> str:
+    """The machine a file names (its device, and host details where recorded)."""
+    if isinstance(d, list):
+        d = d[0]
+    m = d.get("meta", d)
+    dev = m.get("device_kind") or m.get("device", "?")
+    extra = ", ".join(f"{k} {m[k]}" for k in ("jax", "mujoco") if m.get(k))
+    return f"{dev}" + (f" ({extra})" if extra else "")
+
+
+def report(path: Path) -> str:
+    """The Markdown section of one results file; ``ValueError`` if its kind is unknown."""
+    kind = next((k for k in KINDS if path.name.startswith(k)), None)
+    if kind is None:
+        raise ValueError(f"{path.name}: not a benchmark results file (known prefixes: {', '.join(KINDS)})")
+    text = path.read_text()
+    data = [json.loads(ln) for ln in text.splitlines() if ln.strip()] if path.suffix == ".jsonl" else json.loads(text)
+    return f"#### `{path.name}`: {machine(data)}\n\n{KINDS[kind](data)}\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("files", nargs="*", type=Path,
+                   help="results files (default: every benchmark file in benchmarks/results/)")
+    args = p.parse_args(argv)
+    files = args.files or sorted(f for f in RESULTS.iterdir() if any(f.name.startswith(k) for k in KINDS))
+    for f in files:
+        if not f.exists():
+            print(f"report.py: {f} does not exist", file=sys.stderr)
+            return 2
+        try:
+            print(report(f))
+        except ValueError as e:
+            print(f"report.py: {e}", file=sys.stderr)
+            return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
