@@ -1,6 +1,6 @@
-"""Do two `experiments.py` runs of the same command agree? (a reproducibility check, session 24)
+"""Do two `experiments.py` runs of the same command agree? (a reproducibility check)
 
-    python benchmarks/results/compare_runs.py A/results.json B/results.json
+    python benchmarks/compare_runs.py A/results.json B/results.json
 
 For every cell in both files (matched by group and policy) and every seed: the first training
 iteration (counted from 1) whose mean sample cost differs between the runs (compared exactly: the files hold the

@@ -1,9 +1,9 @@
-"""Is one `peg` train step bit-reproducible on this machine? (session 23 probe)
+"""Is one `peg` train step bit-reproducible on this machine?
 
 Calls the compiled train step twice on the same state and key in one process and compares every
 leaf of the new state and metrics, then the rollout alone twice. Run under different XLA_FLAGS
 (e.g. --xla_gpu_deterministic_ops=true) to see which setting makes it reproducible.
-    python benchmarks/results/probe_gpu_determinism.py [--save FILE.npz]
+    python benchmarks/probe_gpu_determinism.py [--save FILE.npz]
 (--save writes the first call's state and metrics and the first rollout, to compare two processes;
 --calls N times N - 1 calls after the compiling one, which all must match the first; --no-rollout
 skips the rollout part. The JSON line is printed after the step part and again after the rollout part.
@@ -48,14 +48,14 @@ def diff(a, b):
     return {"leaves": len(d), "differing": sum(not s_ for s_ in same), "max_abs": max(d) if d else 0.0}
 
 
-ap = argparse.ArgumentParser()
-ap.add_argument("--save")
+ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+ap.add_argument("--save", help="write the first call's state and metrics (and the first rollout) to this .npz")
 ap.add_argument("--calls", type=int, default=2, help="train-step calls on the same state (>= 2; the first compiles)")
 ap.add_argument("--no-rollout", action="store_true", help="skip the rollout-alone comparison")
 ap.add_argument("--chain", type=int, default=0, help="N chained iterations instead (see the docstring)")
 ap.add_argument("--outlier-factor", type=float, default=0.0,
-                help="MDGPSConfig.outlier_factor (session 26 compared 0 with 10, which rejected nothing: on peg the two "
-                     "programs part from iteration 0, see MDGPSConfig.outlier_factor)")
+                help="MDGPSConfig.outlier_factor (0: off; with 10 the weighted means round differently from plain ones, "
+                     "so the two programs part from iteration 0 on peg although nothing is rejected)")
 args = ap.parse_args()
 if args.calls < 2:
     ap.error("--calls must be >= 2 (the first call compiles)")
