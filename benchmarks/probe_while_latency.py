@@ -36,9 +36,10 @@ def make(steps: int, inner: int, n: int = 64):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=2500)
-    ap.add_argument("--inner", type=int, nargs="+", default=[0, 1, 6])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=2500, help="scan steps (default 2500: one rollout's physics steps)")
+    ap.add_argument("--inner", type=int, nargs="+", default=[0, 1, 6],
+                    help="while-loop trip counts, one row each (default 0 1 6; MJX's Newton cap is 6)")
     args = ap.parse_args()
     out = {"device": jax.devices()[0].device_kind, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": []}
     for inner in args.inner:
