@@ -2,19 +2,22 @@
 
     python benchmarks/report.py                      # every file in benchmarks/results/ it knows
     python benchmarks/report.py results/dynamics_cpu.json ...   # only these files
+    python benchmarks/report.py --update benchmarks/README.md   # rewrite the README's tables in place
 
 Each file is recognised by its name's prefix (the benchmark that wrote it): ``ilqg_``
 (``bench_ilqg.py``), ``cpu_limits_`` (``bench_cpu_limits.py``), ``dynamics_`` (``bench_dynamics.py``),
 ``rollout_`` (``bench_rollout.py``), ``tasks_`` (``bench_tasks.py``), ``mjx_profile_``
 (``bench_mjx_profile.py``), ``train_step_`` (``bench_train_step.py``), ``while_latency_``
 (``probe_while_latency.py``), ``gpu_determinism_`` (``probe_gpu_determinism.py``). Each table
-is printed as Markdown under a heading that names the file and the machine in it. Needs only
-the standard library.
+is printed as Markdown under a heading that names the file and the machine in it. With
+``--update DOC``, every block of DOC between ``<!-- report FILE -->`` and ``<!-- end report -->`` is
+replaced by FILE's table (FILE relative to benchmarks/results/). Needs only the standard library.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -32,16 +35,21 @@ def _table(header: list[str], rows: list[list]) -> str:
 
 
 def ilqg(d: dict) -> str:
-    """Backward pass, one problem (ms), each against the NumPy reference loop of its dU; batches; C-step."""
+    """Backward pass, one problem (ms; the JAX methods in float32), each against the NumPy reference loop
+    of its dU; the fastest method per batch size; the C-step's eta searches."""
     ref = {r["dU"]: r["time_s"] for r in d["single"] if r["impl"].startswith("NumPy reference")}
     rows = [[r["dU"], r["impl"], r["dtype"], _ms(r["time_s"]), f"{ref[r['dU']] / r['time_s']:.1f}x"]
-            for r in d["single"] if r["dU"] in ref]
+            for r in d["single"] if r["dU"] in ref and (r["dtype"] == "float32" or r["impl"].startswith("NumPy"))]
     parts = ["backward pass, T = %d, dX = %d, one problem:" % (d["T"], d["dX"]), "",
              _table(["dU", "implementation", "dtype", "ms", "vs NumPy reference"], rows)]
     if d.get("batch"):
-        parts += ["", "batched (vmap), per batch:", "",
-                  _table(["dU", "implementation", "B", "ms"], [[r["dU"], r["impl"], r["B"], _ms(r["time_s"])]
-                                                               for r in d["batch"]])]
+        best = {}
+        for r in d["batch"]:  # the fastest implementation per (dU, B)
+            if (r["dU"], r["B"]) not in best or r["time_s"] < best[r["dU"], r["B"]]["time_s"]:
+                best[r["dU"], r["B"]] = r
+        parts += ["", "batched (vmap), the fastest implementation per batch size, time per batch:", "",
+                  _table(["dU", "B", "implementation", "ms"], [[r["dU"], r["B"], r["impl"], _ms(r["time_s"])]
+                                                               for r in best.values()])]
     if d.get("cstep"):
         parts += ["", "C-step (eta search to the KL step):", "",
                   _table(["search", "start", "passes", "rounds", "ms"],
@@ -142,12 +150,32 @@ def report(path: Path) -> str:
     return f"#### `{path.name}`: {machine(data)}\n\n{KINDS[kind](data)}\n"
 
 
+BLOCK = re.compile(r"(<!-- report (\S+) -->\n).*?(<!-- end report -->)", re.S)
+
+
+def update(doc: Path) -> int:
+    """Rewrite the report blocks of ``doc`` in place; returns how many there were."""
+    text = doc.read_text()
+    n = len(BLOCK.findall(text))
+    doc.write_text(BLOCK.sub(lambda m: m.group(1) + report(RESULTS / m.group(2)) + "\n" + m.group(3), text))
+    return n
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("files", nargs="*", type=Path,
                    help="results files (default: every benchmark file in benchmarks/results/)")
+    p.add_argument("--update", type=Path, metavar="DOC", help="rewrite DOC's report blocks in place instead")
     args = p.parse_args(argv)
+    if args.update is not None:
+        try:
+            n = update(args.update)
+        except (OSError, ValueError) as e:
+            print(f"report.py --update: {e}", file=sys.stderr)
+            return 2
+        print(f"report.py: {n} table(s) rewritten in {args.update}")
+        return 0
     files = args.files or sorted(f for f in RESULTS.iterdir() if any(f.name.startswith(k) for k in KINDS))
     for f in files:
         if not f.exists():
