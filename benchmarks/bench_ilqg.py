@@ -2,7 +2,8 @@
 
 Prints markdown tables; ``--out FILE.json`` also writes every figure with the device
 name and versions. Runs on whatever ``jax.devices()[0]`` is; one full-size run on a GPU
-produces every figure of issue #8's backward-pass / C-step targets.
+measures every backward-pass variant, batch size and eta search the automatic choices of
+``vicjax.ilqg`` (``default_backward_method``, ``default_num_candidates``) rest on.
 
     python benchmarks/bench_ilqg.py            # full size (T=100, dX=32, dU=6 and 7)
     python benchmarks/bench_ilqg.py --quick    # small and fast
@@ -11,16 +12,15 @@ produces every figure of issue #8's backward-pass / C-step targets.
 Measured:
 1. Backward pass, one problem: the float64 NumPy reference loop (``tests/_ref_ilqg.py``,
    the reference GPS code's loop) vs each JAX variant (``method`` scan / homogeneous /
-   fused / parallel / auto, the previous scalar-Cholesky fused form, ``lax.scan``
-   unroll), float32 and float64, each with its largest relative error against the
-   float64 reference.
+   fused / parallel / auto, ``lax.scan`` unroll), float32 and float64, each with its
+   largest relative error against the float64 reference.
 2. Batch scaling: ``jax.vmap`` over B independent problems: GPU B = 1, 64, 1024, 8192;
    CPU B = 1, 64 (1024 with ``--all`` or ``--batches 1 64 1024``). Ends with the
    fastest variant per batch size (the ``_ACCEL_AUTO`` table of ``vicjax.ilqg``).
 3. The C-step: :func:`vicjax.ilqg.update` (M candidates per round, vmapped) vs the
-   reference's sequential bisection :func:`vicjax.ilqg.update_bisection`: passes,
-   sequential rounds, wall time, and wall time over one backward pass (issue #8:
-   <= 2x), cold (eta_init = 1) and warm started.
+   reference's sequential bisection (``update_bisection`` in ``tests/_ref_ilqg.py``):
+   passes, sequential rounds, wall time, and wall time over one backward pass, cold
+   (eta_init = 1) and warm started.
 4. (GPU, or ``--all``) the C-step vmapped over 64 problems.
 
 ``--all`` adds the slower variants. Timings: median over interleaved rounds of short hot
@@ -65,13 +65,12 @@ from vicjax.types import LinearGaussianDynamics, QuadraticCost  # noqa: E402
 def hot_loop_samples(thunks, min_rounds, max_rounds, min_time=0.0, block_s=0.02):
     """``{name: [seconds of each call]}`` of each blocked thunk, in interleaved rounds of hot loops.
 
-    Interleaving makes the comparison fair when the machine's load changes (the
-    development CPU is shared). Within a round each thunk runs a block of back-to-back
-    calls lasting about ``block_s`` (at least one), as a hot loop calls it: calling the
-    thunks strictly in turn, one call each (``round_robin`` before session 28), made every
-    JAX program 1.3-1.5x slower after each NumPy call (cold caches and XLA threads; measured
-    on the 2-core CPU), which understated the speed-ups over the NumPy loops. Rounds run
-    until ``min_rounds`` are done and either ``min_time`` per thunk has passed or
+    Interleaving makes the comparison fair when the machine's load changes (a shared
+    CPU). Within a round each thunk runs a block of back-to-back calls lasting about
+    ``block_s`` (at least one), as a hot loop calls it: calling the thunks strictly in
+    turn, one call each, makes every JAX program 1.3-1.5x slower after each NumPy call
+    (cold caches and XLA threads; measured on a 2-core CPU). Rounds run until
+    ``min_rounds`` are done and either ``min_time`` per thunk has passed or
     ``max_rounds`` are done.
     """
     reps_per_block = {}
@@ -156,61 +155,29 @@ def numpy_lean_backward(Fm, fv, fCm, fcv, dX):
     return out
 
 
-def numpy_backward_times(p, eta=1.0, reps=5):
-    """Median seconds of (the GPS-style reference loop, the lean loop)."""
-    rchol = np.stack([np.linalg.cholesky(S) for S in p["rcov"]])
-    args = (p["Fm"], p["fv"], p["Cm"], p["cv"], p["rK"], p["rk"], rchol, eta)
-    fCm, fcv = R.compute_costs(p["Cm"], p["cv"], p["rK"], p["rk"], rchol, eta)
-    dX = p["Fm"].shape[1]
-
-    def ref():
-        R.backward(*args)
-
-    def lean():  # the augmented cost is included, vectorised over T as in vicjax
-        P = np.linalg.inv(p["rcov"])
-        _ = P @ p["rK"], np.swapaxes(p["rK"], -1, -2) @ P @ p["rK"]
-        numpy_lean_backward(p["Fm"], p["fv"], fCm, fcv, dX)
-
-    out = []
-    for f in (ref, lean):
-        f()
-        ts = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            f()
-            ts.append(time.perf_counter() - t0)
-        out.append(statistics.median(ts))
-    return out
-
-
-# (label, method, unroll); method "fused-cholesky" is the fused form as it was before the
-# Gauss-Jordan solve (scalar-unrolled Cholesky per step), kept for the record.
 def variants(dtype, everything, quick, on_gpu, dU=6):
     """(label, method, unroll) triples timed for the single-problem table.
 
-    Trimmed so that a full GPU run (about 40 compiles) stays within a few minutes; the
-    variants dropped here (homogeneous, unrolled, scan unroll 10, float64 scan) were
-    measured before (``benchmarks/README.md``) and come back with ``--all``.
+    Trimmed so that a full GPU run (about 40 compiles) stays within a few minutes;
+    ``--all`` adds homogeneous, more unroll factors and float64 scan.
     """
     base = [("fused", "fused", 1), ("parallel", "parallel", 1)]
     if quick:
         return [("scan", "scan", 1)] + base
     if everything:
-        out = [("scan", "scan", 1), ("homogeneous", "homogeneous", 1), ("fused-cholesky (before)", "fused-cholesky", 1),
-               ("unrolled", "unrolled", 1)] + base + [("fused", "fused", 4), ("fused", "fused", 10),
-                                                      ("fused", "fused", 100), ("scan", "scan", 10), ("auto", "auto", None)]
+        out = [("scan", "scan", 1), ("homogeneous", "homogeneous", 1)] + base + [
+            ("fused", "fused", 4), ("fused", "fused", 10), ("fused", "fused", 100), ("scan", "scan", 10),
+            ("auto", "auto", None)]
         return out if (dtype == np.float32 and dU == 6) else [("scan", "scan", 1)] + base
     if dtype == np.float64 or dU != 6:
         return base if on_gpu else [("scan", "scan", 1)] + base
-    out = [("scan", "scan", 1), ("fused-cholesky (before)", "fused-cholesky", 1)] + base
+    out = [("scan", "scan", 1)] + base
     # on a GPU "auto" is one of the rows (JSON "auto_method"): no extra compile
     return out + ([("fused", "fused", 10)] if on_gpu else [("homogeneous", "homogeneous", 1), ("auto", "auto", None)])
 
 
 def backward_fn(method, unroll):
     """A jittable ``(dyn, cost, ref, eta) -> (policy, ok)`` for one variant."""
-    if method == "fused-cholesky":
-        return lambda d, c, r, e: ilqg._backward_homogeneous(d, c, r, e, 0.0, unroll, "cholesky")
     return lambda d, c, r, e: ilqg.backward_pass(d, c, r, e, method=method, unroll=unroll)
 
 
@@ -243,7 +210,7 @@ def cstep_batch(res, tree, Bc, dU, kl_step, on_gpu, min_time):
     print("| search | B | max rounds | time (ms) | per problem (ms) | compile (s) |")
     print("|---|---|---|---|---|---|")
     for name, fn in (
-        ("bisection (reference)", lambda d, c, r, k, e: ilqg.update_bisection(d, c, r, k, e)),
+        ("bisection (reference)", lambda d, c, r, k, e: R.update_bisection(d, c, r, k, e)),
         (f"update M={ilqg.default_num_candidates()} (default)", lambda d, c, r, k, e: ilqg.update_with_info(d, c, r, k, e)),
     ):
         f, t_c = compiled(jax.vmap(fn), *tb, kb, eb)
@@ -263,9 +230,9 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=None, help="write all figures to this JSON file")
     ap.add_argument("--all", action="store_true", help="also the slower variants (more unroll factors, M=8)")
     ap.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default: CPU 1 64, GPU 1 64 1024 8192)")
-    ap.add_argument("--sections", default="single,batch,cstep,cstep_batch,pallas",
-                    help="comma-separated subset of single,batch,cstep,cstep_batch,pallas (default: all; "
-                         "pallas and cstep_batch run on GPUs or with --all)")
+    ap.add_argument("--sections", default="single,batch,cstep,cstep_batch",
+                    help="comma-separated subset of single,batch,cstep,cstep_batch (default: all; "
+                         "cstep_batch runs on GPUs or with --all)")
     args = ap.parse_args(argv)
     sections = set(args.sections.split(","))
 
@@ -278,8 +245,8 @@ def main(argv=None):
     elif args.quick:
         batches = [1, 16]
     else:
-        # B=1024 on the CPU is opt-in (--batches 1 64 1024 or --all): under heavy load on
-        # the shared 2-core machine its vmapped scan intermittently stalled (README).
+        # B=1024 on the CPU is opt-in (--batches 1 64 1024 or --all): it takes seconds per
+        # variant there.
         batches = [1, 64, 1024, 8192] if on_gpu else ([1, 64, 1024] if args.all else [1, 64])
     min_time = 0.1 if args.quick else 0.3
     res = {
@@ -329,10 +296,6 @@ def main(argv=None):
         Bc = 0
     if Bc:
         cstep_batch(res, tree, Bc, dU, 0.2 * T, on_gpu, min_time)
-    # 5. the Pallas kernel, last: a kernel fault cannot take the other figures with it --
-    if "pallas" in sections and (on_gpu or args.all):
-        pallas_section(res, tree, dU, batches, min_time)
-        checkpoint("pallas")
     print()
     print(f"auto backward method here: {res['auto_method']}; update's default candidates per round: "
           f"{ilqg.default_num_candidates()}")
@@ -340,46 +303,6 @@ def main(argv=None):
     if args.out is not None:
         print(f"wrote {args.out}")
     return res
-
-
-def pallas_section(res, tree, dU, batches, min_time):
-    """Table 5: ``method="pallas"`` (one kernel per problem) next to ``fused`` in the same
-    process, one problem and batches (float32), with the error against the float64 reference."""
-    print(f"## Pallas one-kernel backward pass vs fused, dU={dU}, float32\n")
-    print("| implementation | B | time (ms) | per problem (us) | max rel. err vs f64 ref | compile (s) |")
-    print("|---|---|---|---|---|---|")
-    p = problem(tree[1].Cm.shape[0], tree[0].Fm.shape[1], dU)
-    rchol = np.stack([np.linalg.cholesky(S) for S in p["rcov"]])
-    ref_sol = R.backward(p["Fm"], p["fv"], p["Cm"], p["cv"], p["rK"], p["rk"], rchol, 1.0)
-    res["pallas"] = []
-    for B in [None] + list(batches):
-        if B is None:
-            args_ = (*tree, jnp.float32(1.0))
-            fns = {m: backward_fn(m, 1) for m in ("fused", "pallas")}
-        else:
-            args_ = (*batch_of(tree, B, jax.random.key(B)), jnp.ones((B,), jnp.float32))
-            fns = {m: jax.vmap(backward_fn(m, 1)) for m in ("fused", "pallas")}
-        thunks, info = {}, {}
-        for m, fn in fns.items():
-            f, t_c = try_compiled(fn, *args_)
-            if f is None:
-                print(f"| {m} | {B or 1} | failed: {t_c} | | | |")
-                res["pallas"].append(dict(impl=m, B=B, error=t_c))
-                continue
-            pol = f(*args_)[0]
-            err = max_rel_err(pol, ref_sol) if B is None else None
-            info[m] = (t_c, err)
-            thunks[m] = lambda f=f: jax.block_until_ready(f(*args_))
-        if not thunks:
-            break
-        times = round_robin(thunks, min_time=min_time / 2, min_reps=2)
-        for m, t in times.items():
-            t_c, err = info[m]
-            res["pallas"].append(dict(impl=m, B=B, time_s=t, compile_s=t_c, max_rel_err=err))
-            es = "-" if err is None else f"{err:.1e}"
-            print(f"| {m}{' (unbatched)' if B is None else ''} | {B or 1} | {t * 1e3:.3f} | {t / (B or 1) * 1e6:.1f} "
-                  f"| {es} | {t_c:.2f} |")
-    print()
 
 
 def single_section(res, args, T, dX, dUs, on_gpu, min_time, best_single):
@@ -447,16 +370,15 @@ def batch_section(res, args, tree, dU, batches, on_gpu, min_time):
                                 for B in batches) + ")\n")
     print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
     print("|---|---|---|---|---|")
-    if on_gpu and not args.all:  # scan / homogeneous batches were measured before (README)
-        # "auto" is the parallel row up to B=128 and the fused row above (_ACCEL_AUTO)
+    if on_gpu and not args.all:  # scan / homogeneous batches come with --all
+        # "auto" is the parallel row at B=1 and a fused row above (_ACCEL_AUTO)
         batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1)]
     else:
         batch_variants = [("scan", "scan", 1), ("fused", "fused", 1), ("parallel", "parallel", 1), ("auto", "auto", None)]
         if not on_gpu:  # one problem after another (lax.map) instead of vmap
             batch_variants.insert(2, ("fused, lax.map over the batch", "fused-map", 1))
     if args.all:
-        batch_variants += [("homogeneous", "homogeneous", 1), ("fused", "fused", 4),
-                           ("fused-cholesky (before)", "fused-cholesky", 1), ("unrolled", "unrolled", 1)]
+        batch_variants += [("homogeneous", "homogeneous", 1), ("fused", "fused", 4)]
     best_batch = {}
     for B in batches:
         tb = batch_of(tree, B, jax.random.key(B))
@@ -519,12 +441,12 @@ def cstep_section(res, args, tree, T, dU, on_gpu, min_time, best_single):
     ]
     d, c, r = tree
     kls = jnp.asarray(kl_step, jnp.float32)
-    eta_star = float(ilqg.update_bisection(d, c, r, kls, 1.0)[1].eta)
+    eta_star = float(R.update_bisection(d, c, r, kls, 1.0)[1].eta)
     rows = []
     fns = {}
     for name, M, meth in searches:
         if M is None:
-            fn = lambda d, c, r, k, e: ilqg.update_bisection(d, c, r, k, e)  # noqa: E731
+            fn = lambda d, c, r, k, e: R.update_bisection(d, c, r, k, e)  # noqa: E731
         else:
             fn = lambda d, c, r, k, e, M=M, meth=meth: ilqg.update_with_info(  # noqa: E731
                 d, c, r, k, e, num_candidates=M, method=meth)

@@ -1,14 +1,25 @@
-"""Independent float64 NumPy reference of the C-step, written from ``gps-algorithm.md``.
+"""Independent float64 NumPy reference of the C-step, and the reference's eta bisection.
 
-Loops over time steps exactly as the reference GPS code does (``traj_opt_lqr_python``,
-``traj_opt_utils.traj_distr_kl``, ``algorithm._estimate_cost``), with SciPy's Cholesky
-and triangular solves. Used by the tests and as the baseline of the benchmarks.
+The NumPy functions loop over time steps exactly as the reference GPS code does
+(``traj_opt_lqr_python``, ``traj_opt_utils.traj_distr_kl``, ``algorithm._estimate_cost``),
+with SciPy's Cholesky and triangular solves, from the formulas in ``vicjax.ilqg``'s module
+docstring. :func:`update_bisection` is the reference's sequential eta search, written
+over ``vicjax.ilqg``'s public passes in JAX (so it jit-compiles and vmaps like
+``vicjax.ilqg.update``, which it is compared with). Used by the tests and as the
+baseline of ``benchmarks/bench_ilqg.py``.
 """
 
 from __future__ import annotations
 
+import functools
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sla
+from jax import lax
+
+from vicjax import ilqg
 
 
 class NotPD(Exception):
@@ -170,3 +181,82 @@ def estimate_cost(Cm, cv, mu, sigma):
     for t in range(T):
         c += 0.5 * np.sum(sigma[t] * Cm[t]) + 0.5 * mu[t] @ Cm[t] @ mu[t] + mu[t] @ cv[t]
     return c
+
+
+def _bisection(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll):
+    dt = jnp.result_type(cost.Cm)
+    kl_step = jnp.asarray(kl_step, dt)
+
+    def backward(eta):
+        return ilqg.backward_pass(dynamics, cost, ref_policy, eta, omega, method=method, unroll=unroll)
+
+    def pd_backward(eta):
+        # On a non-PD Quu the reference restarts with eta += delta, delta = 1e-4 doubling.
+        def cond(c):
+            _, ok, eta, _, _ = c
+            return (~ok) & (eta < 1e16)
+
+        def body(c):
+            _, _, eta, delta, n = c
+            eta = eta + delta
+            pol, ok = backward(eta)
+            return pol, ok, eta, 2.0 * delta, n + 1
+
+        pol, ok = backward(eta)
+        pol, ok, eta, _, n = lax.while_loop(cond, body, (pol, ok, eta, jnp.asarray(1e-4, dt), jnp.ones((), jnp.int32)))
+        return pol, ok, eta, n
+
+    def body(c):
+        _, _, _, eta, _, lo, hi, it, passes, _ = c
+        pol, ok, eta, n = pd_backward(eta)
+        kl = jnp.sum(ilqg.kl_divergence(pol, ref_policy, ilqg.forward_pass(dynamics, pol)))
+        con = kl - kl_step
+        conv = jnp.abs(con) < tol * kl_step
+        too_big = con < 0  # eta too big
+        hi = jnp.where(too_big & ~conv, eta, hi)
+        lo = jnp.where(~too_big & ~conv, eta, lo)
+        geo = jnp.sqrt(lo * hi)
+        new_eta = jnp.where(too_big, jnp.maximum(geo, 0.1 * hi), jnp.minimum(geo, 10.0 * lo))
+        new_eta = jnp.where(conv, eta, new_eta)
+        return pol, ok, eta, new_eta, kl, lo, hi, it + 1, passes + n, conv | (~ok)
+
+    template = jax.eval_shape(lambda: backward(jnp.ones((), dt))[0])
+    pol0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
+    eta0 = jnp.asarray(eta_init, dt)
+    c0 = (pol0, jnp.zeros((), bool), eta0, eta0, jnp.asarray(jnp.inf, dt),
+          jnp.asarray(min_eta, dt), jnp.asarray(max_eta, dt), jnp.zeros((), jnp.int32),
+          jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    pol, ok, eta, _, kl, _, _, it, passes, conv = lax.while_loop(
+        lambda c: (~c[-1]) & (c[7] < max_iter), body, c0
+    )
+    conv = jnp.abs(kl - kl_step) < tol * kl_step
+    info = ilqg.UpdateInfo(eta=eta, kl=kl, kl_step=kl_step, passes=passes, rounds=passes, converged=conv, ok=ok)
+    return pol, info
+
+
+@functools.partial(jax.jit, static_argnames=("max_iter", "method", "unroll"))
+def _bisection_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll):
+    return _bisection(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll)
+
+
+def update_bisection(dynamics, cost, ref_policy, kl_step, eta_init=1.0, *, omega=0.0, min_eta=1e-8,
+                     max_eta=1e16, tol=0.1, max_iter=50, method="auto", unroll=None):
+    """The reference implementation's C-step: a sequential bisection of ``log eta``.
+
+    Up to ``max_iter`` rounds of one backward + forward pass: stop when
+    ``|KL - eps| < tol eps``; else if KL is below target ``max_eta = eta`` and
+    ``eta = max(sqrt(min_eta max_eta), 0.1 max_eta)``, otherwise ``min_eta = eta`` and
+    ``eta = min(sqrt(min_eta max_eta), 10 min_eta)``. A non-PD ``Quu`` restarts the pass
+    with ``eta += delta`` (``delta = 1e-4``, doubling) up to ``eta = 1e16``.
+
+    Args:
+      As ``vicjax.ilqg.update_with_info`` (``dynamics``, ``cost``, ``ref_policy`` pytrees
+      with leaves ``[T, ...]``, scalars otherwise); ``max_iter`` is the reference's 50.
+
+    Returns:
+      ``(policy, info)``: the controller (leaves ``[T, ...]``) and an
+      ``ilqg.UpdateInfo``; ``info.passes`` counts backward passes (restarts included),
+      all sequential (``info.rounds == info.passes``).
+    """
+    return _bisection_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
+                          int(max_iter), method, unroll)

@@ -58,9 +58,8 @@ def check_against_reference(p, eta, omega, dtype, tol, method):
 
 # every backward-pass variant against the reference; the two main ones on every shape
 METHOD_SHAPES = [(m, s) for m in ("scan", "fused", "parallel") for s in SHAPES] + [
-    ("unrolled", SHAPES[1]),
     ("homogeneous", SHAPES[1]),
-    ("fused", (4, 3, 8)),  # dU > 7: falls back to the library Cholesky
+    ("fused", (4, 3, 8)),  # dU > 7: runs "homogeneous" (library Cholesky)
 ]
 
 
@@ -99,38 +98,6 @@ def test_parallel_forward_states_match_reference(dtype, tol):
             assert rel_err(Sx, sigma[:, :4, :4]) <= tol
 
 
-def test_pallas_kernel_matches_reference_interpret_mode():
-    """The one-kernel pass (Pallas, interpret mode here; compiled by Triton on GPUs)."""
-    rng = np.random.default_rng(23)
-    p = R.random_problem(rng, 6, 4, 2)
-    r = reference_solution(p, 0.5, 0.3)[0]
-    dyn, cost, ref = to_jax(p, np.float32)
-    f = jax.jit(jax.vmap(lambda d, c, rr, e: ilqg._backward(d, c, rr, e, 0.3, "pallas", 1)))
-    p2 = R.random_problem(rng, 6, 4, 2)
-    r2 = reference_solution(p2, 2.0, 0.3)[0]
-    batched = jax.tree.map(lambda *xs: jnp.stack(xs), (dyn, cost, ref), to_jax(p2, np.float32))
-    pol, ok = f(*batched, jnp.array([0.5, 2.0], jnp.float32))
-    assert bool(jnp.all(ok))
-    for i, ri in enumerate((r, r2)):
-        for field in LinearGaussianPolicy._fields:
-            assert rel_err(getattr(pol, field)[i], ri[field]) <= 1e-3, field
-    with jax.enable_x64(True):  # float64 problems take the fused pass (the kernel is float32)
-        d64, c64, r64 = to_jax(p, np.float64)
-        pol64, ok64 = ilqg.backward_pass(d64, c64, r64, 0.5, 0.3, method="pallas")
-        assert pol64.K.dtype == np.float64 and rel_err(pol64.K, r["K"]) <= 1e-9
-
-
-def test_solve_pivoted_needs_and_does_row_swaps(x64):
-    from vicjax import _riccati
-
-    rng = np.random.default_rng(22)
-    A = rng.standard_normal((3, 5, 5))
-    A[:, 0, 0] = 0.0  # elimination without pivoting would divide by zero
-    Bm = rng.standard_normal((3, 5, 2))
-    X = jax.jit(_riccati.solve_pivoted)(A, Bm)
-    np.testing.assert_allclose(X, np.linalg.solve(A, Bm), rtol=1e-10, atol=1e-12)
-
-
 def indefinite_cuu_problem(dtype, t=2):
     """Cuu indefinite at one inner step, where Quu = Cuu + B' Vxx B is still PD: the
     sequential recursion succeeds, the parallel elimination of u_t cannot (it needs Cuu PD)."""
@@ -166,14 +133,15 @@ def test_parallel_falls_back_where_cuu_is_not_pd(dtype, tol):
 
 
 def test_parallel_falls_back_on_explosive_dynamics_float32():
-    """Products of explosive transitions make the float32 scan inaccurate (its value
-    functions fail the recursion's identity): the sequential pass is used instead."""
+    """Products of explosive transitions make the float32 scan lose precision (its value
+    functions fail the recursion's identity by more than sqrt(eps)): the sequential pass
+    is used instead."""
     p = R.random_problem(np.random.default_rng(5), 20, 4, 2)
     p["Fm"][:, :, :4] *= 5.0
     r = reference_solution(p, 0.5, 0.0)[0]
     dyn, cost, ref = to_jax(p, np.float32)
     raw = jax.jit(ilqg._backward_parallel_raw)(dyn, cost, ref, 0.5, 0.0)
-    assert not bool(raw[2]) and rel_err(raw[0].K, r["K"]) > 1e-2  # inaccurate, and detected
+    assert not bool(raw[2])  # detected: the parallel result is not used
     policy, ok = ilqg.backward_pass(dyn, cost, ref, 0.5, method="parallel")
     fused, _ = ilqg.backward_pass(dyn, cost, ref, 0.5, method="fused")
     assert bool(ok) and rel_err(policy.K, r["K"]) <= 1e-3
@@ -362,7 +330,7 @@ def test_update_and_bisection_agree(x64, problems64):
     for p in problems64:
         dyn, cost, ref = to_jax(p, np.float64)
         policy, eta, kl = ilqg.update(dyn, cost, ref, 1.0, 1.0)
-        _, binfo = ilqg.update_bisection(dyn, cost, ref, 1.0, 1.0)
+        _, binfo = R.update_bisection(dyn, cost, ref, 1.0, 1.0)
         assert bool(binfo.converged)
         assert abs(float(kl) - 1.0) <= 0.1 and abs(float(binfo.kl) - 1.0) <= 0.1
         # the same root of a monotone KL(eta): the etas agree to the tolerance's width
@@ -390,7 +358,7 @@ def indefinite_problem(dtype):
 def test_update_recovers_from_indefinite_quu(dtype):
     with jax.enable_x64(dtype == np.float64):
         p, (dyn, cost, ref) = indefinite_problem(dtype)
-        for method in ilqg.METHODS if dtype == np.float32 else ("auto",):
+        for method in ilqg.BACKWARD_METHODS if dtype == np.float32 else ("auto",):
             policy, ok = ilqg.backward_pass(dyn, cost, ref, 1e-2, method=method)
             assert not bool(ok), method
             assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in policy), method  # never NaN silently
@@ -402,7 +370,7 @@ def test_update_recovers_from_indefinite_quu(dtype):
         assert abs(float(info.kl) - 1.0) <= 0.1
         assert bool(ilqg.backward_pass(dyn, cost, ref, info.eta)[1])
         assert np.all(np.linalg.eigvalsh(np.asarray(policy.cov, np.float64)) > 0)
-        _, binfo = ilqg.update_bisection(dyn, cost, ref, 1.0, 1e-2)
+        _, binfo = R.update_bisection(dyn, cost, ref, 1.0, 1e-2)
         assert bool(binfo.ok)
 
 

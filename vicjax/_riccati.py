@@ -30,8 +30,8 @@ once, exactly as in the sequential recursion.
 
 The elimination needs every per-step ``Cuu`` positive definite (the paper's
 assumption). Where it is not (the sequential pass may still succeed through
-``Quu = Cuu + B' Vxx B``), :func:`backward_parallel` reports it and
-``vicjax.ilqg`` falls back to the sequential recursion, so results never change.
+``Quu = Cuu + B' Vxx B``), :func:`value_functions` reports it and
+``vicjax.ilqg`` runs the sequential recursion instead, so results never change.
 
 Cost: about ``2 T`` combinations of ``O(n^3)`` (roughly 10x the flops of the sequential
 pass), in ``2 log2 T`` dependent rounds: worth it where latency, not throughput,
@@ -40,7 +40,6 @@ bounds the time (one or a few problems on a GPU).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -59,46 +58,6 @@ def _sym(a):
     return 0.5 * (a + _t(a))
 
 
-def solve_pivoted(A: jax.Array, Bm: jax.Array) -> jax.Array:
-    """``A^-1 Bm`` by Gauss-Jordan elimination with partial pivoting, in element-wise jnp.
-
-    ``A [..., n, n]``, ``Bm [..., n, k]`` -> ``[..., n, k]``. ``n`` vectorised
-    eliminations in a ``lax.fori_loop`` (small programs); used on the CPU, where JAX's LU
-    is a LAPACK call (``vicjax._lapack``: jaxlib 0.10's batched CPU LAPACK kernels can
-    deadlock on few cores).
-    """
-    n = A.shape[-1]
-    M = jnp.concatenate([A, Bm], axis=-1)
-    rows = jnp.arange(n)
-
-    def eliminate(j, M):
-        colj = jnp.take(M, j, axis=-1)  # [..., n]
-        p = jnp.argmax(jnp.where(rows >= j, jnp.abs(colj), -1.0), axis=-1)  # pivot row (>= j)
-        onehot_p = (rows == p[..., None]).astype(M.dtype)  # [..., n]
-        onehot_j = (rows == j).astype(M.dtype)
-        row_p = jnp.sum(onehot_p[..., :, None] * M, axis=-2)  # [..., n + k]
-        row_j = jnp.sum(onehot_j[:, None] * M, axis=-2)
-        # swap rows j and p
-        M = M + (onehot_p - onehot_j)[..., :, None] * (row_j - row_p)[..., None, :]
-        piv = jnp.take(row_p, j, axis=-1)
-        piv = jnp.where(piv == 0, jnp.ones_like(piv), piv)
-        r = row_p / piv[..., None]
-        colj = jnp.take(M, j, axis=-1)
-        M = M - (colj - onehot_j)[..., :, None] * r[..., None, :]  # row j becomes r
-        return M
-
-    M = lax.fori_loop(0, n, eliminate, M)
-    return M[..., n:]
-
-
-def _solve(A, Bm):
-    """General dense solve: LU (cuSOLVER/cuBLAS) on accelerators, :func:`solve_pivoted` on
-    the CPU (chosen at trace time by the default backend: only one branch is compiled)."""
-    if jax.default_backend() == "cpu":
-        return solve_pivoted(A, Bm)
-    return jnp.linalg.solve(A, Bm)
-
-
 def combine(later, earlier):
     """``earlier (x) later`` for ``lax.associative_scan(..., reverse=True)`` (``fn(later, earlier)``).
 
@@ -110,7 +69,7 @@ def combine(later, earlier):
     n = Ai.shape[-1]
     eye = jnp.eye(n, dtype=Ai.dtype)
     rhs = jnp.concatenate([Ai, (bi + jnp.einsum("...ij,...j->...i", Ci, ej, precision=_HI))[..., None], Ci], axis=-1)
-    Y = _solve(eye + _mm(Ci, Jj), rhs)
+    Y = jnp.linalg.solve(eye + _mm(Ci, Jj), rhs)
     YA, Yb, YC = Y[..., :n], Y[..., n], Y[..., n + 1 :]
     A = _mm(Aj, YA)
     b = jnp.einsum("...ij,...j->...i", Aj, Yb, precision=_HI) + bj

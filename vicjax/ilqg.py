@@ -1,38 +1,77 @@
 """The C-step of guided policy search: KL-constrained, maximum-entropy LQG ("iLQG").
 
-Problem (``gps-algorithm.md``, C-step): given time-varying linear-Gaussian dynamics
-``x_{t+1} ~ N(Fm_t y_t + fv_t, W_t)`` with ``y_t = [x_t; u_t]``, a quadratic cost
+Problem. Given time-varying linear-Gaussian dynamics
+``p(x_{t+1} | x_t, u_t) = N(Fm_t y_t + fv_t, W_t)`` with ``y_t = [x_t; u_t]``, initial
+state ``x_0 ~ N(x0_mean, x0_cov)``, a quadratic cost expansion
 ``l_t(y) = 1/2 y' Cm_t y + y' cv_t`` and a reference linear-Gaussian controller
-``p_ref(u|x) = N(K_r x + k_r, S_r)``, find the linear-Gaussian controller ``p`` that solves
+``p_ref(u | x) = N(K_r x + k_r, S_r)`` with precision ``P_r = S_r^-1``, find the
+linear-Gaussian controller ``p(u | x) = N(K_t x + k_t, S_t)`` that solves::
 
-    min_p  E_p[sum_t l_t] - omega H(p)   subject to   sum_t KL(p_t || p_ref,t) <= eps.
+    min_p  E_p[sum_t l_t(y_t)] - omega H(p)   subject to   sum_t KL(p_t || p_ref,t) <= eps,
 
-For a fixed Lagrange multiplier ``eta`` the Lagrangian is an ordinary maximum-entropy
-LQG problem with the augmented cost
+the expectations and the KL under ``p``'s own state marginals. Guided policy search by
+trajectory optimisation takes the previous local controller as ``p_ref``; MDGPS takes
+the linearised global policy.
 
-    fCm = (Cm + eta PKLm) / (eta + omega),   fcv = (cv + eta PKLv) / (eta + omega),
+Lagrangian. For a multiplier ``eta >= 0`` the problem is an ordinary maximum-entropy
+LQG problem with the augmented cost (:func:`augment_cost`, :func:`kl_cost_terms`)::
 
-where ``-log p_ref(u|x) = 1/2 y' PKLm y + y' PKLv + const`` (:func:`kl_cost_terms`). Its
-solution is one Riccati sweep, :func:`backward_pass`. :func:`forward_pass` propagates
-the Gaussian state-action marginals, :func:`kl_divergence` and :func:`expected_cost`
-evaluate them, and :func:`update` searches ``eta`` so the KL constraint holds (the dual
-problem), all inside one ``jax.jit`` program. The backward pass comes in several
-equivalent variants (``method=``: sequential scans, a parallel-in-time associative
-scan, a one-kernel Pallas form); ``"auto"`` picks one by backend and batch size. :func:`update_bisection` is the reference
-implementation's sequential log-space bisection, kept for comparison.
+    -log p_ref(u | x) = 1/2 y' PKLm y + y' PKLv + const,
+    PKLm = [[K_r' P_r K_r, -K_r' P_r], [-P_r K_r, P_r]],   PKLv = [K_r' P_r k_r; -P_r k_r],
+    fCm = (Cm + eta PKLm) / (eta + omega),   fcv = (cv + eta PKLv) / (eta + omega).
+
+Backward pass (:func:`backward_pass`), ``V_T = 0``, ``t = T-1, ..., 0``::
+
+    Qtt = sym(fCm_t + Fm_t' Vxx_{t+1} Fm_t),   Qt = fcv_t + Fm_t' (Vx_{t+1} + Vxx_{t+1} fv_t),
+    K_t = -Quu^-1 Qux,   k_t = -Quu^-1 Qu,   S_t = Quu^-1,   P_t = Quu,
+    Vxx_t = sym(Qxx + Qxu K_t),   Vx_t = Qx + Qxu k_t,
+
+with ``sym(A) = (A + A') / 2``; ``W`` does not enter. A non-positive-definite ``Quu``
+is reported (``ok = False``) with finite placeholder values, never as NaN.
+
+Forward pass (:func:`forward_pass`): ``mu_0 = [x0_mean; K_0 x0_mean + k_0]``,
+``Sigma_t = [[Sx_t, Sx_t K_t'], [K_t Sx_t, K_t Sx_t K_t' + S_t]]``,
+``Sx_{t+1} = Fm_t Sigma_t Fm_t' + W_t``, ``mu_{t+1,x} = Fm_t mu_t + fv_t``. Then
+:func:`kl_divergence` gives ``KL(p_t || p_ref,t)`` under the state marginal (closed form,
+clamped at ``>= 0``) and :func:`expected_cost` the Laplace estimate
+``sum_t [1/2 tr(Sigma_t Cm_t) + 1/2 mu_t' Cm_t mu_t + mu_t' cv_t]``.
+
+Dual (:func:`update`). ``KL(eta) = sum_t KL_t`` of the controller for ``eta`` decreases
+monotonically in ``eta`` (roughly as ``eta^-2`` for large ``eta``); the C-step finds
+``eta`` in ``[min_eta, max_eta]`` with ``|KL(eta) - eps| <= tol eps``, or returns the
+controller at ``min_eta`` when the constraint is inactive there. Each round evaluates
+``num_candidates`` multipliers at once (``vmap``): regula falsi in ``(log eta, log KL)``
+with the Illinois rule, an extrapolation with slope -2 while the root is not yet
+bracketed, candidates spread around the estimate; multipliers whose ``Quu`` is not
+positive definite count as too small. The search is one ``lax.while_loop`` inside one
+``jax.jit`` program. The reference implementation instead bisects ``log eta``
+sequentially (``eta <- sqrt(lo hi)``, at most a decade per step, up to 50 passes) and
+restarts a pass with ``eta + delta`` (``delta = 1e-4``, doubling) on a non-PD ``Quu``;
+:func:`update` needs 3-5 passes where that takes 6-7.
+
+Defaults (the reference's): ``omega = 0``, ``min_eta = 1e-8``, ``max_eta = 1e16``,
+``tol = 0.1``, ``eta_init`` the previous iteration's ``eta`` (1 at first), and
+``eps = base_kl_step * step_mult * T`` (the step-size rule lives in :mod:`vicjax.mdgps`).
+
+Backward-pass variants (``method=``, all equal to rounding): ``"scan"`` (the recursion
+as written), ``"homogeneous"`` and ``"fused"`` (the same recursion in homogeneous
+coordinates ``[x; 1; u]``, ``"fused"`` with unrolled Gauss-Jordan solves for
+``dU <= 7``), ``"parallel"`` (an associative scan over time, :mod:`vicjax._riccati`);
+``"auto"`` picks one by backend and batch size (:func:`default_backward_method`).
 
 Shapes: ``T`` steps, ``dX`` state, ``dU`` action, ``dY = dX + dU``. Every function is
 pure, works under ``jax.jit`` and ``jax.vmap`` (a leading batch axis on every leaf: many
-independent problems at once), in float32 and float64 (the dtype of the inputs).
-
-Public functions validate their arguments when called with concrete arrays (shapes,
-and finiteness); under ``jit``/``vmap`` only shapes are checked (at trace time, free).
+independent problems at once), in float32 and float64 (the dtype of the inputs). Public
+functions validate their arguments when called with concrete arrays (shapes and
+finiteness); under ``jit``/``vmap`` only shapes are checked (at trace time, free).
 
 References:
   S. Levine, P. Abbeel, "Learning Neural Network Policies with Guided Policy Search
   under Unknown Dynamics", NIPS 2014.
-  W. Montgomery, S. Levine, "Guided Policy Search as Approximate Mirror Descent",
+  W. Montgomery, S. Levine, "Guided Policy Search via Approximate Mirror Descent",
   NIPS 2016.
+  S. Sarkka, A. F. Garcia-Fernandez, "Temporal Parallelization of Dynamic Programming
+  and Linear Quadratic Control", IEEE TAC 68(2), 2023 (``method="parallel"``).
   J. Luo et al., "Reinforcement Learning on Variable Impedance Controller for
   High-Precision Robotic Assembly", ICRA 2019, section "Iterative
   Linear-Quadratic-Gaussian Controller".
@@ -68,7 +107,7 @@ from vicjax._checks import check_finite, check_shape
 from vicjax.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, TrajectoryDistribution
 
 __all__ = [
-    "METHODS",
+    "BACKWARD_METHODS",
     "UpdateInfo",
     "augment_cost",
     "backward_pass",
@@ -81,7 +120,6 @@ __all__ = [
     "make_policy",
     "new_mult",
     "update",
-    "update_bisection",
     "update_step_mult",
     "update_with_info",
 ]
@@ -293,77 +331,15 @@ def _step_solve_library(Quu, Qux, Qu):
     return K, k, cov, chol, ok & ok_c
 
 
-def _chol_unrolled(A, n):
-    """Lower Cholesky of ``A [..., n, n]`` as unrolled element-wise jnp (XLA fuses it).
-
-    Returns ``(rows, inv_diag, ok)`` where ``rows[i][j]`` (``j <= i``) are the factor's
-    entries ``[...]``, ``inv_diag[i] = 1 / L_ii`` and ``ok`` says every pivot was > 0
-    (non-positive pivots are replaced by 1 so all values stay finite).
-    """
-    L = [[None] * n for _ in range(n)]
-    inv_d = [None] * n
-    ok = None
-    for j in range(n):
-        s = A[..., j, j]
-        for m in range(j):
-            s = s - L[j][m] * L[j][m]
-        ok_j = s > 0
-        ok = ok_j if ok is None else ok & ok_j
-        d = jnp.sqrt(jnp.where(ok_j, s, jnp.ones_like(s)))
-        L[j][j] = d
-        inv_d[j] = 1.0 / d
-        for i in range(j + 1, n):
-            s = A[..., i, j]
-            for m in range(j):
-                s = s - L[i][m] * L[j][m]
-            L[i][j] = s * inv_d[j]
-    return L, inv_d, ok
-
-
-def _stack_lower(L, n, like):
-    zero = jnp.zeros_like(like)
-    return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
-
-
-def _step_solve_fused(Quu, Qux, Qu):
-    """Per-step solve for small ``dU`` in fused element-wise form (no solver library calls)."""
-    n = Quu.shape[-1]
-    L, inv_d, ok = _chol_unrolled(Quu, n)
-    # Right-hand sides [I | Qux | Qu]: one forward + one back substitution gives
-    # Quu^-1, Quu^-1 Qux and Quu^-1 Qu at once.
-    eye = jnp.eye(n, dtype=Quu.dtype)
-    B = jnp.concatenate([eye, Qux, Qu[..., None]], axis=-1)  # [n, n + dX + 1]
-    z = [None] * n
-    for i in range(n):
-        s = B[..., i, :]
-        for j in range(i):
-            s = s - L[i][j] * z[j]
-        z[i] = s * inv_d[i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = z[i]
-        for j in range(i + 1, n):
-            s = s - L[j][i] * x[j]
-        x[i] = s * inv_d[i]
-    X = jnp.stack(x, axis=-2)
-    cov = X[..., :n]
-    K = -X[..., n:-1]
-    k = -X[..., -1]
-    C, _, ok_c = _chol_unrolled(cov, n)
-    chol = _stack_lower(C, n, cov[..., 0, 0])
-    return K, k, cov, chol, ok & ok_c
-
-
-_STEP_SOLVERS = {"scan": _step_solve_library, "unrolled": _step_solve_fused}
-METHODS = ("auto", "scan", "unrolled", "homogeneous", "fused", "parallel", "pallas")
+BACKWARD_METHODS = ("auto", "scan", "homogeneous", "fused", "parallel")
 _MAX_FUSED_DU = 7
 
 
 # method="auto" on accelerators, by batch size: (largest batch, method, unroll), first
-# match wins. From the H100 run of benchmarks/bench_ilqg.py (session 4, JAX 0.11.2; its
-# "auto table" line; benchmarks/README.md): parallel-in-time at B = 1 (2.42 ms vs fused
-# 2.54), fused with unroll 4 at B = 64 (3.57 ms vs parallel 5.14), fused unroll 1 from
-# B = 1024 (11.4 ms vs parallel 49; B = 8192: 65 ms vs unroll 4's 75).
+# match wins. Measured on one NVIDIA H100 (JAX 0.11.2, T = 100, dX = 32, dU = 6, float32;
+# the "auto table" line of `python benchmarks/bench_ilqg.py`): parallel-in-time at B = 1
+# (2.42 ms vs fused 2.54), fused with unroll 4 at B = 64 (3.57 ms vs parallel 5.14),
+# fused unroll 1 from B = 1024 (11.4 ms vs parallel 49; B = 8192: 65 ms vs unroll 4's 75).
 _ACCEL_AUTO = ((1, "parallel", 1), (64, "fused", 4), (None, "fused", 1))
 
 
@@ -372,20 +348,28 @@ def default_backward_method(
 ) -> tuple[str, int]:
     """The backward-pass variant :func:`backward_pass` uses for ``method="auto"``.
 
-    CPU: ``"fused"`` (homogeneous coordinates, ``dU`` vector Gauss-Jordan eliminations
-    per step) for ``dU <= 7``, ``"homogeneous"`` otherwise; under ``jax.vmap``
-    ``"scan"``, as before this variant set existed: MDGPS runs vmap the C-step over
-    conditions, and their outcome after a dozen iterations depends on which of the
-    eta candidates within the 10% KL tolerance is accepted, which rounding-level
-    differences between variants change (measured on the linear MDGPS test problem:
-    iteration 0 identical, then diverging trajectories, both valid), so batched CPU
-    results are kept bit-identical to earlier versions. (A ``lax.map`` of ``"fused"``
-    was faster per problem at full size, ``benchmarks/README.md``.) Accelerators: by
-    batch size (``1`` when not batched), ``"parallel"`` (associative scan, ``O(log T)``
-    depth) for small batches and ``"fused"`` for large ones (``_ACCEL_AUTO``; see
-    ``benchmarks/README.md``). ``"parallel"`` falls back to ``"fused"`` by itself where
-    some per-step ``Cuu`` or ``Quu`` is not positive definite or its value functions
-    fail the recursion's identity (:func:`_backward_parallel_raw`).
+    ======================  ==============================  ==========================
+    backend                 one problem                     under ``jax.vmap`` (B)
+    ======================  ==============================  ==========================
+    CPU                     ``"fused"``                     ``"scan"``
+    GPU / TPU               ``"parallel"``                  B = 1 ``"parallel"``;
+                                                            B <= 64 ``"fused"`` unroll 4;
+                                                            larger ``"fused"``
+    ======================  ==============================  ==========================
+
+    ``"fused"`` becomes ``"homogeneous"`` for ``dU > 7`` (its unrolled eliminations are
+    for small ``dU``). On the CPU one problem runs fastest fused (T = 100, dX = 32,
+    dU = 6: 1.8-2.1 ms against 2.5-3.2 ms for ``"scan"``, ``python
+    benchmarks/bench_ilqg.py --sections single``). A batch on the CPU runs ``"scan"``:
+    per problem the batched variants are within the machine's noise of each other there
+    (B = 64: 2.92 / 3.27 / 2.75 ms scan / homogeneous / fused), and the choice fixes the
+    rounding of every vmapped C-step, which decides which eta within the 10% KL tolerance
+    an MDGPS run accepts, so the recorded CPU training results depend on it. On
+    accelerators small batches are latency-bound (the associative scan has ``O(log T)``
+    depth) and large ones throughput-bound (``_ACCEL_AUTO``, measured on an H100).
+    ``"parallel"`` falls back to ``"fused"`` by itself where some per-step ``Cuu`` or
+    ``Quu`` is not positive definite or its value functions fail the recursion's
+    identity (:func:`_backward_parallel_raw`).
 
     Args:
       dU: action size.
@@ -416,18 +400,14 @@ def _backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
     if method == "auto":
         return _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll)
     unroll = 1 if unroll is None else unroll
-    if method in ("unrolled", "fused") and dU > _MAX_FUSED_DU:
-        method = {"unrolled": "scan", "fused": "homogeneous"}[method]
+    if method == "fused" and dU > _MAX_FUSED_DU:
+        method = "homogeneous"
     if method in ("homogeneous", "fused"):
         solver = "gj" if method == "fused" else "library"
         return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver)
     if method == "parallel":
         return _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed="parallel")
-    if method == "pallas":
-        if _dtype(cost.Cm) != jnp.float32:  # the kernel computes in float32
-            return _backward(dynamics, cost, ref_policy, eta, omega, "fused", unroll)
-        return _backward_pallas(dynamics, cost, ref_policy, eta, omega)
-    return _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
+    return _backward_sequential(dynamics, cost, ref_policy, eta, omega, unroll)
 
 
 def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed=None):
@@ -522,11 +502,10 @@ def _parallel_batched(args, unroll):
     return run(*args)
 
 
-def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll):
+def _backward_sequential(dynamics, cost, ref_policy, eta, omega, unroll):
     """The reference layout: ``Qtt``, ``Qt`` and ``V`` as in the formulas, one step at a time."""
     dX = dynamics.Fm.shape[-2]
     dU = ref_policy.K.shape[-2]
-    solve = _STEP_SOLVERS[method]
     fcost = augment_cost(cost, ref_policy, eta, omega)
     dt = fcost.Cm.dtype
     # The horizon ends after step T-1: its transition never enters (V_T = 0).
@@ -540,7 +519,7 @@ def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
         Qt = cv_t + _mm(Fm_t.T, Vx + _mm(Vxx, fv_t))
         Qtt = _sym(Qtt)
         Quu, Qux, Qu = Qtt[dX:, dX:], Qtt[dX:, :dX], Qt[dX:]
-        K, k, cov, chol, ok = solve(Quu, Qux, Qu)
+        K, k, cov, chol, ok = _step_solve_library(Quu, Qux, Qu)
         Qxu = Qtt[:dX, dX:]
         Vxx = _sym(Qtt[:dX, :dX] + _mm(Qxu, K))
         Vx = Qt[:dX] + _mm(Qxu, k)
@@ -565,23 +544,6 @@ def _backward_sequential(dynamics, cost, ref_policy, eta, omega, method, unroll)
         *(jnp.where(okb & jnp.isfinite(a), a, eye) for a in (cov, chol, inv_cov)),
     )
     return policy, jnp.all(ok)
-
-
-def _cho_solve_unrolled(L, inv_d, B, n):
-    """``(L L')^-1 B`` by unrolled substitution; ``B [..., n, m]``, ``L`` from :func:`_chol_unrolled`."""
-    z = [None] * n
-    for i in range(n):
-        acc = B[..., i, :]
-        for j in range(i):
-            acc = acc - L[i][j][..., None] * z[j]
-        z[i] = acc * inv_d[i][..., None]
-    x = [None] * n
-    for i in reversed(range(n)):
-        acc = z[i]
-        for j in range(i + 1, n):
-            acc = acc - L[j][i][..., None] * x[j]
-        x[i] = acc * inv_d[i][..., None]
-    return jnp.stack(x, axis=-2)
 
 
 def _gauss_jordan(A, Bm):
@@ -669,9 +631,9 @@ def _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver
     ``Vbar = Qbar_xbar,xbar + Qbar_xbar,u Kbar``: three small dots and one solve per
     step instead of eight. ``cov``, its Cholesky factor and the precision do not feed
     back, so they are computed after the scan, vectorised over T. The per-step solve
-    ``solver``: ``"library"`` (``jnp.linalg.cholesky`` + ``cho_solve``), ``"cholesky"``
-    (Cholesky and substitutions unrolled into scalar element-wise jnp) or ``"gj"``
-    (:func:`_gauss_jordan`, ``dU`` vector eliminations); the last two for ``dU <= 7``.
+    ``solver``: ``"library"`` (``jnp.linalg.cholesky`` + ``cho_solve``, any ``dU``;
+    ``method="homogeneous"``) or ``"gj"`` (:func:`_gauss_jordan`, ``dU`` vector
+    eliminations, for ``dU <= 7``; ``method="fused"``).
     """
     dX = dynamics.Fm.shape[-2]
     dU = ref_policy.K.shape[-2]
@@ -700,9 +662,6 @@ def _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver
         if solver == "gj":
             Kbar, ok = _gauss_jordan(Quu, Qux)
             Kbar = -Kbar
-        elif solver == "cholesky":
-            L, inv_d, ok = _chol_unrolled(Quu, dU)
-            Kbar = -_cho_solve_unrolled(L, inv_d, Qux, dU)
         else:
             Lm = jnp.linalg.cholesky(Quu)
             ok = jnp.all(jnp.isfinite(Lm)) & jnp.all(jnp.diagonal(Lm) > 0)
@@ -737,11 +696,6 @@ def _finish_policy(Kbar, Quu, ok, dX, solver):
         cov, _ = _gauss_jordan(Quu, eye)
         cov = _sym(cov)
         chol, ok_c = _chol_columns(cov)
-    elif solver == "cholesky":
-        L, inv_d, _ = _chol_unrolled(Quu, dU)
-        cov = _cho_solve_unrolled(L, inv_d, eye, dU)
-        C, _, ok_c = _chol_unrolled(cov, dU)
-        chol = _stack_lower(C, dU, cov[..., 0, 0])
     else:
         Lm = jnp.linalg.cholesky(Quu)
         cov = cho_solve((Lm, True), eye)
@@ -804,23 +758,6 @@ def _backward_parallel_raw(dynamics, cost, ref_policy, eta, omega):
     return policy, ok & usable, usable
 
 
-def _backward_pallas(dynamics, cost, ref_policy, eta, omega):
-    """``method="pallas"``: the sequential recursion in one Pallas kernel per problem
-    (:mod:`vicjax._riccati_pallas`; float32; interpret mode on the CPU)."""
-    from vicjax import _riccati_pallas
-
-    dX = dynamics.Fm.shape[-2]
-    dU = ref_policy.K.shape[-2]
-    fcost = augment_cost(cost, ref_policy, eta, omega)
-    dt = fcost.Cm.dtype
-    T = fcost.Cm.shape[0]
-    keep = (jnp.arange(T) < T - 1)[:, None]
-    Fm = jnp.where(keep[:, :, None], dynamics.Fm.astype(dt), 0.0)
-    fv = jnp.where(keep, dynamics.fv.astype(dt), 0.0)
-    Kbar, Quu, ok = _riccati_pallas.backward_kernel(fcost.Cm, fcost.cv, Fm, fv, dX, dU)
-    return _finish_policy(Kbar.astype(dt), Quu.astype(dt), ok, dX, "gj")
-
-
 def _backward_parallel(dynamics, cost, ref_policy, eta, omega, unroll):
     """One problem, ``method="parallel"``: :func:`_backward_parallel_raw`, or where its
     result is not usable, the sequential ``"fused"`` pass (``lax.cond``; batches go
@@ -867,21 +804,16 @@ def backward_pass(
       ref_policy: reference controller ``p_ref`` (leaves ``[T, dU, ...]``).
       eta: scalar KL multiplier ``>= 0``.
       omega: scalar entropy weight ``>= 0`` (0 in the reference).
-      method: ``"scan"``: the formulas as written, library Cholesky and solves per
-        step (the reference path the tests compare everything against);
-        ``"unrolled"``: the same with the Cholesky and substitutions unrolled in
-        element-wise jnp (``dU <= 7``); ``"homogeneous"``: the recursion in
-        homogeneous coordinates ``[x; 1; u]`` (three dots and one solve per step,
-        covariances after the scan), library Cholesky; ``"fused"``: homogeneous with
-        ``Quu`` solved by ``dU`` vector Gauss-Jordan eliminations, no solver call
-        (``dU <= 7``; larger ``dU`` falls back to ``"homogeneous"``, ``"unrolled"``
-        to ``"scan"``); ``"parallel"``: parallel in time, the value functions by an
-        associative scan of depth ``O(log T)`` (:mod:`vicjax._riccati`; needs every
-        per-step ``Cuu`` positive definite, else it runs ``"fused"``); ``"pallas"``:
-        the sequential recursion in one Pallas kernel per problem
-        (:mod:`vicjax._riccati_pallas`; float32, float64 inputs run ``"fused"``; GPU,
-        interpret mode elsewhere); ``"auto"``: :func:`default_backward_method` (by
-        backend, and under ``vmap`` by batch size). All agree to rounding.
+      method: ``"auto"`` (default): :func:`default_backward_method` (by backend, and
+        under ``vmap`` by batch size). ``"scan"``: the formulas as written, library
+        Cholesky and solves per step. ``"homogeneous"``: the recursion in homogeneous
+        coordinates ``[x; 1; u]`` (three dots and one solve per step, covariances after
+        the scan), library Cholesky. ``"fused"``: homogeneous with ``Quu`` solved by
+        ``dU`` vector Gauss-Jordan eliminations, no solver call (``dU <= 7``; larger
+        ``dU`` runs ``"homogeneous"``). ``"parallel"``: parallel in time, the value
+        functions by an associative scan of depth ``O(log T)`` (:mod:`vicjax._riccati`;
+        where some per-step ``Cuu`` is not positive definite, or the scan's value
+        functions are inaccurate, it runs ``"fused"``). All agree to rounding.
       unroll: ``lax.scan`` unroll factor (``None``: the method's default).
 
     Returns:
@@ -898,8 +830,8 @@ def backward_pass(
     _check_problem(dynamics, cost, ref_policy)
     _check_scalar("eta", eta, nonnegative=True)
     _check_scalar("omega", omega, nonnegative=True)
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if method not in BACKWARD_METHODS:
+        raise ValueError(f"method: expected one of {BACKWARD_METHODS}, got {method!r}")
     return _backward_jit(dynamics, cost, ref_policy, eta, omega, method, unroll)
 
 
@@ -1129,9 +1061,11 @@ def default_num_candidates(backend: str | None = None) -> int:
     """Candidates per round for :func:`update` (``num_candidates=None``), by backend.
 
     On a GPU a batch of candidates costs about as much as one (latency-bound), so many
-    are evaluated at once (32: usually 1-2 rounds); on a CPU the work is linear in the
-    batch, so one per round (a safeguarded regula falsi: 3-5 passes where the reference
-    bisection takes 6-7; ``benchmarks/README.md``).
+    are evaluated at once (32: usually 1-2 rounds; H100, T = 100, dX = 32, dU = 6: a
+    C-step of 4.8 ms warm / 9.0 ms cold against 16.6 / 19.2 ms for the reference's
+    bisection); on a CPU the work is linear in the batch, so one per round (a
+    safeguarded regula falsi: 3-5 passes where the reference bisection takes 6-7).
+    ``python benchmarks/bench_ilqg.py --sections cstep`` measures both.
     """
     backend = jax.default_backend() if backend is None else backend
     return 1 if backend == "cpu" else 32
@@ -1325,8 +1259,8 @@ def update_with_info(
       an extrapolation with slope -2 whose step doubles each round.
 
     Multipliers whose ``Quu`` is not positive definite count as too small, so the search
-    raises ``eta`` past them. The reference instead runs up to 50 sequential bisection
-    passes (:func:`update_bisection`).
+    raises ``eta`` past them. The reference implementation instead bisects ``log eta``
+    sequentially, up to 50 passes (see the module docstring).
 
     Args:
       dynamics, cost, ref_policy: the problem (see :func:`backward_pass`).
@@ -1349,8 +1283,8 @@ def update_with_info(
     M = default_num_candidates() if num_candidates is None else int(num_candidates)
     if M < 1:
         raise ValueError(f"num_candidates: must be >= 1, got {M}")
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if method not in BACKWARD_METHODS:
+        raise ValueError(f"method: expected one of {BACKWARD_METHODS}, got {method!r}")
     return _update_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
                        M, int(max_rounds), method, unroll)
 
@@ -1370,99 +1304,6 @@ def update(
     """
     policy, info = update_with_info(dynamics, cost, ref_policy, kl_step, eta_init, **kwargs)
     return policy, info.eta, info.kl
-
-
-# --------------------------------------------------------------------------------------
-# The reference's sequential bisection (for comparison).
-# --------------------------------------------------------------------------------------
-
-
-def _bisection(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll):
-    dt = _dtype(cost.Cm)
-    kl_step = jnp.asarray(kl_step, dt)
-
-    def pd_backward(eta):
-        # Reference: on a non-PD Quu restart with eta += delta, delta = 1e-4 doubling.
-        def cond(c):
-            _, ok, eta, _, _ = c
-            return (~ok) & (eta < 1e16)
-
-        def body(c):
-            _, _, eta, delta, n = c
-            eta = eta + delta
-            pol, ok = _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
-            return pol, ok, eta, 2.0 * delta, n + 1
-
-        pol, ok = _backward(dynamics, cost, ref_policy, eta, omega, method, unroll)
-        pol, ok, eta, _, n = lax.while_loop(cond, body, (pol, ok, eta, jnp.asarray(1e-4, dt), jnp.ones((), jnp.int32)))
-        return pol, ok, eta, n
-
-    def body(c):
-        _, _, _, eta, _, lo, hi, it, passes, _ = c
-        pol, ok, eta, n = pd_backward(eta)
-        kl = jnp.sum(_kl_states(pol, ref_policy, *_forward_states(dynamics, pol)))
-        con = kl - kl_step
-        conv = jnp.abs(con) < tol * kl_step
-        too_big = con < 0  # eta too big
-        hi = jnp.where(too_big & ~conv, eta, hi)
-        lo = jnp.where(~too_big & ~conv, eta, lo)
-        geo = jnp.sqrt(lo * hi)
-        new_eta = jnp.where(too_big, jnp.maximum(geo, 0.1 * hi), jnp.minimum(geo, 10.0 * lo))
-        new_eta = jnp.where(conv, eta, new_eta)
-        return pol, ok, eta, new_eta, kl, lo, hi, it + 1, passes + n, conv | (~ok)
-
-    template = jax.eval_shape(lambda: _backward(dynamics, cost, ref_policy, 1.0, omega, method, unroll)[0])
-    pol0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
-    eta0 = jnp.asarray(eta_init, dt)
-    c0 = (pol0, jnp.zeros((), bool), eta0, eta0, jnp.asarray(jnp.inf, dt),
-          jnp.asarray(min_eta, dt), jnp.asarray(max_eta, dt), jnp.zeros((), jnp.int32),
-          jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    pol, ok, eta, _, kl, _, _, it, passes, conv = lax.while_loop(
-        lambda c: (~c[-1]) & (c[7] < max_iter), body, c0
-    )
-    conv = jnp.abs(kl - kl_step) < tol * kl_step
-    info = UpdateInfo(eta=eta, kl=kl, kl_step=kl_step, passes=passes, rounds=passes, converged=conv, ok=ok)
-    return pol, info
-
-
-@functools.partial(jax.jit, static_argnames=("max_iter", "method", "unroll"))
-def _bisection_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll):
-    return _bisection(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, max_iter, method, unroll)
-
-
-def update_bisection(
-    dynamics: LinearGaussianDynamics,
-    cost: QuadraticCost,
-    ref_policy: LinearGaussianPolicy,
-    kl_step,
-    eta_init=1.0,
-    *,
-    omega=0.0,
-    min_eta=1e-8,
-    max_eta=1e16,
-    tol=0.1,
-    max_iter: int = 50,
-    method: str = "auto",
-    unroll: int | None = None,
-) -> tuple[LinearGaussianPolicy, UpdateInfo]:
-    """The reference implementation's C-step, sequential: for comparison with :func:`update`.
-
-    Up to ``max_iter`` rounds of one backward + forward pass: stop when
-    ``|KL - eps| < tol eps``; else if KL is below target ``max_eta = eta`` and
-    ``eta = max(sqrt(min_eta max_eta), 0.1 max_eta)``, otherwise ``min_eta = eta`` and
-    ``eta = min(sqrt(min_eta max_eta), 10 min_eta)``. A non-PD ``Quu`` restarts the pass
-    with ``eta += delta`` (``delta = 1e-4``, doubling) up to ``eta = 1e16``.
-
-    Args:
-      As :func:`update_with_info`; ``max_iter`` is the reference's 50.
-
-    Returns:
-      ``(policy, info)``; ``info.passes`` counts backward passes (restarts included),
-      all sequential (``info.rounds == info.passes``).
-    """
-    _check_update_args(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol)
-    return _bisection_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
-                          int(max_iter), method, unroll)
 
 
 # --------------------------------------------------------------------------------------
