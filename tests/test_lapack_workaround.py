@@ -57,8 +57,8 @@ def _spd(rng, shape, n, dtype=np.float64):
     return (a @ np.swapaxes(a, -1, -2) / n + 0.1 * np.eye(n)).astype(dtype)
 
 
-def test_installed_loop_mode():
-    assert _lapack._applied == "loop" == _lapack.mode()
+def test_installed_lowering_and_chunk_sizes():
+    assert _lapack._applied is True
     assert _lapack.chunk_size(70**3 // 3) == 1
     assert _lapack.chunk_size(6**3 // 3) == (_lapack.PARALLEL_COST - 1) // 72
     assert _lapack.chunk_size(0) == _lapack.PARALLEL_COST - 1
@@ -171,7 +171,7 @@ def _run(env_extra: dict, code: str) -> str:
     ).stdout
 
 
-def test_modes_by_environment():
+def test_opt_out_by_environment():
     code = (
         "import re, vicjax, jax, jax.numpy as jnp\n"
         "from vicjax import _lapack\n"
@@ -179,6 +179,5 @@ def test_modes_by_environment():
         "m = re.search(r'lapack_spotrf_ffi\", operand_layout_constraints=.f32.([0-9,]+)', t)\n"
         "print(_lapack._applied, m.group(1) if m else 'none')\n"
     )
-    assert _run({"VICJAX_CPU_LINALG": "hlo"}, code).split() == ["hlo", "none"]  # XLA's HLO Cholesky
-    assert _run({"VICJAX_KEEP_LAPACK": "1"}, code).split() == ["None", "99,70,70"]  # the deadlock-prone call
-    assert _run({}, code).split() == ["loop", "70,70"]  # one unbatched matrix per call
+    assert _run({"VICJAX_KEEP_LAPACK": "1"}, code).split() == ["False", "99,70,70"]  # the deadlock-prone call
+    assert _run({}, code).split() == ["True", "70,70"]  # one unbatched matrix per call

@@ -117,7 +117,7 @@ def _lapack_pool_deadlock_risk() -> bool:
     version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
     # vicjax routes batched CPU LAPACK calls around that pool (vicjax._lapack, on by default);
     # the subprocess imports vicjax too, so the risk remains only where the user opted out
-    return version < (0, 11) and len(os.sched_getaffinity(0)) <= 4 and _lapack.apply() is None
+    return version < (0, 11) and len(os.sched_getaffinity(0)) <= 4 and not _lapack.apply()
 
 
 needs_lapack_pool = pytest.mark.skipif(

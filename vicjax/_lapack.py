@@ -1,12 +1,12 @@
 """Work around a deadlock in jaxlib 0.10's CPU LAPACK kernels, keeping LAPACK's speed.
 
-The deadlock (seen here with gdb; jaxlib 0.10.2, 2-core x86-64): a batched LAPACK call
+The deadlock (jaxlib 0.10.2, 2-core x86-64, stacks read with gdb): a batched LAPACK call
 (``lapack_spotrf_ffi``, ``lapack_strsm_ffi``, ...) splits its batch over XLA:CPU's
 intra-op thread pool (``jax::ParallelBatchMap``) and blocks the pool thread it runs on
 until the pieces finish; when the thunk executor runs as many such calls at once as the
-pool has threads, every thread waits and none works. It hung the linear MDGPS job at
-iteration 2 every time (0/7 runs finished) and MJX training runs (MJX's Newton solver uses
-``cho_factor``). ``--xla_cpu_multi_thread_eigen=false`` and ``OPENBLAS_NUM_THREADS=1`` do
+pool has threads, every thread waits and none works. Without this module the linear
+MDGPS job hangs at iteration 2 (0 of 7 runs finished), and so do MJX training runs (MJX's
+Newton solver uses ``cho_factor``). ``--xla_cpu_multi_thread_eigen=false`` and ``OPENBLAS_NUM_THREADS=1`` do
 not prevent it. Other projects report the same stall (``BlockingCounter::Wait`` under
 ``ParallelBatchMap`` in ``lapack_dpotrf_ffi`` and ``gtsv``); jaxlib 0.11.1+ compiles this
 parallel path out of open-source builds.
@@ -25,20 +25,17 @@ the pool, so it cannot take part in the deadlock.
 matrix, as its cost rule was not read): a batch whose total cost is below the threshold
 lowers to the original LAPACK call; a larger batch lowers to a ``while`` loop over chunks
 of at most ``(PARALLEL_COST - 1) // c`` matrices (at least one), each chunk the original
-LAPACK custom call, so every call runs inline. Results are LAPACK's (the same kernel per matrix
-and tests vs NumPy); a non-positive-definite matrix still gives a NaN factor (JAX's contract, which
+LAPACK custom call, so every call runs inline. Results are LAPACK's (the same kernel per
+matrix; ``tests/test_lapack_workaround.py`` compares them with NumPy / SciPy); a
+non-positive-definite matrix still gives a NaN factor (JAX's contract, which
 ``vicjax.ilqg`` and ``vicjax._linalg.robust_cholesky`` test with ``isfinite``). Cost: the
-batch runs on one thread. Measured on this 2-core machine, Cholesky of ``[100, 70, 70]``
-float32: batched LAPACK 1.2-1.5 ms, this loop 2.0 ms, XLA's HLO Cholesky (the previous
-workaround) 116-119 ms; triangular solves with ``[100, 70, 70]`` on both sides: 3.3 / 3.5 /
-5.5 ms. The dynamics fit (``vicjax.dynamics``, 99 joint 70 x 70 covariances) went from
-~125 ms under the HLO workaround back to ~9 ms (CPU time, N = 4). GPU lowerings are
-untouched.
+batch runs on one thread. On a 2-core x86-64 CPU, Cholesky of ``[100, 70, 70]`` float32
+takes 1.2-1.5 ms as one batched LAPACK call and 2.0 ms as this loop (XLA's HLO Cholesky:
+116-119 ms); triangular solves with ``[100, 70, 70]`` on both sides 3.3 / 3.5 ms (HLO:
+5.5 ms). GPU lowerings are untouched.
 
 Environment: ``VICJAX_KEEP_LAPACK=1`` leaves JAX's lowerings alone (deadlock-prone on
-jaxlib 0.10); ``VICJAX_CPU_LINALG=hlo`` selects the previous workaround (XLA's HLO
-``cholesky`` / ``triangular_solve`` ops, slow on big batches) instead of the chunked
-LAPACK loop (``VICJAX_CPU_LINALG=loop``, the default).
+jaxlib 0.10).
 """
 
 from __future__ import annotations
@@ -54,9 +51,7 @@ from vicjax import _xla
 #: total cost (see the module docstring) reaches this (read from the machine code).
 PARALLEL_COST: int = 200_000
 
-MODES = ("loop", "hlo")
-
-_applied: str | None = None
+_applied: bool = False
 _originals: dict = {}
 
 
@@ -65,15 +60,6 @@ def needed() -> bool:
     if os.environ.get("VICJAX_KEEP_LAPACK", "") not in ("", "0"):
         return False
     return _xla.flags_supported()
-
-
-def mode() -> str:
-    """The lowering :func:`apply` installs: ``"loop"`` (default) or ``"hlo"`` (``VICJAX_CPU_LINALG``)."""
-    m = os.environ.get("VICJAX_CPU_LINALG", "loop").strip().lower() or "loop"
-    if m not in MODES:
-        warnings.warn(f"VICJAX_CPU_LINALG: expected one of {MODES}, got {m!r}; using 'loop'", RuntimeWarning, stacklevel=2)
-        return "loop"
-    return m
 
 
 def chunk_size(cost_per_matrix: int) -> int:
@@ -175,30 +161,22 @@ def _original_cpu_rule(prim):
     return _originals[prim]
 
 
-def apply() -> str | None:
-    """Register the deadlock-free CPU lowerings (see the module docstring).
+def apply() -> bool:
+    """Register the deadlock-free CPU lowerings (see the module docstring); idempotent.
 
     Returns:
-      The mode installed (``"loop"`` or ``"hlo"``), or None when not needed / opted out
-      (or JAX's private lowering registry moved, with a warning).
+      Whether the lowerings are installed: False when not needed / opted out (or when
+      JAX's private lowering registry moved, with a warning).
     """
     global _applied
-    if _applied is not None or not needed():
+    if _applied or not needed():
         return _applied
-    m = mode()
     try:
         from jax._src.interpreters import mlir
-        from jax._src.lax import linalg as lax_linalg
 
-        if m == "hlo":
-            mlir.register_lowering(lax_linalg.cholesky_p, lax_linalg._cholesky_lowering, platform="cpu")
-            mlir.register_lowering(
-                lax_linalg.triangular_solve_p, lax_linalg._triangular_solve_lowering, platform="cpu"
-            )
-        else:
-            rules = [(p, _chunked_rule(p, _original_cpu_rule(p), cost)) for p, cost in _primitives()]
-            for p, rule in rules:
-                mlir.register_lowering(p, rule, platform="cpu")
+        rules = [(p, _chunked_rule(p, _original_cpu_rule(p), cost)) for p, cost in _primitives()]
+        for p, rule in rules:
+            mlir.register_lowering(p, rule, platform="cpu")
     except Exception as err:  # pragma: no cover - private JAX API moved
         warnings.warn(
             f"vicjax could not route CPU LAPACK calls around jaxlib's batch thread pool ({err!r}); "
@@ -206,6 +184,6 @@ def apply() -> str | None:
             RuntimeWarning,
             stacklevel=2,
         )
-        return None
-    _applied = m
-    return m
+        return False
+    _applied = True
+    return True
