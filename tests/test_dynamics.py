@@ -1,7 +1,7 @@
 """Tests of vicjax.dynamics against a float64 NumPy transcription of the reference fit.
 
-The NumPy reference below is written from the formulas of ``gps-algorithm.md``
-("Dynamics"): the reference's ``gauss_fit_joint_prior`` per step, its GMM prior
+The NumPy reference below is written from the formulas in ``vicjax.dynamics``' module
+docstring: the reference's ``gauss_fit_joint_prior`` per step, its GMM prior
 (``GMM.inference`` + ``DynamicsPriorGMM.eval``) and the NIW initial-state pull.
 """
 

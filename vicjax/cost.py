@@ -31,7 +31,33 @@ Gauss-Newton through the point Jacobians: here the points are entries of the sta
 the Gauss-Newton matrix, and it is positive semi-definite because every term is convex
 (``sqrt(alpha + |d|^2)`` is convex, the ramps are >= 0). Computing it by autodiff keeps the
 code free of hand-derived derivatives and stays correct if a user adds a non-convex term
-(the C-step handles an indefinite Quu, see ``vicjax.ilqg``).
+(the C-step handles an indefinite Quu, see ``vicjax.ilqg``). Per sample ``s`` with
+``l_s, g_s, H_s`` the value, gradient and Hessian at ``y_s``::
+
+    l(y) ~= 1/2 y' H_s y + y' (g_s - H_s y_s) + (l_s - g_s' y_s + 1/2 y_s' H_s y_s),
+
+and ``Cm_t``, ``cv_t``, ``cc_t`` are the sample means of the three coefficients (sample
+weights optional: a weight-0 sample is left out whatever it holds).
+
+Defaults (``CostConfig()``): ``alpha = 1e-5``, terms ``(l1 0.1, l2 10, constant ramp)``
+and ``(l1 1, l2 0, final-only ramp, final_mult 10)``, ``point_weights`` all 1,
+``action_weight = 1e-3``, ``action_ref = "zero"``, ``points = "plane"``.
+
+References:
+  J. Luo et al., "Reinforcement Learning on Variable Impedance Controller for
+  High-Precision Robotic Assembly", ICRA 2019, Sec. V-A (the cost).
+  S. Levine, N. Wagener, P. Abbeel, "Learning Contact-Rich Manipulation Skills with
+  Guided Policy Search", ICRA 2015 (the l1/l2 point cost).
+
+Example:
+  >>> import jax.numpy as jnp
+  >>> from vicjax.cost import CostConfig, make_step_cost, quadratic_expansion
+  >>> T, dX, dU = 5, 9, 2
+  >>> l = make_step_cost(CostConfig(), jnp.zeros(dX), slice(0, 9), T)
+  >>> x, u = jnp.ones((4, T, dX)), jnp.zeros((4, T, dU))
+  >>> qc, cc, costs = quadratic_expansion(l, x, u)
+  >>> qc.Cm.shape, qc.cv.shape, cc.shape, costs.shape
+  ((5, 11, 11), (5, 11), (5,), (4, 5))
 """
 
 from __future__ import annotations
@@ -96,9 +122,10 @@ class CostConfig:
         tasks the task's contact preload, ``TaskSpec.init_wrench``, as a wrench or as
         the same wrench in joint torques; zero where the environment has none). With
         ``"zero"`` the penalty charges the downward push that seats a part, and a part
-        stalled just short of home can cost less than a seated one (``benchmarks/README.md``,
-        "Session 8"); ``"init"`` keeps the penalty's curvature (and so the regularisation of
-        the C-step's gains) and charges only the wrench beyond the preload.
+        stalled just short of home can cost less than a seated one (the five-condition
+        ``gear`` job; ``python benchmarks/cost_breakdown.py RUN_DIR`` splits a run's cost
+        into its terms); ``"init"`` keeps the penalty's curvature (and so the
+        regularisation of the C-step's gains) and charges only the wrench beyond the preload.
       points: what the point terms measure: ``"plane"`` (the paper's three points
         ``p0, p1, p2`` defining the tool's plane, 9 coordinates, ``point_weights`` apply)
         or ``"axis"`` (``p0`` and ``p0 + r z_tool``, with ``z_tool = (p1 - p0) x (p2 - p0) / r^2``
@@ -107,7 +134,7 @@ class CostConfig:
         ``"plane"``; ``point_weights`` must be ``None``). For tasks whose work piece stands at
         an unknown angle about the insertion axis (``square``, ``mesh``), where the three
         points' nominal yaw makes a part seated at the work piece's angle cost more than one
-        left on top (``benchmarks/README.md``, "Session 10").
+        left on top.
     """
 
     terms: tuple[PointCostTerm, ...] = (

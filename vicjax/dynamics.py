@@ -1,6 +1,6 @@
 r"""Time-varying linear-Gaussian dynamics fitted from few rollouts, with a GMM prior.
 
-The model (``gps-algorithm.md``, "Dynamics"): per step ``t``,
+The model: per step ``t``,
 ``p(x_{t+1} | x_t, u_t) = N(Fm_t [x_t; u_t] + fv_t, W_t)``, fitted from ``N`` rollouts
 ``x [N, T, dX]``, ``u [N, T, dU]``. With ``N = 4`` and ``dX + dU = 38`` plain regression
 is singular, so each step's joint Gaussian over ``Y = [x_t, u_t, x_{t+1}]`` is the MAP
@@ -27,7 +27,16 @@ of the reference): a Gaussian mixture over all ``(x_t, u_t, x_{t+1})`` tuples of
 last ``M`` rollouts (a ``TransitionBuffer``), re-fitted each iteration by warm-started
 EM (``vicjax.gmm``). At step ``t`` the mixture is re-weighted by the mean
 responsibilities of that step's ``N`` samples; ``mu0`` and ``Phi`` are its moments,
-``m = strength``, ``n0 = strength * (N_gmm - 2 - D) / N_gmm`` and ``Phi *= m``.
+``m = strength``, ``n0 = strength * (N_gmm - 2 - D) / N_gmm`` and ``Phi *= m``, where
+``N_gmm`` is the number of tuples the mixture was fitted on and ``D = 2 dX + dU``. The
+mixture has ``K = max(2, min(max_clusters, floor(M (T-1) / min_samples_per_cluster)))``
+clusters (:func:`num_clusters_for`), EM runs up to ``max_iters`` iterations with a
+covariance floor ``cov_floor * I``.
+
+Defaults (the reference's): a buffer of ``M = 20`` rollouts, ``max_clusters = 20``,
+``min_samples_per_cluster = 40``, ``strength = 1``, ``max_iters = 100``,
+``tol = 1e-5`` (relative log-likelihood change), ``cov_floor = 1e-6``,
+``ridge = 1e-6``, ``initial_state_var = 1e-6``.
 
 Everything after the boundary checks is pure and jit-compatible, so a train step can
 do ``buffer_add -> update_prior -> fit_dynamics`` inside one ``jax.jit``. The public
@@ -75,6 +84,27 @@ Differences from the reference, all deliberate:
     refactored with a per-coordinate relative jitter ``4 D eps diag(Sigma)``, then if
     need be after an eigenvalue floor (a Gershgorin shift; no eigendecomposition, so it
     stays cheap under ``vmap``): the fit never returns NaN from finite data.
+
+References:
+  S. Levine, C. Finn, T. Darrell, P. Abbeel, "End-to-End Training of Deep Visuomotor
+  Policies", JMLR 17, 2016, appendix A.3 (the GMM prior).
+  S. Levine, P. Abbeel, "Learning Neural Network Policies with Guided Policy Search
+  under Unknown Dynamics", NIPS 2014 (the per-step linear-Gaussian fit).
+  K. P. Murphy, "Conjugate Bayesian analysis of the Gaussian distribution", 2007
+  (the normal-inverse-Wishart posterior).
+
+Example:
+  >>> import jax, jax.numpy as jnp
+  >>> from vicjax import dynamics
+  >>> N, T, dX, dU = 4, 10, 3, 2
+  >>> kx, ku = jax.random.split(jax.random.key(0))
+  >>> x = jax.random.normal(kx, (N, T, dX))
+  >>> u = jax.random.normal(ku, (N, T, dU))
+  >>> buf = dynamics.buffer_add(dynamics.buffer_init(20, T, dX, dU), x, u)
+  >>> prior = dynamics.update_prior(dynamics.dynamics_prior_init(buf), buf, jax.random.key(1))
+  >>> fit = dynamics.fit_dynamics(x, u, prior)
+  >>> fit.Fm.shape, fit.cov.shape
+  ((10, 3, 5), (10, 3, 3))
 """
 
 from __future__ import annotations
@@ -497,7 +527,7 @@ def update_prior(
       buffer: ``TransitionBuffer`` with at least one rollout.
       key: PRNG key (used only for a fresh seeding).
       min_samples_per_cluster, max_iters, tol, cov_floor: static EM settings
-        (``gps-algorithm.md`` defaults: 40, 100, 1e-5, 1e-6).
+        (the reference's defaults: 40, 100, 1e-5, 1e-6).
 
     Returns:
       The refitted ``DynamicsPrior`` (``fitted = True``).

@@ -33,6 +33,9 @@ seed gives the means, and each cluster's scatter shrunk towards the data covaria
 (``D + 2`` pseudo-points) its covariance. A warm
 start (the reference's default across GPS iterations) passes the previous ``GMM``.
 
+Defaults: ``max_iters = 100``, ``tol = 1e-5``, ``cov_floor = 1e-6`` (the reference's),
+``reboot_threshold = 1e-4``.
+
 References:
   Bishop, *Pattern Recognition and Machine Learning*, sec. 9.2.
   Levine, Finn, Darrell & Abbeel, "End-to-end training of deep visuomotor policies",
@@ -143,9 +146,9 @@ def _per_cluster(per_cluster: bool | None) -> bool:
     large enough in ``N`` for XLA to run it on several cores, and its ``[N, D]`` result
     stays in cache: alone, 1.25-1.6x faster than one ``[N, D] @ [D, K D]`` GEMM over
     blocks of points for the E-step and up to 1.35x for the scatter; whole GMM refits
-    5-10% (measured at 1 980 and 9 900 points, K = 20, D = 70; ``benchmarks/README.md``,
-    session 28). On a GPU one GEMM for all clusters keeps the device busy instead of a
-    sequential loop.
+    5-10% (measured at 1 980 and 9 900 points, K = 20, D = 70, on a 2-core x86-64 CPU;
+    ``per_cluster=True`` / ``False`` selects either form). On a GPU one GEMM for all
+    clusters keeps the device busy instead of a sequential loop.
     """
     if per_cluster is None:
         return jax.default_backend() == "cpu"
