@@ -4,8 +4,8 @@ The paper's Algorithm 1 (Luo et al. 2019): each iteration trains the local
 linear-Gaussian controllers with the KL-constrained iLQG C-step (the action is the
 operational-space wrench, or joint torques for the baseline: the environment decides),
 then trains the force-aware network by MDGPS (Montgomery & Levine 2016). One call of
-``train_step(state, key)`` is one iteration, as the reference GPS code does it
-(``gps-algorithm.md``, "MDGPS iteration"), for ``M`` initial conditions at once::
+``train_step(state, key)`` is one iteration, as the reference GPS code runs it, for ``M``
+initial conditions at once::
 
     1. rollouts       N samples per condition from the local controllers (env.rollout)
     2. cost           exact quadratic expansion along the samples   (vicjax.cost)
@@ -17,6 +17,32 @@ then trains the force-aware network by MDGPS (Montgomery & Levine 2016). One cal
     7. C-step         KL(p || p_ref) <= base_kl_step * step_mult * T   (vicjax.ilqg)
     8. S-step         Adam on the precision-weighted KL loss, minibatches in lax.scan (on the
                       last ``sstep_replay`` iterations' S-step data, each with its own targets)
+
+S-step (Montgomery & Levine 2016). With the new local controllers
+``p_i(u | x_t) = N(K_t x_t + k_t, S_t)`` and their precisions ``P_t = S_t^-1``, the network
+mean ``mu_theta`` is fitted to every sample ``b = (condition, rollout, t)`` of the
+iteration by Adam on::
+
+    L(theta) = 1/(2B) sum_b (u_b - mu_theta(o_b))' P_b (u_b - mu_theta(o_b)) + 1/2 wd sum W^2,
+
+``u_b = K_t x_b + k_t``, which is ``KL(pi_theta || p_i)`` averaged over the samples up
+to terms constant in ``theta`` (``vicjax.policy.kl_loss``). The network's covariance is
+not learned: ``var_j = 1 / mean_b(P_b,jj)``. Defaults: ``sgd_steps = 3000``, minibatch
+25, learning rate 1e-3, weight decay ``wd = 1e-4``.
+
+Step size (the reference's "classic" rule). The C-step's bound is
+``eps = base_kl_step * step_mult * T``. With Laplace estimates (:func:`laplace_cost`)
+``prev`` of the previous reference controller under the previous dynamics and cost
+expansion, ``pred`` of the previous C-step's output under the same, and ``act`` of the
+current reference under the current fit::
+
+    new_mult  = clip(pred_imp / (2 max(1e-4, pred_imp - act_imp)), 0.1, 5),
+    step_mult <- clip(step_mult * new_mult, min_step_mult, max_step_mult),
+
+``pred_imp = prev - pred``, ``act_imp = prev - act``: the step grows when the actual
+improvement matches the predicted one and shrinks when it falls short. Defaults (the
+reference's MDGPS example): ``base_kl_step = 1``, ``step_mult`` starts at 1 and stays in
+``[0.5, 3]`` (the reference library: ``base_kl_step = 0.2``, ``[0.01, 10]``).
 
 All of it is one ``jax.jit`` program (no host round trips; ``lax.cond`` for the
 iteration-0 step), compiled once for a given configuration and environment, and
@@ -42,11 +68,9 @@ Choices, where the reference leaves room:
   ``policy_prior_strength``). With 4 samples and 32+ state dimensions, the data fix the
   gain only in the sampled directions; the prior fills in the others with the exact
   local gain instead of shrinking them to zero.
-- Step size: the reference's "classic" rule. ``prev`` is the Laplace estimate of the
-  previous ``p_ref`` under the previous dynamics and cost expansion, ``pred`` that of the
-  previous C-step output, ``act`` that of the current ``p_ref`` under the current fit
-  (all including the cost expansion's constant); so both are computed at the end of an
-  iteration and carried as two scalars per condition.
+- Step size: ``prev``, ``pred`` and ``act`` include the cost expansion's constant;
+  ``prev`` and ``pred`` are computed at the end of an iteration and carried as two
+  scalars per condition.
 - Goal-relative network (``PolicyConfig.goal_relative``, off by default): the network is
   trained on ``x - x*(cond)``, its condition's goal state subtracted (as the paper's GPS
   framework measures the end-effector points from their targets); its linearisation is
@@ -63,6 +87,7 @@ References:
   approximate mirror descent", NIPS 2016. Luo et al., ICRA 2019, Sec. IV-D, Alg. 1.
 
 Example:
+  >>> import jax
   >>> from vicjax.envs import LinearPointMass
   >>> from vicjax.mdgps import MDGPSConfig, make_train
   >>> env = LinearPointMass(T=20)
