@@ -1,4 +1,4 @@
-"""What this CPU can do at all: the floors behind the CPU targets of issues #2 and #3.
+"""What this CPU can do at all: the floors under a 20x speed-up of the CPU numerics.
 
 Prints markdown tables; ``--out FILE.json`` writes every figure with the machine.
 
@@ -10,14 +10,14 @@ Measured in one process, in alternating hot loops where compared (``interleaved`
 1. **Float32 GEMM throughput**, per core and on all cores: a large GEMM under XLA (``jnp.dot``,
    ``[2048, 2048] @ [2048, 2048]``), the same in NumPy's BLAS with one thread, and the
    E-step block GEMM of ``vicjax.gmm`` (``[370, 70] @ [70, 1400]``) under XLA.
-2. **Issue #2** (CPU backward pass, T = 100, dX = 32, dU = 6 and 7; target >= 20x the
-   float64 NumPy reference, about 0.55 ms against the issue's 11 ms loop): the float64
+2. **Backward pass** (CPU, T = 100, dX = 32, dU = 6 and 7; 20x the float64 NumPy
+   reference loop would be about 0.55 ms against an 11 ms loop): the float64
    reference loop (``tests/_ref_ilqg.py``), vicjax's ``backward_pass`` (``auto``), the
    pure-JAX floor of its formulation (a 100-step ``lax.scan`` doing only the two
    per-step products ``F' (V F)`` of the fused recursion), and the same products in
    hand-vectorised AVX2 C (``benchmarks/riccati_dots.c``, compiled here with ``cc``;
    skipped where there is no compiler or no AVX2), with and without using Q's symmetry.
-3. **Issue #3** (dynamics fit and GMM refit, target >= 20x the float64 NumPy reference):
+3. **Dynamics fit and GMM refit** (against 20x the float64 NumPy reference):
    the reference's per-EM-iteration time and fit time (the transcriptions in
    ``bench_dynamics.py``), the fewest float32 flops any implementation must do for the
    same result (the E-step as triangular solves, ``D^2`` flops per point and cluster;
@@ -103,7 +103,7 @@ def peak_section(rounds):
     return out
 
 
-# ------------------------------------------------------------------ 2. issue #2
+# ------------------------------------------------------------------ 2. backward pass
 
 
 def build_native():
@@ -185,7 +185,7 @@ def ilqg_section(rounds, native, native_reason):
     return rows
 
 
-# ------------------------------------------------------------------ 3. issue #3
+# ------------------------------------------------------------------ 3. dynamics fit
 
 
 def dynamics_section(per_core, all_cores, quick):
@@ -276,7 +276,7 @@ def main(argv=None):
 
     native, reason = build_native()
     il = ilqg_section(6 if args.quick else 30, native, reason)
-    print("\nIssue #2: backward pass, T=100, dX=32, one problem (ms: median of the calls in alternating hot loops, min in "
+    print("\nBackward pass, T=100, dX=32, one problem (ms: median of the calls in alternating hot loops, min in "
           "brackets; the 20x budget and the speed-up from the minima)\n")
     print("| dU | NumPy reference (f64) | 20x budget | backward_pass auto (f32) | speed-up "
           "| pure-JAX floor: F'(VF) only | C floor (AVX2) | C floor, symmetric Q |")
@@ -294,7 +294,7 @@ def main(argv=None):
               f"{max(r['c_vs_jax_floor_rel_diff'] for r in il):.1e})")
 
     dy = dynamics_section(per_core, all_cores, args.quick)
-    print("\nIssue #3: what >= 20x would need (T=100, dX=32, dU=6, D=70, float32 flops at their fewest)\n")
+    print("\nDynamics fit and GMM refit: what >= 20x would need (T=100, dX=32, dU=6, D=70, float32 flops at their fewest)\n")
     print("| N | points | reference EM iteration | JAX EM iteration | speed-up | fewest GFlop / iteration "
           "| GFlop/s for 20x: fewest / dense GEMMs | reference fit | fit E-step fewest GFlop | GFlop/s for 20x, E-step alone: fewest / dense "
           "| measured peak: per core / all cores |")

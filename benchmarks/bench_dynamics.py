@@ -168,8 +168,8 @@ def ref_fit(X, U, gmm: RefGMM, strength=1.0, regularization=1e-6, literal=True):
 
     ``literal=True`` keeps the reference's ``sig_reg[it, it] = regularization``, which (NumPy
     slice assignment) sets *every entry* of the ``[x, u]`` block to 1e-6: a rank-one term,
-    not a ridge. vicjax adds the ridge on the diagonal (what ``gps-algorithm.md`` states and
-    the code evidently means); ``literal=False`` does that, for the agreement check.
+    not a ridge. vicjax adds the ridge on the diagonal (what a regularisation of the
+    covariance means); ``literal=False`` does that, for the agreement check.
     """
     N, T, dX = X.shape
     dU = U.shape[2]

@@ -1,6 +1,6 @@
 /* The two per-step products of vicjax's fused Riccati recursion, Q_t = F_t' (V F_t), in
  * hand-vectorised C: the hardware floor that `bench_cpu_limits.py` compares the pure-JAX
- * backward pass with (issue #2). Not part of the package.
+ * backward pass with. Not part of the package.
  *
  * Sizes as the fused pass has them (homogeneous coordinates): V [n, n], F_t [n, m] with
  * n = dX + 1 = 33 and m = dX + 1 + dU = 39 (dU = 6) or 40 (dU = 7); n, m <= 40. Each step

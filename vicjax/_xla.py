@@ -2,36 +2,33 @@
 
 MJX on the CPU is only usable with XLA:CPU's fusion emitters off: with them on, a
 7-link kinematic chain steps ~300x slower and compiles ~2x slower (measured with
-JAX 0.10.2 on a 2-core x86-64 CPU, see ``../shared/reference/sim-facts.md``).
-The flag is CPU-only, so it is harmless on GPU backends.
+JAX 0.10.2 on a 2-core x86-64 CPU). The flag is CPU-only, so it is harmless on GPU
+backends.
 
-The flag is merged into the user's ``XLA_FLAGS`` (a flag the user set explicitly
+The flags are merged into the user's ``XLA_FLAGS`` (a flag the user set explicitly
 wins). Set ``VICJAX_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` untouched.
 
-XLA aborts the process on an unknown flag, and jaxlib 0.11 no longer knows this one
-(seen on the GPU machine with jaxlib 0.11.2: ``Unknown flag in XLA_FLAGS``), so the flag
-is only added for the jaxlib releases known to accept it (:data:`FLAG_JAXLIB_MAX`).
+XLA aborts the process on an unknown flag, and jaxlib 0.11 no longer knows the fusion
+flag (``Unknown flag in XLA_FLAGS`` with jaxlib 0.11.2), so it is only added for the
+jaxlib releases known to accept it (:data:`FLAG_JAXLIB_MAX`).
 
-Two CPU hangs inside jaxlib 0.10's linear-algebra kernels were seen here (gdb):
+jaxlib 0.10 has two CPU hangs in its linear-algebra kernels (stacks read with gdb):
 XLA's intra-op thread pool deadlocks when, on a machine with few cores, both its
 threads sit in batched Cholesky calls waiting on each other; and SciPy's OpenBLAS (which
 jaxlib's CPU LAPACK kernels call) deadlocks when called from several XLA threads. So on
 CPUs with at most :data:`SMALL_CPU_CORES` cores vicjax also adds
 ``--xla_cpu_multi_thread_eigen=false`` (costs up to ~2x on a 2-core CPU), and it sets
 ``OPENBLAS_NUM_THREADS=1`` unless the user set it (only effective if NumPy/SciPy were not
-loaded yet).
+loaded yet). :mod:`vicjax._lapack` handles the batched LAPACK calls themselves.
 
-On GPUs XLA's default kernels are not run-to-run reproducible (atomic reductions; measured
-on an H200 with jaxlib 0.11.2: two runs of the same beyond-the-paper job with the same seed
-parted at iteration 2, 0.4151 vs 0.4149). vicjax therefore adds
-``--xla_gpu_deterministic_ops=true`` (:data:`GPU_FLAGS`; XLA:CPU ignores it), for the jaxlib
-releases known to accept it (:data:`GPU_FLAG_JAXLIB`); with it, one `peg` train step called
-twice on the same state gave bit-identical states (H200, session 23), and two processes gave
-bit-identical first steps (H100, session 24) and bit-identical results over four chained
-training iterations, where without it two processes' mean sample costs were 1.35 and 1.82 by
-iteration 2 (H100, session 25). It costs ~25% of the GPU train step (`peg`, H100:
-4.44-4.71 s against 3.63-3.94 s per step, sessions 24-25). Set ``VICJAX_GPU_DETERMINISTIC=0`` to trade that for XLA's
-faster non-deterministic kernels.
+On GPUs XLA's default kernels are not run-to-run reproducible (atomic reductions: two
+processes training the same `peg` job with the same seed on an H100 reached mean sample
+costs of 1.35 and 1.82 by iteration 2). vicjax therefore adds
+``--xla_gpu_deterministic_ops=true`` (:data:`GPU_FLAGS`; XLA:CPU ignores it), for the
+jaxlib releases known to accept it (:data:`GPU_FLAG_JAXLIB`); with it two processes give
+bit-identical results over four chained training iterations (H100). It costs ~25%
+of the GPU train step (`peg`, H100: 4.44-4.71 s against 3.63-3.94 s per step). Set
+``VICJAX_GPU_DETERMINISTIC=0`` to trade that for XLA's faster non-deterministic kernels.
 """
 
 from __future__ import annotations
