@@ -16,7 +16,7 @@ Measured:
    largest relative error against the float64 reference.
 2. Batch scaling: ``jax.vmap`` over B independent problems: GPU B = 1, 64, 1024, 8192;
    CPU B = 1, 64 (1024 with ``--all`` or ``--batches 1 64 1024``). Ends with the
-   fastest variant per batch size (the ``_ACCEL_AUTO`` table of ``vicjax.ilqg``).
+   fastest variant per batch size (the ``_ACCEL_AUTO`` table of ``vicjax._riccati``).
 3. The C-step: :func:`vicjax.ilqg.update` (M candidates per round, vmapped) vs the
    reference's sequential bisection (``update_bisection`` in ``tests/_ref_ilqg.py``):
    passes, sequential rounds, wall time, and wall time over one backward pass, cold

@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg as sla
 
 import _ref_ilqg as R
-from vicjax import ilqg
+from vicjax import _riccati, ilqg
 from vicjax.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, TrajectoryDistribution
 
 SHAPES = [(6, 4, 2), (9, 7, 3), (5, 3, 1)]  # (T, dX, dU)
@@ -116,7 +116,7 @@ def test_parallel_falls_back_where_cuu_is_not_pd(dtype, tol):
         p, (dyn, cost, ref) = indefinite_cuu_problem(dtype)
         eta = 1e-3
         r = reference_solution(p, eta, 0.0)[0]  # the reference succeeds (Quu PD everywhere)
-        raw = jax.jit(ilqg._backward_parallel_raw)(dyn, cost, ref, eta, 0.0)
+        raw = jax.jit(_riccati.backward_parallel_raw)(dyn, cost, ref, eta, 0.0)
         assert not bool(raw[2])  # some Cuu not PD: the parallel result is not used
         policy, ok = ilqg.backward_pass(dyn, cost, ref, eta, method="parallel")
         assert bool(ok)
@@ -140,7 +140,7 @@ def test_parallel_falls_back_on_explosive_dynamics_float32():
     p["Fm"][:, :, :4] *= 5.0
     r = reference_solution(p, 0.5, 0.0)[0]
     dyn, cost, ref = to_jax(p, np.float32)
-    raw = jax.jit(ilqg._backward_parallel_raw)(dyn, cost, ref, 0.5, 0.0)
+    raw = jax.jit(_riccati.backward_parallel_raw)(dyn, cost, ref, 0.5, 0.0)
     assert not bool(raw[2])  # detected: the parallel result is not used
     policy, ok = ilqg.backward_pass(dyn, cost, ref, 0.5, method="parallel")
     fused, _ = ilqg.backward_pass(dyn, cost, ref, 0.5, method="fused")
@@ -163,9 +163,9 @@ def test_auto_accelerator_rules(monkeypatch):
     trees.append(indefinite_cuu_problem(np.float32)[1])
     etas = jnp.full((2,), 1e-3, jnp.float32)
     expected = [ilqg.backward_pass(*tr, 1e-3, method="scan") for tr in trees]
-    monkeypatch.setattr(ilqg.jax, "default_backend", lambda: "gpu")  # trace the accelerator rule
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # trace the accelerator rule
     # (a fresh jit, not backward_pass's cached one: the patched trace must not be reused)
-    f = jax.jit(jax.vmap(lambda d, c, r, e: ilqg._backward(d, c, r, e, 0.0, "auto", None)))
+    f = jax.jit(jax.vmap(lambda d, c, r, e: _riccati.backward(d, c, r, e, 0.0, "auto", None)))
     for sel in ([0, 1], [0, 2]):  # the same shapes: one compile
         batched = jax.tree.map(lambda *xs: jnp.stack(xs), *[trees[i] for i in sel])
         pol, ok = f(*batched, etas)
@@ -174,7 +174,7 @@ def test_auto_accelerator_rules(monkeypatch):
             assert rel_err(pol.K[j], expected[i][0].K) <= 1e-3
     # vmap of vmap (problems around eta candidates, as MDGPS around the C-step): one
     # decision for the whole nested batch (here the fallback, problem 2's Cuu)
-    g = jax.jit(jax.vmap(jax.vmap(lambda d, c, r, e: ilqg._backward(d, c, r, e, 0.0, "auto", None),
+    g = jax.jit(jax.vmap(jax.vmap(lambda d, c, r, e: _riccati.backward(d, c, r, e, 0.0, "auto", None),
                                   in_axes=(None, None, None, 0))))
     batched = jax.tree.map(lambda *xs: jnp.stack(xs), *[trees[i] for i in (0, 2)])
     pol, ok = g(*batched, jnp.array([[1e-3, 1e-3]] * 2, jnp.float32))
