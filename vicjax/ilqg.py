@@ -229,11 +229,6 @@ def _check_problem(dynamics, cost, ref_policy):
     return dims
 
 
-def _dtype(*xs):
-    dt = jnp.result_type(*xs)
-    return dt if jnp.issubdtype(dt, jnp.floating) else jnp.result_type(float)
-
-
 # --------------------------------------------------------------------------------------
 # Building blocks.
 # --------------------------------------------------------------------------------------
@@ -345,7 +340,7 @@ def _forward_states(dynamics, policy):
     ``Acl = A + B K`` (the same quantity, fewer operations per step); the action blocks
     of ``sigma_t`` do not feed back, so they are assembled after the scan.
     """
-    dt = _dtype(dynamics.Fm, policy.K)
+    dt = _riccati.float_dtype(dynamics.Fm, policy.K)
     dX = policy.K.shape[-1]
     # the last step's transition is never used (zeroed: it may hold anything)
     Fm = dynamics.Fm.astype(dt).at[-1].set(0.0)
@@ -372,7 +367,7 @@ def _forward_states_parallel(dynamics, policy):
     Acl_2 BcB_1 Acl_2' + BcB_2)``). The first step's map is applied to ``x0`` up front
     (a constant map), so the prefix compositions are the marginals themselves.
     """
-    dt = _dtype(dynamics.Fm, policy.K)
+    dt = _riccati.float_dtype(dynamics.Fm, policy.K)
     dX = policy.K.shape[-1]
     T = policy.K.shape[0]
     keep = (jnp.arange(T) < T - 1)[:, None, None]
@@ -582,7 +577,7 @@ def _offsets(n, dt):
 
 
 def _search(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol, M, max_rounds, method, unroll):
-    dt = _dtype(cost.Cm)
+    dt = _riccati.float_dtype(cost.Cm)
     kl_step = jnp.asarray(kl_step, dt)
     log_eps = jnp.log(kl_step)
     lmin = jnp.log(jnp.asarray(min_eta, dt))
