@@ -554,9 +554,9 @@ def default_num_candidates(backend: str | None = None) -> int:
     """Candidates per round for :func:`update` (``num_candidates=None``), by backend.
 
     On a GPU a batch of candidates costs about as much as one (latency-bound), so many
-    are evaluated at once (32: usually 1-2 rounds; H100, T = 100, dX = 32, dU = 6: a
-    C-step of 4.8 ms warm / 9.0 ms cold against 16.6 / 19.2 ms for the reference's
-    bisection); on a CPU the work is linear in the batch, so one per round (a
+    are evaluated at once (32: usually 1-2 rounds; H100, T = 100, dX = 32, dU = 6, the
+    fused pass: a C-step of 4.8 ms warm / 9.0 ms cold against 16.6 / 19.2 ms for the
+    reference's bisection and 5.9 / 9.4 ms with one candidate per round); on a CPU the work is linear in the batch, so one per round (a
     safeguarded regula falsi: 3-5 passes where the reference bisection takes 6-7).
     ``python benchmarks/bench_ilqg.py --sections cstep`` measures both.
     """
