@@ -235,3 +235,12 @@ def test_expansion_with_weights_leaves_samples_out(x64):
     plain, ones = expand(step_cost, x, u), expand(step_cost, x, u, jnp.ones(4))
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(ones)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-15)
+
+
+def test_module_docstring_example_runs():
+    import doctest
+
+    import vicjax.cost as module
+
+    result = doctest.testmod(module)
+    assert result.attempted > 0 and result.failed == 0

@@ -493,3 +493,12 @@ def test_ring_buffer_writes_only_the_kept_rollouts():
     for a, c in zip(buffer_add_core(buf, jnp.asarray(x), jnp.zeros((4, 3, 1)), full),
                     buffer_add_core(buf, jnp.asarray(x), jnp.zeros((4, 3, 1)))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+
+
+def test_module_docstring_example_runs():
+    import doctest
+
+    import vicjax.dynamics as module
+
+    result = doctest.testmod(module)
+    assert result.attempted > 0 and result.failed == 0

@@ -260,3 +260,12 @@ def test_refit_core_traced_warm_or_fresh_choice():
     assert refit._cache_size() == 1
     with pytest.raises(ValueError, match="num_clusters and dim"):
         gmm_unfitted(0, 3)
+
+
+def test_module_docstring_example_runs():
+    import doctest
+
+    import vicjax.gmm as module
+
+    result = doctest.testmod(module)
+    assert result.attempted > 0 and result.failed == 0

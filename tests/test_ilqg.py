@@ -482,3 +482,12 @@ def test_bad_inputs_name_the_argument():
     # under jit shapes are still checked at trace time
     with pytest.raises(ValueError, match=r"dynamics\.fv"):
         jax.jit(ilqg.backward_pass)(dyn._replace(fv=dyn.fv[:, :2]), cost, ref, 1.0)
+
+
+def test_module_docstring_example_runs():
+    import doctest
+
+    import vicjax.ilqg as module
+
+    result = doctest.testmod(module)
+    assert result.attempted > 0 and result.failed == 0
