@@ -1,7 +1,7 @@
 """Tests of vicjax.dynamics against a float64 NumPy transcription of the reference fit.
 
-The NumPy reference below is written from the formulas of ``gps-algorithm.md``
-("Dynamics"): the reference's ``gauss_fit_joint_prior`` per step, its GMM prior
+The NumPy reference below is written from the formulas in ``vicjax.dynamics``' module
+docstring: the reference's ``gauss_fit_joint_prior`` per step, its GMM prior
 (``GMM.inference`` + ``DynamicsPriorGMM.eval``) and the NIW initial-state pull.
 """
 
@@ -493,3 +493,12 @@ def test_ring_buffer_writes_only_the_kept_rollouts():
     for a, c in zip(buffer_add_core(buf, jnp.asarray(x), jnp.zeros((4, 3, 1)), full),
                     buffer_add_core(buf, jnp.asarray(x), jnp.zeros((4, 3, 1)))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+
+
+def test_module_docstring_example_runs():
+    import doctest
+
+    import vicjax.dynamics as module
+
+    result = doctest.testmod(module)
+    assert result.attempted > 0 and result.failed == 0
