@@ -53,7 +53,6 @@ import mujoco
 import numpy as np
 from vicjax._mjx import mjx
 
-from vicjax import _newton
 from vicjax import control as ctl
 from vicjax._checks import check_shape
 from vicjax._linalg import full_precision
@@ -267,15 +266,6 @@ class MJXEnv:
         :meth:`make_condition`). A learner then sees the strategy as part of the plant: it
         supplies the depth-triggered switching that the local linear-Gaussian controllers
         cannot represent.
-      solver_fixed_trips: ``False`` (the default): MJX's constraint solver as it is, a
-        ``while_loop`` that stops when the cost stops improving. ``True``: the same solver
-        iterations with a trip count fixed at compile time (:mod:`vicjax._newton`; results
-        equal to float rounding, more arithmetic), so no loop of the physics step reads a
-        predicate back to the host: an experiment for the latency-bound batch-4 step on a GPU
-        (issue #5), slower on both machines (H100 ``peg`` train step 5.19 s against 4.44 s;
-        ``benchmarks/README.md``, sessions 24-25). ``"unrolled"``: the same with the
-        trips unrolled into straight-line code. Needs a mujoco-mjx version listed in
-        ``vicjax._newton.SUPPORTED``.
     """
 
     task: Task
@@ -288,13 +278,8 @@ class MJXEnv:
     gains: Any = None
     action_limit: tuple | None = None
     search: str | None = None
-    solver_fixed_trips: bool | str = False
 
     def __post_init__(self):
-        if not _newton.valid_mode(self.solver_fixed_trips):
-            raise ValueError(f"solver_fixed_trips must be False, True or 'unrolled', got {self.solver_fixed_trips!r}")
-        if self.solver_fixed_trips is not False:
-            _newton.check_supported()
         if self.control not in ctl.CONTROLLERS:
             raise ValueError(f"unknown controller {self.control!r}; known: {', '.join(ctl.CONTROLLERS)}")
         n = self.dt_control / float(self.task.mj_model.opt.timestep)
@@ -551,8 +536,7 @@ class MJXEnv:
             def substep(c, _):
                 d, ft_sum, mind = c
                 tau = ctl.command(control, d, u_cmd, cond.q_star, arm, gains)
-                with _newton.fixed_trip_solver(self.solver_fixed_trips):
-                    d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
+                d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
                 dist = d._impl.contact.dist
                 if dist.size:
                     mind = jnp.minimum(mind, jnp.min(dist))
