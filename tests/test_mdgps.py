@@ -109,14 +109,18 @@ def test_initial_local_controller_is_pd_about_the_start():
     np.testing.assert_allclose(np.asarray(lg.K[5] @ (x0 + dx) + lg.k[5]), [-10 * 0.1 - 5 * 0.2, 0, 0], atol=1e-6)
     np.testing.assert_allclose(np.asarray(lg.cov), np.broadcast_to(np.eye(3), (T, 3, 3)))
     np.testing.assert_allclose(np.asarray(lg.inv_cov), np.broadcast_to(np.eye(3), (T, 3, 3)))
-    # an environment without init_controller: zero gains, zero action, variance init_var
+    # an environment whose initial controller is zero, without action scales: variance init_var
     @dataclasses.dataclass(frozen=True)
     class Bare:
         dX: int = 4
         dU: int = 2
+        action_std = None
 
         def x0_mean(self, cond):
             return jnp.ones(4)
+
+        def init_controller(self, cond):
+            return jnp.zeros((2, 4)), jnp.zeros(2)
 
     lg = init_local_controller(Bare(), None, 5, init_var=0.5)
     assert float(jnp.abs(lg.K).max()) == 0 and float(jnp.abs(lg.k).max()) == 0
@@ -145,8 +149,11 @@ def test_action_refs_follow_the_initial_controllers_constant_action():
     np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(), Pushed(), conds)), np.zeros((2, 2)))
 
     @dataclasses.dataclass(frozen=True)
-    class Bare:  # no initial controller: nothing to measure from but zero
+    class Bare:  # a zero initial controller: nothing to measure from but zero
         dU: int = 3
+
+        def init_controller(self, cond):
+            return jnp.zeros((3, 4)), jnp.zeros(3)
 
     np.testing.assert_array_equal(np.asarray(action_refs(CostConfig(action_ref="init"), Bare(), conds)), np.zeros((2, 3)))
 

@@ -92,7 +92,7 @@ from vicjax._linalg import full_precision, sample_mean
 from vicjax.cost import CostConfig, make_target_cost, quadratic_expansion
 from vicjax.dynamics import DynamicsPrior, NIWPrior, TransitionBuffer
 from vicjax.policy import PolicyConfig, PolicyParams, fit_standardisation, init_policy, kl_loss, make_net, make_policy_fn, policy_mean
-from vicjax.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, Samples
+from vicjax.types import HasRolloutInfo, LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, Samples
 
 Algorithm = Literal["mdgps", "traj_opt"]
 
@@ -305,12 +305,9 @@ def goal_relative_fn(policy_fn: Callable) -> Callable:
 
 
 def goal_state(env, cond) -> jax.Array:
-    """``[dX]`` the goal state of condition ``cond``: ``env.target_x_for(cond)`` where the
-    environment has per-condition goals (the MJX tasks: ``q*``, zero velocities, target
-    points), else ``env.target_x`` (jittable)."""
-    if hasattr(env, "target_x_for"):
-        return env.target_x_for(cond)
-    return jnp.asarray(env.target_x, jnp.float32)
+    """``[dX]`` the goal state of condition ``cond``: ``env.target_x_for(cond)`` (the MJX
+    tasks: ``q*``, zero velocities, target points; jittable)."""
+    return env.target_x_for(cond)
 
 
 def retarget(params, goal) -> Any:
@@ -333,13 +330,10 @@ def init_local_controller(env, cond, T: int, init_var: float, action_std=None) -
     """
     x0 = jnp.asarray(env.x0_mean(cond))
     dtype = x0.dtype
-    if hasattr(env, "init_controller"):
-        K0, u0 = env.init_controller(cond)
-        K0, u0 = jnp.asarray(K0, dtype), jnp.asarray(u0, dtype)
-    else:
-        K0, u0 = jnp.zeros((env.dU, env.dX), dtype), jnp.zeros((env.dU,), dtype)
+    K0, u0 = env.init_controller(cond)
+    K0, u0 = jnp.asarray(K0, dtype), jnp.asarray(u0, dtype)
     if action_std is None:
-        action_std = getattr(env, "action_std", None)
+        action_std = env.action_std
     std = jnp.ones((env.dU,), dtype) if action_std is None else jnp.asarray(action_std, dtype)
     if std.shape != (env.dU,):
         raise ValueError(f"action_std needs {env.dU} entries (one per action), got shape {tuple(std.shape)}")
@@ -645,7 +639,7 @@ def action_refs(cost: CostConfig, env, conds) -> jax.Array:
     constant action ``u0`` of ``env.init_controller(cond)`` (zeros for an environment
     without one), see ``vicjax.cost.CostConfig``.
     """
-    if cost.action_ref == "init" and hasattr(env, "init_controller"):
+    if cost.action_ref == "init":
         return jax.vmap(lambda c: jnp.asarray(env.init_controller(c)[1], jnp.float32))(conds)
     return jnp.zeros((jax.tree.leaves(conds)[0].shape[0], int(env.dU)), jnp.float32)
 
@@ -710,10 +704,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
     M = jax.tree.leaves(conds)[0].shape[0]
     N = config.num_samples
     target_cost = make_target_cost(config.cost, env.point_index, dX, T)
-    if hasattr(env, "target_x_for"):  # per-condition goals (e.g. a moved base plate)
-        targets = jax.vmap(env.target_x_for)(conds)
-    else:
-        targets = jnp.broadcast_to(jnp.asarray(env.target_x), (M, dX))
+    targets = jax.vmap(env.target_x_for)(conds)  # per-condition goals (e.g. a moved base plate)
     # None for "zero": the step cost then traces the reference's |u|^2, the program of before the option
     u_refs = action_refs(config.cost, env, conds) if config.cost.action_ref != "zero" else None
     # the network's input: x, or x - x*(cond) (PolicyConfig.goal_relative)
@@ -768,7 +759,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
 
         # 1. rollouts of the local controllers, per condition
         roll_keys = jax.random.split(k_roll, M)
-        if hasattr(env, "rollout_info"):  # the same samples, plus where each one ended
+        if isinstance(env, HasRolloutInfo):  # the same samples, plus where each one ended
             samples, rinfo = jax.vmap(lambda lg, k, c: env.rollout_info(lg_policy_fn, lg, k, N, c))(
                 state.local, roll_keys, state.conditions)
         else:

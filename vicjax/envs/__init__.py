@@ -1,4 +1,4 @@
-"""Small environments implementing the vicjax environment contract (``vicjax.envs.linear``)."""
+"""Small environments implementing the environment contract :class:`vicjax.types.Env` (``vicjax.envs.linear``)."""
 
 from vicjax.envs.linear import LinearPointMass
 

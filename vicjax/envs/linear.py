@@ -1,4 +1,4 @@
-"""A small linear-Gaussian test system implementing the vicjax environment contract.
+"""A small linear-Gaussian test system implementing the environment contract :class:`vicjax.types.Env`.
 
 A 3-D point mass (a double integrator) carrying a rigid tool whose three "end-effector
 points" sit at fixed offsets from the mass: state ``x = [p (3), v (3), points (9)]``
@@ -64,7 +64,7 @@ class LinearPointMass:
     dX: int = dataclasses.field(default=15, init=False)
     dU: int = dataclasses.field(default=3, init=False)
 
-    # ---- contract: cost information -------------------------------------------------
+    # ---- contract (vicjax.types.Env): goal and conditions ----------------------------
     @property
     def point_index(self) -> slice:
         """The 9 point coordinates sit at ``x[6:15]``."""
@@ -75,9 +75,27 @@ class LinearPointMass:
         """``[dX]`` goal state: mass at the origin, at rest."""
         return np.concatenate([np.zeros(6), np.asarray(self.offsets)])
 
+    @property
+    def action_std(self) -> None:
+        """None: unit initial exploration noise on every force component."""
+        return None
+
+    def target_x_for(self, cond) -> jax.Array:
+        """``[dX]`` goal state of ``cond``: :attr:`target_x` for every condition (the goal is
+        the origin), in the condition's dtype."""
+        return jnp.asarray(self.target_x, jnp.asarray(cond).dtype)
+
     def default_condition(self) -> jax.Array:
         """The default condition: the nominal start position ``p0 [3]``."""
         return jnp.asarray(self.start, dtype=jnp.float32)
+
+    def make_condition(self, plate_offset=(0.0, 0.0, 0.0)) -> jax.Array:
+        """The condition of the goal moved by ``plate_offset [3]`` (m): the goal stays at the
+        origin of the state, so the start moves by ``-plate_offset`` (``p0 = start - offset``)."""
+        off = np.asarray(plate_offset, float)
+        if off.shape != (3,) or not np.all(np.isfinite(off)):
+            raise ValueError(f"plate_offset must be 3 finite numbers (m), got {plate_offset!r}")
+        return jnp.asarray(np.asarray(self.start) - off, jnp.float32)
 
     def x0_mean(self, cond) -> jax.Array:
         """``[dX]`` nominal initial state of condition ``cond`` (``p0 [3]``)."""
@@ -117,7 +135,7 @@ class LinearPointMass:
         f = jnp.concatenate([-self.ft_gain * x[0:3], jnp.zeros(3, x.dtype)])
         return f + self.ft_noise * noise
 
-    # ---- contract: rollout -----------------------------------------------------------
+    # ---- contract (vicjax.types.Env): rollout ----------------------------------------
     def rollout(self, policy_fn, params, key, num_samples: int, cond, noise_scale=1.0) -> Samples:
         """Run ``num_samples`` rollouts of ``policy_fn`` from condition ``cond``.
 
