@@ -5,7 +5,7 @@ Two measurements in ONE process:
 1. **Variants.** The whole environment rollout of ``bench_rollout.py`` (``opspace``
    weak-hybrid controller at every 2 ms substep, F/T sensing and filter, trial
    randomisation, the scripted spiral policy; ``jax.vmap`` over the batch inside one
-   ``jax.jit``), for the scenes' earlier settings (``baseline``), the shipped files
+   ``jax.jit``), for the reference solver settings (``baseline``), the shipped files
    (``shipped``) and other solver / contact settings (:data:`VARIANTS`), each at its batch
    sizes. Every
    executable is compiled first, all of them concurrently in a thread pool (XLA compiles
@@ -30,14 +30,14 @@ Two measurements in ONE process:
 Variants (:data:`VARIANTS`, applied to the task's ``MjModel`` before ``mjx.put_model``;
 the shipped scenes are not changed by this script):
 
-- ``baseline``: the scenes' settings before this benchmark (:data:`BASE`: Newton, 6
-  iterations, 8 line-search, pyramidal cones, every contact slot gets constraint rows).
+- ``baseline``: the reference settings (:data:`BASE`: Newton, 6 iterations, 8
+  line-search, pyramidal cones, every contact slot gets constraint rows).
 - ``ls4``: Newton with ``ls_iterations = 4``.
 - ``it3ls4``: Newton with ``iterations = 3``, ``ls_iterations = 4`` (not shipped: an impact
   in ``tests/test_sim.py``'s rollouts then penetrates 1.3 mm; see ``mjcf/README.md``).
 - ``mcp``: custom numeric ``max_contact_points = MCP[task]``: only the most-penetrating
   contacts of each step get constraint rows (top-k on ``dist``); exact as long as no more
-  than that many contacts penetrate at once (measured per task, see ``benchmarks/README.md``).
+  than that many contacts penetrate at once (:data:`MCP`).
 - ``elliptic``: elliptic friction cones (3 constraint rows per condim-3 contact, not 4).
   Not in the defaults: MJX's Newton step then builds a dense ``nefc x nefc`` cone-Hessian
   matrix per environment (a Python loop over the contacts), ~3 GB per solver iteration at
@@ -54,14 +54,10 @@ the shipped scenes are not changed by this script):
   iteration improves the cost, or the gradient is, below it (every lane of the batch), so
   the variants say how many of the 6 iterations a float32 step needs and what fewer cost in
   penetration.
-- ``shipped_fixed``: the shipped model with ``MJXEnv.solver_fixed_trips`` (session 24,
-  :mod:`vicjax._newton`): the same Newton iterations with a trip count fixed at compile
-  time, so the step has no data-dependent loop (results equal to rounding; always the
-  full 6 iterations); ``shipped_unrolled``: the same with the trips unrolled.
-- ``mcp_it8``, ``mcp_it12``: ``mcp`` with the Newton cap raised to 8 / 12 iterations
-  (session 18: at a first contact of many coincident box-box points 6 iterations leave
-  the forces far from converged and kick the part off; 8 nearly, 12 fully converge,
-  ``results/runaway_gear_cpu_session18.txt``): what the fix costs.
+- ``mcp_it8``, ``mcp_it12``: ``mcp`` with the Newton cap raised to 8 / 12 iterations (at
+  a first contact of many coincident box-box points 6 iterations can leave the forces far
+  from converged and kick the part off, a rare runaway sample of ``gear``; 8 nearly, 12
+  fully converge): what the fix costs.
 - ``shipped``: the model files as shipped (``mjcf/README.md``: the baseline's solver with
   ``max_contact_points``, i.e. ``mcp``).
 
@@ -98,17 +94,17 @@ from vicjax._mjx import mjx
 
 from vicjax import control as ctl
 from vicjax.sim import build, gearset, load_task, scripted
-from vicjax.sim.env import TOOL_IN_GOAL, _host_site, ik, make_env
+from vicjax.sim.env import TOOL_IN_GOAL, host_site, ik, make_env
 from vicjax.sim.tasks import mjcf_path, task_from_model
 
 # max_contact_points per task: above the most contacts seen penetrating at once over the
-# scripted strategies' rollouts (nominal and randomised; benchmarks/README.md).
+# scripted strategies' rollouts (nominal and randomised: at most 36 for the gear set).
 MCP = {"peg": build.PEG["max_contact_points"], "gear": gearset.MAX_CONTACT_POINTS,
        "square": gearset.MAX_CONTACT_POINTS, "mesh": gearset.MAX_CONTACT_POINTS}
 
 _SOLVER3 = dict(iterations=3, ls_iterations=4)
-# Every variant but "shipped" starts from the settings the scenes had before this
-# benchmark (BASE) and changes what it names; "shipped" is the model files as they are.
+# Every variant but "shipped" starts from the reference settings (BASE) and changes what it
+# names; "shipped" is the model files as they are.
 BASE = dict(iterations=6, ls_iterations=8, cone="pyramidal", solver="newton", max_contact_points=None)
 VARIANTS = {
     "baseline": {},
@@ -126,11 +122,7 @@ VARIANTS = {
     "mcp_it8": dict(iterations=8, max_contact_points="task"),
     "mcp_it12": dict(iterations=12, max_contact_points="task"),
     "shipped": None,
-    "shipped_fixed": None,
-    "shipped_unrolled": None,
 }
-# Variants that keep the shipped model and change the environment instead.
-ENV_OPTIONS = {"shipped_fixed": dict(solver_fixed_trips=True), "shipped_unrolled": dict(solver_fixed_trips="unrolled")}
 
 _CONE = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 _SOLVER = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
@@ -161,7 +153,7 @@ def variant_task(name: str, variant: str):
 
 def contact_condition(env, cond, height: float = 0.0005):
     """``cond`` with the start moved to the tip ``height`` above the goal's entrance."""
-    gp, gR = _host_site(env.task, env.task.goal_site, np.asarray(cond.plate_offset, float))
+    gp, gR = host_site(env.task, env.task.goal_site, np.asarray(cond.plate_offset, float))
     q0 = ik(env.task, gp + (height + 0.0) * gR[:, 2], gR @ TOOL_IN_GOAL, q_init=np.asarray(cond.q_star, float))
     return cond._replace(q0=jnp.asarray(q0, jnp.float32))
 
@@ -295,7 +287,7 @@ def run_all(jobs, stages, T: int, repeats: int, reps: int, workers: int, progres
 
     def env_of(task, var, T_):
         if (task, var, T_) not in envs:
-            envs[task, var, T_] = make_env(variant_task(task, var), control="opspace", T=T_, **ENV_OPTIONS.get(var, {}))
+            envs[task, var, T_] = make_env(variant_task(task, var), control="opspace", T=T_)
         return envs[task, var, T_]
 
     thunks, starts = {}, {}

@@ -3,18 +3,17 @@
 For every task, ``--trials`` rollouts (T = 100 control steps, 5 s) of
 
 - ``force``: the task's scripted press-and-search strategy in an ``opspace`` env
-  (:func:`vicjax.sim.gearset.task_strategy`, the strategy ``--search twist`` trains on; for
-  ``peg`` since session 18: before, the older :func:`vicjax.sim.scripted.spiral_search`, whose
-  0.2 mm "inserted" threshold stops the search of a part still on the face), mean action;
+  (:func:`vicjax.sim.scripted.task_strategy`, the strategy ``--search twist`` trains on;
+  ``peg``'s is a spiral, not :func:`vicjax.sim.scripted.spiral_search`, whose 0.2 mm
+  "inserted" threshold stops the search of a part still on the face), mean action;
 - ``kinematic``: the kinematics-only baseline of a ``joint_pd`` env (``peg``:
   :func:`vicjax.sim.scripted.kinematic_baseline`; the others:
-  :func:`vicjax.sim.gearset.waypoint_baseline`),
+  :func:`vicjax.sim.scripted.waypoint_baseline`),
 
 under three randomisation settings (traced :class:`vicjax.sim.Variation` scales, so one
 compile per task and controller): ``nominal`` (none), ``default-fixed-angle`` (the task's
 default goal / grasp / joint / F/T randomisation, work-piece hinges at their nominal
-angles: the setting before the ``square`` shaft's and ``mesh`` mating gear's start angles
-were randomised), ``default`` (also the hinges' start angles, ``U(+-45 deg)`` for the
+angles), ``default`` (also the hinges' start angles, ``U(+-45 deg)`` for the
 square shaft, ``U(+-9 deg)`` = any tooth phase for the mating gear). Success is the
 environment's rule (``Samples.success``). Each rate comes with its 95% Wilson score
 interval.
@@ -23,9 +22,9 @@ interval.
     python benchmarks/bench_mjx_success.py --trials 64 --out succ.json   # GPU
 
 ``--variants JSON``: a paired sweep of the task strategy's parameters instead (the tasks
-of :data:`vicjax.sim.gearset.STRATEGY`: ``peg``, ``gear``, ``square``, ``mesh``; the strategy
-``search="twist"`` runs, :func:`vicjax.sim.gearset.task_strategy`, ``default`` randomisation): a JSON
-list of keyword overrides of :func:`vicjax.sim.gearset.task_strategy` (SI units; a key
+of :data:`vicjax.sim.scripted.STRATEGY`: ``peg``, ``gear``, ``square``, ``mesh``; the strategy
+``search="twist"`` runs, :func:`vicjax.sim.scripted.task_strategy`, ``default`` randomisation): a JSON
+list of keyword overrides of :func:`vicjax.sim.scripted.task_strategy` (SI units; a key
 ending in ``_deg`` is given in degrees, e.g. ``yaw_amp_deg``), every variant on the same
 trials (one compiled program, the strategy's parameters are its argument), each reported
 with the trials it gained and lost against the first variant:
@@ -53,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vicjax.sim import gearset, load_task, scripted
+from vicjax.sim import load_task, scripted
 from vicjax.sim.env import make_env
 
 TASK_NAMES = ("peg", "gear", "square", "mesh")
@@ -75,10 +74,10 @@ def strategy(task, kind: str):
     name = task.spec.name
     if kind == "force":
         env = make_env(task, control="opspace", T=100)
-        pol, p = gearset.task_strategy(env)
+        pol, p = scripted.task_strategy(env)
     else:
         env = make_env(task, control="joint_pd", T=100)
-        pol, p = scripted.kinematic_baseline(env) if name == "peg" else gearset.waypoint_baseline(env)
+        pol, p = scripted.kinematic_baseline(env) if name == "peg" else scripted.waypoint_baseline(env)
     return env, pol, p
 
 
@@ -114,18 +113,18 @@ def run_variants(tasks, variants, n: int, seed: int):
     """Rows of the paired sweep (see the module docstring)."""
     rows = []
     for name in tasks:
-        if name not in gearset.STRATEGY:
-            raise SystemExit(f"--variants applies to the tasks with a search strategy {sorted(gearset.STRATEGY)}, "
+        if name not in scripted.STRATEGY:
+            raise SystemExit(f"--variants applies to the tasks with a search strategy {sorted(scripted.STRATEGY)}, "
                              f"not {name!r}")
         env = make_env(load_task(name), control="opspace", T=100)
-        pol = gearset.make_twist_policy(env.dt_control)  # task_strategy's, as the "force" rows
+        pol = scripted.make_twist_policy(env.dt_control)  # task_strategy's, as the "force" rows
         cond, var = env.default_condition(), env.default_variation()
         fn = jax.jit(lambda p, k, env=env, pol=pol, cond=cond, var=var: env.rollout_info(pol, p, k, n, cond, 0.0, var)[0].success)
         key = jax.random.key(seed)
         first = None
         for over in variants:
             try:
-                _, p = gearset.task_strategy(env, **variant_kwargs(over))
+                _, p = scripted.task_strategy(env, **variant_kwargs(over))
             except TypeError as e:
                 raise SystemExit(f"--variants: {over} is not a set of task_strategy keywords ({e})") from None
             t0 = time.perf_counter()

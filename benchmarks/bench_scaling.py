@@ -139,7 +139,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="smallest sizes (checks that it runs)")
     p.add_argument("--out", help="write all figures, device names and the JAX version to this JSON file")
-    p.add_argument("--max-devices", type=int, default=8, help="largest device count tried (1, 2, 4, 8 up to this)")
+    p.add_argument("--max-devices", type=int, default=8, help="largest device count measured (1, 2, 4, 8 up to this)")
     p.add_argument("--rollout-task", default=None, help="linear | peg | gear | square | mesh (default: peg on GPU, "
                    "linear on CPU)")
     p.add_argument("--train-task", default="linear", help="environment of the train-step grid (default linear)")

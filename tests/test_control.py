@@ -158,7 +158,7 @@ def test_peg_and_gear_envs_use_the_task_space_loop():
     from vicjax.sim import make_env
     from vicjax.sim.tasks import PEG_LOOP_TASK_KP
 
-    for task in ("peg", "gear"):  # gear: the peg's loop since session 5 (benchmarks/README.md)
+    for task in ("peg", "gear"):  # gear has the peg's loop
         g = make_env(task, T=1).gains
         assert g.task_kp == PEG_LOOP_TASK_KP and g.kn == (30.0,) * 7, task
     assert make_env("square", T=1).gains.task_kp == ()  # square and mesh: the diagonal loop

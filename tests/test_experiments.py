@@ -174,7 +174,7 @@ def test_cost_points_and_search_settings():
     from vicjax import jobs
     from vicjax.sim.env import SEARCHES
 
-    assert jobs.SEARCHES == SEARCHES  # the lazily-imported copy agrees with the environment's
+    assert jobs.SEARCHES == tuple(SEARCHES)  # the lazily-imported copy agrees with the environment's
     s = dataclasses.replace(E.FULL, cost_points="axis", search="twist")
     assert E.settings_from_dict(E.settings_to_dict(s)) == s
     old = E.settings_to_dict(E.FULL)

@@ -4,7 +4,7 @@ CPU cost is dominated by ONE MJX compile per task: a batched rollout program of 
 ``opspace`` environment (T = 100, 5 s) vmapped over four cases (``square`` and ``mesh``:
 six; one rollout each, own keys), shared by the tests through a module fixture:
 
-0. the scripted press / search / insert strategy (:func:`vicjax.sim.gearset.task_strategy`)
+0. the scripted press / search / insert strategy (:func:`vicjax.sim.scripted.task_strategy`)
    from the nominal start, no randomisation;
 1. a straight insertion without search that misses the fit: ``gear`` 2.5 mm off the shaft
    (the compliant gear tilts into the 0.3-0.8 mm lead-in from up to ~1.5 mm off),
@@ -32,7 +32,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from vicjax.sim import TASKS, gearset, load_task, mjcf_path
+from vicjax.sim import TASKS, gearset, load_task, mjcf_path, scripted
 from vicjax.sim.env import make_env
 
 GEARSET = ("gear", "square", "mesh")
@@ -167,8 +167,8 @@ def _quat_mul(a, b):
 def test_waypoints_reach_their_poses(name):
     env = make_env(name, control="joint_pd", T=100)
     cond = env.default_condition()
-    q, t = gearset.waypoint_targets(env, cond)
-    wps = gearset.WAYPOINTS[name]
+    q, t = scripted.waypoint_targets(env, cond)
+    wps = scripted.WAYPOINTS[name]
     assert q.shape == (len(wps) + 1, 7) and np.all(np.diff(t) > 0) and t[-1] < env.T * env.dt_control
     assert len(wps) >= (3 if name in ("square", "mesh") else 2)  # way-points, not just the goal
     np.testing.assert_allclose(q[0], np.asarray(cond.q0), atol=1e-6)
@@ -177,32 +177,32 @@ def test_waypoints_reach_their_poses(name):
     for qk, (h, yaw, _) in zip(q[1:], wps):
         d.qpos[:7] = qk
         mujoco.mj_kinematics(m, d)
-        pos, rot = gearset.tool_pose(env, cond, h, yaw)
+        pos, rot = scripted.tool_pose(env, cond, h, yaw)
         np.testing.assert_allclose(d.site_xpos[env.task.tcp_site], pos, atol=1e-6)
         np.testing.assert_allclose(d.site_xmat[env.task.tcp_site].reshape(3, 3), rot, atol=1e-5)
     # the final way-point is the seated pose: the goal of the cost (tcp at goal_depth)
-    gp = gearset.tool_pose(env, cond, -env.task.spec.goal_depth)[0]
+    gp = scripted.tool_pose(env, cond, -env.task.spec.goal_depth)[0]
     assert wps[-1][0] == pytest.approx(-env.task.spec.goal_depth)
     np.testing.assert_allclose(np.asarray(cond.points_target[:3]), gp, atol=1e-6)
-    pol, params = gearset.waypoint_baseline(env, cond)
+    pol, params = scripted.waypoint_baseline(env, cond)
     u = pol(params, jnp.zeros(32), jnp.zeros(6), jnp.int32(10), jnp.zeros(7))
     assert u.shape == (7,)
 
 
 def test_bad_input():
     with pytest.raises(ValueError, match="opspace"):
-        gearset.twist_search(make_env("gear", control="joint_pd", T=10))
+        scripted.twist_search(make_env("gear", control="joint_pd", T=10))
     env = make_env("gear", T=10)
     with pytest.raises(ValueError, match="joint_pd"):
-        gearset.waypoint_baseline(env)
+        scripted.waypoint_baseline(env)
     with pytest.raises(ValueError, match="positive"):
-        gearset.twist_search(env, press=0.0)
+        scripted.twist_search(env, press=0.0)
     with pytest.raises(ValueError, match="yaw_rate"):
-        gearset.twist_search(env, twist=True, yaw_amp=0.5, yaw_rate=0.0)
+        scripted.twist_search(env, twist=True, yaw_amp=0.5, yaw_rate=0.0)
     with pytest.raises(ValueError, match="yaw_amp"):
-        gearset.twist_search(env, twist=True, yaw_amp=-0.1, yaw_rate=0.5)
+        scripted.twist_search(env, twist=True, yaw_amp=-0.1, yaw_rate=0.5)
     with pytest.raises(ValueError, match="increase"):
-        gearset.waypoint_targets(make_env("gear", control="joint_pd", T=10), waypoints=((0.0, 0.0, 1.0), (0.0, 0.0, 0.5)))
+        scripted.waypoint_targets(make_env("gear", control="joint_pd", T=10), waypoints=((0.0, 0.0, 1.0), (0.0, 0.0, 0.5)))
 
 
 def test_jam_relief_lifts_on_a_blocked_twist():
@@ -214,9 +214,9 @@ def test_jam_relief_lifts_on_a_blocked_twist():
     from vicjax.sim.env import POINT_OFFSET
 
     env = make_env("mesh", T=10)
-    pol, on = gearset.task_strategy(env, jam_moment=1.0, jam_lift=2.5)
-    _, off = gearset.task_strategy(env, jam_moment=0.0)
-    _, no_twist = gearset.task_strategy(env, search=False, jam_moment=1.0, jam_lift=2.5)  # part of the search
+    pol, on = scripted.task_strategy(env, jam_moment=1.0, jam_lift=2.5)
+    _, off = scripted.task_strategy(env, jam_moment=0.0)
+    _, no_twist = scripted.task_strategy(env, search=False, jam_moment=1.0, jam_lift=2.5)  # part of the search
     axis, goal, R = np.asarray(on.axis), np.asarray(on.goal), np.asarray(on.R_goal)
 
     def state(height):
@@ -240,9 +240,9 @@ def test_jam_relief_lifts_on_a_blocked_twist():
     deep = state(-1.5 * float(on.release_depth))  # released to the fit: the relief is off
     np.testing.assert_array_equal(np.asarray(pol(on, deep, blocked, t, eps)), np.asarray(pol(on, deep, quiet, t, eps)))
     with pytest.raises(ValueError, match="jam_moment and jam_lift"):
-        gearset.twist_search(env, jam_moment=-1.0)
+        scripted.twist_search(env, jam_moment=-1.0)
     with pytest.raises(ValueError, match="jam_moment and jam_lift"):
-        gearset.twist_search(env, jam_moment=1.0, jam_lift=-2.0)
+        scripted.twist_search(env, jam_moment=1.0, jam_lift=-2.0)
 
 
 # -------------------------------------------------------------------- feasibility ---
@@ -259,8 +259,8 @@ def cases(request):
     name = request.param
     env = make_env(name, control="opspace", state="plain", T=100)
     cond = env.default_condition()
-    pol, strat = gearset.task_strategy(env, cond)
-    _, miss = gearset.task_strategy(env, cond, **_MISS[name])
+    pol, strat = scripted.task_strategy(env, cond)
+    _, miss = scripted.task_strategy(env, cond, **_MISS[name])
     nominal, default = env.nominal_variation(), env.default_variation()
     n_rand = N_RANDOMISED.get(name, 2)
     params = _stack([strat, miss] + [strat] * n_rand)
@@ -306,8 +306,9 @@ def test_insertion_without_search_fails(cases):
 def test_search_finds_unknown_work_angle(cases):
     """Under the default randomisation (the work piece's start angle unknown to the policy,
     and goal / grasp / joint / F/T errors) the yaw sweep still seats the part: mesh in
-    at least 3 of the 4 randomised cases (measured 15/16, 14/16 and 16/16 in three 16-trial
-    CPU runs, benchmarks/README.md), square in at least half (measured 14/16 and 9/16: the
+    at least 3 of the 4 randomised cases (15/16, 14/16 and 16/16 in three 16-trial CPU runs of
+    ``python benchmarks/bench_mjx_success.py --tasks mesh --kinds force --trials 16 --seed S``),
+    square in at least half (14/16 and 9/16: the
     shaft dragged round by a socket caught past alignment, and goal errors beyond the
     0.5 mm chamfers, still defeat it). The cases' start angles are far from nominal, so the
     fixed-angle strategy's answer would not do."""
@@ -383,7 +384,7 @@ def test_kinematics_only_baseline(name):
     """The way-point baseline (IK way-points, stiff joint PD) seats the part when the model is exact."""
     env = make_env(name, control="joint_pd", T=100)
     cond = env.default_condition()
-    pol, params = gearset.waypoint_baseline(env, cond)
+    pol, params = scripted.waypoint_baseline(env, cond)
     off = env.nominal_variation()
     s_nom, _ = env.rollout_info(pol, params, jax.random.key(0), 1, cond, 1.0, off)
     assert bool(np.asarray(s_nom.success).all())

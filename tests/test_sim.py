@@ -13,7 +13,7 @@ two samples:
    default randomisation (F/T noise included);
 3. the scripted strategy under the default randomisation;
 4-6. the straight insertion 1 mm off in the three other horizontal directions;
-7-10. peg's press-and-search strategy (``gearset.STRATEGY["peg"]``): 1 mm off, the same without
+7-10. peg's press-and-search strategy (``scripted.STRATEGY["peg"]``): 1 mm off, the same without
    its search, and twice under the default randomisation (selected per case in the same program);
    case 7's first steps are also the reference of the residual environment's zero residual.
 """
@@ -236,17 +236,16 @@ def test_search_runs_the_scripted_strategy_under_a_residual(task, residual_run, 
     no randomisation; its first T = 4 steps, to float32 rounding: the action limit bounds the
     residual only), the samples record the residual, the initial controller's constant action
     is zero, and a condition made by another environment is refused."""
-    from vicjax.sim import gearset
 
     env_s, cs, s = residual_run.env, residual_run.cond, residual_run.s
     env_p = make_env(task, T=4)
     cp = env_p.default_condition()
-    assert isinstance(cs.search, gearset.TwistParams) and cp.search is None
+    assert isinstance(cs.search, scripted.TwistParams) and cp.search is None
     assert np.all(np.asarray(env_s.init_controller(cs)[1]) == 0)
     assert np.any(np.asarray(env_p.init_controller(cp)[1]) != 0)  # peg's contact preload, without the search
-    pol, params = gearset.task_strategy(env_p, cp)
+    pol, params = scripted.task_strategy(env_p, cp)
     # the strategy the search environment runs is the one case 7 ran as a policy (T = 100)
-    _, case7 = gearset.task_strategy(make_env(task, T=100), cp)
+    _, case7 = scripted.task_strategy(make_env(task, T=100), cp)
     jax.tree.map(np.testing.assert_array_equal, cs.search, params)
     jax.tree.map(np.testing.assert_array_equal, params, case7)
     sc, _ = cases
@@ -294,11 +293,10 @@ def cases(env):
     others = [cond._replace(plate_offset=cond.plate_offset + jnp.array(d, jnp.float32))
               for d in ([-0.001, 0.0, 0.0], [0.0, 0.001, 0.0], [0.0, -0.001, 0.0])]
     nominal, default = env.nominal_variation(), env.default_variation()
-    # cases 7-10: peg's press-and-search strategy (gearset.STRATEGY["peg"]) in the same program,
+    # cases 7-10: peg's press-and-search strategy (scripted.STRATEGY["peg"]) in the same program,
     # selected per case (one compile instead of two; see test_peg_search_strategy_finds_an_offset_hole)
-    from vicjax.sim import gearset
-    twist_pol, twist = gearset.task_strategy(env, cond)
-    _, twist_straight = gearset.task_strategy(env, cond, search=False)
+    twist_pol, twist = scripted.task_strategy(env, cond)
+    _, twist_straight = scripted.task_strategy(env, cond, search=False)
     off_diag = cond._replace(plate_offset=cond.plate_offset + jnp.array(OFF_DIAG, jnp.float32))
     use_twist = jnp.array([0.0] * 7 + [1.0] * 4, jnp.float32)
     params = (use_twist, _stack([spiral, straight, press, spiral] + [straight] * 3 + [spiral] * 4),
@@ -359,12 +357,11 @@ def test_scripted_strategy_succeeds_from_nominal(cases):
 
 def test_straight_insertion_1mm_off_mostly_jams(cases):
     """Straight down onto the nominal hole while it is 1 mm off (+x, -x, +y, -y): no better than a
-    coin, and where it fails the tip stays on the rim. (Until session 13 this asserted that +x
-    always fails; on an AVX-512 CPU the same +x rollout slid in, and -x slides in from 1 and 2 mm:
-    the arm's compliance drags the tip that way. Measured there: 1 of 4 in, failures <= 0.3 mm deep;
-    session 20, the same CPU kind with a fresh install (numpy 2.4.6): one failure 0.55 mm deep, a tip
-    pressed onto the rim's edge sinking into it as soft contact on an edge does, bounded by 0.6 mm in
-    ``test_no_nan_no_penetration``. "Jammed on the rim" is therefore < 1 mm of a 20 mm seat.)"""
+    coin, and where it fails the tip stays on the rim. Which direction slides in depends on the
+    CPU's float rounding (on an AVX-512 CPU +x does, and -x from 1 and 2 mm: the arm's compliance
+    drags the tip that way; 1 of 4 in, failures up to 0.55 mm deep, a tip pressed onto the rim's
+    edge sinking into it as soft contact on an edge does, bounded by 0.6 mm in
+    ``test_no_nan_no_penetration``). "Jammed on the rim" is therefore < 1 mm of a 20 mm seat."""
     s, info = cases
     straight = [1, 4, 5, 6]
     ok = np.asarray(s.success)[straight].all(axis=1)  # the nominal variation: both rollouts alike
@@ -403,14 +400,14 @@ def test_scripted_under_randomisation(cases):
 
 
 def test_peg_search_strategy_finds_an_offset_hole(env, cases):
-    """``peg``'s scripted strategy (``gearset.STRATEGY["peg"]``, what ``search="twist"`` runs
+    """``peg``'s scripted strategy (``scripted.STRATEGY["peg"]``, what ``search="twist"`` runs
     under the residual; cases 7-10 of the shared program): with the hole 1 mm off the nominal
     one (not told; the spoked tip's radial clearance is 0.35 mm) its spiral seats the peg, where
     the same strategy without the search rests on the face beside the hole; under the default
-    randomisation it seats both trials (measured: 254 of 256, benchmarks/README.md "Session 17")."""
-    from vicjax.sim import gearset
+    randomisation it seats both trials (254 of 256:
+    ``python benchmarks/bench_mjx_success.py --tasks peg --kinds force --trials 128 --seed S``, S = 0, 1)."""
 
-    _, strat = gearset.task_strategy(env, env.default_condition())
+    _, strat = scripted.task_strategy(env, env.default_condition())
     assert float(strat.spiral) == 1.0 and float(strat.k_lat) == 2000.0
     s, info = cases
     ok = np.asarray(s.success)[7:]

@@ -183,7 +183,7 @@ def loop_stiffness_torque(gains: WeakHybridGains, J, dq, xp=jnp):
       gains: the loop's gains; J: ``[6, 7]`` tool Jacobian at the current ``q``;
       dq: ``[7]`` ``q - q*``.
       xp: array namespace: ``jax.numpy`` in the controller, ``numpy`` for the host-side
-        (float64) models of the loop in ``vicjax.sim.scripted`` / ``vicjax.sim.gearset``.
+        (float64) models of the loop in ``vicjax.sim.scripted``.
     """
     if gains.task_kp:
         return J.T @ (xp.asarray(gains.task_kp, dtype=J.dtype) * (J @ dq))

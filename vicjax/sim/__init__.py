@@ -1,18 +1,31 @@
 """The simulated world: the Sawyer-like arm, the gear-set tasks, MJX batched rollouts.
 
-- :mod:`vicjax.sim.build` writes the MJCF models of ``mjcf/``.
+Modules, each importing only those above it:
+
 - :mod:`vicjax.sim.tasks` registers tasks and loads them (:func:`load_task`).
-- :mod:`vicjax.sim.gearset` builds and registers tasks 2-4 (``gear``, ``square``, ``mesh``).
-- :mod:`vicjax.sim.env` the environment of the env/policy contract (:func:`make_env`).
-- :mod:`vicjax.sim.scripted` hand-written strategies (spiral search, kinematics-only way-points).
+- :mod:`vicjax.sim.build` writes the MJCF models of ``mjcf/`` (the arm and ``peg``).
+- :mod:`vicjax.sim.gearset` the scenes of tasks 2-4 (``gear``, ``square``, ``mesh``); registers them.
+- :mod:`vicjax.sim.env` the environment (:class:`MJXEnv`, :func:`make_env`), implementing
+  :class:`vicjax.types.Env`.
+- :mod:`vicjax.sim.scripted` hand-written strategies (press-and-search, kinematics-only
+  way-points); registers the search ``"twist"`` of ``MJXEnv``.
+
+Importing :mod:`vicjax.sim` (or any of its modules) registers every task and search.
 """
 
 from vicjax.sim.tasks import TASKS, Task, TaskSpec, load_task, mjcf_dir, mjcf_path, register_task
+from vicjax.sim import gearset as _gearset  # noqa: E402,F401  (registers gear, square, mesh)
+from vicjax.sim.env import (  # noqa: E402
+    SEARCHES,
+    Condition,
+    MJXEnv,
+    RolloutInfo,
+    SearchStrategy,
+    Variation,
+    make_env,
+    register_search,
+)
+from vicjax.sim import scripted as _scripted  # noqa: E402,F401  (registers the search "twist")
 
-# Tasks 2-4 of the gear set (gear, square, mesh) register themselves on import (issue #4).
-from vicjax.sim import gearset as _gearset  # noqa: E402,F401
-
-from vicjax.sim.env import Condition, MJXEnv, RolloutInfo, Variation, make_env  # noqa: E402
-
-__all__ = ["TASKS", "Condition", "MJXEnv", "RolloutInfo", "Task", "TaskSpec", "Variation", "load_task",
-           "make_env", "mjcf_dir", "mjcf_path", "register_task"]
+__all__ = ["SEARCHES", "TASKS", "Condition", "MJXEnv", "RolloutInfo", "SearchStrategy", "Task", "TaskSpec",
+           "Variation", "load_task", "make_env", "mjcf_dir", "mjcf_path", "register_search", "register_task"]

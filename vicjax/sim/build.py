@@ -69,13 +69,14 @@ FINGER_LENGTH = 0.05  # fingers below the palm
 TABLE_Z = 0.0  # the work surface
 
 
-def _quat(rpy) -> np.ndarray:
+def rpy_quat(rpy) -> np.ndarray:
     """URDF rpy (extrinsic x-y-z) -> MuJoCo quaternion (w, x, y, z)."""
     x, y, z, w = Rotation.from_euler("xyz", rpy).as_quat()
     return np.array([w, x, y, z])
 
 
-def _f(v) -> str:
+def fmt(v) -> str:
+    """Numbers as an MJCF attribute value: ``v`` (scalar or sequence) space-separated, 9 significant digits."""
     return " ".join(f"{float(a):.9g}" for a in np.atleast_1d(v))
 
 
@@ -114,20 +115,20 @@ def arm_xml(part: HeldPart) -> str:
         pos, rpy = _JOINT_FRAMES[i]
         nxt = _JOINT_FRAMES[i + 1][0] if i < 6 else (0.0, 0.0, FLANGE_OFFSET)
         ind = "  " * depth
-        lines.append(f'{ind}<body name="l{i}" pos="{_f(pos)}" quat="{_f(_quat(rpy))}" gravcomp="1">')
+        lines.append(f'{ind}<body name="l{i}" pos="{fmt(pos)}" quat="{fmt(rpy_quat(rpy))}" gravcomp="1">')
         lines.append(
-            f'{ind}  <joint name="{JOINT_NAMES[i]}" axis="0 0 1" range="{_f(JOINT_RANGE[i])}" '
+            f'{ind}  <joint name="{JOINT_NAMES[i]}" axis="0 0 1" range="{fmt(JOINT_RANGE[i])}" '
             f'armature="{ARMATURE[i]}" damping="{DAMPING}" frictionloss="{FRICTIONLOSS[i]}" '
             f'actuatorfrcrange="{-TORQUE_LIMIT[i]} {TORQUE_LIMIT[i]}" actuatorgravcomp="true"/>'
         )
         lines.append(
-            f'{ind}  <geom name="l{i}_vis" type="capsule" fromto="0 0 0 {_f(nxt)}" size="{LINK_RADIUS[i]}" '
+            f'{ind}  <geom name="l{i}_vis" type="capsule" fromto="0 0 0 {fmt(nxt)}" size="{LINK_RADIUS[i]}" '
             f'mass="{LINK_MASS[i]}" group="1" contype="0" conaffinity="0" rgba=".6 .1 .1 1"/>'
         )
         depth += 1
     ind = "  " * depth
     lines += [
-        f'{ind}<body name="flange" pos="0 0 {FLANGE_OFFSET}" quat="{_f(_quat((0, 0, _PI / 2)))}" gravcomp="1">',
+        f'{ind}<body name="flange" pos="0 0 {FLANGE_OFFSET}" quat="{fmt(rpy_quat((0, 0, _PI / 2)))}" gravcomp="1">',
         f'{ind}  <body name="ft_sensor" pos="0 0 0" gravcomp="1">',
         f'{ind}    <site name="ft" pos="0 0 0" size="0.01" group="3"/>',
         f'{ind}    <geom name="ft_vis" type="cylinder" size="{FT_RADIUS} {FT_LENGTH / 2}" pos="0 0 {FT_LENGTH / 2}" '
@@ -144,7 +145,7 @@ def arm_xml(part: HeldPart) -> str:
         f'{ind}      <site name="tcp" pos="0 0 {PALM_LENGTH + FINGER_LENGTH + part.grip_length}" size="0.004" group="3"/>',
         f'{ind}      <body name="held" pos="0 0 {PALM_LENGTH + FINGER_LENGTH + part.grip_length}" gravcomp="1">',
         f'{ind}        <inertial pos="0 0 {-part.grip_length / 2}" mass="{part.mass}" '
-        f'diaginertia="{_f([part.mass * part.grip_length**2 / 12] * 2 + [part.mass * 1e-5])}"/>',
+        f'diaginertia="{fmt([part.mass * part.grip_length**2 / 12] * 2 + [part.mass * 1e-5])}"/>',
         f'{ind}        <site name="part_tip" pos="0 0 0" size="0.003" group="3"/>',
     ]
     lines += [f"{ind}        {g}" for g in part.geoms + part.sites]
@@ -193,8 +194,8 @@ def octagon_peg(radius: float, length: float, tip_height: float | None = None, p
     rotated 0/45/90/135 degrees about the axis, whose union is exactly the regular octagon
     of circumradius ``radius``, from the tip to ``tip_height`` (default ``radius``);
     ``{prefix}_shank``: a capsule of ``radius`` with its lower hemisphere buried in the
-    octagon prism. (Earlier versions used two w x w squares, whose union is an 8-pointed
-    star reaching 1.31 radius: fixed.) Box-box pairs are ~5x costlier in MJX than
+    octagon prism (two ``w x w`` squares would make an 8-pointed star reaching 1.31
+    radius). Box-box pairs are ~5x costlier in MJX than
     capsule-box: prefer :func:`spoke_peg` where it does the job.
     """
     h = radius if tip_height is None else tip_height
@@ -203,7 +204,7 @@ def octagon_peg(radius: float, length: float, tip_height: float | None = None, p
     extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
     out = [
         f'<geom name="{prefix}_tip{i}" type="box" size="{w:.9g} {s:.9g} {h / 2:.9g}" pos="0 0 {-h / 2:.9g}" '
-        f'quat="{_f(_quat((0, 0, i * math.pi / 4)))}" {extra}/>'
+        f'quat="{fmt(rpy_quat((0, 0, i * math.pi / 4)))}" {extra}/>'
         for i in range(4)
     ]
     out.append(f'<geom name="{prefix}_shank" type="capsule" fromto="0 0 {-radius:.9g} 0 0 {-length:.9g}" '
@@ -230,7 +231,7 @@ def ring_of_boxes(prefix: str, apothem: float, thickness: float, z0: float, z1: 
         out.append(
             f'<geom name="{prefix}{i}" type="box" size="{half_t:.9g} {half_len:.9g} {(z1 - z0) / 2:.9g}" '
             f'pos="{rc * math.cos(a):.9g} {rc * math.sin(a):.9g} {(z0 + z1) / 2:.9g}" '
-            f'quat="{_f(_quat((0, 0, a)))}" {extra}/>'
+            f'quat="{fmt(rpy_quat((0, 0, a)))}" {extra}/>'
         )
     return out
 
@@ -249,8 +250,8 @@ def scene_xml(model_name: str, part: HeldPart, world: list[str], pairs: list[tup
     custom = ("" if max_contact_points is None else
               f'  <custom><numeric name="max_contact_points" data="{int(max_contact_points)}"/></custom>\n')
     pair_lines = [
-        f'<pair geom1="{a}" geom2="{b}" condim="3" friction="{_f(contact["friction"])}" '
-        f'solref="{_f(contact["solref"])}" solimp="{_f(contact["solimp"])}"/>'
+        f'<pair geom1="{a}" geom2="{b}" condim="3" friction="{fmt(contact["friction"])}" '
+        f'solref="{fmt(contact["solref"])}" solimp="{fmt(contact["solimp"])}"/>'
         for a, b in pairs
     ]
     act = "\n".join(
@@ -345,7 +346,7 @@ def peg_xml(p: dict = PEG) -> str:
         mass=p["mass"],
     )
     world = [
-        f'<body name="plate" pos="{_f(p["plate_pos"])}">',
+        f'<body name="plate" pos="{fmt(p["plate_pos"])}">',
         f'  <geom name="plate_top" type="box" size="{hx} {hy} {hz}" rgba=".4 .4 .5 1"/>',
         *["  " + g for g in ring_of_boxes("bore", apothem, p["boss_thickness"], hz, hz + depth,
                                           n=p["n_boxes"], rgba=".5 .5 .6 1")],

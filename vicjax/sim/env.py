@@ -1,4 +1,5 @@
-"""The MJX environment of the env/policy contract: batched rollouts of one task.
+"""The MJX environment: batched rollouts of one task (:class:`vicjax.types.Env` and
+:class:`vicjax.types.HasRolloutInfo`).
 
 State of the paper (``x``, ``dX = 32``)::
 
@@ -57,10 +58,8 @@ from vicjax import control as ctl
 from vicjax._checks import check_shape
 from vicjax._linalg import full_precision
 from vicjax.sim.tasks import Task, load_task
-from vicjax.types import Samples
+from vicjax.types import PolicyFn, Samples
 
-#: Values of :attr:`MJXEnv.search` besides None.
-SEARCHES = ("twist",)
 POINT_OFFSET = 0.05  # m, distance of p1, p2 from the tool-centre point
 FT_NOISE_STD = (2.0, 2.0, 0.5, 0.5, 0.5, 0.1)  # Fx, Fy (N); Fz (N); Mx, My (N m); Mz (N m)
 GRAVITY = np.array([0.0, 0.0, -9.81])
@@ -77,10 +76,10 @@ class Condition(NamedTuple):
       q0: ``[7]`` nominal initial joint angles (IK of the start pose).
       q_star: ``[7]`` IK joint angles of the target end-effector pose (the goal).
       points_target: ``[9]`` the three tool points at the target pose.
-      search: ``None``, or the parameters of the scripted press-and-search wrench
-        (:class:`vicjax.sim.gearset.TwistParams`) that an environment with
-        ``MJXEnv.search = "twist"`` adds under the policy's action; they aim at this
-        condition's nominal goal (a plate moved without telling the controller keeps them).
+      search: ``None``, or the parameters of the scripted strategy (``search="twist"``:
+        :class:`vicjax.sim.scripted.TwistParams`) that an environment with ``MJXEnv.search``
+        adds under the policy's action; they aim at this condition's nominal goal (a plate
+        moved without telling the controller keeps them).
     """
 
     plate_offset: jax.Array
@@ -114,7 +113,8 @@ class Variation(NamedTuple):
 
 
 class RolloutInfo(NamedTuple):
-    """Diagnostics of a batch of rollouts (not part of the contract).
+    """Diagnostics of a batch of rollouts (:meth:`MJXEnv.rollout_info`, the optional
+    :class:`vicjax.types.HasRolloutInfo` of the environment contract).
 
     Attributes:
       tip_local: ``[N, T+1, 3]`` true part tip in the true goal frame (z up along the goal
@@ -131,7 +131,35 @@ class RolloutInfo(NamedTuple):
     final_qpos: jax.Array
 
 
-PolicyFn = Callable[[Any, jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+@dataclass(frozen=True)
+class SearchStrategy:
+    """A scripted strategy that :class:`MJXEnv` runs inside its controller (``MJXEnv.search``),
+    the policy's action a residual wrench added to the strategy's.
+
+    Attributes:
+      policy: ``policy(dt_control) -> policy_fn``, the strategy's memoryless
+        ``policy_fn(params, x [dX], ft [6], t, eps) -> wrench [6]`` (``eps`` unused: the
+        environment passes zeros) for control period ``dt_control``.
+      params: ``params(env, cond) -> pytree``, the strategy's parameters for condition
+        ``cond`` of ``env`` (host side, at :meth:`MJXEnv.make_condition`; stored in
+        :attr:`Condition.search`).
+    """
+
+    policy: Callable[[float], PolicyFn]
+    params: Callable[["MJXEnv", Condition], Any]
+
+
+#: The scripted strategies by name: the values of :attr:`MJXEnv.search` besides None.
+#: :mod:`vicjax.sim.scripted` registers ``"twist"`` (imported with :mod:`vicjax.sim`).
+SEARCHES: dict[str, SearchStrategy] = {}
+
+
+def register_search(name: str, strategy: SearchStrategy) -> SearchStrategy:
+    """Add ``strategy`` to :data:`SEARCHES` under ``name`` (replacing one of the same name); returns it."""
+    if not isinstance(strategy, SearchStrategy):
+        raise TypeError(f"register_search needs a SearchStrategy, got {type(strategy).__name__}")
+    SEARCHES[name] = strategy
+    return strategy
 
 
 # --------------------------------------------------------------------------------------
@@ -211,8 +239,9 @@ def host_tcp_jacobian(task: Task, q) -> np.ndarray:
     return np.concatenate([jp, jr])[:, list(task.dof_adr)]
 
 
-def _host_site(task: Task, site: int, plate_offset) -> tuple[np.ndarray, np.ndarray]:
-    """World pose of a site of the (possibly offset) work body, native MuJoCo."""
+def host_site(task: Task, site: int, plate_offset) -> tuple[np.ndarray, np.ndarray]:
+    """World pose ``(pos [3], R [3, 3])`` of site ``site`` with the work body moved by
+    ``plate_offset [3]`` (m) off nominal (native MuJoCo, float64; the model is left unchanged)."""
     m = task.mj_model
     d = mujoco.MjData(m)
     saved = m.body_pos[task.work_body].copy()
@@ -255,8 +284,9 @@ class MJXEnv:
         fit sees the true input). For ``opspace`` a commanded-wrench limit (N, N m), as a
         real operational-space controller has; the joint torque limits apply either way.
       search: ``None`` (the default: the policy's action is the whole wrench, as in the
-        paper) or ``"twist"`` (``opspace`` only; beyond the paper): the task's scripted
-        press-and-search strategy (:func:`vicjax.sim.gearset.task_strategy`: an impedance
+        paper) or the name of a scripted strategy in :data:`SEARCHES` (``opspace`` only;
+        beyond the paper). ``"twist"``: the task's scripted press-and-search strategy
+        (:func:`vicjax.sim.scripted.task_strategy`: an impedance
         descending onto the goal, a lateral spiral for ``peg``/``gear`` and a yaw sweep for
         ``square``/``mesh``, released at the measured depth) runs inside the controller, and
         the policy's action is a residual wrench added to it. The samples record the
@@ -290,7 +320,7 @@ class MJXEnv:
             raise ValueError(f"T must be >= 1, got {self.T}")
         if self.search is not None:
             if self.search not in SEARCHES:
-                raise ValueError(f"unknown search {self.search!r}; known: None, {', '.join(map(repr, SEARCHES))}")
+                raise ValueError(f"unknown search {self.search!r}; known: None, {', '.join(map(repr, sorted(SEARCHES)))}")
             if self.control != "opspace":
                 raise ValueError(f"search={self.search!r} adds a wrench, so it needs control='opspace', "
                                  f"got control={self.control!r}")
@@ -374,7 +404,7 @@ class MJXEnv:
         """
         off = np.asarray(plate_offset, float)
         check_shape("plate_offset", off, (3,))
-        gp, gR = _host_site(self.task, self.task.goal_site, off)
+        gp, gR = host_site(self.task, self.task.goal_site, off)
         R = gR @ TOOL_IN_GOAL
         axis = gR[:, 2]
         q_star = ik(self.task, gp - self.task.spec.goal_depth * axis, R)
@@ -383,9 +413,7 @@ class MJXEnv:
         f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
         cond = Condition(f32(off), f32(q0), f32(q_star), f32(pts))
         if self.search is not None:
-            from vicjax.sim import gearset
-
-            cond = cond._replace(search=gearset.task_strategy(self, cond)[1])
+            cond = cond._replace(search=SEARCHES[self.search].params(self, cond))
         return cond
 
     @functools.cached_property
@@ -575,9 +603,7 @@ class MJXEnv:
         condition's match is checked by :meth:`_check`)."""
         if self.search is None:
             return None
-        from vicjax.sim import gearset
-
-        return gearset.make_twist_policy(self.dt_control)
+        return SEARCHES[self.search].policy(self.dt_control)
 
     def _check(self, key, num_samples, cond):
         if not isinstance(num_samples, (int, np.integer)) or num_samples < 1:
@@ -633,8 +659,8 @@ def _batched_like(tree, *refs):
     control step). ``mjx.make_data``'s state starts with most leaves constant, so a rollout
     took three to four rounds per ``vmap`` level (measured: 1, 19, 58 then 61 of the outer
     body's 711 inputs batched); with every carry batched from the start it takes one. The
-    ``peg`` train step traces in 13.6 s instead of 21.8 s on a 2-core CPU (``benchmarks/README.md``,
-    session 21). ``select(p, a, a)`` is ``a`` whatever ``p`` (XLA folds it), so only the
+    ``peg`` train step traces in 13.6 s instead of 21.8 s on a 2-core CPU. ``select(p, a, a)``
+    is ``a`` whatever ``p`` (XLA folds it), so only the
     carries' batching changes, not a value.
     """
     flags = [jnp.all(leaf.ravel()[:1] == leaf.ravel()[:1]) for leaf in jax.tree.leaves(refs)

@@ -68,8 +68,8 @@ class TaskSpec:
         (``mjModel.opt.iterations``); ``0`` (the default): the model file's (6 in the shipped
         scenes). At a first contact of many coincident box-box points a float32 step stopped
         at 6 iterations can leave an impulse of hundreds of newtons that throws the part off
-        (``benchmarks/README.md``, session 18: a rare runaway sample of the ``gear`` task);
-        8 gives a nearly converged step there. More iterations cost time in contact on a GPU.
+        (a rare runaway sample of the ``gear`` task); 8 gives a nearly converged step there
+        (``python benchmarks/bench_mjx_profile.py``, variants ``mcp_it8`` / ``mcp_it12``). More iterations cost time in contact on a GPU.
     """
 
     name: str
@@ -117,11 +117,11 @@ def register_task(spec: TaskSpec) -> TaskSpec:
 
 # peg: the weak loop stiff across the bore axis (3 kN/m) and in tilt (400 N m/rad), soft along
 # it (316 N/m, the diagonal loop's) and in twist: it lands the peg within the edge break's
-# ~0.5 mm window and presses it in gently (benchmarks/README.md, "Train step", session 3).
+# ~0.5 mm window and presses it in gently.
 PEG_LOOP_TASK_KP = (3000.0, 3000.0, 316.0, 400.0, 400.0, 10.8)
 # The contact preload of the first local controller (``TaskSpec.init_wrench``), 5 N down, for
 # peg and gear: a part that finds the bore late (trial errors beyond the lead-in's window) is
-# still pushed home (benchmarks/README.md, "Session 4").
+# still pushed home.
 PRELOAD_WRENCH = (0.0, 0.0, -5.0, 0.0, 0.0, 0.0)
 register_task(TaskSpec(name="peg", file="peg.xml", loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0,
                        init_wrench=PRELOAD_WRENCH))
