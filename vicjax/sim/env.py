@@ -657,11 +657,10 @@ def _batched_like(tree, *refs):
     the body with the carries batched so far, promotes those that come out batched and
     repeats, and every round re-batches the whole body (here every MJX physics step of a
     control step). ``mjx.make_data``'s state starts with most leaves constant, so a rollout
-    took three to four rounds per ``vmap`` level (measured: 1, 19, 58 then 61 of the outer
-    body's 711 inputs batched); with every carry batched from the start it takes one. The
-    ``peg`` train step traces in 13.6 s instead of 21.8 s on a 2-core CPU. ``select(p, a, a)``
-    is ``a`` whatever ``p`` (XLA folds it), so only the
-    carries' batching changes, not a value.
+    would take three to four rounds per ``vmap`` level (1, 19, 58 then 61 of the outer body's
+    711 inputs batched); with every carry batched from the start it takes one, and the ``peg``
+    train step traces in 13.6 s instead of 21.8 s on a 2-core CPU. ``select(p, a, a)`` is
+    ``a`` whatever ``p`` (XLA folds it), so only the carries' batching changes, not a value.
     """
     flags = [jnp.all(leaf.ravel()[:1] == leaf.ravel()[:1]) for leaf in jax.tree.leaves(refs)
              if getattr(leaf, "size", 0) and not jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)]
