@@ -249,9 +249,9 @@ def test_search_runs_the_scripted_strategy_under_a_residual(task, residual_run, 
     jax.tree.map(np.testing.assert_array_equal, cs.search, params)
     jax.tree.map(np.testing.assert_array_equal, params, case7)
     sc, _ = cases
-    scripted = np.asarray(sc.x[7, :, :env_s.T])
+    expected = np.asarray(sc.x[7, :, :env_s.T])
     # two programs, so float32 rounding may differ (seen: 1e-8); without the strategy the arm drifts by mm
-    np.testing.assert_allclose(np.asarray(s.x[2]), scripted, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(s.x[2]), expected, rtol=0, atol=1e-5)
     assert np.all(np.asarray(s.u[2]) == 0) and np.abs(np.asarray(sc.u[7, :, :env_s.T])).max() > 1.0
     key = jax.random.key(3)
     with pytest.raises(ValueError, match="has no search parameters"):
