@@ -1,4 +1,5 @@
-"""The MJX environment of the env/policy contract: batched rollouts of one task.
+"""The MJX environment: batched rollouts of one task (:class:`vicjax.types.Env` and
+:class:`vicjax.types.HasRolloutInfo`).
 
 State of the paper (``x``, ``dX = 32``)::
 
@@ -53,15 +54,12 @@ import mujoco
 import numpy as np
 from vicjax._mjx import mjx
 
-from vicjax import _newton
 from vicjax import control as ctl
 from vicjax._checks import check_shape
 from vicjax._linalg import full_precision
 from vicjax.sim.tasks import Task, load_task
-from vicjax.types import Samples
+from vicjax.types import PolicyFn, Samples
 
-#: Values of :attr:`MJXEnv.search` besides None.
-SEARCHES = ("twist",)
 POINT_OFFSET = 0.05  # m, distance of p1, p2 from the tool-centre point
 FT_NOISE_STD = (2.0, 2.0, 0.5, 0.5, 0.5, 0.1)  # Fx, Fy (N); Fz (N); Mx, My (N m); Mz (N m)
 GRAVITY = np.array([0.0, 0.0, -9.81])
@@ -78,10 +76,10 @@ class Condition(NamedTuple):
       q0: ``[7]`` nominal initial joint angles (IK of the start pose).
       q_star: ``[7]`` IK joint angles of the target end-effector pose (the goal).
       points_target: ``[9]`` the three tool points at the target pose.
-      search: ``None``, or the parameters of the scripted press-and-search wrench
-        (:class:`vicjax.sim.gearset.TwistParams`) that an environment with
-        ``MJXEnv.search = "twist"`` adds under the policy's action; they aim at this
-        condition's nominal goal (a plate moved without telling the controller keeps them).
+      search: ``None``, or the parameters of the scripted strategy (``search="twist"``:
+        :class:`vicjax.sim.scripted.TwistParams`) that an environment with ``MJXEnv.search``
+        adds under the policy's action; they aim at this condition's nominal goal (a plate
+        moved without telling the controller keeps them).
     """
 
     plate_offset: jax.Array
@@ -115,7 +113,8 @@ class Variation(NamedTuple):
 
 
 class RolloutInfo(NamedTuple):
-    """Diagnostics of a batch of rollouts (not part of the contract).
+    """Diagnostics of a batch of rollouts (:meth:`MJXEnv.rollout_info`, the optional
+    :class:`vicjax.types.HasRolloutInfo` of the environment contract).
 
     Attributes:
       tip_local: ``[N, T+1, 3]`` true part tip in the true goal frame (z up along the goal
@@ -132,7 +131,35 @@ class RolloutInfo(NamedTuple):
     final_qpos: jax.Array
 
 
-PolicyFn = Callable[[Any, jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+@dataclass(frozen=True)
+class SearchStrategy:
+    """A scripted strategy that :class:`MJXEnv` runs inside its controller (``MJXEnv.search``),
+    the policy's action a residual wrench added to the strategy's.
+
+    Attributes:
+      policy: ``policy(dt_control) -> policy_fn``, the strategy's memoryless
+        ``policy_fn(params, x [dX], ft [6], t, eps) -> wrench [6]`` (``eps`` unused: the
+        environment passes zeros) for control period ``dt_control``.
+      params: ``params(env, cond) -> pytree``, the strategy's parameters for condition
+        ``cond`` of ``env`` (host side, at :meth:`MJXEnv.make_condition`; stored in
+        :attr:`Condition.search`).
+    """
+
+    policy: Callable[[float], PolicyFn]
+    params: Callable[["MJXEnv", Condition], Any]
+
+
+#: The scripted strategies by name: the values of :attr:`MJXEnv.search` besides None.
+#: :mod:`vicjax.sim.scripted` registers ``"twist"`` (imported with :mod:`vicjax.sim`).
+SEARCHES: dict[str, SearchStrategy] = {}
+
+
+def register_search(name: str, strategy: SearchStrategy) -> SearchStrategy:
+    """Add ``strategy`` to :data:`SEARCHES` under ``name`` (replacing one of the same name); returns it."""
+    if not isinstance(strategy, SearchStrategy):
+        raise TypeError(f"register_search needs a SearchStrategy, got {type(strategy).__name__}")
+    SEARCHES[name] = strategy
+    return strategy
 
 
 # --------------------------------------------------------------------------------------
@@ -212,8 +239,9 @@ def host_tcp_jacobian(task: Task, q) -> np.ndarray:
     return np.concatenate([jp, jr])[:, list(task.dof_adr)]
 
 
-def _host_site(task: Task, site: int, plate_offset) -> tuple[np.ndarray, np.ndarray]:
-    """World pose of a site of the (possibly offset) work body, native MuJoCo."""
+def host_site(task: Task, site: int, plate_offset) -> tuple[np.ndarray, np.ndarray]:
+    """World pose ``(pos [3], R [3, 3])`` of site ``site`` with the work body moved by
+    ``plate_offset [3]`` (m) off nominal (native MuJoCo, float64; the model is left unchanged)."""
     m = task.mj_model
     d = mujoco.MjData(m)
     saved = m.body_pos[task.work_body].copy()
@@ -256,8 +284,9 @@ class MJXEnv:
         fit sees the true input). For ``opspace`` a commanded-wrench limit (N, N m), as a
         real operational-space controller has; the joint torque limits apply either way.
       search: ``None`` (the default: the policy's action is the whole wrench, as in the
-        paper) or ``"twist"`` (``opspace`` only; beyond the paper): the task's scripted
-        press-and-search strategy (:func:`vicjax.sim.gearset.task_strategy`: an impedance
+        paper) or the name of a scripted strategy in :data:`SEARCHES` (``opspace`` only;
+        beyond the paper). ``"twist"``: the task's scripted press-and-search strategy
+        (:func:`vicjax.sim.scripted.task_strategy`: an impedance
         descending onto the goal, a lateral spiral for ``peg``/``gear`` and a yaw sweep for
         ``square``/``mesh``, released at the measured depth) runs inside the controller, and
         the policy's action is a residual wrench added to it. The samples record the
@@ -267,15 +296,6 @@ class MJXEnv:
         :meth:`make_condition`). A learner then sees the strategy as part of the plant: it
         supplies the depth-triggered switching that the local linear-Gaussian controllers
         cannot represent.
-      solver_fixed_trips: ``False`` (the default): MJX's constraint solver as it is, a
-        ``while_loop`` that stops when the cost stops improving. ``True``: the same solver
-        iterations with a trip count fixed at compile time (:mod:`vicjax._newton`; results
-        equal to float rounding, more arithmetic), so no loop of the physics step reads a
-        predicate back to the host: an experiment for the latency-bound batch-4 step on a GPU
-        (issue #5), slower on both machines (H100 ``peg`` train step 5.19 s against 4.44 s;
-        ``benchmarks/README.md``, sessions 24-25). ``"unrolled"``: the same with the
-        trips unrolled into straight-line code. Needs a mujoco-mjx version listed in
-        ``vicjax._newton.SUPPORTED``.
     """
 
     task: Task
@@ -288,13 +308,8 @@ class MJXEnv:
     gains: Any = None
     action_limit: tuple | None = None
     search: str | None = None
-    solver_fixed_trips: bool | str = False
 
     def __post_init__(self):
-        if not _newton.valid_mode(self.solver_fixed_trips):
-            raise ValueError(f"solver_fixed_trips must be False, True or 'unrolled', got {self.solver_fixed_trips!r}")
-        if self.solver_fixed_trips is not False:
-            _newton.check_supported()
         if self.control not in ctl.CONTROLLERS:
             raise ValueError(f"unknown controller {self.control!r}; known: {', '.join(ctl.CONTROLLERS)}")
         n = self.dt_control / float(self.task.mj_model.opt.timestep)
@@ -305,7 +320,7 @@ class MJXEnv:
             raise ValueError(f"T must be >= 1, got {self.T}")
         if self.search is not None:
             if self.search not in SEARCHES:
-                raise ValueError(f"unknown search {self.search!r}; known: None, {', '.join(map(repr, SEARCHES))}")
+                raise ValueError(f"unknown search {self.search!r}; known: None, {', '.join(map(repr, sorted(SEARCHES)))}")
             if self.control != "opspace":
                 raise ValueError(f"search={self.search!r} adds a wrench, so it needs control='opspace', "
                                  f"got control={self.control!r}")
@@ -389,7 +404,7 @@ class MJXEnv:
         """
         off = np.asarray(plate_offset, float)
         check_shape("plate_offset", off, (3,))
-        gp, gR = _host_site(self.task, self.task.goal_site, off)
+        gp, gR = host_site(self.task, self.task.goal_site, off)
         R = gR @ TOOL_IN_GOAL
         axis = gR[:, 2]
         q_star = ik(self.task, gp - self.task.spec.goal_depth * axis, R)
@@ -398,9 +413,7 @@ class MJXEnv:
         f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
         cond = Condition(f32(off), f32(q0), f32(q_star), f32(pts))
         if self.search is not None:
-            from vicjax.sim import gearset
-
-            cond = cond._replace(search=gearset.task_strategy(self, cond)[1])
+            cond = cond._replace(search=SEARCHES[self.search].params(self, cond))
         return cond
 
     @functools.cached_property
@@ -551,8 +564,7 @@ class MJXEnv:
             def substep(c, _):
                 d, ft_sum, mind = c
                 tau = ctl.command(control, d, u_cmd, cond.q_star, arm, gains)
-                with _newton.fixed_trip_solver(self.solver_fixed_trips):
-                    d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
+                d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
                 dist = d._impl.contact.dist
                 if dist.size:
                     mind = jnp.minimum(mind, jnp.min(dist))
@@ -591,9 +603,7 @@ class MJXEnv:
         condition's match is checked by :meth:`_check`)."""
         if self.search is None:
             return None
-        from vicjax.sim import gearset
-
-        return gearset.make_twist_policy(self.dt_control)
+        return SEARCHES[self.search].policy(self.dt_control)
 
     def _check(self, key, num_samples, cond):
         if not isinstance(num_samples, (int, np.integer)) or num_samples < 1:
@@ -647,11 +657,10 @@ def _batched_like(tree, *refs):
     the body with the carries batched so far, promotes those that come out batched and
     repeats, and every round re-batches the whole body (here every MJX physics step of a
     control step). ``mjx.make_data``'s state starts with most leaves constant, so a rollout
-    took three to four rounds per ``vmap`` level (measured: 1, 19, 58 then 61 of the outer
-    body's 711 inputs batched); with every carry batched from the start it takes one. The
-    ``peg`` train step traces in 13.6 s instead of 21.8 s on a 2-core CPU (``benchmarks/README.md``,
-    session 21). ``select(p, a, a)`` is ``a`` whatever ``p`` (XLA folds it), so only the
-    carries' batching changes, not a value.
+    would take three to four rounds per ``vmap`` level (1, 19, 58 then 61 of the outer body's
+    711 inputs batched); with every carry batched from the start it takes one, and the ``peg``
+    train step traces in 13.6 s instead of 21.8 s on a 2-core CPU. ``select(p, a, a)`` is
+    ``a`` whatever ``p`` (XLA folds it), so only the carries' batching changes, not a value.
     """
     flags = [jnp.all(leaf.ravel()[:1] == leaf.ravel()[:1]) for leaf in jax.tree.leaves(refs)
              if getattr(leaf, "size", 0) and not jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)]
