@@ -20,15 +20,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "vicjax"
 
-# Words of the development process. The patterns are spelt in pieces so that this file does
-# not match itself.
+# Words of the development process (this file, which spells them out as examples, is not scanned).
 _SES = "ses" + "sion"
 FORBIDDEN = {
     "a work period": re.compile(r"(?i)\b" + _SES + r"s?\b"),
     "a tracker number": re.compile(r"(?i)\b(?:issue|ticket|pull request|pr)s?\s*#\s*\d+|\(#\d+\)"),
-    "first person": re.compile(r"(?i)\b(?:we|our|my)\b|(?<!Table )\bI(?:'m|'ve|'d)?\s+(?:am|was|ran|run|tried|try|found|"
-                               r"measured|think|saw|see|used|use|kept|keep|have|had|will|would|could|did|do|"
-                               r"made|wrote|chose|left)\b"),
+    # lower-case pronouns anywhere; capitalised ones only where prose follows (``My`` is also a moment)
+    "first person": re.compile(r"\b(?:we|our|my)\b|\b(?:We|Our)\b|\bMy\s+(?!and\b|or\b)[a-z]|(?<!Table )\bI(?:'m|'ve|'d)?\s+"
+                               r"(?:am|was|ran|run|tried|try|found|measured|think|saw|see|used|use|kept|keep|have|had|"
+                               r"will|would|could|did|do|made|wrote|chose|left)\b"),
 }
 TEXT_SUFFIXES = {".py", ".md", ".txt", ".toml", ".cfg", ".ini", ".json", ".jsonl", ".ipynb", ".xml", ".sh",
                  ".c", ".h", ".yml", ".yaml", ""}
@@ -46,6 +46,8 @@ def _tracked_files() -> list[Path]:
 def test_no_development_process_words_in_tracked_files():
     hits = []
     for path in _tracked_files():
+        if path == Path(__file__).resolve():
+            continue
         try:
             text = path.read_text(encoding="utf-8")
         except UnicodeDecodeError:
@@ -62,10 +64,12 @@ def test_no_development_process_words_in_tracked_files():
 def test_the_words_check_finds_each_kind_of_word():
     assert FORBIDDEN["a work period"].search("as measured in " + _SES + " 12")
     assert FORBIDDEN["a tracker number"].search("see issue #5") and FORBIDDEN["a tracker number"].search("(#12)")
-    assert FORBIDDEN["first person"].search("We ran it") and FORBIDDEN["first person"].search("I tried that")
+    for prose in ("We ran it", "as we read it", "our target", "My runs", "I tried that"):
+        assert FORBIDDEN["first person"].search(prose), prose
     for fine in ("K: [T, dU, dX]", "``[I]`` sample success", "ours: iLQG + operational-space force control",
                  "color='#1f77b4'", "I = np.eye(3)", "mysession_id",
-                 "the reduced Table I run on peg"):
+                 "the reduced Table I run on peg", "Mx, My, Mz [N m]",
+                 "My [N m]", "x ~ N(0, I) and I - J^T J"):
         assert not any(p.search(fine) for p in FORBIDDEN.values()), fine
 
 
