@@ -133,10 +133,10 @@ def main(argv=None) -> list[dict]:
     import jax
     import numpy as np
 
-    from vicjax import jobs, run as R
+    from vicjax import jobs, rundir
 
     try:
-        run = R.RunDir(args.run)
+        run = rundir.RunDir(args.run)
         config = run.read_config()
         if config.get("seeds", 1) > 1:
             raise ValueError(f"{args.run} trained {config['seeds']} seeds at once; this tool reads one-seed runs")
@@ -147,14 +147,14 @@ def main(argv=None) -> list[dict]:
         bad = [m for m in args.conditions if not 0 <= m < M]
         if bad:
             raise ValueError(f"--conditions {bad}: the run trained conditions 0..{M - 1}")
-        ckpt = R.Checkpointer(run.checkpoint_path, keep=10**6)
+        ckpt = rundir.Checkpointer(run.checkpoint_path, keep=10**6)
         on_disk = ckpt.steps()
         steps = args.steps or on_disk
         missing = [s for s in steps if s not in on_disk]
         if missing:
             raise ValueError(f"no checkpoint {missing} in {run.checkpoint_path} (on disk: {on_disk}; "
                              "vicjax-train --keep N keeps the last N)")
-    except (ValueError, R.RunError) as e:
+    except (ValueError, rundir.RunError) as e:
         sys.exit(f"cost_breakdown.py: error: {e}")
     template = jax.eval_shape(job.init, jax.random.key(0))
     rows = []

@@ -172,19 +172,19 @@ def main(parts: set[str]) -> dict:
             res["mesh_for_batch_error"] = str(e)
         import tempfile
 
-        from vicjax import run as R
+        from vicjax import run as R, rundir
 
         with tempfile.TemporaryDirectory() as tmp:
             out = {}
             for seeds in (None, 4):
                 for name, m in (("plain", None), ("sharded", mesh)):
-                    rd = R.prepare_run_dir(f"{tmp}/{name}-{seeds}", {"toy": 1, "seeds": seeds})
+                    rd = rundir.prepare_run_dir(f"{tmp}/{name}-{seeds}", {"toy": 1, "seeds": seeds})
                     out[name, seeds] = R.train_loop(rd, init, step, seed=3, iterations=2, seeds=seeds, mesh=m)
                 # resume a sharded run from its checkpoint for one more iteration
-                rd = R.prepare_run_dir(f"{tmp}/sharded-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
+                rd = rundir.prepare_run_dir(f"{tmp}/sharded-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
                                        resume_may_change=("iterations",))
                 resumed = R.train_loop(rd, init, step, seed=3, iterations=3, seeds=seeds, resume=True, mesh=mesh)
-                rd = R.prepare_run_dir(f"{tmp}/plain-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
+                rd = rundir.prepare_run_dir(f"{tmp}/plain-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
                                        resume_may_change=("iterations",))
                 plain3 = R.train_loop(rd, init, step, seed=3, iterations=3, seeds=seeds, resume=True)
                 tag = "1" if seeds is None else "seeds"

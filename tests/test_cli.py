@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from vicjax import cli
-from vicjax import run as R
+from vicjax import rundir, stats
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -351,10 +351,10 @@ def test_kill9_then_resume_equals_uninterrupted(tmp_path, reference_run):
     r = _run("train_main", [*JOB, "--out", str(out), "--resume"])
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resumed after" in r.stdout
-    got, want = R.MetricsLog(metrics).read(), R.MetricsLog(reference_run / "metrics.jsonl").read()
+    got, want = rundir.MetricsLog(metrics).read(), rundir.MetricsLog(reference_run / "metrics.jsonl").read()
     assert [row["iteration"] for row in got] == list(range(6))  # never duplicated, never lost
     assert _strip(got) == _strip(want)  # bit-identical metrics
-    ck_got, ck_want = R.Checkpointer(out / "checkpoints"), R.Checkpointer(reference_run / "checkpoints")
+    ck_got, ck_want = rundir.Checkpointer(out / "checkpoints"), rundir.Checkpointer(reference_run / "checkpoints")
     assert ck_got.latest_step() == ck_want.latest_step() == 6
     meta = lambda ck: json.loads((ck.path / "6" / "meta" / "metadata").read_text())  # noqa: E731
     assert meta(ck_got)["digest"] == meta(ck_want)["digest"]  # identical final state
@@ -372,7 +372,7 @@ def test_eval_prints_json_last(reference_run, capsys):
     res = _last_json(capsys.readouterr().out)
     assert res["trials"] == 8 and res["policy"] == "lg" and 0 <= res["successes"] <= 8
     assert res["success_rate"] == res["successes"] / 8
-    assert res["ci95"] == list(R.proportion_ci(res["successes"], 8))
+    assert res["ci95"] == list(stats.proportion_ci(res["successes"], 8))
     assert json.loads((reference_run / "eval-lg-1cm.json").read_text()) == res
     with pytest.raises(SystemExit) as e:
         cli.eval_main([str(reference_run), "--policy", "nn"])
@@ -425,7 +425,7 @@ def test_kinematic_run_is_evaluable(tmp_path, capsys):
     cli.train_main(["--task", "linear", "--method", "kinematic", "--no-progress", "--out", str(out)])
     text = capsys.readouterr().out
     assert "0 iterations" in text and text.strip().splitlines()[-1] == f"results in {out}"
-    assert R.RunDir(out).read_config()["iterations"] == 0
+    assert rundir.RunDir(out).read_config()["iterations"] == 0
     assert (out / "plots" / "policy_action.png").exists() and (out / "plots" / "ftdata.png").exists()
     cli.eval_main([str(out), "--trials", "10"])
     res = _last_json(capsys.readouterr().out)
@@ -490,9 +490,9 @@ def test_cost_breakdown_tool_on_a_run(reference_run, tmp_path, capsys):
     assert json.loads(out.read_text())["rows"][0]["total"] == r["total"]
     assert r["depth_mm"] is None  # the linear system has no rollout_info
     # independent: the same rollouts through the env and vicjax.cost's step cost
-    config = R.RunDir(reference_run).read_config()
+    config = rundir.RunDir(reference_run).read_config()
     job = jobs.job_from_config(config)
-    ck = R.Checkpointer(R.RunDir(reference_run).checkpoint_path)
+    ck = rundir.Checkpointer(rundir.RunDir(reference_run).checkpoint_path)
     state, _ = ck.restore(jax.eval_shape(job.init, jax.random.key(0)), 6)
     ck.close()
     env, cfg = job.env, job.mdgps_config

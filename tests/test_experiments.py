@@ -539,7 +539,7 @@ def _summary_results(settings, cells, seed=0):
 
 
 def test_results_summary_takes_the_newest_cell_pools_seeds_and_skips_variants():
-    from vicjax.run import proportion_ci
+    from vicjax.stats import proportion_ci
 
     new = _summary_results(E.FULL, [("table1", "peg", "opspace", "lg", {0.0: (9, 10)}),
                                     ("beyond", "gear", "opspace", "nn", {0.0: (3, 4), 0.1: (1, 4)})], seed=0)
@@ -603,7 +603,7 @@ def test_results_markdown_leaves_out_tables_a_run_did_not_plan():
 
 def test_results_markdown_lists_runaway_iterations_per_seed():
     """The per-cell tables' runaways column: the 1-based iterations that
-    ``vicjax.run.runaway_iterations`` flags in each seed's training history."""
+    ``vicjax.stats.runaway_iterations`` flags in each seed's training history."""
     res = _summary_results(E.FULL, [("table1", "gear", "opspace", "lg", {0.0: (9, 10)}),
                                     ("table2", "gear", "opspace", "nn", {0.0: (5, 5)}),
                                     ("beyond", "gear", "opspace", "nn", {0.0: (3, 4)})])

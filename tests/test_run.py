@@ -1,4 +1,4 @@
-"""Run directories, metrics.jsonl, orbax checkpoints, confidence intervals and plots (vicjax.run).
+"""Run directories, metrics.jsonl, orbax checkpoints, confidence intervals and plots (vicjax.rundir, run, stats, plots).
 
 The training loop is exercised on a small pure-JAX state of the test's own (noisy gradient
 descent on a quadratic, with a typed PRNG key and a NamedTuple inside): that is a real
@@ -16,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy import stats
+from scipy import stats as scipy_stats
 
-from vicjax import run as R
+from vicjax import plots, rundir, run as R, stats
 
 
 # --------------------------------------------------------------------------- a small state
@@ -69,9 +69,9 @@ def _strip(rows):
 
 @pytest.mark.parametrize("k,n", [(0, 5), (1, 5), (5, 5), (0, 100), (37, 100), (99, 100), (100, 100), (3, 7), (500, 1000)])
 def test_proportion_ci_matches_scipy(k, n):
-    res = stats.binomtest(k, n)
+    res = scipy_stats.binomtest(k, n)
     for method, sp in (("wilson", "wilson"), ("clopper-pearson", "exact")):
-        lo, hi = R.proportion_ci(k, n, 0.95, method)
+        lo, hi = stats.proportion_ci(k, n, 0.95, method)
         ref = res.proportion_ci(0.95, method=sp)
         np.testing.assert_allclose([lo, hi], [ref.low, ref.high], rtol=1e-9, atol=1e-12, err_msg=method)
         assert lo <= k / n <= hi
@@ -80,22 +80,22 @@ def test_proportion_ci_matches_scipy(k, n):
 def test_proportion_ci_closed_forms():
     # Clopper-Pearson at k = 0 and k = n: 1 - (alpha/2)^(1/n) and (alpha/2)^(1/n).
     n, alpha = 10, 0.05
-    assert R.proportion_ci(0, n, method="clopper-pearson") == (0.0, pytest.approx(1 - (alpha / 2) ** (1 / n), rel=1e-12))
-    assert R.proportion_ci(n, n, method="clopper-pearson") == (pytest.approx((alpha / 2) ** (1 / n), rel=1e-12), 1.0)
+    assert stats.proportion_ci(0, n, method="clopper-pearson") == (0.0, pytest.approx(1 - (alpha / 2) ** (1 / n), rel=1e-12))
+    assert stats.proportion_ci(n, n, method="clopper-pearson") == (pytest.approx((alpha / 2) ** (1 / n), rel=1e-12), 1.0)
     # Wilson at k = n: lower bound n / (n + z^2).
     z = 1.959963984540054
-    assert R.proportion_ci(n, n)[0] == pytest.approx(n / (n + z * z), rel=1e-12)
-    s = R.success_summary(np.array([True, False, True, True]))
+    assert stats.proportion_ci(n, n)[0] == pytest.approx(n / (n + z * z), rel=1e-12)
+    s = stats.success_summary(np.array([True, False, True, True]))
     assert (s["successes"], s["trials"], s["success_rate"]) == (3, 4, 0.75)
-    assert s["ci95"] == list(R.proportion_ci(3, 4))
+    assert s["ci95"] == list(stats.proportion_ci(3, 4))
 
 
 @pytest.mark.parametrize("bad", [(-1, 5), (6, 5), (0, 0)])
 def test_proportion_ci_rejects_bad_counts(bad):
     with pytest.raises(ValueError, match="successes"):
-        R.proportion_ci(*bad)
+        stats.proportion_ci(*bad)
     with pytest.raises(ValueError, match="method"):
-        R.proportion_ci(1, 2, method="normal")
+        stats.proportion_ci(1, 2, method="normal")
 
 
 # --------------------------------------------------------------------------- run directories
@@ -103,7 +103,7 @@ def test_proportion_ci_rejects_bad_counts(bad):
 
 def test_run_dir_new_refuse_force_resume(tmp_path):
     d = tmp_path / "run"
-    run = R.prepare_run_dir(d, CONFIG)
+    run = rundir.prepare_run_dir(d, CONFIG)
     doc = json.loads(run.config_path.read_text())
     assert doc["vicjax_run"] == 1 and doc["config"] == CONFIG and run.read_config() == CONFIG
     # what the numbers depend on besides the configuration
@@ -111,51 +111,51 @@ def test_run_dir_new_refuse_force_resume(tmp_path):
     assert doc["device"] == jax.devices()[0].device_kind
     (d / "metrics.jsonl").write_text('{"iteration": 0}\n')
 
-    with pytest.raises(R.RunError, match="already holds a run.*--resume.*--force"):
-        R.prepare_run_dir(d, CONFIG)
-    with pytest.raises(R.RunError, match="contradict"):
-        R.prepare_run_dir(d, CONFIG, resume=True, force=True)
-    with pytest.raises(R.RunError, match=r"differs from this one in lr: 0.3 -> 0.1"):
-        R.prepare_run_dir(d, {**CONFIG, "lr": 0.1}, resume=True)
+    with pytest.raises(rundir.RunError, match="already holds a run.*--resume.*--force"):
+        rundir.prepare_run_dir(d, CONFIG)
+    with pytest.raises(rundir.RunError, match="contradict"):
+        rundir.prepare_run_dir(d, CONFIG, resume=True, force=True)
+    with pytest.raises(rundir.RunError, match=r"differs from this one in lr: 0.3 -> 0.1"):
+        rundir.prepare_run_dir(d, {**CONFIG, "lr": 0.1}, resume=True)
     # allowed to change on resume: the new value is recorded
-    R.prepare_run_dir(d, {**CONFIG, "iterations": 9}, resume=True, resume_may_change=("iterations",))
-    assert R.RunDir(d).read_config()["iterations"] == 9
+    rundir.prepare_run_dir(d, {**CONFIG, "iterations": 9}, resume=True, resume_may_change=("iterations",))
+    assert rundir.RunDir(d).read_config()["iterations"] == 9
     assert (d / "metrics.jsonl").exists()  # resume keeps the run's files
 
     # a setting added after the run was saved: absent counts as the value it was trained with
-    R.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "old way"}, resume=True, added={"new": "old way"})
-    with pytest.raises(R.RunError, match="new: 'old way' -> 'other way'"):
-        R.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "other way"}, resume=True, added={"new": "old way"})
-    assert R.config_diff({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 2}) == []
-    assert R.config_diff({"a": {"b": 1, "c": 3}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 3}) == ["a.c: 3 -> 2"]
-    assert R.config_diff({"a": {"b": 1}}, {"a": {"b": 1}}, added={"a.c": 2}) == []  # neither has it
+    rundir.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "old way"}, resume=True, added={"new": "old way"})
+    with pytest.raises(rundir.RunError, match="new: 'old way' -> 'other way'"):
+        rundir.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "other way"}, resume=True, added={"new": "old way"})
+    assert rundir.config_diff({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 2}) == []
+    assert rundir.config_diff({"a": {"b": 1, "c": 3}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 3}) == ["a.c: 3 -> 2"]
+    assert rundir.config_diff({"a": {"b": 1}}, {"a": {"b": 1}}, added={"a.c": 2}) == []  # neither has it
 
     # --force removes the run's files but never files it does not know
     (d / "notes.txt").write_text("mine")
-    R.prepare_run_dir(d, {**CONFIG, "lr": 0.1}, force=True)
+    rundir.prepare_run_dir(d, {**CONFIG, "lr": 0.1}, force=True)
     assert not (d / "metrics.jsonl").exists() and (d / "notes.txt").read_text() == "mine"
-    assert R.RunDir(d).read_config()["lr"] == 0.1
+    assert rundir.RunDir(d).read_config()["lr"] == 0.1
 
 
 def test_run_dir_refuses_unknown_content_and_nothing_to_resume(tmp_path):
     other = tmp_path / "other"
     other.mkdir()
     (other / "thesis.tex").write_text("x")
-    with pytest.raises(R.RunError, match="holds no vicjax run.*thesis.tex.*--force"):
-        R.prepare_run_dir(other, CONFIG)
+    with pytest.raises(rundir.RunError, match="holds no vicjax run.*thesis.tex.*--force"):
+        rundir.prepare_run_dir(other, CONFIG)
     assert (other / "thesis.tex").read_text() == "x"
-    with pytest.raises(R.RunError, match="holds no vicjax run"):
-        R.prepare_run_dir(tmp_path / "empty", CONFIG, resume=True)
+    with pytest.raises(rundir.RunError, match="holds no vicjax run"):
+        rundir.prepare_run_dir(tmp_path / "empty", CONFIG, resume=True)
     (other / "config.json").write_text('{"something": "else"}')
-    with pytest.raises(R.RunError, match="not a vicjax run configuration"):
-        R.RunDir(other).read_config()
+    with pytest.raises(rundir.RunError, match="not a vicjax run configuration"):
+        rundir.RunDir(other).read_config()
 
 
 # --------------------------------------------------------------------------- metrics.jsonl
 
 
 def test_metrics_log_append_torn_line_truncate(tmp_path):
-    log = R.MetricsLog(tmp_path / "m.jsonl")
+    log = rundir.MetricsLog(tmp_path / "m.jsonl")
     for i in range(3):
         log.append({"iteration": i, "cost_mean": np.float32(1.5) / (i + 1), "x": jnp.arange(2), "bad": float("nan")})
     with open(log.path, "a") as f:
@@ -166,10 +166,10 @@ def test_metrics_log_append_torn_line_truncate(tmp_path):
     kept = log.truncate(2)
     assert [r["iteration"] for r in kept] == [0, 1]
     assert log.path.read_text().count("\n") == 2 and log.read() == kept
-    with pytest.raises(R.RunError, match="altered by hand"):
+    with pytest.raises(rundir.RunError, match="altered by hand"):
         log.truncate(5)
     (tmp_path / "m.jsonl").write_text('{"iteration": 0}\nnot json\n{"iteration": 1}\n')
-    with pytest.raises(R.RunError, match="line 2 is not valid JSON"):
+    with pytest.raises(rundir.RunError, match="line 2 is not valid JSON"):
         log.read()
 
 
@@ -177,14 +177,14 @@ def test_metrics_log_append_torn_line_truncate(tmp_path):
 
 
 def _equal_trees(a, b):
-    la, lb = jax.tree.leaves(R._to_storable(a)), jax.tree.leaves(R._to_storable(b))
+    la, lb = jax.tree.leaves(rundir._to_storable(a)), jax.tree.leaves(rundir._to_storable(b))
     return jax.tree.structure(a) == jax.tree.structure(b) and all(
         np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)
     )
 
 
 def test_checkpoint_roundtrip_keep_and_no_overwrite(tmp_path):
-    ck = R.Checkpointer(tmp_path / "ck", keep=2)
+    ck = rundir.Checkpointer(tmp_path / "ck", keep=2)
     states = [toy_init(jax.random.key(i)) for i in range(4)]
     for i, s in enumerate(states):
         ck.save(i, s, {"iterations": i})
@@ -195,63 +195,63 @@ def test_checkpoint_roundtrip_keep_and_no_overwrite(tmp_path):
     assert jax.dtypes.issubdtype(restored.key.dtype, jax.dtypes.prng_key)
     restored2, _ = ck.restore(jax.eval_shape(toy_init, jax.random.key(0)), step=2)
     assert _equal_trees(restored2, states[2])
-    with pytest.raises(R.CheckpointError, match="exists already"):
+    with pytest.raises(rundir.CheckpointError, match="exists already"):
         ck.save(3, states[0])
     ck.close()
 
 
 def test_checkpoint_incompatible_and_corrupt(tmp_path):
-    ck = R.Checkpointer(tmp_path / "ck", keep=3)
+    ck = rundir.Checkpointer(tmp_path / "ck", keep=3)
     s = toy_init(jax.random.key(0))
     ck.save(0, s)
     ck.save(1, s)
     other = s._replace(w=jnp.zeros(5))
-    with pytest.raises(R.CheckpointError, match=r"does not fit this configuration.*\.w.*float32\[4\] vs .*float32\[5\].*--force"):
+    with pytest.raises(rundir.CheckpointError, match=r"does not fit this configuration.*\.w.*float32\[4\] vs .*float32\[5\].*--force"):
         ck.restore(other)
     # corrupt the data files of the latest checkpoint
     for f in (tmp_path / "ck" / "1" / "state").rglob("*"):
         if f.is_file() and f.parent.name == "d":
             f.write_bytes(b"\0" * max(1, f.stat().st_size))
-    with pytest.raises(R.CheckpointError, match=r"ck/1 is corrupt.*delete .*ck/1 to resume from the checkpoint before it"):
+    with pytest.raises(rundir.CheckpointError, match=r"ck/1 is corrupt.*delete .*ck/1 to resume from the checkpoint before it"):
         ck.restore(s)
     restored, meta = ck.restore(s, step=0)
     assert meta["step"] == 0 and _equal_trees(restored, s)
     ck.close()
-    with pytest.raises(R.CheckpointError, match="no checkpoint"):
-        R.Checkpointer(tmp_path / "none").restore(s)
+    with pytest.raises(rundir.CheckpointError, match="no checkpoint"):
+        rundir.Checkpointer(tmp_path / "none").restore(s)
 
 
 # --------------------------------------------------------------------------- the loop
 
 
 def test_train_loop_resume_equals_uninterrupted(tmp_path):
-    full = R.train_loop(R.prepare_run_dir(tmp_path / "a", CONFIG), toy_init, toy_step, seed=3, iterations=4)
+    full = R.train_loop(rundir.prepare_run_dir(tmp_path / "a", CONFIG), toy_init, toy_step, seed=3, iterations=4)
     assert [r["iteration"] for r in full.rows] == [0, 1, 2, 3] and full.resumed_from == 0
     assert all(r["wall_s"] > 0 for r in full.rows)
 
     b = tmp_path / "b"
-    R.train_loop(R.prepare_run_dir(b, CONFIG), toy_init, toy_step, seed=3, iterations=2)
+    R.train_loop(rundir.prepare_run_dir(b, CONFIG), toy_init, toy_step, seed=3, iterations=2)
     # a crash after the metrics line of iteration 2 was written, before its checkpoint landed
     with open(b / "metrics.jsonl", "a") as f:
         f.write('{"iteration": 2, "cost_mean": 123.0}\n{"iteration": 3, "co')
-    resumed = R.train_loop(R.prepare_run_dir(b, CONFIG, resume=True), toy_init, toy_step, seed=3, iterations=4, resume=True)
+    resumed = R.train_loop(rundir.prepare_run_dir(b, CONFIG, resume=True), toy_init, toy_step, seed=3, iterations=4, resume=True)
     assert resumed.resumed_from == 2
     assert _equal_trees(resumed.state, full.state)
-    on_disk = R.MetricsLog(b / "metrics.jsonl").read()
+    on_disk = rundir.MetricsLog(b / "metrics.jsonl").read()
     assert [r["iteration"] for r in on_disk] == [0, 1, 2, 3]
-    assert _strip(on_disk) == _strip(R.MetricsLog(tmp_path / "a" / "metrics.jsonl").read())
-    assert R.Checkpointer(b / "checkpoints").steps() == [2, 3, 4]
-    final, step = R.restore_final(R.RunDir(b), toy_init, seed=3)
+    assert _strip(on_disk) == _strip(rundir.MetricsLog(tmp_path / "a" / "metrics.jsonl").read())
+    assert rundir.Checkpointer(b / "checkpoints").steps() == [2, 3, 4]
+    final, step = R.restore_final(rundir.RunDir(b), toy_init, seed=3)
     assert step == 4 and _equal_trees(final, full.state)
 
 
 def test_train_loop_vmapped_seeds(tmp_path):
-    res = R.train_loop(R.prepare_run_dir(tmp_path / "s", CONFIG), toy_init, toy_step, seed=5, iterations=2, seeds=2)
+    res = R.train_loop(rundir.prepare_run_dir(tmp_path / "s", CONFIG), toy_init, toy_step, seed=5, iterations=2, seeds=2)
     assert res.state.w.shape == (2, 4)
     row = res.rows[-1]
     assert len(row["per_seed"]["cost_mean"]) == 2 and np.array(row["per_seed"]["cost"]).shape == (2, 3)
     assert row["cost_mean"] == pytest.approx(np.mean(row["per_seed"]["cost_mean"]))
-    single = R.train_loop(R.prepare_run_dir(tmp_path / "one", CONFIG), toy_init, toy_step, seed=6, iterations=2)
+    single = R.train_loop(rundir.prepare_run_dir(tmp_path / "one", CONFIG), toy_init, toy_step, seed=6, iterations=2)
     np.testing.assert_allclose(res.state.w[1], single.state.w, rtol=1e-6)
     np.testing.assert_allclose(row["per_seed"]["cost_mean"][1], single.rows[-1]["cost_mean"], rtol=1e-5)
 
@@ -268,7 +268,7 @@ def test_policy_action_stats_linear_gaussian(x64):
     def policy_fn(p, xt, ftt, t, eps):
         return p["K"][t] @ xt + p["k"][t] + p["L"][t] @ eps + 0.0 * ftt[0]
 
-    mean, var = R.policy_action_stats(policy_fn, jax.tree.map(jnp.asarray, {"K": K, "k": k, "L": L}), jnp.asarray(x), jnp.asarray(ft), dU)
+    mean, var = plots.policy_action_stats(policy_fn, jax.tree.map(jnp.asarray, {"K": K, "k": k, "L": L}), jnp.asarray(x), jnp.asarray(ft), dU)
     np.testing.assert_allclose(mean, np.einsum("tux,tx->tu", K, x) + k, rtol=1e-12)
     np.testing.assert_allclose(var, np.einsum("tij,tij->ti", L, L), rtol=1e-12)
 
@@ -279,9 +279,9 @@ def test_plots_write_pngs(tmp_path):
     T = 20
     t = np.linspace(0, 1, T)
     paths = [
-        R.plot_training(rows, tmp_path / "train.png"),
-        R.plot_policy_action(np.stack([np.sin(t)] * 6, 1), np.full((T, 6), 0.01), 0.05, tmp_path / "pa.png", labels=list("abcdef")),
-        R.plot_ftdata(np.stack([np.cos(t)] * 6, 1), 0.05, tmp_path / "ft.png"),
+        plots.plot_training(rows, tmp_path / "train.png"),
+        plots.plot_policy_action(np.stack([np.sin(t)] * 6, 1), np.full((T, 6), 0.01), 0.05, tmp_path / "pa.png", labels=list("abcdef")),
+        plots.plot_ftdata(np.stack([np.cos(t)] * 6, 1), 0.05, tmp_path / "ft.png"),
     ]
     for p in paths:
         data = Path(p).read_bytes()
@@ -292,7 +292,7 @@ def test_runaway_seeds_flags_only_a_far_costlier_last_iteration():
     """``runaway_seeds``: the last iteration against each seed's median of the earlier ones
     (single runs and a seed axis), nothing on short histories, missing or non-finite costs."""
     from vicjax import cli
-    from vicjax.run import runaway_seeds
+    from vicjax.stats import runaway_seeds
 
     single = [{"iteration": i, "cost_mean": c} for i, c in enumerate([0.6, 0.4, 0.35])]
     assert runaway_seeds(single) == []
@@ -315,7 +315,7 @@ def test_runaway_seeds_flags_only_a_far_costlier_last_iteration():
 
 def test_runaway_iterations_of_one_history():
     """``runaway_iterations``: each iteration against the median of the earlier finite ones."""
-    from vicjax.run import runaway_iterations
+    from vicjax.stats import runaway_iterations
 
     h = [0.76, 0.37, 0.41, 0.34, 0.36, 0.63, 0.56, 0.35, 0.6, 180.3]  # session 18, Table II seed 1
     assert runaway_iterations(h) == [9]

@@ -214,7 +214,7 @@ def train_main(argv: list[str] | None = None) -> None:
     """Entry point of ``vicjax-train``."""
     args = tyro.cli(TrainArgs, args=argv, prog="vicjax-train")
     _enable_cache()
-    from vicjax import jobs, run as R
+    from vicjax import jobs, plots, rundir, run as R, stats
 
     try:
         if args.keep < 1:
@@ -231,15 +231,15 @@ def train_main(argv: list[str] | None = None) -> None:
         batch = args.seeds if args.seeds > 1 else args.conditions
         mesh = sharding.mesh_for_batch(args.devices, batch) if job.step is not None else None
         out = args.out or _default_out(args)
-        run = R.prepare_run_dir(out, job.config, resume=args.resume, force=args.force, resume_may_change=("iterations",),
+        run = rundir.prepare_run_dir(out, job.config, resume=args.resume, force=args.force, resume_may_change=("iterations",),
                                 added={f"resolved.{k}": v for k, v in jobs.ADDED_SETTINGS.items()})
-    except (ValueError, R.RunError) as e:
+    except (ValueError, rundir.RunError) as e:
         _fail("vicjax-train", e)
 
     print(f"vicjax-train: {job.describe()} -> {run.path}", flush=True)
     try:
         result = _train_with_progress(run, job, args, mesh)
-    except R.RunError as e:
+    except rundir.RunError as e:
         _fail("vicjax-train", e)
     rows = result.rows
     plots = _write_plots(run, job, result.state, rows) if args.plots else []
@@ -264,7 +264,7 @@ def _fmt(v, spec: str) -> str:
 
 
 def _train_with_progress(run, job, args: TrainArgs, mesh=None):
-    from vicjax import run as R
+    from vicjax import plots, rundir, run as R, stats
 
     iterations = job.config["iterations"]
     seeds = job.config["seeds"] if job.config["seeds"] > 1 else None
@@ -272,7 +272,7 @@ def _train_with_progress(run, job, args: TrainArgs, mesh=None):
 
     def runaway_lines(row) -> list[str]:
         seen.append(row)
-        return [_runaway_words(r, job.config["seed"]) for r in R.runaway_seeds(seen)]
+        return [_runaway_words(r, job.config["seed"]) for r in stats.runaway_seeds(seen)]
 
     if not args.progress:
         def report(row):
@@ -345,12 +345,12 @@ def _write_plots(run, job, state, rows) -> list[Path]:
     import jax
     import numpy as np
 
-    from vicjax import run as R
+    from vicjax import plots, rundir, run as R, stats
 
     run.plots_path.mkdir(exist_ok=True)
     paths = []
     if rows:
-        paths.append(R.plot_training(rows, run.plots_path / "training.png"))
+        paths.append(plots.plot_training(rows, run.plots_path / "training.png"))
     state = _first_seed(state, job.config["seeds"])
     which = job.default_policy()
     cond = job.eval_condition(state, np.zeros(3))
@@ -361,12 +361,12 @@ def _write_plots(run, job, state, rows) -> list[Path]:
     success = np.asarray(samples.success)
     i = int(np.argmax(success)) if success.any() else 0
     note = "successful rollout" if success.any() else "no successful rollout among 8 trials; first trial shown"
-    mean, var = R.policy_action_stats(policy_fn, params, samples.x[i], samples.ft[i], job.env.dU)
+    mean, var = plots.policy_action_stats(policy_fn, params, samples.x[i], samples.ft[i], job.env.dU)
     paths.append(
-        R.plot_policy_action(mean, var, job.env.dt_control, run.plots_path / "policy_action.png",
+        plots.plot_policy_action(mean, var, job.env.dt_control, run.plots_path / "policy_action.png",
                              labels=job.action_labels, title=f"policy action ({which}, {note})")
     )
-    paths.append(R.plot_ftdata(samples.ft[i], job.env.dt_control, run.plots_path / "ftdata.png",
+    paths.append(plots.plot_ftdata(samples.ft[i], job.env.dt_control, run.plots_path / "ftdata.png",
                                title=f"force/torque ({which}, {note})"))
     return paths
 
@@ -376,14 +376,14 @@ def _write_plots(run, job, state, rows) -> list[Path]:
 
 def _load(prog: str, path: Path):
     _enable_cache()
-    from vicjax import jobs, run as R
+    from vicjax import jobs, plots, rundir, run as R, stats
 
     try:
-        run = R.RunDir(Path(path))
+        run = rundir.RunDir(Path(path))
         config = run.read_config()
         job = jobs.job_from_config(config)
         state, step = R.restore_final(run, job.init, seed=config["seed"], seeds=config["seeds"] if config["seeds"] > 1 else None)
-    except (ValueError, R.RunError) as e:
+    except (ValueError, rundir.RunError) as e:
         _fail(prog, e)
     return run, job, state, step
 
@@ -408,7 +408,7 @@ def evaluate(job, state, *, trials: int, base_offset: float, direction: float | 
     import jax.numpy as jnp
     import numpy as np
 
-    from vicjax import run as R
+    from vicjax import plots, rundir, run as R, stats
 
     policy_fn, params = job.policy(state, policy)
     key = jax.random.key(seed)
@@ -427,7 +427,7 @@ def evaluate(job, state, *, trials: int, base_offset: float, direction: float | 
                                                      noise_scale=0.0).success[0])(keys, cs)
 
     success = np.asarray(run_trials(params, jax.random.split(ktrial, trials), conds))
-    return R.success_summary(success)
+    return stats.success_summary(success)
 
 
 def eval_main(argv: list[str] | None = None) -> None:
@@ -445,7 +445,7 @@ def eval_main(argv: list[str] | None = None) -> None:
         except render.RenderError as e:
             _fail("vicjax-eval", e)
     run, job, state, step = _load("vicjax-eval", args.dir)
-    from vicjax import run as R
+    from vicjax import plots, rundir, run as R, stats
 
     which = args.policy or job.default_policy()
     if which == "nn" and not job.has_network:
@@ -458,7 +458,7 @@ def eval_main(argv: list[str] | None = None) -> None:
                                  policy=which, seed=args.seed + s, tell_controller=args.tell_controller))
     k = sum(r["successes"] for r in per_seed)
     n = sum(r["trials"] for r in per_seed)
-    lo, hi = R.proportion_ci(k, n)
+    lo, hi = stats.proportion_ci(k, n)
     result = {
         "success_rate": k / n, "successes": k, "trials": n, "ci95": [lo, hi], "ci_method": "wilson",
         "policy": which, "base_offset_m": args.base_offset, "direction_rad": args.direction,
@@ -470,13 +470,13 @@ def eval_main(argv: list[str] | None = None) -> None:
         result["per_seed"] = per_seed
     told = "-told" if args.tell_controller and args.base_offset > 0 else ""
     output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm{told}.json"
-    R.write_json_atomic(output, result)
+    rundir.write_json_atomic(output, result)
     if args.video:
         path = _render(job, state if seeds == 1 else __import__("jax").tree.map(lambda x: x[0], state), which,
                        args.base_offset, args.direction or 0.0, args.seed, run.path / f"rollout-{which}.mp4", 480, 360,
                        args.tell_controller)
         print(f"video: {path}", file=sys.stderr)
-    print(json.dumps(R.to_jsonable(result), sort_keys=True))
+    print(json.dumps(rundir.to_jsonable(result), sort_keys=True))
 
 
 # --------------------------------------------------------------------------- vicjax-render

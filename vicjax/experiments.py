@@ -2,7 +2,7 @@
 
 Used by ``benchmarks/experiments.py`` (command line) and notebooks 03/04. Jobs come from
 ``vicjax.jobs.build_job`` (the ``vicjax-train`` mapping of ``--task/--method/--policy``),
-confidence intervals from ``vicjax.run.proportion_ci`` (Wilson score, 95%).
+confidence intervals from ``vicjax.stats.proportion_ci`` (Wilson score, 95%).
 
 Protocol (Luo et al. 2019, Sec. V):
 
@@ -283,7 +283,7 @@ def convergence(success: Sequence[float], cost: Sequence[float], rel_cost_tol: f
 
 def pooled(per_seed: Sequence[dict]) -> dict:
     """Pool per-seed ``{"successes", "trials"}`` into one rate with a Wilson 95% interval."""
-    from vicjax.run import proportion_ci
+    from vicjax.stats import proportion_ci
 
     k = int(sum(r["successes"] for r in per_seed))
     n = int(sum(r["trials"] for r in per_seed))
@@ -802,8 +802,8 @@ def _fmt_iters(v: Sequence[int | None], budget: int) -> str:
 
 def _fmt_runaways(cell: dict) -> str:
     """Per seed, the 1-based iterations of ``cell``'s training history that ran away
-    (``vicjax.run.runaway_iterations``), ``'-'`` for none: ``'-/10/7'``."""
-    from vicjax.run import runaway_iterations
+    (``vicjax.stats.runaway_iterations``), ``'-'`` for none: ``'-/10/7'``."""
+    from vicjax.stats import runaway_iterations
 
     hist = cell.get("history") or []
     return "/".join(",".join(str(t + 1) for t in runaway_iterations([h["cost"] for h in seed])) or "-"
@@ -811,11 +811,11 @@ def _fmt_runaways(cell: dict) -> str:
 
 
 def _runaway_words() -> str:
-    """What the tables' runaways column means (the factor from ``vicjax.run.RUNAWAY_FACTOR``)."""
-    from vicjax.run import RUNAWAY_FACTOR
+    """What the tables' runaways column means (the factor from ``vicjax.stats.RUNAWAY_FACTOR``)."""
+    from vicjax.stats import RUNAWAY_FACTOR
 
     return (f"runaways: the iterations whose samples cost over {RUNAWAY_FACTOR:g} times the seed's median so far "
-            "(`vicjax.run.runaway_iterations`; '-': none)")
+            "(`vicjax.stats.runaway_iterations`; '-': none)")
 
 
 
@@ -983,7 +983,7 @@ def _beyond_lines(results: dict, st: dict, offs: tuple) -> list[str]:
 
 def write_results(results: dict, out: str | os.PathLike) -> tuple[Path, Path]:
     """Write ``out/results.json`` and ``out/results.md`` (atomic JSON)."""
-    from vicjax.run import to_jsonable, write_json_atomic
+    from vicjax.rundir import to_jsonable, write_json_atomic
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

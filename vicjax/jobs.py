@@ -335,7 +335,7 @@ def _mdgps_config(task: str, policy: str, rollouts: int, action_weight: float | 
 
 
 def _env_record(env) -> dict:
-    from vicjax.run import to_jsonable
+    from vicjax.rundir import to_jsonable
 
     if dataclasses.is_dataclass(env):
         rec = {}
@@ -589,7 +589,7 @@ def build_job(task: str = "peg", method: str = "opspace", policy: str = "nn", it
               search, goal_relative, action_limit, solver_iterations, reject_outliers)
     env = _make_env(task, method, search, action_limit, solver_iterations)
     conds = _stack([(env.default_condition() if not np.any(o) else _offset_condition(env, task, o)) for o in _offsets(conditions)])
-    from vicjax.run import to_jsonable
+    from vicjax.rundir import to_jsonable
 
     choices = dict(task=task, method=method, policy=policy, iterations=iterations, rollouts=rollouts, seed=seed,
                    seeds=seeds, conditions=conditions)
@@ -621,7 +621,7 @@ def job_from_config(config: dict) -> Job:
       ValueError: the configuration lacks a choice, or this vicjax resolves the same choices
         to other settings (the run was made by another version).
     """
-    from vicjax.run import config_diff
+    from vicjax.rundir import config_diff
 
     missing = [k for k in CHOICES if k not in config]
     if missing:
