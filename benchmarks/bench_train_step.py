@@ -91,18 +91,18 @@ def bench_env(name, env, cfg, reps, stages=True):
     t_dyn, dyn = _time(jax.jit(fit), st.buffer, st.dyn_prior, samples.x, samples.u, jax.random.key(4), reps=reps)
     if cfg.uses_network:
         net = make_net(cfg.policy, env.dU)
-        lin = jax.jit(jax.vmap(lambda p, x, f: linearise_policy(net, p, x, f, cfg.policy_prior_strength, cfg.policy_prior),
+        lin = jax.jit(jax.vmap(lambda p, x, f: linearise_policy(net, p, x, f, cfg.constants.policy_prior_strength, cfg.constants.policy_prior),
                                in_axes=(None, 0, 0)))
         t_lin, ref = _time(lin, st.policy, samples.x, samples.ft, reps=reps)
     else:
         t_lin, ref = 0.0, st.local
-    kl_step = cfg.base_kl_step * st.step_mult * T
+    kl_step = cfg.constants.base_kl_step * st.step_mult * T
     cs = jax.jit(jax.vmap(lambda d, c, r, p, s, e: c_step(d, c, r, p, s, e, cfg.cstep_max_rounds)))
     t_c, (local, _, info, _) = _time(cs, dyn, qcost, ref, st.local, kl_step, st.eta, reps=reps)
     if cfg.uses_network:
         import optax
-        opt = optax.adam(cfg.learning_rate)
-        ss = jax.jit(lambda p, o, d, k: s_step(net, opt, p, o, d, k, cfg.sgd_steps, cfg.batch_size, cfg.policy.weight_decay))
+        opt = optax.adam(cfg.constants.learning_rate)
+        ss = jax.jit(lambda p, o, d, k: s_step(net, opt, p, o, d, k, cfg.sgd_steps, cfg.constants.batch_size, cfg.policy.weight_decay))
         t_s, _ = _time(ss, st.policy, st.opt_state, s_step_data(local, samples), jax.random.key(5), reps=reps)
     else:
         t_s = 0.0

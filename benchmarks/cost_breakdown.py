@@ -10,15 +10,15 @@ the part ended (depth, lateral offset, tilt)::
     python benchmarks/cost_breakdown.py runs/g5 --steps 5 7 --conditions 0 3 --out g5_costs.json
 
 Checkpoint ``k`` holds the state after ``k`` iterations, so its local controllers are the
-ones that drew iteration ``k``'s samples. This is how the session-8 collapse of the
-five-condition ``gear`` run was traced to the action penalty (``benchmarks/RESULTS.md``).
+ones that drew iteration ``k``'s samples: e.g. a collapse of a five-condition ``gear`` run
+traced to the action penalty.
 
 With ``--controllers`` nothing is rolled out: each checkpoint's local controllers are
 summarised instead (the C-step's eta and step multiplier; the feedback gains' Frobenius
 norm ``|K_t|`` and the exploration std ``sqrt(diag cov_t)``, median and max over ``t``; the
 network head's std; the largest ``|u|`` per action in the dynamics buffer, i.e. in the
-rollouts drawn so far). This is how the session-10 runaway samples of the default job at
-``--action-weight 1e-4`` were traced to the C-step that raised the gains tenfold before them::
+rollouts drawn so far): e.g. runaway samples of the default job at ``--action-weight 1e-4``
+traced to the C-step that raised the gains tenfold before them::
 
     python benchmarks/cost_breakdown.py runs/aw4 --controllers --out aw4_gains.json
 """

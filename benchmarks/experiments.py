@@ -48,13 +48,39 @@ def _floats(s: str) -> tuple[float, ...]:
     return tuple(float(x) for x in _tuple(s))
 
 
-def parse(argv=None) -> argparse.Namespace:
-    from vicjax import experiments as E
-    from vicjax.cost import ACTION_REFS, COST_POINTS
-    from vicjax.jobs import SEARCHES
+def _add_job_options(p: argparse.ArgumentParser) -> None:
+    """One flag per job option of ``vicjax.experiments.Settings`` (the ``vicjax.config.JobConfig``
+    options but the cell axes), named and typed as in the tree, with its help text from there.
+    Every flag defaults to the base setting's value (``--reduced`` or the full protocol); an
+    optional choice also takes ``off`` (no value: e.g. ``--search off``)."""
+    import typing
 
-    p = argparse.ArgumentParser(prog="experiments.py", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from vicjax import config as C
+    from vicjax import experiments as E
+
+    hints = {}
+    for cls in C.SECTIONS.values():
+        hints.update(typing.get_type_hints(cls))
+    group = p.add_argument_group("job options (every cell; vicjax-train's options of the same name)")
+    for name in E.job_options(E.FULL):
+        t, kw = hints[name], {}
+        args = typing.get_args(t)
+        optional = typing.get_origin(t) is typing.Union and type(None) in args
+        if optional:
+            t = next(a for a in args if a is not type(None))
+        if typing.get_origin(t) is typing.Literal:
+            kw["choices"] = typing.get_args(t) + (("off",) if optional else ())
+        elif t is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(t) is tuple:
+            kw.update(type=float, nargs="+", metavar="X")
+        else:
+            kw["type"] = t
+        group.add_argument(C.flag(name), dest=name, default=None, help=C.option_help(name), **kw)
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="experiments.py", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, default=None, help="output folder (results.json, results.md)")
     p.add_argument("--reduced", action="store_true",
                    help="the CI-sized setting: task peg, kinematic vs opspace, 2 seeds x 16 trials, 2 iterations, action weight "
@@ -62,10 +88,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--tasks", type=_tuple, default=None, help="comma-separated tasks (default: all four)")
     p.add_argument("--methods", type=_tuple, default=None, help="comma-separated Table I methods (default: all five)")
     p.add_argument("--table1-policy", default=None, help="controller of the Table I rows: lg (iLQG, the paper's) or nn")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per cell (vmapped)")
     p.add_argument("--trials", type=int, default=None, help="mean-action evaluation trials per seed and setting")
-    p.add_argument("--iterations", type=int, default=None, help="most iterations per seed (stops at convergence)")
-    p.add_argument("--rollouts", type=int, default=None, help="samples per iteration (paper: 4)")
     p.add_argument("--offsets", type=_floats, default=None, help="Table II base offsets in metres")
     p.add_argument("--tell-controller", dest="table2_tell_controller", action=argparse.BooleanOptionalAction,
                    default=None, help="Table II / beyond: re-solve IK for the moved plate (the controller is told; "
@@ -75,31 +98,6 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--beyond", action=argparse.BooleanOptionalAction, default=None,
                    help="run the multi-condition training (beyond the paper)")
     p.add_argument("--beyond-conditions", type=int, default=None, help="training conditions of the beyond run")
-    p.add_argument("--seed", type=int, default=None, help="first training seed")
-    p.add_argument("--devices", type=int, default=None, help="shard the seed axis over this many devices")
-    p.add_argument("--action-weight", type=float, default=None,
-                   help="the cost's action penalty w_u for every cell (default: vicjax.cost.CostConfig's, 1e-3)")
-    p.add_argument("--action-ref", choices=ACTION_REFS, default=None,
-                   help="what the action penalty is measured from for every cell: zero, or init (the initial "
-                        "controller's constant action, the contact preload) (default: vicjax.cost.CostConfig's, zero)")
-    p.add_argument("--cost-points", choices=COST_POINTS, default=None,
-                   help="what the cost's point terms measure for every cell: plane (the paper's three points) or axis "
-                        "(blind to the turn about the tool axis) (default: vicjax.cost.CostConfig's, plane)")
-    p.add_argument("--search", choices=SEARCHES + ("off",), default=None,
-                   help="ours (the opspace cells) trains a residual wrench on the task's scripted press-and-search "
-                        "strategy (beyond the paper); off: the plain learner (default: off, but twist with --reduced)")
-    p.add_argument("--goal-relative", action=argparse.BooleanOptionalAction, default=None,
-                   help="the learned controllers act on the state relative to their condition's goal: with "
-                        "--tell-controller they follow the moved goal (default: off, the absolute state)")
-    p.add_argument("--action-limit", type=float, nargs="+", default=None, metavar="BOUND",
-                   help="ours (the opspace cells): limit the learned controller's commanded wrench, 2 numbers (force N, "
-                        "moment N m, e.g. 20 2) or 6 (vicjax-train --action-limit; default: off)")
-    p.add_argument("--solver-iterations", type=int, default=None, metavar="N",
-                   help="the physics' Newton solver cap for every cell (vicjax-train --solver-iterations; default: "
-                        "the scenes' own, 6)")
-    p.add_argument("--reject-outliers", type=float, default=None, metavar="F",
-                   help="leave training samples costing over F times their iteration's median out of what it learns "
-                        "from, every learning cell (vicjax-train --reject-outliers; default: off)")
     p.add_argument("--select", choices=("last", "best"), default=None,
                    help="which controllers of each seed are evaluated: last (after the last iteration or convergence; "
                         "the paper's) or best (those rolled out at the iteration with the highest sample success, then "
@@ -119,6 +117,7 @@ def parse(argv=None) -> argparse.Namespace:
                         "is a variant or ablation (left out of the summary)")
     p.add_argument("--discussion", type=Path, default=Path(__file__).with_name("results_discussion.md"),
                    help="discussion text of --results-md")
+    _add_job_options(p)
     return p.parse_args(argv)
 
 
@@ -132,13 +131,11 @@ def settings_from(args) -> "object":
         return E.settings_from_dict(json.loads(args.settings_json.read_text()))
     base = E.REDUCED if args.reduced else E.FULL
     kw = {}
-    for name in ("tasks", "methods", "table1_policy", "seeds", "trials", "iterations", "rollouts", "offsets", "table2",
-                 "table2_tell_controller", "beyond", "beyond_conditions", "seed", "devices", "action_weight",
-                 "action_ref", "cost_points", "search", "goal_relative", "select", "action_limit",
-                 "solver_iterations", "reject_outliers"):
+    for name in ("tasks", "methods", "table1_policy", "trials", "offsets", "table2", "table2_tell_controller", "beyond",
+                 "beyond_conditions", "select", *E.job_options(base)):
         v = getattr(args, name)
         if v is not None:
-            kw[name] = None if (name, v) == ("search", "off") else v
+            kw[name] = None if v == "off" else v
     if args.no_table1:
         kw["tasks"], kw["methods"] = (), ()
     return dataclasses.replace(base, **kw)

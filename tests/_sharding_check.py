@@ -29,7 +29,7 @@ vicjax.enable_compilation_cache()
 
 from vicjax import sharding as vs  # noqa: E402
 from vicjax.envs import LinearPointMass  # noqa: E402
-from vicjax.mdgps import MDGPSConfig, init_local_controller, lg_policy_fn, make_train  # noqa: E402
+from vicjax.mdgps import MDGPSConfig, MDGPSConstants, init_local_controller, lg_policy_fn, make_train  # noqa: E402
 from vicjax.policy import PolicyConfig  # noqa: E402
 
 
@@ -217,7 +217,7 @@ def main(parts: set[str]) -> dict:
 
     if "train_nn" in parts:
         # 5. train steps, MDGPS with a network (S-step over all conditions' samples), M = 4 sharded
-        cfg = MDGPSConfig(sgd_steps=30, batch_size=10, policy=PolicyConfig(hidden=(16, 16)), **SMALL)
+        cfg = MDGPSConfig(sgd_steps=30, constants=MDGPSConstants(batch_size=10), policy=PolicyConfig(hidden=(16, 16)), **SMALL)
         init, step = make_train(cfg, env, conds)
         res["train_nn_metrics"], res["train_nn_state"], q = _train_pair(init, step, mesh)
         res["train_nn_local_K_shape"] = local_shape(q.local.K)

@@ -21,7 +21,7 @@ vicjax.enable_compilation_cache()
 
 #: Test files (paths from the repository root) by their time in the README's test command from
 #: an empty compilation cache, longest first (sums of their tests' setup + call times with two
-#: workers on the 2-core CI CPU, session 27; benchmarks/README.md).
+#: workers on the 2-core CI CPU).
 #: Every other file keeps its place after these. An out-of-date entry only costs balance.
 LONGEST_FIRST = (
     "tests/test_experiments_peg.py",  # 294 s

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from vicjax import cli
-from vicjax import rundir, stats
+from vicjax import config as C, rundir, stats
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,8 +27,7 @@ JOB = ["--task", "linear", "--policy", "lg", "--iterations", "6", "--seed", "3",
 
 
 # XLA:CPU's multi-threaded Eigen pool can deadlock on 2 cores (two batched LAPACK custom calls
-# each waiting for the other's pool thread; see the report in benchmarks/README.md, "Train
-# step"); single-threaded Eigen costs nothing at this size and keeps the subprocess runs reliable.
+# each waiting for the other's pool thread); single-threaded Eigen costs nothing at this size and keeps the subprocess runs reliable.
 SUBPROCESS_ENV = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()}
 
 
@@ -101,31 +100,32 @@ def test_action_weight_reaches_the_cost_and_loads_back(tmp_path, capsys):
     from vicjax import jobs
     from vicjax.cost import CostConfig
 
-    job = jobs.build_job(task="linear", policy="lg", action_weight=1e-4)
+    job = jobs.build_job(C.job_config(task="linear", policy="lg", action_weight=1e-4))
     assert job.mdgps_config.cost.action_weight == 1e-4
     assert job.config["resolved"]["mdgps"]["cost"]["action_weight"] == 1e-4
     assert jobs.job_from_config(job.config).mdgps_config.cost.action_weight == 1e-4
-    default = jobs.build_job(task="linear", policy="lg")
+    default = jobs.build_job(C.job_config(task="linear", policy="lg"))
     assert default.mdgps_config.cost.action_weight == CostConfig().action_weight
     assert jobs.job_from_config(default.config).mdgps_config == default.mdgps_config
     with pytest.raises(ValueError, match="--action-weight must be a finite number >= 0"):
-        jobs.build_job(task="linear", action_weight=-1.0)
+        jobs.build_job(C.job_config(task="linear", action_weight=-1.0))
     with pytest.raises(SystemExit) as e:
         cli.train_main(["--task", "linear", "--action-weight", "nan", "--out", str(tmp_path / "x")])
     assert e.value.code == 1 and "--action-weight must be a finite number >= 0" in capsys.readouterr().err
     # what the penalty is measured from: recorded, read back, validated
-    pre = jobs.build_job(task="linear", policy="lg", action_ref="init")
+    pre = jobs.build_job(C.job_config(task="linear", policy="lg", action_ref="init"))
     assert pre.mdgps_config.cost.action_ref == "init" and pre.config["resolved"]["mdgps"]["cost"]["action_ref"] == "init"
     assert jobs.job_from_config(pre.config).mdgps_config == pre.mdgps_config
     assert default.mdgps_config.cost.action_ref == CostConfig().action_ref == "zero"
     import copy
 
-    older = copy.deepcopy(default.config)  # a run saved before the setting existed loads as trained (zero)
+    older = copy.deepcopy(default.config)  # a run of a version without the setting is refused
     del older["resolved"]["mdgps"]["cost"]["action_ref"]
     del older["resolved"]["mdgps"]["cost"]["points"]
-    assert jobs.job_from_config(older).mdgps_config == default.mdgps_config
+    with pytest.raises(ValueError, match="made by another vicjax version"):
+        jobs.job_from_config(older)
     with pytest.raises(ValueError, match="--action-ref must be one of zero, init"):
-        jobs.build_job(task="linear", action_ref="preload")
+        jobs.build_job(C.job_config(task="linear", action_ref="preload"))
     with pytest.raises(SystemExit) as e:
         cli.train_main(["--task", "linear", "--action-ref", "preload", "--out", str(tmp_path / "y")])
     assert e.value.code == 2 and "preload" in capsys.readouterr().err  # tyro refuses the choice
@@ -137,30 +137,32 @@ def test_cost_points_and_search_options(tmp_path, capsys):
 
     from vicjax import jobs
 
-    axis = jobs.build_job(task="linear", policy="lg", cost_points="axis")
+    axis = jobs.build_job(C.job_config(task="linear", policy="lg", cost_points="axis"))
     assert axis.mdgps_config.cost.points == "axis" and axis.config["resolved"]["mdgps"]["cost"]["points"] == "axis"
     assert jobs.job_from_config(axis.config).mdgps_config == axis.mdgps_config
     with pytest.raises(ValueError, match="--cost-points must be one of plane, axis, got 'yaw'"):
-        jobs.build_job(task="linear", cost_points="yaw")
+        jobs.build_job(C.job_config(task="linear", cost_points="yaw"))
     with pytest.raises(ValueError, match="--search must be one of twist"):
-        jobs.build_job(task="peg", search="spiral")
+        jobs.build_job(C.job_config(task="peg", search="spiral"))
     for kw in (dict(task="linear"), dict(task="peg", method="kinematic"), dict(task="peg", method="torque")):
         with pytest.raises(ValueError, match="use it with --method opspace or opspace-ft"):
-            jobs.build_job(search="twist", **kw)
+            jobs.build_job(C.job_config(search="twist", **kw))
     with pytest.raises(SystemExit) as e:
         cli.train_main(["--task", "peg", "--search", "spiral", "--out", str(tmp_path / "s")])
     assert e.value.code == 2 and "spiral" in capsys.readouterr().err  # tyro refuses the choice
     # an MJX job with the search: recorded in the resolved env, read back from there
-    job = jobs.build_job(task="peg", policy="lg", search="twist", iterations=1)
+    job = jobs.build_job(C.job_config(task="peg", policy="lg", search="twist", iterations=1))
     assert job.env.search == "twist" and job.config["resolved"]["env"]["search"] == "twist"
     back = jobs.job_from_config(job.config)
     assert back.env.search == "twist" and back.config == job.config
-    plain = copy.deepcopy(job.config)
-    plain["resolved"]["env"]["search"] = None  # the same run without it resolves to another job
-    assert jobs.job_from_config(plain).env.search is None
-    older = copy.deepcopy(plain)  # saved before the setting existed: loads as trained (no search)
-    del older["resolved"]["env"]["search"]
-    assert jobs.job_from_config(older).env.search is None
+    older = copy.deepcopy(job.config)  # a run of a version without the setting is refused
+    del older["search"]
+    with pytest.raises(ValueError, match="lacks the option.*search.*another vicjax version"):
+        jobs.job_from_config(older)
+    other = copy.deepcopy(job.config)  # the options of one job with the settings another resolved
+    other["search"] = None
+    with pytest.raises(ValueError, match="another vicjax version.*env.search: 'twist' -> None"):
+        jobs.job_from_config(other)
     assert not (tmp_path / "s").exists()
 
 
@@ -175,22 +177,23 @@ def test_solver_iterations_option(tmp_path, capsys):
     from vicjax import jobs
 
     args = tyro.cli(cli.TrainArgs, args=["--solver-iterations", "8"])
-    assert args.solver_iterations == 8 and tyro.cli(cli.TrainArgs, args=[]).solver_iterations is None
-    job = jobs.build_job(task="gear", policy="lg", solver_iterations=args.solver_iterations, iterations=1)
+    assert args.job.env.solver_iterations == 8 and tyro.cli(cli.TrainArgs, args=[]).job.env.solver_iterations is None
+    job = jobs.build_job(C.job_config(task="gear", policy="lg", solver_iterations=args.job.env.solver_iterations, iterations=1))
     assert job.env.task.mj_model.opt.iterations == 8 and int(job.env.task.model.opt.iterations) == 8
     assert job.config["resolved"]["env"]["task_spec"]["solver_iterations"] == 8
     back = jobs.job_from_config(job.config)
     assert back.env.task.mj_model.opt.iterations == 8 and back.config == job.config
-    plain = jobs.build_job(task="gear", policy="lg", iterations=1)
+    plain = jobs.build_job(C.job_config(task="gear", policy="lg", iterations=1))
     assert plain.env.task.mj_model.opt.iterations == 6 and plain.env.task.spec.solver_iterations == 0
-    older = copy.deepcopy(plain.config)  # saved before the setting existed: the scene's own cap
+    older = copy.deepcopy(plain.config)  # a run of a version without the setting is refused
     del older["resolved"]["env"]["task_spec"]["solver_iterations"]
-    assert jobs.job_from_config(older).env.task.mj_model.opt.iterations == 6
+    with pytest.raises(ValueError, match="made by another vicjax version"):
+        jobs.job_from_config(older)
     for bad in (0, -1, 101, 2.5, True):
         with pytest.raises(ValueError, match="--solver-iterations must be an integer from 1 to 100"):
-            jobs.build_job(task="peg", solver_iterations=bad)
+            jobs.build_job(C.job_config(task="peg", solver_iterations=bad))
     with pytest.raises(ValueError, match="--solver-iterations sets the MuJoCo physics' Newton cap"):
-        jobs.build_job(task="linear", solver_iterations=8)
+        jobs.build_job(C.job_config(task="linear", solver_iterations=8))
     with pytest.raises(SystemExit) as e:
         cli.train_main(["--task", "peg", "--solver-iterations", "0", "--out", str(tmp_path / "a")])
     assert e.value.code == 1 and "--solver-iterations must be an integer from 1 to 100" in capsys.readouterr().err
@@ -199,7 +202,7 @@ def test_solver_iterations_option(tmp_path, capsys):
 
 def test_reject_outliers_option(tmp_path, capsys):
     """``--reject-outliers F``: MDGPSConfig.outlier_factor, recorded in the run's resolved mdgps
-    settings and read back (a run saved before the option loads with it off); refused with a
+    settings and read back (a run of a version without the option is refused); refused with a
     message naming the option for a bad factor or with --method kinematic; the iteration line
     says how many samples were left out."""
     import copy
@@ -209,21 +212,22 @@ def test_reject_outliers_option(tmp_path, capsys):
     from vicjax import jobs
 
     args = tyro.cli(cli.TrainArgs, args=["--reject-outliers", "10"])
-    assert args.reject_outliers == 10.0 and tyro.cli(cli.TrainArgs, args=[]).reject_outliers is None
-    job = jobs.build_job(task="linear", reject_outliers=args.reject_outliers, iterations=1)
+    assert args.job.algorithm.reject_outliers == 10.0 and tyro.cli(cli.TrainArgs, args=[]).job.algorithm.reject_outliers is None
+    job = jobs.build_job(C.job_config(task="linear", reject_outliers=args.job.algorithm.reject_outliers, iterations=1))
     assert job.mdgps_config.outlier_factor == 10.0 and job.config["resolved"]["mdgps"]["outlier_factor"] == 10.0
     back = jobs.job_from_config(job.config)
     assert back.mdgps_config.outlier_factor == 10.0 and back.config == job.config
-    plain = jobs.build_job(task="linear", iterations=1)
+    plain = jobs.build_job(C.job_config(task="linear", iterations=1))
     assert plain.mdgps_config.outlier_factor == 0.0
-    older = copy.deepcopy(plain.config)  # saved before the option existed
+    older = copy.deepcopy(plain.config)  # a run of a version without the setting is refused
     del older["resolved"]["mdgps"]["outlier_factor"]
-    assert jobs.job_from_config(older).mdgps_config.outlier_factor == 0.0
+    with pytest.raises(ValueError, match="made by another vicjax version"):
+        jobs.job_from_config(older)
     for bad in (1.0, 0.5, -3, float("inf"), "ten"):
         with pytest.raises(ValueError, match="--reject-outliers must be"):
-            jobs.build_job(task="linear", reject_outliers=bad)
+            jobs.build_job(C.job_config(task="linear", reject_outliers=bad))
     with pytest.raises(ValueError, match="--method kinematic learns nothing"):
-        jobs.build_job(task="linear", method="kinematic", reject_outliers=10)
+        jobs.build_job(C.job_config(task="linear", method="kinematic", reject_outliers=10))
     with pytest.raises(SystemExit) as e:
         cli.train_main(["--task", "linear", "--reject-outliers", "1", "--out", str(tmp_path / "a")])
     assert e.value.code == 1 and "--reject-outliers must be 0 (off) or a finite multiple > 1" in capsys.readouterr().err
@@ -241,27 +245,28 @@ def test_action_limit_option(tmp_path, capsys):
     from vicjax import jobs
 
     args = tyro.cli(cli.TrainArgs, args=["--action-limit", "20", "2"])
-    assert args.action_limit == (20.0, 2.0) and tyro.cli(cli.TrainArgs, args=[]).action_limit is None
-    job = jobs.build_job(task="peg", policy="lg", action_limit=args.action_limit, iterations=1)
+    assert args.job.env.action_limit == (20.0, 2.0) and tyro.cli(cli.TrainArgs, args=[]).job.env.action_limit is None
+    job = jobs.build_job(C.job_config(task="peg", policy="lg", action_limit=args.job.env.action_limit, iterations=1))
     assert job.env.action_limit == (20.0,) * 3 + (2.0,) * 3
     assert job.config["resolved"]["env"]["action_limit"] == [20.0] * 3 + [2.0] * 3
     back = jobs.job_from_config(job.config)
     assert back.env.action_limit == job.env.action_limit and back.config == job.config
-    older = copy.deepcopy(job.config)  # saved before the setting existed: loads as trained (no limit)
+    older = copy.deepcopy(job.config)  # a run of a version without the setting is refused
     del older["resolved"]["env"]["action_limit"]
-    assert jobs.job_from_config(older).env.action_limit is None
-    assert jobs.resolve_action_limit([50.0], "gear", "torque") == (50.0,) * 7
-    assert jobs.resolve_action_limit(range(1, 7), "mesh", "opspace-ft") == (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
-    assert jobs.resolve_action_limit(None, "linear", "kinematic") is None
+    with pytest.raises(ValueError, match="made by another vicjax version"):
+        jobs.job_from_config(older)
+    assert C.resolve_action_limit([50.0], "gear", "torque") == (50.0,) * 7
+    assert C.resolve_action_limit(range(1, 7), "mesh", "opspace-ft") == (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+    assert C.resolve_action_limit(None, "linear", "kinematic") is None
     for bad, match in (([20.0], "takes 2 numbers \\(force N, moment N m\\) or 6"), ([20.0, 0.0], "positive finite"),
                        ([20.0, float("nan")], "positive finite"), ("big", "list of positive numbers")):
         with pytest.raises(ValueError, match=match):
-            jobs.build_job(task="peg", action_limit=bad)
+            jobs.build_job(C.job_config(task="peg", action_limit=bad))
     with pytest.raises(ValueError, match="takes 1 number \\(every joint torque, N m\\) or 7"):
-        jobs.build_job(task="peg", method="torque", action_limit=[1.0, 2.0])
+        jobs.build_job(C.job_config(task="peg", method="torque", action_limit=[1.0, 2.0]))
     for kw in (dict(task="linear"), dict(task="peg", method="kinematic")):
         with pytest.raises(ValueError, match="use it with --method opspace, opspace-ft, torque or torque-ft"):
-            jobs.build_job(action_limit=[20.0, 2.0], **kw)
+            jobs.build_job(C.job_config(action_limit=[20.0, 2.0], **kw))
     with pytest.raises(SystemExit) as e:
         cli.train_main(["--task", "peg", "--action-limit", "20", "-2", "--out", str(tmp_path / "a")])
     assert e.value.code == 1 and "--action-limit bounds must be positive finite numbers" in capsys.readouterr().err
@@ -277,19 +282,20 @@ def test_goal_relative_option(tmp_path, capsys):
     from vicjax import jobs
     from vicjax.mdgps import GoalRelative
 
-    job = jobs.build_job(task="linear", policy="lg", goal_relative=True)
+    job = jobs.build_job(C.job_config(task="linear", policy="lg", goal_relative=True))
     assert job.goal_relative and job.config["resolved"]["mdgps"]["policy"]["goal_relative"] is True
     back = jobs.job_from_config(job.config)
     assert back.goal_relative and back.mdgps_config == job.mdgps_config
-    default = jobs.build_job(task="linear", policy="lg")
+    default = jobs.build_job(C.job_config(task="linear", policy="lg"))
     assert not default.goal_relative
-    older = copy.deepcopy(default.config)  # saved before the setting existed: loads as trained (absolute state)
+    older = copy.deepcopy(default.config)  # a run of a version without the setting is refused
     del older["resolved"]["mdgps"]["policy"]["goal_relative"]
-    assert jobs.job_from_config(older).mdgps_config == default.mdgps_config
+    with pytest.raises(ValueError, match="made by another vicjax version"):
+        jobs.job_from_config(older)
     with pytest.raises(ValueError, match="--method kinematic learns none"):
-        jobs.build_job(task="linear", method="kinematic", goal_relative=True)
+        jobs.build_job(C.job_config(task="linear", method="kinematic", goal_relative=True))
     with pytest.raises(ValueError, match="--goal-relative must be True or False"):
-        jobs.build_job(task="linear", goal_relative="yes")
+        jobs.build_job(C.job_config(task="linear", goal_relative="yes"))
     # the local controller comes bound to its condition's goal: unchanged there, retargeted per condition
     state = job.init(jax.random.key(0))
     fn, params = job.policy(state, "lg")
@@ -392,13 +398,12 @@ def test_eval_base_offset_does_not_tell_the_controller(reference_run, capsys):
 
 
 def test_eval_condition_is_the_experiments_moved_condition():
-    """On a real MJX task (no compile: conditions only), the default moves only the plate (as
-    ``vicjax.experiments.moved_condition``, which the Table I/II runner uses); --tell-controller
+    """On a real MJX task (no compile: conditions only), the default moves only the plate
+    (``vicjax.jobs.moved_condition``, which the Table I/II runner uses too); --tell-controller
     re-solves IK for the moved plate."""
     import jax
     import numpy as np
 
-    from vicjax import experiments as E
     from vicjax import jobs, sim
 
     env = sim.make_env("peg", control="opspace", state="plain")
@@ -410,7 +415,7 @@ def test_eval_condition_is_the_experiments_moved_condition():
     np.testing.assert_allclose(moved.plate_offset, np.asarray(nominal.plate_offset) + off, atol=1e-7)
     for f in ("q0", "q_star", "points_target"):  # the controller is not told where the plate went
         np.testing.assert_array_equal(getattr(moved, f), getattr(nominal, f))
-    jax.tree.map(np.testing.assert_array_equal, moved, E.moved_condition(job, nominal, off))  # one function
+    jax.tree.map(np.testing.assert_array_equal, moved, jobs.moved_condition(job, nominal, off))  # one function
     told = job.eval_condition(state, off, tell_controller=True)
     np.testing.assert_allclose(told.plate_offset, off, atol=1e-7)
     assert np.max(np.abs(np.asarray(told.q_star) - np.asarray(nominal.q_star))) > 1e-3  # IK for the moved plate

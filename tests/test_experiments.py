@@ -103,16 +103,16 @@ def test_planned_grid_of_full_and_reduced_settings():
         "twist", 1e-4, 2, 2, 16)
     assert [E.cell_search(E.REDUCED, c[2]) for c in red] == [None, "twist"]
     # the scripted search exists for the MJX tasks only: refused when a setting is made, not cells later
-    with pytest.raises(ValueError, match="operational-space cells of linear have none.*--search off"):
+    with pytest.raises(ValueError, match="cell table1:linear:opspace:lg:1: --search twist adds the scripted wrench"):
         dataclasses.replace(E.REDUCED, tasks=("peg", "linear"))
-    with pytest.raises(ValueError, match="cells of linear have none"):
+    with pytest.raises(ValueError, match="cell table2:linear:opspace:.*--search twist adds"):
         dataclasses.replace(E.FULL, tasks=(), methods=(), table2_task="linear", search="twist")
     assert dataclasses.replace(E.REDUCED, tasks=("linear",), methods=("kinematic",)).search == "twist"  # no ours cell
     with pytest.raises(ValueError, match="unknown task"):
         dataclasses.replace(E.FULL, tasks=("pegg",))
     with pytest.raises(ValueError, match="unknown method"):
         dataclasses.replace(E.FULL, methods=("ours",))
-    with pytest.raises(ValueError, match="seeds >= 1"):
+    with pytest.raises(ValueError, match="--seeds must be >= 1"):
         dataclasses.replace(E.FULL, seeds=0)
 
 
@@ -141,7 +141,7 @@ def test_action_weight_setting_and_older_results_files():
     assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
     assert not E.same_settings({"colour": 1}, E.FULL) and not E.same_settings(None, E.FULL)
     for bad in (-1.0, float("nan"), "1e-4", True):
-        with pytest.raises(ValueError, match="action_weight must be a finite number"):
+        with pytest.raises(ValueError, match="--action-weight must be a finite number"):
             dataclasses.replace(E.FULL, action_weight=bad)
     st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("opspace",), beyond=False, table2=False)
     part = _fake_results(st, ["table1:peg:opspace:lg:1"], "1")
@@ -162,7 +162,7 @@ def test_action_ref_setting():
     old = E.settings_to_dict(E.FULL)
     del old["action_ref"]  # a results file written before the field existed
     assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
-    with pytest.raises(ValueError, match="action_ref must be one of zero, init"):
+    with pytest.raises(ValueError, match="--action-ref must be one of zero, init"):
         dataclasses.replace(E.FULL, action_ref="preload")
     st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("opspace",), beyond=False, table2=False, action_ref="init")
     md = E.results_markdown({**E.merge_results(st, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
@@ -171,18 +171,18 @@ def test_action_ref_setting():
 
 
 def test_cost_points_and_search_settings():
-    from vicjax import jobs
+    from vicjax import config as C
     from vicjax.sim.env import SEARCHES
 
-    assert jobs.SEARCHES == SEARCHES  # the lazily-imported copy agrees with the environment's
+    assert C.SEARCHES == SEARCHES  # the configuration's choices agree with the environment's
     s = dataclasses.replace(E.FULL, cost_points="axis", search="twist")
     assert E.settings_from_dict(E.settings_to_dict(s)) == s
     old = E.settings_to_dict(E.FULL)
     del old["cost_points"], old["search"]  # a results file written before the fields existed
     assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
-    with pytest.raises(ValueError, match="cost_points must be one of plane, axis"):
+    with pytest.raises(ValueError, match="--cost-points must be one of plane, axis"):
         dataclasses.replace(E.FULL, cost_points="yaw")
-    with pytest.raises(ValueError, match="search must be one of twist"):
+    with pytest.raises(ValueError, match="--search must be one of twist"):
         dataclasses.replace(E.FULL, search="spiral")
     # the search is ours only: the baselines have no operational-space wrench to add it to
     assert [E.cell_search(s, m) for m in ("kinematic", "torque", "torque-ft", "opspace", "opspace-ft")] == [
@@ -201,7 +201,7 @@ def test_cost_points_and_search_settings():
                                                                     "host_cpus": 2, "jax": "x"}})
     assert "ours' commanded wrench limited to 20 N / 2 N m" in md
     for bad in ((20.0,), (20.0, -1.0)):
-        with pytest.raises(ValueError, match="action_limit"):
+        with pytest.raises(ValueError, match="--action-limit"):
             dataclasses.replace(E.FULL, action_limit=bad)
     # goal-relative controllers: recorded, read back, said in the settings line, refused unless a bool
     g = dataclasses.replace(st, goal_relative=True)
@@ -211,7 +211,7 @@ def test_cost_points_and_search_settings():
     md = E.results_markdown({**E.merge_results(g, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
                                                                   "host_cpus": 2, "jax": "x"}})
     assert "relative to the goal (goal-relative)" in md
-    with pytest.raises(ValueError, match="goal_relative must be True or False"):
+    with pytest.raises(ValueError, match="--goal-relative must be True or False"):
         dataclasses.replace(E.FULL, goal_relative=1)
     # the physics' Newton cap: every cell, recorded, read back, said in the settings line, validated
     n8 = dataclasses.replace(st, solver_iterations=8)
@@ -223,7 +223,7 @@ def test_cost_points_and_search_settings():
     assert "Newton solver capped" not in E.results_markdown({**E.merge_results(st, []), "machine": {
         "device_kind": "cpu", "platform": "cpu", "devices": 1, "host_cpus": 2, "jax": "x"}})
     for bad in (0, -3, 2.5, True, 101):
-        with pytest.raises(ValueError, match="solver_iterations must be an integer from 1 to 100"):
+        with pytest.raises(ValueError, match="--solver-iterations must be an integer from 1 to 100"):
             dataclasses.replace(E.FULL, solver_iterations=bad)
     # runaway-sample rejection: recorded, read back, said in the settings line, validated
     r10 = dataclasses.replace(st, reject_outliers=10.0)
@@ -233,7 +233,7 @@ def test_cost_points_and_search_settings():
                                                                     "host_cpus": 2, "jax": "x"}})
     assert "training samples costing over 10x their iteration's median left out" in md
     for bad in (1.0, -2, "x", float("inf")):
-        with pytest.raises(ValueError, match="reject_outliers must be"):
+        with pytest.raises(ValueError, match="--reject-outliers must be"):
             dataclasses.replace(E.FULL, reject_outliers=bad)
 
 
@@ -419,8 +419,7 @@ def test_select_best_keeps_the_state_that_was_rolled_out_at_the_best_iteration()
     from vicjax import jobs
 
     settings = dataclasses.replace(LINEAR, methods=("opspace",), iterations=3, rel_cost_tol=0.0, select="best")
-    job = jobs.build_job(task="linear", method="opspace", policy="lg", iterations=3, rollouts=settings.rollouts,
-                         seed=0, seeds=2, action_weight=settings.action_weight)
+    job = jobs.build_job(E.cell_config(settings, "linear", "opspace", "lg"))
     best = E.train_seeds(job, settings)
     last = E.train_seeds(job, dataclasses.replace(settings, select="last"))
     assert best["history"] == last["history"] and last["selected"] == [None, None]

@@ -9,11 +9,11 @@ the Wilson intervals (against their closed form), the iterations to first succes
 convergence (against the stored histories), the JSON round trip and the table.
 
 Measured on the 2-core CI CPU from an empty compilation cache: ours 32/32 [89, 100] against
-kinematics only 21/32 [48, 80]; alone 295-372 s (sessions 26-27; the kinematics-only
+kinematics only 21/32 [48, 80]; alone 295-372 s (the kinematics-only
 evaluation ~90 s, ours' training ~100 s and evaluation ~105 s, each mostly tracing and
 compiling), in the test command 276-451 s (the most beside the other worker's compiles).
-Without the search (3 iterations) ours gave 30/32 and 29/32 (sessions 9 and 14), intervals
-that touch kinematics only's: not a clear margin at this size.
+Without the search (3 iterations) ours gives about 30/32, an interval that touches kinematics
+only's: not a clear margin at this size.
 """
 
 from __future__ import annotations

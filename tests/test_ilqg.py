@@ -454,25 +454,6 @@ def test_backward_pass_does_not_recompile_per_eta(x64, problems64):
     assert ilqg._backward_jit._cache_size() == n
 
 
-# ---------------------------------------------------------------- step size
-
-
-def test_new_mult_and_step_mult():
-    # pred / (2 max(1e-4, pred - act)), clipped to [0.1, 5]
-    assert float(ilqg.new_mult(1.0, 0.0)) == pytest.approx(0.5)
-    assert float(ilqg.new_mult(1.0, 0.5)) == pytest.approx(1.0)
-    assert float(ilqg.new_mult(1.0, -1.0)) == pytest.approx(0.25)
-    assert float(ilqg.new_mult(1.0, 1.0)) == pytest.approx(5.0)  # actual >= predicted: clipped
-    assert float(ilqg.new_mult(1.0, -100.0)) == pytest.approx(0.1)
-    assert float(ilqg.new_mult(0.3, 0.2)) == pytest.approx(1.5)
-    np.testing.assert_allclose(ilqg.new_mult(jnp.array([1.0, 1.0]), jnp.array([0.0, 0.5])), [0.5, 1.0], rtol=1e-6)
-    assert float(ilqg.update_step_mult(2.0, 1.0, 0.5)) == pytest.approx(2.0)
-    assert float(ilqg.update_step_mult(4.0, 1.0, 1.0)) == pytest.approx(10.0)
-    assert float(ilqg.update_step_mult(0.05, 1.0, -100.0)) == pytest.approx(0.01)
-    assert float(ilqg.update_step_mult(1.0, 1.0, 1.0, max_step_mult=3.0)) == pytest.approx(3.0)
-    assert float(jax.jit(ilqg.new_mult)(1.0, 0.0)) == pytest.approx(0.5)
-
-
 # ---------------------------------------------------------------- bad input
 
 

@@ -18,6 +18,9 @@ from vicjax.envs import LinearPointMass
 from vicjax.mdgps import (
     GoalRelative,
     MDGPSConfig,
+    MDGPSConstants,
+    new_mult,
+    update_step_mult,
     action_refs,
     goal_relative_fn,
     goal_state,
@@ -77,8 +80,8 @@ def lqr_reference(env, cost_cfg, cond=None):
         mu, S, total = x0.copy(), S0.copy(), 0.0
         for t in range(env.T):
             G = np.vstack([np.eye(dX), K[t]])
-            my = np.concatenate([mu, K[t] @ mu + k[t]])
-            total += 0.5 * np.trace(C[t] @ G @ S @ G.T) + 0.5 * my @ C[t] @ my + c[t] @ my + cc[t]
+            m_xu = np.concatenate([mu, K[t] @ mu + k[t]])
+            total += 0.5 * np.trace(C[t] @ G @ S @ G.T) + 0.5 * m_xu @ C[t] @ m_xu + c[t] @ m_xu + cc[t]
             Acl = A + B @ K[t]
             mu, S = A @ mu + B @ (K[t] @ mu + k[t]), Acl @ S @ Acl.T + W
         return total
@@ -87,6 +90,22 @@ def lqr_reference(env, cost_cfg, cond=None):
 
 
 # ------------------------------------------------------------------ pieces
+
+
+def test_new_mult_and_step_mult():
+    # pred / (2 max(1e-4, pred - act)), clipped to [0.1, 5]
+    assert float(new_mult(1.0, 0.0)) == pytest.approx(0.5)
+    assert float(new_mult(1.0, 0.5)) == pytest.approx(1.0)
+    assert float(new_mult(1.0, -1.0)) == pytest.approx(0.25)
+    assert float(new_mult(1.0, 1.0)) == pytest.approx(5.0)  # actual >= predicted: clipped
+    assert float(new_mult(1.0, -100.0)) == pytest.approx(0.1)
+    assert float(new_mult(0.3, 0.2)) == pytest.approx(1.5)
+    np.testing.assert_allclose(new_mult(jnp.array([1.0, 1.0]), jnp.array([0.0, 0.5])), [0.5, 1.0], rtol=1e-6)
+    assert float(update_step_mult(2.0, 1.0, 0.5)) == pytest.approx(2.0)
+    assert float(update_step_mult(4.0, 1.0, 1.0)) == pytest.approx(10.0)
+    assert float(update_step_mult(0.05, 1.0, -100.0)) == pytest.approx(0.01)
+    assert float(update_step_mult(1.0, 1.0, 1.0, max_step_mult=3.0)) == pytest.approx(3.0)
+    assert float(jax.jit(new_mult)(1.0, 0.0)) == pytest.approx(0.5)
 
 
 def test_step_size_rule():
@@ -410,13 +429,13 @@ def test_config_validation():
     with pytest.raises(ValueError, match="num_samples"):
         MDGPSConfig(num_samples=1)
     with pytest.raises(ValueError, match="step_mult"):
-        MDGPSConfig(init_step_mult=5.0)
+        MDGPSConstants(init_step_mult=5.0)
     with pytest.raises(ValueError, match="conditions"):
         make_train(MDGPSConfig(), ENV, conditions=jnp.zeros(3))
     with pytest.raises(ValueError, match="init_action_std"):
-        MDGPSConfig(init_action_std=(1.0, 0.0, 1.0))
+        MDGPSConstants(init_action_std=(1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="ref_fallback_ratio"):
-        MDGPSConfig(ref_fallback_ratio=1.0)
+        MDGPSConstants(ref_fallback_ratio=1.0)
     for bad in (1.0, 0.5, -2.0):
         with pytest.raises(ValueError, match="outlier_factor"):
             MDGPSConfig(outlier_factor=bad)
@@ -633,7 +652,7 @@ def _run_steps(cfg, n, conds=None):
 
 def _leaves(tree):
     """Every leaf of ``tree`` as a NumPy array (PRNG keys as their key data, as checkpoints store them)."""
-    from vicjax.run import _to_storable
+    from vicjax.rundir import _to_storable
 
     return [np.asarray(leaf) for leaf in jax.tree.leaves(_to_storable(tree))]
 
@@ -646,8 +665,7 @@ def test_outlier_rejection_that_rejects_nothing_changes_nothing(mdgps_run):
     ``MDGPSConfig.outlier_factor``). Every weighted piece (cost expansion, buffer, prior,
     dynamics fit, policy linearisation, S-step) is on this path; ``traj_opt`` uses a subset of
     them (no linearisation, no S-step), so it is not compiled a second time here. Rejections,
-    with the S-step replay of the MJX jobs, are in the next test. (Before session 26 the off path took plain means and the S-step its own
-    shuffle: the runs parted at the first iteration, by rounding, and drifted apart.)"""
+    with the S-step replay of the MJX jobs, are in the next test."""
     base, _, step0, states, _ = mdgps_run
     _, step1 = make_train(dataclasses.replace(base, outlier_factor=1e6), ENV)
     a = b = states[2]

@@ -3,11 +3,9 @@ at 20 Hz, 10 iterations): training from the default start inserts the peg, and t
 local controllers insert it with their mean action in most randomised trials. Slow on a CPU
 (compile ~70 s, 5-13 s per iteration on the 2-core machine): marked slow.
 
-History: sessions 1-2 (chamfer-free peg, diagonal joint loop, unit exploration variance):
-the cost fell 2.34 -> 1.48 in 12 iterations with at most 1 of 4 samples inserted. Session 3
-(2026-12-12; 0.25 mm edge break, the peg's task-space loop ``TaskSpec.loop_task_kp``,
+Measured (0.25 mm edge break, the peg's task-space loop ``TaskSpec.loop_task_kp``,
 ``MJXEnv.action_std``): sample success 0.25-0.75 per iteration; the default job's final
-local controllers inserted 38 of 50 evaluation trials (mean action), the network 21 of 50.
+local controllers insert 38 of 50 evaluation trials (mean action), the network 21 of 50.
 """
 
 from __future__ import annotations

@@ -317,7 +317,7 @@ def test_runaway_iterations_of_one_history():
     """``runaway_iterations``: each iteration against the median of the earlier finite ones."""
     from vicjax.stats import runaway_iterations
 
-    h = [0.76, 0.37, 0.41, 0.34, 0.36, 0.63, 0.56, 0.35, 0.6, 180.3]  # session 18, Table II seed 1
+    h = [0.76, 0.37, 0.41, 0.34, 0.36, 0.63, 0.56, 0.35, 0.6, 180.3]  # a Table II training history on gear, seed 1
     assert runaway_iterations(h) == [9]
     assert runaway_iterations([0.37, 0.53, 0.62, 0.42, 0.34, 0.32, 510.1, 0.31, 0.27, 0.47]) == [6]
     assert runaway_iterations([50.0, 0.4, 0.4, 0.4]) == []  # the median, not the mean, of the history

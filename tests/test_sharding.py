@@ -85,7 +85,7 @@ def test_not_divisible_is_a_clear_error():
 def _run_check(*args: str, timeout: float = 600) -> dict:
     env = dict(os.environ)
     # single-threaded Eigen: XLA:CPU's multi-threaded Eigen pool wedges under load on this
-    # kind of program (every thread asleep, see benchmarks/README.md "Train step")
+    # kind of program (every thread asleep)
     env["XLA_FLAGS"] = _xla.merged_xla_flags(env.get("XLA_FLAGS"),
                                              {"--xla_force_host_platform_device_count": "4",
                                               "--xla_cpu_multi_thread_eigen": "false"})

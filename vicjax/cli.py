@@ -6,8 +6,10 @@ network trained by MDGPS, 4 rollouts per iteration) and prints where the results
 ``vicjax-eval DIR`` evaluates a run's policy on randomised trials with its mean action and
 prints one JSON line; ``vicjax-render DIR`` writes an MP4 of one rollout.
 
-The job each configuration stands for is assembled by ``vicjax.jobs``; run directories,
-checkpoints, metrics and plots are ``vicjax.run``; rendering is ``vicjax.render``.
+The options of ``vicjax-train`` are the configuration tree of ``vicjax.config`` (read by tyro);
+the job it stands for is assembled by ``vicjax.jobs``; the training loop is ``vicjax.run``, run
+directories and checkpoints ``vicjax.rundir``, statistics ``vicjax.stats``, plots
+``vicjax.plots``, rendering ``vicjax.render``.
 """
 
 from __future__ import annotations
@@ -26,14 +28,17 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Literal, Optional, Tuple
+from typing import Annotated, Literal, Optional
 
 import tyro
 
-Task = Literal["peg", "gear", "square", "mesh", "linear"]
-Method = Literal["kinematic", "torque", "torque-ft", "opspace", "opspace-ft"]
-Policy = Literal["lg", "nn", "nn-ft-first"]
+import jax
+import jax.numpy as jnp
+import numpy as np
 
+import vicjax
+from vicjax import jobs, plots, rundir, run as R, sharding, stats
+from vicjax.config import JobConfig
 
 @dataclasses.dataclass
 class TrainArgs:
@@ -45,72 +50,8 @@ class TrainArgs:
     uninterrupted run would.
     """
 
-    task: Task = "peg"
-    """Assembly task: peg (round peg in hole), gear, square, mesh (the paper's tasks 1-4), or linear (a
-    point-mass test system that trains in seconds)."""
-    method: Method = "opspace"
-    """Controller the local policies act through (Table I rows): kinematic = kinematics-only motion to the
-    goal, nothing learned; torque = iLQG on joint torques; torque-ft = the same with the state augmented by
-    force/torque; opspace = iLQG on the operational-space wrench (the paper's); opspace-ft = the same,
-    F/T-augmented."""
-    policy: Policy = "nn"
-    """What is trained: lg = local linear-Gaussian controllers only (trajectory-optimisation GPS); nn = also the
-    force-aware network by MDGPS (F/T joins the second-last layer, the paper's); nn-ft-first = the Table II
-    ablation with F/T at the first layer."""
-    iterations: int = 10
-    """Training iterations (the paper converges in about 5). May be raised on --resume to train further."""
-    rollouts: int = 4
-    """Rollouts per iteration and initial condition (the paper: 4)."""
-    seed: int = 0
-    """PRNG seed; a run is deterministic given its options and seed."""
-    seeds: int = 1
-    """Train this many seeds (seed, seed+1, ...) in parallel with jax.vmap in one run."""
-    conditions: int = 1
-    """Initial conditions (base-plate positions) trained at once; 1 is the paper's setting, more generalise
-    better."""
-    devices: Optional[int] = None
-    """Devices to split the batch over (jax.sharding): the seeds if --seeds > 1, else the conditions. Default:
-    as many of jax.devices() as divide that batch (1 device: no sharding); a given count must divide it."""
-    action_weight: Optional[float] = None
-    """The cost's action penalty w_u of 1/2 w_u |u|^2 (the action is a wrench in N and N m, or joint
-    torques). Default: vicjax.cost.CostConfig's, 1e-3."""
-    action_ref: Optional[Literal["zero", "init"]] = None
-    """What the action penalty is measured from: zero (the reference GPS code's |u|^2) or init (the initial
-    controller's constant action: the task's contact preload, so holding it is free). Default:
-    vicjax.cost.CostConfig's, zero."""
-    cost_points: Optional[Literal["plane", "axis"]] = None
-    """What the cost's point terms measure: plane (the paper's three tool points, which fix the turn about the
-    tool axis) or axis (the tool-centre point and a point along the tool axis: blind to that turn, for square
-    and mesh, whose work piece stands at an unknown angle). Default: vicjax.cost.CostConfig's, plane."""
-    search: Optional[Literal["twist"]] = None
-    """Beyond the paper: twist = the task's scripted press-and-search strategy (a descending impedance, the lateral
-    spiral of peg/gear, the yaw sweep of square/mesh, released at the measured depth) runs in the
-    operational-space controller, and what is learned is a residual wrench added to it (vicjax.sim.MJXEnv.search).
-    opspace methods only. Default: off."""
-    action_limit: Optional[Tuple[float, ...]] = None
-    """Bounds on what the learned controller commands, clipped before the controller sees it (and recorded
-    clipped, so the dynamics fit sees what was applied): with --method opspace / opspace-ft a wrench limit, 2
-    numbers (force N, moment N m; e.g. --action-limit 20 2) or 6; with torque / torque-ft 1 number (N m, every
-    joint) or 7. With --search it bounds the learned residual. Contains the runaway samples of a C-step that
-    raised the feedback gains too far (benchmarks/README.md, session 10). Default: off (the joints' torque
-    limits only)."""
-    solver_iterations: Optional[int] = None
-    """The physics' Newton solver cap, iterations per 2 ms step, for every rollout (training and the saved run's
-    evaluations): 8 keeps a first contact of many coincident box-box points (the gear's bore on its shaft) from
-    kicking the part off, which a float32 step stopped at 6 can do, rarely (benchmarks/README.md, session 18).
-    MJX tasks only. Default: the scene's own, 6."""
-    reject_outliers: Optional[float] = None
-    """Leave runaway samples out of what each training iteration learns from: a sample costing more than this
-    multiple of the median of its iteration's samples (or not finite) is kept out of the cost expansion, the
-    dynamics fit, the transition buffer of its prior, the policy linearisation and the S-step; it still counts in
-    the reported cost and success, and each iteration's line says how many were left out (e.g. --reject-outliers
-    10; vicjax.mdgps.MDGPSConfig.outlier_factor; benchmarks/README.md, session 20). Default: off (the reference
-    learns from every sample)."""
-    goal_relative: bool = False
-    """The learned controllers act on the state relative to their condition's goal (joint angles minus the
-    goal's, tool points minus their targets, as the paper's GPS framework measures the points): the network
-    is trained on it, and told of a moved goal (vicjax-eval --tell-controller) both controllers follow it.
-    Same network with one training condition; not with --method kinematic. Default: off (absolute state)."""
+    job: Annotated[JobConfig, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name="")] = dataclasses.field(
+        default_factory=JobConfig)
     out: Optional[Path] = None
     """Run directory (default: runs/<time>-<task>-<method>-<policy>). Must be empty or absent, unless --resume
     or --force."""
@@ -197,14 +138,12 @@ def _fail(prog: str, err: Exception) -> None:
 
 def _enable_cache() -> None:
     """JAX's persistent compilation cache (``vicjax.enable_compilation_cache``): a second run skips compiling."""
-    import vicjax
-
     vicjax.enable_compilation_cache()
 
 
-def _default_out(args: TrainArgs) -> Path:
+def _default_out(job: JobConfig) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{stamp}-{args.task}-{args.method}-{args.policy}"
+    return Path("runs") / f"{stamp}-{job.env.task}-{job.env.method}-{job.algorithm.policy}"
 
 
 # --------------------------------------------------------------------------- vicjax-train
@@ -212,27 +151,22 @@ def _default_out(args: TrainArgs) -> Path:
 
 def train_main(argv: list[str] | None = None) -> None:
     """Entry point of ``vicjax-train``."""
-    args = tyro.cli(TrainArgs, args=argv, prog="vicjax-train")
+    try:
+        args = tyro.cli(TrainArgs, args=argv, prog="vicjax-train")
+    except ValueError as e:  # vicjax.config.validate: an invalid combination of options
+        _fail("vicjax-train", e)
     _enable_cache()
-    from vicjax import jobs, plots, rundir, run as R, stats
 
     try:
         if args.keep < 1:
             raise ValueError(f"--keep must be >= 1, got {args.keep}")
-        job = jobs.build_job(
-            task=args.task, method=args.method, policy=args.policy, iterations=args.iterations,
-            rollouts=args.rollouts, seed=args.seed, seeds=args.seeds, conditions=args.conditions,
-            action_weight=args.action_weight, action_ref=args.action_ref, cost_points=args.cost_points,
-            search=args.search, goal_relative=args.goal_relative, action_limit=args.action_limit,
-            solver_iterations=args.solver_iterations, reject_outliers=args.reject_outliers,
-        )
-        from vicjax import sharding
-
-        batch = args.seeds if args.seeds > 1 else args.conditions
-        mesh = sharding.mesh_for_batch(args.devices, batch) if job.step is not None else None
-        out = args.out or _default_out(args)
-        run = rundir.prepare_run_dir(out, job.config, resume=args.resume, force=args.force, resume_may_change=("iterations",),
-                                added={f"resolved.{k}": v for k, v in jobs.ADDED_SETTINGS.items()})
+        job = jobs.build_job(args.job)
+        tr = args.job.train
+        batch = tr.seeds if tr.seeds > 1 else args.job.env.conditions
+        mesh = sharding.mesh_for_batch(tr.devices, batch) if job.step is not None else None
+        out = args.out or _default_out(args.job)
+        run = rundir.prepare_run_dir(out, job.config, resume=args.resume, force=args.force,
+                                     resume_may_change=("iterations", "devices"))
     except (ValueError, rundir.RunError) as e:
         _fail("vicjax-train", e)
 
@@ -264,7 +198,6 @@ def _fmt(v, spec: str) -> str:
 
 
 def _train_with_progress(run, job, args: TrainArgs, mesh=None):
-    from vicjax import plots, rundir, run as R, stats
 
     iterations = job.config["iterations"]
     seeds = job.config["seeds"] if job.config["seeds"] > 1 else None
@@ -315,7 +248,6 @@ def _train_with_progress(run, job, args: TrainArgs, mesh=None):
 def _rejected_words(row: dict) -> str:
     """``", 1 runaway sample left out"`` for an iteration whose ``rejected`` metric (summed over
     seeds) is positive (``--reject-outliers``), else ``""``."""
-    import numpy as np
 
     ps = row.get("per_seed") or {}
     n = np.sum(np.asarray(ps["rejected"])) if "rejected" in ps else row.get("rejected")
@@ -326,26 +258,22 @@ def _rejected_words(row: dict) -> str:
 
 
 def _runaway_words(flag: dict, first_seed: int) -> str:
-    """The warning line of one ``vicjax.run.runaway_seeds`` entry."""
+    """The warning line of one ``vicjax.stats.runaway_seeds`` entry."""
     return (f"warning: iteration {flag['iteration']}: seed {first_seed + flag['seed']}'s samples cost "
             f"{flag['cost']:.4g}, {flag['cost'] / flag['median']:.0f}x its median {flag['median']:.3g} so far: a "
             "runaway iteration (the next one usually recovers; a run that ends on one keeps its controllers). "
             "Causes and containments: --reject-outliers 10 (keeps it out of what the next controllers learn from), "
-            "--solver-iterations 8 (a contact kick), --action-limit (benchmarks/README.md, sessions 10, 18 and 20)")
+            "--solver-iterations 8 (a contact kick), --action-limit (benchmarks/FINDINGS.md, runaway samples)")
 
 
 def _first_seed(tree, seeds: int):
-    import jax
 
     return jax.tree.map(lambda x: x[0], tree) if seeds > 1 else tree
 
 
 def _write_plots(run, job, state, rows) -> list[Path]:
     """Training curves, and the paper's policy_action and ftdata figures from one mean-action rollout."""
-    import jax
-    import numpy as np
 
-    from vicjax import plots, rundir, run as R, stats
 
     run.plots_path.mkdir(exist_ok=True)
     paths = []
@@ -376,7 +304,6 @@ def _write_plots(run, job, state, rows) -> list[Path]:
 
 def _load(prog: str, path: Path):
     _enable_cache()
-    from vicjax import jobs, plots, rundir, run as R, stats
 
     try:
         run = rundir.RunDir(Path(path))
@@ -402,13 +329,9 @@ def evaluate(job, state, *, trials: int, base_offset: float, direction: float | 
       tell_controller: see ``vicjax.jobs.Job.eval_condition`` (default: the controller is not told).
 
     Returns:
-      ``vicjax.run.success_summary`` of the ``[trials]`` successes.
+      ``vicjax.stats.success_summary`` of the ``[trials]`` successes.
     """
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
 
-    from vicjax import plots, rundir, run as R, stats
 
     policy_fn, params = job.policy(state, policy)
     key = jax.random.key(seed)
@@ -445,7 +368,6 @@ def eval_main(argv: list[str] | None = None) -> None:
         except render.RenderError as e:
             _fail("vicjax-eval", e)
     run, job, state, step = _load("vicjax-eval", args.dir)
-    from vicjax import plots, rundir, run as R, stats
 
     which = args.policy or job.default_policy()
     if which == "nn" and not job.has_network:
@@ -453,7 +375,7 @@ def eval_main(argv: list[str] | None = None) -> None:
     seeds = job.config["seeds"]
     per_seed = []
     for s in range(seeds):
-        st = _first_seed(state, 1) if seeds == 1 else __import__("jax").tree.map(lambda x, s=s: x[s], state)
+        st = _first_seed(state, 1) if seeds == 1 else jax.tree.map(lambda x, s=s: x[s], state)
         per_seed.append(evaluate(job, st, trials=args.trials, base_offset=args.base_offset, direction=args.direction,
                                  policy=which, seed=args.seed + s, tell_controller=args.tell_controller))
     k = sum(r["successes"] for r in per_seed)
@@ -472,7 +394,7 @@ def eval_main(argv: list[str] | None = None) -> None:
     output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm{told}.json"
     rundir.write_json_atomic(output, result)
     if args.video:
-        path = _render(job, state if seeds == 1 else __import__("jax").tree.map(lambda x: x[0], state), which,
+        path = _render(job, state if seeds == 1 else jax.tree.map(lambda x: x[0], state), which,
                        args.base_offset, args.direction or 0.0, args.seed, run.path / f"rollout-{which}.mp4", 480, 360,
                        args.tell_controller)
         print(f"video: {path}", file=sys.stderr)
@@ -483,7 +405,6 @@ def eval_main(argv: list[str] | None = None) -> None:
 
 
 def _render(job, state, which, base_offset, direction, seed, output, width, height, tell_controller=False) -> Path:
-    import numpy as np
 
     from vicjax import render
 

@@ -1,8 +1,10 @@
 """The paper's Table I and Table II in simulation: train every cell, evaluate, tabulate.
 
-Used by ``benchmarks/experiments.py`` (command line) and notebooks 03/04. Jobs come from
-``vicjax.jobs.build_job`` (the ``vicjax-train`` mapping of ``--task/--method/--policy``),
-confidence intervals from ``vicjax.stats.proportion_ci`` (Wilson score, 95%).
+Used by ``benchmarks/experiments.py`` (command line) and notebooks 03/04. Each cell is a
+``vicjax.config.JobConfig`` (``cell_config``: the ``Settings``' job options plus the cell's
+task, method, policy and conditions), built by ``vicjax.jobs.build_job`` and trained by
+``vicjax.run.train_loop``, the loop of ``vicjax-train``; confidence intervals come from
+``vicjax.stats.proportion_ci`` (Wilson score, 95%).
 
 Protocol (Luo et al. 2019, Sec. V):
 
@@ -10,7 +12,7 @@ Protocol (Luo et al. 2019, Sec. V):
   the batched ``TrainState``, one jit; ``--devices`` splits the seed axis with
   ``vicjax.sharding.shard_seeds``) with the paper's budget: ``rollouts`` (4) samples per
   iteration, at most ``iterations`` (10), a seed stops at convergence (its state is frozen
-  from then on, by masking). The Table I rows are iLQG rows, so the trained controller
+  from then on, by masking, in ``train_loop``'s ``after_step``). The Table I rows are iLQG rows, so the trained controller
   is the local linear-Gaussian one (``policy="lg"``, ``MDGPSConfig.algorithm="traj_opt"``).
   ``kinematic`` learns nothing (its plan is evaluated as is).
 - **Convergence** (``convergence``): iteration ``i`` (0-based) converges a seed when the
@@ -24,13 +26,13 @@ Protocol (Luo et al. 2019, Sec. V):
   pooled over seeds (``seeds * trials`` trials) with a Wilson 95% interval; per-seed
   rates are kept too (seed-to-seed spread is not in the pooled interval).
 - **Table II**: task ``gear``, ``opspace``, trained with the base fixed (one condition) for
-  ``lg`` (iLQG), ``nn`` (our network) and ``nn-ft-first`` (the F/T first-layer ablation);
+  ``lg`` (iLQG), ``nn`` (the force-aware network) and ``nn-ft-first`` (the F/T first-layer ablation);
   then the base plate is moved by 1, 2 and 5 cm in a random horizontal direction per
   trial. **The controller is not told**: the moved condition keeps the trained start
   ``q0``, the weak position loop's target ``q*`` and the cost target (``moved_condition``);
   only the plate moves. Every policy sees the same trial keys and directions (paired).
 - **Beyond the paper**: the same, trained on ``beyond_conditions`` base positions at once
-  (``build_job(conditions=M)``: the nominal one and ``M - 1`` on a 2 cm circle), evaluated
+  (``vicjax-train --conditions M``: the nominal one and ``M - 1`` on a 2 cm circle), evaluated
   at 5 and 10 cm.
 
 Example:
@@ -51,11 +53,18 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from vicjax import config as C
+from vicjax import jobs, sharding
+from vicjax.cost import CostConfig
+from vicjax.jobs import moved_condition
+from vicjax.rundir import to_jsonable, write_json_atomic
+from vicjax.run import train_loop
+from vicjax.stats import RUNAWAY_FACTOR, proportion_ci, runaway_iterations
 
 TABLE1_METHODS = ("kinematic", "torque", "torque-ft", "opspace", "opspace-ft")
 TABLE1_TASKS = ("peg", "gear", "square", "mesh")
@@ -67,7 +76,7 @@ METHOD_LABELS = {
     "opspace": "ours: iLQG + operational-space force control",
     "opspace-ft": "ours, F/T-augmented state",
 }
-POLICY_LABELS = {"lg": "iLQG controller", "nn": "our network (F/T at second-last layer)",
+POLICY_LABELS = {"lg": "iLQG controller", "nn": "force-aware network (F/T at second-last layer)",
                  "nn-ft-first": "F/T input to first layer"}
 # The paper's counts (successes, trials) on the real robot.
 PAPER_TABLE1 = {
@@ -87,69 +96,61 @@ SECTION_ROLES = (None, "pool", "variant")  # of a RESULTS.md section in ``result
 SELECTS = ("last", "best")
 """``Settings.select``: which controllers of a trained seed are evaluated."""
 
+CELL_AXES = ("task", "method", "policy", "conditions")
+"""The job options each cell sets itself (``planned_cells``); every other option of
+``vicjax.config.JobConfig`` is a field of ``Settings``, the same for every cell."""
+_JOB_DEFAULTS = C.JobConfig().replace(seeds=3)  # the paper's protocol with 3 seeds per cell
+_JobOptions = dataclasses.make_dataclass(
+    "_JobOptions",
+    [(f.name, f.type, dataclasses.field(default=getattr(getattr(_JOB_DEFAULTS, section), f.name)))
+     for section, cls in C.SECTIONS.items() for f in dataclasses.fields(cls) if f.name not in CELL_AXES],
+    frozen=True)
+_JobOptions.__doc__ = "The job options of ``vicjax.config.JobConfig`` but the cell axes (``CELL_AXES``)."
+
 
 @dataclasses.dataclass(frozen=True)
-class Settings:
+class Settings(_JobOptions):
     """What to run (hashable; recorded in the results).
+
+    The job options (``rollouts``, ``iterations``, ``seed``, ``seeds``, ``devices``,
+    ``action_weight``, ``action_ref``, ``cost_points``, ``search``, ``action_limit``,
+    ``solver_iterations``, ``reject_outliers``, ``goal_relative``: every field of
+    ``vicjax.config.JobConfig`` but ``CELL_AXES``, with its meaning and defaults there;
+    ``seeds`` defaults to 3) apply to every cell as ``cell_config`` resolves them:
+    ``iterations`` is the most a seed trains (it stops at convergence); ``search`` and
+    ``action_limit`` (a commanded-wrench limit) apply to the operational-space cells (ours)
+    only, ``goal_relative`` and ``reject_outliers`` to the learning cells (not kinematic).
 
     Attributes:
       tasks, methods: the Table I grid.
       table1_policy: the controller trained and evaluated for Table I (``lg``: iLQG).
-      seeds: seeds per cell (trained at once with vmap), seeds ``seed .. seed + seeds - 1``.
       trials: evaluation trials per seed and setting.
-      iterations: the most iterations per seed.
-      rollouts: samples per iteration (paper: 4).
       rel_cost_tol, window: the convergence rule (``convergence``).
       table2: run Table II; table2_task: its task; table2_policies: its rows.
       offsets: Table II base offsets (m).
-      table2_tell_controller: ``False`` (default, the paper's test as we read it): Table II's
-        and the beyond run's evaluations move only the plate; ``True``: the controller is
-        told, i.e. a fresh condition for the moved plate (IK re-solved: the start ``q0``, the
-        position loop's ``q*`` and the cost target move with it; ``Job.eval_condition``): the
-        learned wrench and network then meet a translated problem, not a lost hole.
+      table2_tell_controller: ``False`` (default, the paper's test): Table II's and the
+        beyond run's evaluations move only the plate; ``True``: the controller is told, i.e. a
+        fresh condition for the moved plate (IK re-solved: the start ``q0``, the position
+        loop's ``q*`` and the cost target move with it; ``Job.eval_condition``): the learned
+        wrench and network then meet a translated problem, not a lost hole.
       beyond: run the multi-condition training; beyond_conditions: ``M``;
       beyond_offsets: its evaluation offsets (m).
-      seed: first training seed; eval_seed: seed of the evaluation trials.
-      devices: shard the seed axis over this many devices (``None``: no sharding).
-      action_weight: the cost's action penalty ``w_u`` for every cell (``None``: the
-        ``vicjax.cost.CostConfig`` default, 1e-3; ``vicjax-train --action-weight``).
-      action_ref: what that penalty is measured from for every cell, ``"zero"`` or
-        ``"init"`` (the initial controller's constant action, e.g. the contact preload;
-        ``None``: the ``CostConfig`` default, zero; ``vicjax-train --action-ref``).
-      cost_points: what the cost's point terms measure for every cell, ``"plane"`` or
-        ``"axis"`` (``None``: the ``CostConfig`` default, plane; ``vicjax-train --cost-points``).
-      search: ``None`` or ``"twist"``: the operational-space cells (ours) train a residual on
-        the task's scripted press-and-search strategy (``vicjax-train --search``; beyond the
-        paper); the kinematic and torque baselines are unaffected.
-      goal_relative: the learned controllers of every cell but the kinematic baseline act on
-        the state relative to their condition's goal (``vicjax-train --goal-relative``): with
-        ``table2_tell_controller`` they follow the told goal; with one training condition the
-        same training run.
-      action_limit: ``None`` or the commanded-wrench limit of the operational-space cells
-        (ours): 2 numbers (force N, moment N m) or 6 (``vicjax-train --action-limit``,
-        ``vicjax.jobs.wrench_limit``); the kinematic and torque baselines are
-        unaffected (the joints' torque limits bound theirs).
-      solver_iterations: ``None`` (the scenes' own Newton cap, 6) or the physics' Newton
-        iterations per step for every cell, baselines included (``vicjax-train
-        --solver-iterations``, ``vicjax.sim.TaskSpec.solver_iterations``).
-      reject_outliers: ``None`` (off, the reference) or the factor of
-        ``vicjax.mdgps.MDGPSConfig.outlier_factor`` for every learning cell (``vicjax-train
-        --reject-outliers``): a training sample costing more than this multiple of its
-        iteration's median is left out of what that iteration learns from.
+      eval_seed: seed of the evaluation trials.
       select: which of a seed's controllers is evaluated: ``"last"`` (default, the paper's:
         the controllers after the last iteration, or after convergence) or ``"best"``: the
         ones that were rolled out at the iteration with the highest sample success, the
         lowest mean sample cost among those (:func:`best_iteration`; the earliest on a tie).
         Selection uses only the training samples; the evaluation trials are fresh.
+
+    Raises:
+      ValueError: a bad grid field, or a planned cell whose job options ``vicjax.config``
+        refuses (the message names the cell and the flag).
     """
 
     tasks: tuple[str, ...] = TABLE1_TASKS
     methods: tuple[str, ...] = TABLE1_METHODS
     table1_policy: str = "lg"
-    seeds: int = 3
     trials: int = 100
-    iterations: int = 10
-    rollouts: int = 4
     rel_cost_tol: float = 0.05
     window: int = 2
     table2: bool = True
@@ -160,60 +161,61 @@ class Settings:
     beyond: bool = True
     beyond_conditions: int = 5
     beyond_offsets: tuple[float, ...] = (0.05, 0.10)
-    seed: int = 0
     eval_seed: int = 1000
-    devices: int | None = None
-    action_weight: float | None = None
-    action_ref: str | None = None
-    cost_points: str | None = None
-    search: str | None = None
-    goal_relative: bool = False
     select: str = "last"
-    action_limit: tuple[float, ...] | None = None
-    solver_iterations: int | None = None
-    reject_outliers: float | None = None
 
     def __post_init__(self):
-        from vicjax import jobs
-
         for t in self.tasks + (self.table2_task,):
-            if t not in jobs.TASKS:
-                raise ValueError(f"unknown task {t!r} (known: {', '.join(jobs.TASKS)})")
+            if t not in C.TASKS:
+                raise ValueError(f"unknown task {t!r} (known: {', '.join(C.TASKS)})")
         for m in self.methods:
-            if m not in jobs.METHODS:
-                raise ValueError(f"unknown method {m!r} (known: {', '.join(jobs.METHODS)})")
+            if m not in C.METHODS:
+                raise ValueError(f"unknown method {m!r} (known: {', '.join(C.METHODS)})")
         for p in self.table2_policies + (self.table1_policy,):
-            if p not in jobs.POLICIES:
-                raise ValueError(f"unknown policy {p!r} (known: {', '.join(jobs.POLICIES)})")
-        if self.seeds < 1 or self.trials < 1 or self.iterations < 0 or self.rollouts < 2:
-            raise ValueError("need seeds >= 1, trials >= 1, iterations >= 0, rollouts >= 2; got "
-                             f"{self.seeds}, {self.trials}, {self.iterations}, {self.rollouts}")
+            if p not in C.POLICIES:
+                raise ValueError(f"unknown policy {p!r} (known: {', '.join(C.POLICIES)})")
+        if self.trials < 1:
+            raise ValueError(f"need trials >= 1, got {self.trials}")
         if self.window < 1 or not self.rel_cost_tol >= 0:
             raise ValueError(f"need window >= 1 and rel_cost_tol >= 0, got {self.window}, {self.rel_cost_tol}")
         if any(o < 0 for o in self.offsets + self.beyond_offsets):
             raise ValueError("offsets must be >= 0 metres")
-        for name in ("table2_tell_controller", "goal_relative"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if not isinstance(self.table2_tell_controller, bool):
+            raise ValueError(f"table2_tell_controller must be True or False, got {self.table2_tell_controller!r}")
         if self.select not in SELECTS:
             raise ValueError(f"select must be one of {', '.join(SELECTS)}, got {self.select!r}")
         if self.beyond_conditions < 2:
             raise ValueError(f"beyond_conditions must be >= 2, got {self.beyond_conditions}")
-        jobs.check_action_weight(self.action_weight, "action_weight")
-        jobs.check_action_ref(self.action_ref, "action_ref")
-        jobs.check_cost_points(self.cost_points, "cost_points")
-        jobs.check_search(self.search, "search")
-        if self.search is not None:
-            bad = sorted({c[1] for c in planned_cells(self) if c[1] not in jobs.MJX_TASKS and cell_search(self, c[2])})
-            if bad:
-                raise ValueError(f"search={self.search!r} adds the scripted press-and-search wrench of an MJX task "
-                                 f"({', '.join(jobs.MJX_TASKS)}); the operational-space cells of {', '.join(bad)} "
-                                 "have none: leave search None (experiments.py --search off)")
-        if self.action_limit is not None:
-            object.__setattr__(self, "action_limit", tuple(float(v) for v in self.action_limit))
-            jobs.wrench_limit(self.action_limit, "action_limit")
-        jobs.check_solver_iterations(self.solver_iterations, "solver_iterations")
-        jobs.check_reject_outliers(self.reject_outliers, "reject_outliers")
+        if self.action_limit is not None and not isinstance(self.action_limit, tuple):
+            try:
+                object.__setattr__(self, "action_limit", tuple(float(v) for v in self.action_limit))
+            except (TypeError, ValueError):
+                raise ValueError(f"--action-limit must be a list of positive numbers, got {self.action_limit!r}") from None
+        base = job_options(self)
+        C.job_config(**base)  # the options' own values (also without any cell)
+        for cell in planned_cells(self):
+            try:
+                cell_config(self, *cell[1:5])
+            except ValueError as e:
+                raise ValueError(f"cell {cell_key(cell)}: {e}") from None
+
+
+def job_options(settings: Settings) -> dict:
+    """``{option: value}`` of the job options of ``settings`` (every ``JobConfig`` option but ``CELL_AXES``)."""
+    return {k: getattr(settings, k) for k in C.OPTIONS if k not in CELL_AXES}
+
+
+def cell_config(settings: Settings, task: str, method: str, policy: str, conditions: int = 1) -> C.JobConfig:
+    """The ``vicjax.config.JobConfig`` of one cell: ``settings``' job options, with ``search`` and
+    ``action_limit`` for the operational-space methods (ours) only and ``goal_relative`` /
+    ``reject_outliers`` for the learning methods only (the baselines have no wrench to add a
+    search to or limit, the kinematic one learns nothing)."""
+    opts = job_options(settings)
+    learns = method != "kinematic"
+    opts.update(search=cell_search(settings, method), action_limit=cell_action_limit(settings, method),
+                goal_relative=opts["goal_relative"] and learns,
+                reject_outliers=opts["reject_outliers"] if learns else None)
+    return C.job_config(task=task, method=method, policy=policy, conditions=conditions, **opts)
 
 
 def settings_to_dict(settings: Settings) -> dict:
@@ -283,8 +285,6 @@ def convergence(success: Sequence[float], cost: Sequence[float], rel_cost_tol: f
 
 def pooled(per_seed: Sequence[dict]) -> dict:
     """Pool per-seed ``{"successes", "trials"}`` into one rate with a Wilson 95% interval."""
-    from vicjax.stats import proportion_ci
-
     k = int(sum(r["successes"] for r in per_seed))
     n = int(sum(r["trials"] for r in per_seed))
     lo, hi = proportion_ci(k, n)
@@ -324,12 +324,6 @@ def machine() -> dict:
 # ------------------------------------------------------------------------------ training
 
 
-def _seed_keys(seed: int, seeds: int):
-    # vicjax.run.train_loop's convention: seed keys key(seed + i); init key fold_in(., 2^32 - 1);
-    # iteration key fold_in(seed key, i). So a cell's seed s equals `vicjax-train --seed s`.
-    return jax.vmap(jax.random.key)(jnp.arange(seed, seed + seeds, dtype=jnp.uint32))
-
-
 def best_iteration(success: Sequence[float], cost: Sequence[float]) -> int:
     """0-based index of a seed's best training iteration: the highest sample success rate,
     among those the lowest mean sample cost, the earliest on a tie (``Settings.select``).
@@ -356,8 +350,63 @@ def _freeze(done, old, new):
     return jax.tree.map(sel, old, new)
 
 
+class _Convergence:
+    """The ``after_step`` of ``vicjax.run.train_loop`` for a cell: per-seed histories, convergence
+    (a converged seed's state is frozen from then on, and the loop stops when every seed has
+    converged) and, with ``select="best"``, each seed's best state so far."""
+
+    def __init__(self, settings: Settings, progress: Callable[[str], None] | None):
+        S = settings.seeds
+        self.settings, self.progress = settings, progress
+        self.history = [[] for _ in range(S)]
+        self.first, self.conv, self.selected = [None] * S, [None] * S, [None] * S
+        self.done = np.zeros(S, bool)
+        self.best_state = None  # the initial state until an iteration improves on it
+        self.t = time.perf_counter()
+        self.first_step_s = None
+
+    def __call__(self, i: int, previous, new, metrics):
+        st, S = self.settings, self.settings.seeds
+        cost = np.asarray(metrics["cost_mean"], float)
+        succ = np.asarray(metrics["success_rate"], float)
+        rej = np.asarray(metrics["rejected"], float) if "rejected" in metrics else np.zeros(S)
+        if self.best_state is None:
+            self.best_state = previous
+        if st.select == "best":  # the controllers just rolled out are those of ``previous`` (before the update)
+            improved = np.zeros(S, bool)
+            for s in range(S):
+                if not self.done[s]:
+                    h = self.history[s] + [{"cost": float(cost[s]), "success": float(succ[s])}]
+                    improved[s] = best_iteration([x["success"] for x in h], [x["cost"] for x in h]) == len(h) - 1
+                    self.selected[s] = len(h) if improved[s] else self.selected[s]
+            if improved.any():
+                self.best_state = _freeze(jnp.asarray(~improved), self.best_state, previous)
+        state = _freeze(jnp.asarray(self.done), previous, new) if self.done.any() else new
+        for s in range(S):
+            if self.done[s]:
+                continue
+            self.history[s].append({"cost": float(cost[s]), "success": float(succ[s]),
+                                    **({"rejected": int(rej[s])} if rej[s] > 0 else {})})
+            f, c = convergence([h["success"] for h in self.history[s]], [h["cost"] for h in self.history[s]],
+                               st.rel_cost_tol, st.window)
+            self.first[s], self.conv[s] = f, c
+            self.done[s] = c is not None
+        now = time.perf_counter()
+        dt, self.t = now - self.t, now
+        self.first_step_s = dt if self.first_step_s is None else self.first_step_s
+        if self.progress:
+            self.progress(f"    iteration {i + 1}: cost {np.array2string(cost, precision=4)}, sample success "
+                          f"{np.array2string(succ, precision=2)}, {dt:.1f} s" + (" (incl. compile)" if i == 0 else "")
+                          + (f", runaway samples left out {rej.astype(int).tolist()}" if rej.any() else ""))
+        return state, bool(self.done.all())
+
+
 def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None = None) -> dict:
-    """Train ``settings.seeds`` seeds of ``job`` at once, each until convergence or the budget.
+    """Train ``settings.seeds`` seeds of ``job`` at once through ``vicjax.run.train_loop`` (in
+    memory), each until convergence or the budget.
+
+    Seed ``s`` of a cell computes what ``vicjax-train --seed s`` with the cell's options does
+    until it converges; from then on its state is frozen.
 
     Returns:
       ``{"state": batched state [S, ...], "history": [S][I] {"cost", "success"} (and
@@ -368,89 +417,25 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
       rolled out at its :func:`best_iteration` (the state before that iteration's update) and
       ``selected`` that iteration (1-based); with ``"last"``, the final state and ``None``.
     """
-    from vicjax.run import iteration_key
-
-    # As vicjax.run.train_loop: asynchronous XLA:CPU dispatch intermittently deadlocked a
-    # train step here (a global setting; no effect on GPUs).
+    # asynchronous XLA:CPU dispatch intermittently deadlocked a train step here (a global
+    # setting; no effect on GPUs)
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     S = settings.seeds
-    seed_keys = _seed_keys(settings.seed, S)
-    init_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0xFFFFFFFF))(seed_keys)
-    if job.step is not None and settings.devices:
-        from vicjax import sharding
-
-        init, step = sharding.shard_seeds(job.init, job.step, sharding.make_mesh(settings.devices))
-    else:
-        init = jax.jit(jax.vmap(job.init))
-        step = jax.jit(jax.vmap(job.step)) if job.step is not None else None
+    mesh = sharding.mesh_for_batch(settings.devices, S) if job.step is not None else None
     t0 = time.perf_counter()
-    state = init(init_keys)
-    history = [[] for _ in range(S)]
-    first = [None] * S
-    conv = [None] * S
-    done = np.zeros(S, bool)
-    first_step_s = None
-    best = settings.select == "best"
-    best_state, selected = (state, [None] * S)
-    if step is not None:
-        for i in range(settings.iterations):
-            ti = time.perf_counter()
-            keys = jax.vmap(iteration_key, in_axes=(0, None))(seed_keys, i)
-            new, metrics = step(state, keys)
-            cost = np.asarray(metrics["cost_mean"], float)
-            succ = np.asarray(metrics["success_rate"], float)
-            rej = np.asarray(metrics["rejected"], float) if "rejected" in metrics else np.zeros(S)
-            if best:  # the controllers just rolled out are those of ``state`` (before the update)
-                improved = np.zeros(S, bool)
-                for s in range(S):
-                    if not done[s]:
-                        h = history[s] + [{"cost": float(cost[s]), "success": float(succ[s])}]
-                        improved[s] = best_iteration([x["success"] for x in h], [x["cost"] for x in h]) == len(h) - 1
-                        selected[s] = len(h) if improved[s] else selected[s]
-                if improved.any():
-                    best_state = _freeze(jnp.asarray(~improved), best_state, state)
-            state = _freeze(jnp.asarray(done), state, new) if done.any() else new
-            for s in range(S):
-                if done[s]:
-                    continue
-                history[s].append({"cost": float(cost[s]), "success": float(succ[s]),
-                                   **({"rejected": int(rej[s])} if rej[s] > 0 else {})})
-                f, c = convergence([h["success"] for h in history[s]], [h["cost"] for h in history[s]],
-                                   settings.rel_cost_tol, settings.window)
-                first[s], conv[s] = f, c
-                done[s] = c is not None
-            dt = time.perf_counter() - ti
-            first_step_s = dt if first_step_s is None else first_step_s
-            if progress:
-                progress(f"    iteration {i + 1}: cost {np.array2string(cost, precision=4)}, sample success "
-                         f"{np.array2string(succ, precision=2)}, {dt:.1f} s" + (" (incl. compile)" if i == 0 else "")
-                         + (f", runaway samples left out {rej.astype(int).tolist()}" if rej.any() else ""))
-            if done.all():
-                break
-    if best:  # without a step or an iteration, best_state is still the initial state
-        state = best_state
+    conv = _Convergence(settings, progress)
+    iterations = settings.iterations if job.step is not None else 0
+    result = train_loop(None, job.init, job.step, seed=settings.seed, iterations=iterations, seeds=S, mesh=mesh,
+                        after_step=conv)
+    best = settings.select == "best" and conv.best_state is not None
+    state = conv.best_state if best else result.state
     jax.block_until_ready(state)
-    return {"state": state, "history": history, "first_success": first, "converged": conv,
-            "iterations_run": [len(h) for h in history], "selected": selected,
-            "train_s": time.perf_counter() - t0, "first_step_s": first_step_s}
+    return {"state": state, "history": conv.history, "first_success": conv.first, "converged": conv.conv,
+            "iterations_run": [len(h) for h in conv.history], "selected": conv.selected,
+            "train_s": time.perf_counter() - t0, "first_step_s": conv.first_step_s}
 
 
 # ------------------------------------------------------------------------------ evaluation
-
-
-def moved_condition(job, nominal, offset):
-    """The nominal condition with only the base plate moved by ``offset [3]`` (m).
-
-    The controller is not told: ``q0``, the position loop's ``q*`` and the target points stay
-    those of ``nominal``; ``vicjax-eval --base-offset`` uses this function too
-    (``vicjax.jobs.Job.eval_condition``; its ``tell_controller=True`` re-solves IK for the
-    moved plate instead, which hands the goal to the position loop). The linear test system
-    has no plate; there the start moves relative to the goal.
-    """
-    offset = np.asarray(offset, float)
-    if job.config["task"] == "linear":
-        return jnp.asarray(np.asarray(nominal) - offset, jnp.float32)
-    return nominal._replace(plate_offset=jnp.asarray(np.asarray(nominal.plate_offset) + offset, jnp.float32))
 
 
 def _seed(tree, s):
@@ -550,23 +535,16 @@ def _cell_record(kind, task, method, policy, settings, train, per_seed_eval, off
     return rec
 
 
-def _ours_only(value, method: str):
-    """``value`` for a cell of an operational-space method (ours), ``None`` for the others."""
-    from vicjax import jobs
-
-    return value if jobs.METHODS[method][0] == "opspace" else None
-
-
 def cell_search(settings: Settings, method: str) -> str | None:
     """``settings.search`` for a cell of ``method``: it applies to the operational-space
     methods (ours) only; the kinematic and torque baselines have no wrench to add it to."""
-    return _ours_only(settings.search, method)
+    return settings.search if C.METHOD_CONTROL[method][0] == "opspace" else None
 
 
 def cell_action_limit(settings: Settings, method: str) -> tuple | None:
     """``settings.action_limit`` for a cell of ``method``: a commanded-wrench limit, so it
     applies to the operational-space methods (ours) only."""
-    return _ours_only(settings.action_limit, method)
+    return settings.action_limit if C.METHOD_CONTROL[method][0] == "opspace" else None
 
 
 def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings, offsets: Sequence[float],
@@ -582,17 +560,8 @@ def run_cell(kind: str, task: str, method: str, policy: str, settings: Settings,
     Returns:
       one record per evaluated policy (see ``_cell_record``).
     """
-    from vicjax import jobs
-
     say = progress or (lambda s: None)
-    job = jobs.build_job(task=task, method=method, policy=policy, iterations=settings.iterations,
-                         rollouts=settings.rollouts, seed=settings.seed, seeds=settings.seeds, conditions=conditions,
-                         action_weight=settings.action_weight, action_ref=settings.action_ref,
-                         cost_points=settings.cost_points, search=cell_search(settings, method),
-                         goal_relative=settings.goal_relative and method != "kinematic",
-                         action_limit=cell_action_limit(settings, method),
-                         solver_iterations=settings.solver_iterations,
-                         reject_outliers=settings.reject_outliers if method != "kinematic" else None)
+    job = jobs.build_job(cell_config(settings, task, method, policy, conditions))
     say(f"  [{kind}] {task} / {method} / {policy}" + (f" / {conditions} conditions" if conditions > 1 else "")
         + f": training {settings.seeds} seeds (<= {settings.iterations} iterations)")
     train = train_seeds(job, settings, progress)
@@ -653,7 +622,7 @@ def planned_cells(settings: Settings) -> list[tuple]:
 
 
 FULL = Settings()
-"""The paper's protocol with our statistics: 5 x 4 cells, 3 seeds, 100 trials, Table II, beyond."""
+"""The paper's protocol with 3 seeds x 100 mean-action trials per cell: 5 x 4 Table I cells, Table II, beyond."""
 
 REDUCED = Settings(tasks=("peg",), methods=("kinematic", "opspace"), seeds=2, trials=16, iterations=2,
                    table2=False, beyond=False, action_weight=1e-4, search="twist")
@@ -662,9 +631,9 @@ trials, 2 iterations, with the settings of the published Table I ``peg`` cell of
 (``benchmarks/RESULTS.md``: trained as a residual on the task's scripted press-and-search
 strategy, ``search="twist"``, cost action weight 1e-4; the kinematics-only baseline has no
 wrench to add it to and does not use the cost). On the 2-core CI CPU: ours 32/32 against
-kinematics only 21/32, 5-6 minutes from an empty compilation cache (benchmarks/README.md,
-sessions 26-27). Without the search (3 iterations) ours gave 30/32 and 29/32 (sessions 9 and
-14), 95% intervals that touch kinematics only's."""
+kinematics only 21/32, 5-6 minutes from an empty compilation cache
+(``tests/test_experiments_peg.py`` runs it). Without the search (3 iterations) ours gives
+about 30/32, a 95% interval that touches kinematics only's."""
 
 
 def cell_key(cell: tuple) -> str:
@@ -803,8 +772,6 @@ def _fmt_iters(v: Sequence[int | None], budget: int) -> str:
 def _fmt_runaways(cell: dict) -> str:
     """Per seed, the 1-based iterations of ``cell``'s training history that ran away
     (``vicjax.stats.runaway_iterations``), ``'-'`` for none: ``'-/10/7'``."""
-    from vicjax.stats import runaway_iterations
-
     hist = cell.get("history") or []
     return "/".join(",".join(str(t + 1) for t in runaway_iterations([h["cost"] for h in seed])) or "-"
                     for seed in hist) or "-"
@@ -812,8 +779,6 @@ def _fmt_runaways(cell: dict) -> str:
 
 def _runaway_words() -> str:
     """What the tables' runaways column means (the factor from ``vicjax.stats.RUNAWAY_FACTOR``)."""
-    from vicjax.stats import RUNAWAY_FACTOR
-
     return (f"runaways: the iterations whose samples cost over {RUNAWAY_FACTOR:g} times the seed's median so far "
             "(`vicjax.stats.runaway_iterations`; '-': none)")
 
@@ -838,9 +803,7 @@ _ACTION_REF_WORDS = {"init": "the initial controller's action (preload)", "zero"
 
 def _limit_words(limit) -> str:
     """``(F, F, F, M, M, M)`` -> ``'F N / M N m'``; other wrench limits listed."""
-    from vicjax.jobs import wrench_limit
-
-    lim = wrench_limit(limit, "action_limit")
+    lim = C.wrench_limit(limit, "action_limit")
     if len(set(lim[:3])) == 1 and len(set(lim[3:])) == 1:
         return f"{lim[0]:g} N / {lim[3]:g} N m"
     return "(" + ", ".join(f"{v:g}" for v in lim) + ") N, N m"
@@ -848,7 +811,6 @@ def _limit_words(limit) -> str:
 
 def results_markdown(results: dict, title: str | None = None) -> str:
     """Markdown tables of one results dict (Table I, Table II, beyond), paper numbers side by side."""
-    from vicjax.cost import CostConfig
     st, mach = results["settings"], results["machine"]
     lines = []
     if title:
@@ -983,8 +945,6 @@ def _beyond_lines(results: dict, st: dict, offs: tuple) -> list[str]:
 
 def write_results(results: dict, out: str | os.PathLike) -> tuple[Path, Path]:
     """Write ``out/results.json`` and ``out/results.md`` (atomic JSON)."""
-    from vicjax.rundir import to_jsonable, write_json_atomic
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     js = out / "results.json"
@@ -1028,8 +988,8 @@ def results_summary(sections: Sequence[tuple]) -> str:
         (as ``results_document`` takes them). ``role`` is ``None`` (the default: a candidate
         for the summary), ``"pool"`` (the previous section's protocol with other seeds:
         ``settings`` equal but for ``seed``, checked; its cells are pooled with that
-        section's) or ``"variant"`` (an ablation or a variant that is not the configuration
-        we stand behind: left out of the summary, kept in the document).
+        section's) or ``"variant"`` (an ablation or a variant other than the headline
+        configuration: left out of the summary, kept in the document).
 
     Returns:
       Markdown: a Table I grid (per cell the first section that measured it, numbered ``§i``
@@ -1161,8 +1121,8 @@ def results_document(sections: Sequence[tuple], discussion: str) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["FULL", "PAPER_TABLE1", "PAPER_TABLE2", "REDUCED", "Settings", "TABLE1_METHODS", "TABLE1_TASKS",
-           "TABLE2_POLICIES", "cell_id", "cell_key", "convergence", "load_results", "machine", "make_evaluator",
+__all__ = ["CELL_AXES", "FULL", "PAPER_TABLE1", "PAPER_TABLE2", "REDUCED", "Settings", "TABLE1_METHODS", "TABLE1_TASKS",
+           "TABLE2_POLICIES", "cell_action_limit", "cell_config", "cell_id", "cell_key", "cell_search", "job_options", "convergence", "load_results", "machine", "make_evaluator",
            "merge_results", "moved_condition", "planned_cells", "pooled", "results_document", "results_markdown",
            "results_summary",
            "run_cell", "run_experiments", "same_settings", "select_cells", "settings_from_dict", "settings_to_dict",

@@ -79,10 +79,8 @@ __all__ = [
     "kl_cost_terms",
     "kl_divergence",
     "make_policy",
-    "new_mult",
     "update",
     "update_bisection",
-    "update_step_mult",
     "update_with_info",
 ]
 
@@ -1463,51 +1461,3 @@ def update_bisection(
     _check_update_args(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol)
     return _bisection_jit(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_eta, tol,
                           int(max_iter), method, unroll)
-
-
-# --------------------------------------------------------------------------------------
-# Step-size adaptation.
-# --------------------------------------------------------------------------------------
-
-
-def new_mult(predicted_improvement, actual_improvement, min_mult=0.1, max_mult=5.0) -> jax.Array:
-    """The reference's step-size multiplier from a quadratic model of the improvement.
-
-    ``clip(pred / (2 max(1e-4, pred - act)), min_mult, max_mult)``, where ``pred`` and
-    ``act`` are the predicted and actual decreases of the expected cost (Laplace
-    estimates: previous cost minus predicted / actual new cost).
-
-    Args:
-      predicted_improvement: scalar (or array, element-wise).
-      actual_improvement: scalar (or array).
-      min_mult, max_mult: the clip (reference: 0.1, 5).
-
-    Returns:
-      The multiplier, same shape as the inputs.
-    """
-    pred = jnp.asarray(predicted_improvement)
-    act = jnp.asarray(actual_improvement)
-    m = pred / (2.0 * jnp.maximum(1e-4, pred - act))
-    return jnp.clip(m, min_mult, max_mult)
-
-
-def update_step_mult(
-    step_mult, predicted_improvement, actual_improvement, *, min_mult=0.1, max_mult=5.0,
-    min_step_mult=0.01, max_step_mult=10.0,
-) -> jax.Array:
-    """``clip(step_mult * new_mult(pred, act), min_step_mult, max_step_mult)``.
-
-    The C-step's target is then ``kl_step = base_kl_step * step_mult * T``.
-
-    Args:
-      step_mult: current multiplier (scalar or array).
-      predicted_improvement, actual_improvement: see :func:`new_mult`.
-      min_mult, max_mult: :func:`new_mult`'s clip.
-      min_step_mult, max_step_mult: the step multiplier's clip (reference 0.01, 10;
-        the MDGPS example uses 0.5, 3).
-
-    Returns:
-      The new step multiplier.
-    """
-    m = new_mult(predicted_improvement, actual_improvement, min_mult, max_mult)
-    return jnp.clip(jnp.asarray(step_mult) * m, min_step_mult, max_step_mult)

@@ -101,6 +101,72 @@ Algorithm = Literal["mdgps", "traj_opt"]
 
 
 @dataclasses.dataclass(frozen=True)
+class MDGPSConstants:
+    """The algorithm's rarely changed constants, with the reference GPS code's defaults (hashable).
+
+    Attributes:
+      base_kl_step: the C-step's KL bound is ``base_kl_step * step_mult * T``
+        (reference library 0.2, its MDGPS examples 1.0; here 1.0).
+      init_step_mult, min_step_mult, max_step_mult: the step multiplier's start and clip
+        (reference MDGPS example: 1 in [0.5, 3]; the library: [0.01, 10]).
+      init_eta: first eta probe of the C-step (warm-started afterwards; 1.0).
+      init_var: initial local controller variance (reference ~1).
+      init_action_std: ``None`` or ``dU`` per-action scales ``s``: the initial controller's
+        covariance is ``init_var * diag(s^2)`` (the reference's ``init_gains`` role: the
+        exploration noise in the action's own units, e.g. newtons vs newton-metres).
+        ``None``: the environment's ``action_std`` (MJX ``opspace``: 0.3 N, 0.03 N m), or
+        ones (the reference's unit variance) for an environment without one.
+      batch_size: S-step minibatch (reference 25).
+      learning_rate: Adam learning rate of the S-step (reference 1e-3).
+      prior_strength: dynamics prior strength (reference 1.0).
+      policy_prior: the prior of the policy linearisation: ``"pooled"`` (default: one
+        Gaussian of ``[x; mu]`` over all samples and steps, a one-cluster version of the
+        reference's GMM policy prior, ``pooled_policy_prior``), ``"jacobian"`` (the network's
+        own first-order expansion, ``policy_prior``) or ``"none"`` (plain regression).
+      policy_prior_strength: its strength (1.0).
+      ref_fallback_ratio: MDGPS safeguard (not in the reference): where the linearised
+        network's Laplace cost under the new dynamics exceeds this multiple of the previous
+        local controller's (a linearisation that extrapolates badly off the samples makes the
+        C-step's KL ball around it useless: the cost can grow by 10^3 in one iteration on
+        ``peg``), that condition's C-step is taken against the previous local controller
+        instead (a trajectory-optimisation step) and the step multiplier is left unchanged;
+        ``metrics["ref_fallback"]`` counts it. ``inf`` disables the safeguard (2.0).
+    """
+
+    base_kl_step: float = 1.0
+    init_step_mult: float = 1.0
+    min_step_mult: float = 0.5
+    max_step_mult: float = 3.0
+    init_eta: float = 1.0
+    init_var: float = 1.0
+    init_action_std: tuple[float, ...] | None = None
+    batch_size: int = 25
+    learning_rate: float = 1e-3
+    prior_strength: float = 1.0
+    policy_prior: Literal["jacobian", "pooled", "none"] = "pooled"
+    policy_prior_strength: float = 1.0
+    ref_fallback_ratio: float = 2.0
+
+    def __post_init__(self):
+        for name in ("base_kl_step", "init_step_mult", "min_step_mult", "max_step_mult", "init_eta", "init_var",
+                     "learning_rate", "prior_strength"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MDGPSConstants.{name} must be > 0, got {getattr(self, name)}")
+        if not self.min_step_mult <= self.init_step_mult <= self.max_step_mult:
+            raise ValueError("MDGPSConstants: need min_step_mult <= init_step_mult <= max_step_mult")
+        if self.batch_size < 1:
+            raise ValueError(f"MDGPSConstants.batch_size must be >= 1, got {self.batch_size}")
+        if self.init_action_std is not None and not all(float(v) > 0 for v in self.init_action_std):
+            raise ValueError(f"MDGPSConstants.init_action_std must be positive, got {self.init_action_std}")
+        if not self.ref_fallback_ratio > 1:
+            raise ValueError(f"MDGPSConstants.ref_fallback_ratio must be > 1 (inf disables it), got {self.ref_fallback_ratio}")
+        if self.policy_prior not in ("jacobian", "pooled", "none"):
+            raise ValueError(f"MDGPSConstants.policy_prior must be jacobian, pooled or none, got {self.policy_prior!r}")
+        if self.policy_prior_strength < 0:
+            raise ValueError(f"MDGPSConstants.policy_prior_strength must be >= 0, got {self.policy_prior_strength}")
+
+
+@dataclasses.dataclass(frozen=True)
 class MDGPSConfig:
     """Hyperparameters of a GPS run (hashable: it is static under jit).
 
@@ -108,17 +174,6 @@ class MDGPSConfig:
       algorithm: ``"mdgps"`` (network + local controllers; the paper) or ``"traj_opt"``
         (iLQG alone: the C-step against the previous local controller, no network).
       num_samples: rollouts per condition and iteration (paper: 4).
-      base_kl_step: the C-step's KL bound is ``base_kl_step * step_mult * T``
-        (reference library 0.2, its MDGPS examples 1.0).
-      init_step_mult, min_step_mult, max_step_mult: the step multiplier's start and
-        clip (reference MDGPS example: [0.5, 3]; the library: [0.01, 10]).
-      init_eta: first eta probe of the C-step (warm-started afterwards).
-      init_var: initial local controller variance (reference ~1).
-      init_action_std: ``None`` or ``dU`` per-action scales ``s``: the initial controller's
-        covariance is ``init_var * diag(s^2)`` (the reference's ``init_gains`` role: the
-        exploration noise in the action's own units, e.g. newtons vs newton-metres).
-        ``None``: the environment's ``action_std`` (MJX ``opspace``: 0.3 N, 0.03 N m), or
-        ones (the reference's unit variance) for an environment without one.
       cost: the cost (``vicjax.cost.CostConfig``).
       policy: the network (``vicjax.policy.PolicyConfig``).
       sgd_steps: Adam steps per S-step (reference: a few thousand).
@@ -129,27 +184,13 @@ class MDGPSConfig:
         ``TrainState.replay``). ``1`` (the default) is the reference: current samples
         only. Not in the reference; the MJX jobs use 10 (``vicjax.jobs``): with 4 rollouts
         of a 32-D state per iteration, the current samples alone leave the network's
-        feedback off the samples unconstrained (on ``peg`` ~1 in 5 of its mean-action
-        trials went unstable). Replayed states with the *new* controllers' targets instead
-        were tried: the new controller's linear extrapolation to older states is a poor
-        target (peg network 0/50 and 24/50 for seeds 0 and 1). Replay's lag costs on the
-        linear test system (1.09x the LQR optimum after 12 iterations instead of 1.01x),
-        hence not the default. See benchmarks/README.md, "Train step — session 3".
-      batch_size: S-step minibatch (reference 25).
-      learning_rate: Adam learning rate (reference 1e-3).
+        feedback off the samples unconstrained (on ``peg`` about 1 in 5 of its mean-action
+        trials went unstable). Replay's lag costs on the linear test system (1.09x the LQR
+        optimum after 12 iterations instead of 1.01x), hence not the default.
       buffer_size: rollouts per condition kept for the dynamics prior (reference ~20).
       max_clusters, min_samples_per_cluster: GMM size rule of the dynamics prior.
-      prior_strength: dynamics prior strength (reference 1.0).
       em_iters: EM iterations per prior refit (at most).
-      policy_prior_strength: strength of the Jacobian prior of the policy linearisation.
       cstep_max_rounds: rounds of the C-step's eta search.
-      ref_fallback_ratio: MDGPS safeguard (not in the reference): where the linearised
-        network's Laplace cost under the new dynamics exceeds this multiple of the previous
-        local controller's (a linearisation that extrapolates badly off the samples makes the
-        C-step's KL ball around it useless: the cost blew up by 10^3 in one iteration on
-        ``peg``), that condition's C-step is taken against the previous local controller
-        instead (a trajectory-optimisation step) and the step multiplier is left unchanged;
-        ``metrics["ref_fallback"]`` counts it. ``inf`` disables the safeguard.
       outlier_factor: runaway-sample rejection (not in the reference; ``0``, the default,
         is off): a sample whose total cost is not finite or exceeds ``outlier_factor``
         times the median of its condition's samples of the iteration (``outlier_mask``)
@@ -158,66 +199,42 @@ class MDGPSConfig:
         prior never sees it), the policy linearisation and the S-step (its rows get a zero
         precision, which also keeps it out of the S-step replay); it still counts in the
         reported costs and success. ``metrics["rejected"]`` counts such samples. A runaway
-        is a sample whose controller loop went unstable or whose part a contact kicked off
-        (benchmarks/README.md, sessions 10, 18 and 20): its states are far from every other
-        sample, so one of four wrecks the fit of the next controllers. ``0`` runs the same
-        weighted code with every sample kept, so an iteration that rejects nothing computes
-        what ``0`` does; bit for bit where XLA compiles the two programs alike (the linear
-        test system, ``tests/test_mdgps.py``), not on the MJX tasks, whose physics rounds
-        differently (~1e-8) in two different programs, which the contacts amplify (``peg`` on
-        the CPU: mean sample costs 2.11995 and 2.11983 at iteration 0). Must be ``0`` or ``> 1``.
+        is a sample whose controller loop went unstable or whose part a contact kicked off:
+        its states are far from every other sample, so one of four wrecks the fit of the
+        next controllers. ``0`` runs the same weighted code with every sample kept, so an
+        iteration that rejects nothing computes what ``0`` does; bit for bit where XLA
+        compiles the two programs alike (the linear test system, ``tests/test_mdgps.py``),
+        not on the MJX tasks, whose physics rounds differently (~1e-8) in two different
+        programs, which the contacts amplify. Must be ``0`` or ``> 1``.
+      constants: the rarely changed constants (``MDGPSConstants``, the reference's defaults).
     """
 
     algorithm: Algorithm = "mdgps"
     num_samples: int = 4
-    base_kl_step: float = 1.0
-    init_step_mult: float = 1.0
-    min_step_mult: float = 0.5
-    max_step_mult: float = 3.0
-    init_eta: float = 1.0
-    init_var: float = 1.0
-    init_action_std: tuple[float, ...] | None = None
     cost: CostConfig = dataclasses.field(default_factory=CostConfig)
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     sgd_steps: int = 3000
     sstep_replay: int = 1
-    batch_size: int = 25
-    learning_rate: float = 1e-3
     buffer_size: int = 20
     max_clusters: int = 20
     min_samples_per_cluster: int = 40
-    prior_strength: float = 1.0
     em_iters: int = 100
-    policy_prior_strength: float = 1.0
-    policy_prior: Literal["jacobian", "pooled", "none"] = "pooled"
     cstep_max_rounds: int = 12
-    ref_fallback_ratio: float = 2.0
     outlier_factor: float = 0.0
+    constants: MDGPSConstants = dataclasses.field(default_factory=MDGPSConstants)
 
     def __post_init__(self):
         if self.algorithm not in ("mdgps", "traj_opt"):
             raise ValueError(f"MDGPSConfig.algorithm must be 'mdgps' or 'traj_opt', got {self.algorithm!r}")
         if self.num_samples < 2:
             raise ValueError(f"MDGPSConfig.num_samples must be >= 2 (a Gaussian fit needs 2 rollouts), got {self.num_samples}")
-        for name in ("base_kl_step", "init_step_mult", "min_step_mult", "max_step_mult", "init_eta", "init_var",
-                     "learning_rate", "prior_strength"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"MDGPSConfig.{name} must be > 0, got {getattr(self, name)}")
-        if not self.min_step_mult <= self.init_step_mult <= self.max_step_mult:
-            raise ValueError("MDGPSConfig: need min_step_mult <= init_step_mult <= max_step_mult")
-        for name in ("sgd_steps", "sstep_replay", "batch_size", "buffer_size", "max_clusters", "min_samples_per_cluster", "em_iters",
+        for name in ("sgd_steps", "sstep_replay", "buffer_size", "max_clusters", "min_samples_per_cluster", "em_iters",
                      "cstep_max_rounds"):
             if getattr(self, name) < 1:
                 raise ValueError(f"MDGPSConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.init_action_std is not None and not all(float(v) > 0 for v in self.init_action_std):
-            raise ValueError(f"MDGPSConfig.init_action_std must be positive, got {self.init_action_std}")
-        if not self.ref_fallback_ratio > 1:
-            raise ValueError(f"MDGPSConfig.ref_fallback_ratio must be > 1 (inf disables it), got {self.ref_fallback_ratio}")
         if not (self.outlier_factor == 0 or self.outlier_factor > 1):
             raise ValueError(f"MDGPSConfig.outlier_factor must be 0 (off) or > 1 (a multiple of the median sample "
                              f"cost), got {self.outlier_factor}")
-        if self.policy_prior_strength < 0:
-            raise ValueError(f"MDGPSConfig.policy_prior_strength must be >= 0, got {self.policy_prior_strength}")
 
     @property
     def uses_network(self) -> bool:
@@ -370,15 +387,58 @@ def laplace_cost(policy: LinearGaussianPolicy, dynamics: LinearGaussianDynamics,
     return ilqg._expected_cost(cost, traj) + jnp.sum(cc)
 
 
+def new_mult(predicted_improvement, actual_improvement, min_mult=0.1, max_mult=5.0) -> jax.Array:
+    """The reference's step-size multiplier from a quadratic model of the improvement.
+
+    ``clip(pred / (2 max(1e-4, pred - act)), min_mult, max_mult)``, where ``pred`` and
+    ``act`` are the predicted and actual decreases of the expected cost (Laplace
+    estimates: previous cost minus predicted / actual new cost).
+
+    Args:
+      predicted_improvement: scalar (or array, element-wise).
+      actual_improvement: scalar (or array).
+      min_mult, max_mult: the clip (reference: 0.1, 5).
+
+    Returns:
+      The multiplier, same shape as the inputs.
+    """
+    pred = jnp.asarray(predicted_improvement)
+    act = jnp.asarray(actual_improvement)
+    m = pred / (2.0 * jnp.maximum(1e-4, pred - act))
+    return jnp.clip(m, min_mult, max_mult)
+
+
+def update_step_mult(
+    step_mult, predicted_improvement, actual_improvement, *, min_mult=0.1, max_mult=5.0,
+    min_step_mult=0.01, max_step_mult=10.0,
+) -> jax.Array:
+    """``clip(step_mult * new_mult(pred, act), min_step_mult, max_step_mult)``.
+
+    The C-step's target is then ``kl_step = base_kl_step * step_mult * T``.
+
+    Args:
+      step_mult: current multiplier (scalar or array).
+      predicted_improvement, actual_improvement: see :func:`new_mult`.
+      min_mult, max_mult: :func:`new_mult`'s clip.
+      min_step_mult, max_step_mult: the step multiplier's clip (reference 0.01, 10;
+        the MDGPS example uses 0.5, 3).
+
+    Returns:
+      The new step multiplier.
+    """
+    m = new_mult(predicted_improvement, actual_improvement, min_mult, max_mult)
+    return jnp.clip(jnp.asarray(step_mult) * m, min_step_mult, max_step_mult)
+
+
 def step_size(step_mult, prev_obj, pred_obj, actual_obj, min_step_mult: float, max_step_mult: float) -> jax.Array:
     """The Laplace step-size rule (reference "classic"): new ``step_mult``.
 
     ``pred = prev_obj - pred_obj``, ``act = prev_obj - actual_obj``,
     ``step_mult * clip(pred / (2 max(1e-4, pred - act)), 0.1, 5)`` clipped to
-    ``[min_step_mult, max_step_mult]`` (``vicjax.ilqg.update_step_mult``).
+    ``[min_step_mult, max_step_mult]`` (:func:`update_step_mult`).
     """
-    return ilqg.update_step_mult(step_mult, prev_obj - pred_obj, prev_obj - actual_obj,
-                                 min_step_mult=min_step_mult, max_step_mult=max_step_mult)
+    return update_step_mult(step_mult, prev_obj - pred_obj, prev_obj - actual_obj,
+                            min_step_mult=min_step_mult, max_step_mult=max_step_mult)
 
 
 def c_step(dynamics, cost, ref_policy, prev_local, kl_step, eta, max_rounds: int = 12, max_kl_ratio: float = 3.0):
@@ -403,7 +463,7 @@ def c_step(dynamics, cost, ref_policy, prev_local, kl_step, eta, max_rounds: int
 
 
 def select_reference(ref: LinearGaussianPolicy, prev_local: LinearGaussianPolicy, ref_cost, prev_cost, ratio: float):
-    """The C-step's reference for one condition (``MDGPSConfig.ref_fallback_ratio``).
+    """The C-step's reference for one condition (``MDGPSConstants.ref_fallback_ratio``).
 
     Args:
       ref: the linearised network ``[T, ...]``; prev_local: the previous local controller.
@@ -692,7 +752,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
       ``step_mult`` / ``kl_step`` (means over conditions) and ``kl_cond``, ``eta_cond``,
       ``step_mult_cond`` ``[M]``, ``cstep_ok`` (all conditions' C-steps found a PD
       controller), ``ref_fallback`` (conditions whose C-step used the previous local
-      controller as reference, ``MDGPSConfig.ref_fallback_ratio``), ``policy_loss`` (S-step loss after training; NaN for traj_opt),
+      controller as reference, ``MDGPSConstants.ref_fallback_ratio``), ``policy_loss`` (S-step loss after training; NaN for traj_opt),
       ``predicted_cost``, ``expected_cost`` (Laplace, means over conditions),
       ``success_samples [M*N]`` (1.0 where a sample succeeded, condition-major like
       ``cost_samples``) and, for the MuJoCo tasks (envs with ``rollout_info``), where each
@@ -704,6 +764,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         but the env must have ``dX, dU, T >= 2``).
     """
     T, dX, dU = int(env.T), int(env.dX), int(env.dU)
+    const = config.constants
     if T < 2:
         raise ValueError(f"env.T must be >= 2, got {T}")
     conds = _stack_conditions(env, conditions)
@@ -714,23 +775,23 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         targets = jax.vmap(env.target_x_for)(conds)
     else:
         targets = jnp.broadcast_to(jnp.asarray(env.target_x), (M, dX))
-    # None for "zero": the step cost then traces the reference's |u|^2, the program of before the option
+    # None for "zero": the step cost then traces the reference's |u|^2 (no reference action in the program)
     u_refs = action_refs(config.cost, env, conds) if config.cost.action_ref != "zero" else None
     # the network's input: x, or x - x*(cond) (PolicyConfig.goal_relative)
     goals = targets if config.policy.goal_relative else None
     net = make_net(config.policy, dU)
-    optimizer = optax.adam(config.learning_rate)
+    optimizer = optax.adam(const.learning_rate)
     mdgps = config.uses_network
     dyn_kw = dict(min_samples_per_cluster=config.min_samples_per_cluster, max_iters=config.em_iters)
 
     def init_fn(key) -> TrainState:
         k_state, k_net = jax.random.split(key)
-        local = jax.vmap(lambda c: init_local_controller(env, c, T, config.init_var, config.init_action_std))(conds)
+        local = jax.vmap(lambda c: init_local_controller(env, c, T, const.init_var, const.init_action_std))(conds)
         dtype = local.K.dtype
         buffer0 = dyn_lib.buffer_init(config.buffer_size, T, dX, dU, dtype)
         prior0 = dyn_lib.dynamics_prior_init(buffer0, max_clusters=config.max_clusters,
                                              min_samples_per_cluster=config.min_samples_per_cluster,
-                                             strength=config.prior_strength)
+                                             strength=const.prior_strength)
         tile = lambda a: jnp.broadcast_to(a, (M,) + jnp.shape(a))  # noqa: E731
         if mdgps:
             # the Gaussian head starts with the initial controllers' (diagonal) variance
@@ -750,8 +811,8 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             key=k_state,
             conditions=conds,
             local=local,
-            eta=full(config.init_eta),
-            step_mult=full(config.init_step_mult),
+            eta=full(const.init_eta),
+            step_mult=full(const.init_step_mult),
             prev_obj=full(0.0),
             pred_obj=full(0.0),
             buffer=jax.tree.map(tile, buffer0),
@@ -808,13 +869,13 @@ def make_train(config: MDGPSConfig, env, conditions=None):
             policy = jax.tree.map(lambda a, b: jnp.where(first, a, b), fitted, policy)
             policy, opt_state = lax.cond(
                 first,
-                lambda p, o: s_step(net, optimizer, p, o, data0, k_sgd0, config.sgd_steps, config.batch_size,
+                lambda p, o: s_step(net, optimizer, p, o, data0, k_sgd0, config.sgd_steps, const.batch_size,
                                     config.policy.weight_decay)[:2],
                 lambda p, o: (p, o),
                 policy, opt_state)
             # 5. linearise the network along the samples
-            lin = lambda x, ft, w, g=None: linearise_policy(net, policy, x, ft, config.policy_prior_strength,  # noqa: E731
-                                                            config.policy_prior, g, w)
+            lin = lambda x, ft, w, g=None: linearise_policy(net, policy, x, ft, const.policy_prior_strength,  # noqa: E731
+                                                            const.policy_prior, g, w)
             ref = jax.vmap(lin)(samples.x, samples.ft, weights, *(() if goals is None else (goals,)))
         else:
             ref = state.local
@@ -822,19 +883,19 @@ def make_train(config: MDGPSConfig, env, conditions=None):
         # 6. step size (from iteration 1 on)
         actual = jax.vmap(laplace_cost)(ref, dynamics, qcost, cc)
         new_mult = step_size(state.step_mult, state.prev_obj, state.pred_obj, actual,
-                             config.min_step_mult, config.max_step_mult)
+                             const.min_step_mult, const.max_step_mult)
         step_mult = jnp.where(first, state.step_mult, new_mult)
         if mdgps:
             # safeguard: a linearisation far worse than the previous local controller under the same model
             prev_cost = jax.vmap(laplace_cost)(state.local, dynamics, qcost, cc)
-            ref, actual, fallback = jax.vmap(lambda r, p, rc, pc: select_reference(r, p, rc, pc, config.ref_fallback_ratio))(
+            ref, actual, fallback = jax.vmap(lambda r, p, rc, pc: select_reference(r, p, rc, pc, const.ref_fallback_ratio))(
                 ref, state.local, actual, prev_cost)
             step_mult = jnp.where(fallback, state.step_mult, step_mult)
         else:
             fallback = jnp.zeros((M,), bool)
 
         # 7. C-step
-        kl_step = config.base_kl_step * step_mult * T
+        kl_step = const.base_kl_step * step_mult * T
         local, eta, info, ok = jax.vmap(
             lambda d, c, r, p, s, e: c_step(d, c, r, p, s, e, config.cstep_max_rounds))(
             dynamics, qcost, ref, state.local, kl_step, state.eta)
@@ -848,7 +909,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
                 replay, data, valid = replay_add(replay, data, state.iteration)
             valid = s_step_valid(data, valid)  # a rejected sample's rows have no precision (in the replay too)
             policy, opt_state, loss = s_step(net, optimizer, policy, opt_state, data, k_sgd1,
-                                             config.sgd_steps, config.batch_size, config.policy.weight_decay, valid)
+                                             config.sgd_steps, const.batch_size, config.policy.weight_decay, valid)
         else:
             loss = jnp.asarray(jnp.nan, qcost.Cm.dtype)
 
@@ -887,6 +948,9 @@ def make_train(config: MDGPSConfig, env, conditions=None):
 
 __all__ = [
     "MDGPSConfig",
+    "MDGPSConstants",
+    "new_mult",
+    "update_step_mult",
     "action_refs",
     "TrainState",
     "c_step",

@@ -66,7 +66,7 @@ class LoopResult:
 
 
 def train_loop(
-    run: RunDir,
+    run: RunDir | None,
     init: Callable[[jax.Array], Any],
     step: Callable[[Any, jax.Array], tuple[Any, Mapping]],
     *,
@@ -77,11 +77,13 @@ def train_loop(
     keep: int = 3,
     on_iteration: Callable[[dict], None] | None = None,
     mesh: Any = None,
+    after_step: Callable[[int, Any, Any, Mapping], tuple[Any, bool]] | None = None,
 ) -> LoopResult:
     """Run (or resume) ``iterations`` iterations of ``state, metrics = step(state, key)`` in ``run``.
 
     Args:
-      run: the prepared run directory.
+      run: the prepared run directory (``vicjax.rundir.prepare_run_dir``), or ``None`` to keep
+        everything in memory (no metrics file, no checkpoints, no ``resume``).
       init: ``init(key) -> state``, pure; its key is ``fold_in(key(seed), 2^32 - 1)``, distinct
         from every iteration's key.
       step: ``step(state, key) -> (state, metrics)``, pure (jit it once before passing);
@@ -98,6 +100,11 @@ def train_loop(
       mesh: a ``jax.sharding.Mesh`` (``vicjax.sharding.mesh_for_batch``, ``--devices``) to
         split the seed axis (``seeds``) or else the condition axis of a ``TrainState`` over;
         ``None``: one device.
+      after_step: ``after_step(i, previous, state, metrics) -> (state, stop)``, called after
+        iteration ``i`` with the states before and after it and its host metrics (leading
+        seed axis with ``seeds``): the returned state is the one kept (e.g. converged seeds
+        frozen at ``previous``, as ``vicjax.experiments`` does), ``stop`` ends the loop after
+        this iteration. ``None``: keep every new state, run all ``iterations``.
 
     Returns:
       A ``LoopResult``.
@@ -115,8 +122,12 @@ def train_loop(
     if step_fn is None and iterations > 0:
         raise ValueError("step is None (nothing to learn) but iterations > 0")
     init_keys = _init_keys(seed_keys, seeds)
-    log = MetricsLog(run.metrics_path)
-    ckpt = Checkpointer(run.checkpoint_path, keep=keep)
+    if run is None:
+        if resume:
+            raise ValueError("resume needs a run directory (run=None keeps nothing to resume from)")
+        log, ckpt = None, _NoCheckpoints()
+    else:
+        log, ckpt = MetricsLog(run.metrics_path), Checkpointer(run.checkpoint_path, keep=keep)
     try:
         if resume and ckpt.latest_step() is not None:
             template = jax.eval_shape(init_fn, init_keys)
@@ -133,19 +144,39 @@ def train_loop(
         for i in range(done, iterations):
             t0 = time.perf_counter()
             keys = (jax.vmap(iteration_key, in_axes=(0, None))(seed_keys, i) if seeds else iteration_key(seed_keys, i))
+            previous = state
             state, metrics = step_fn(state, keys)
             metrics = jax.device_get(jax.block_until_ready(metrics))
             metrics = {k: v for k, v in metrics.items() if k not in ("iteration", "wall_s")}
+            stop = False
+            if after_step is not None:
+                state, stop = after_step(i, previous, state, metrics)
             row = {"iteration": i, **reduce_metrics(metrics, seeds), "wall_s": time.perf_counter() - t0}
-            log.append(row)
+            if log is not None:
+                log.append(row)
             ckpt.save(i + 1, state, {"iterations": i + 1})
             row = json.loads(json.dumps(to_jsonable(row)))
             rows.append(row)
             if on_iteration is not None:
                 on_iteration(row)
+            if stop:
+                break
         return LoopResult(state=state, rows=rows, resumed_from=resumed_from)
     finally:
         ckpt.close()
+
+
+class _NoCheckpoints:
+    """The checkpointer of an in-memory run (``train_loop(run=None)``): keeps nothing."""
+
+    def latest_step(self) -> None:
+        return None
+
+    def save(self, step: int, state, meta=None) -> None:
+        del step, state, meta
+
+    def close(self) -> None:
+        pass
 
 
 def _seed_keys(seed: int, seeds: int | None) -> jax.Array:

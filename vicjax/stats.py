@@ -112,8 +112,8 @@ def runaway_iterations(cost: Sequence[float], factor: float = RUNAWAY_FACTOR, mi
     """0-based iterations of one seed's ``[I]`` mean sample costs that cost more than
     ``factor`` times the median of the earlier ones (at least ``min_history`` of them).
 
-    A runaway iteration (``benchmarks/README.md``, sessions 10 and 18: a C-step whose
-    feedback gains grew too far, or a contact impulse that kicked the part off) costs tens
+    A runaway iteration (a C-step whose feedback gains grew too far, or a contact impulse
+    that kicked the part off) costs tens
     to hundreds of times the seed's usual iteration; the next one usually recovers, but a run
     that ends on one keeps its controllers. Non-finite costs are never flagged (a NaN is the
     train step's own error) and do not enter the medians.
