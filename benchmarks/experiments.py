@@ -33,11 +33,18 @@ wall times, the machine) after every cell, and ``OUT/results.md`` (the tables).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import os
+import subprocess
 import sys
 import time
+import typing
 from pathlib import Path
 
-import vicjax  # noqa: F401  (XLA flags before jax starts)
+import vicjax  # first: sets the XLA flags before JAX starts
+from vicjax import config as C
+from vicjax import experiments as E
 
 
 def _tuple(s: str) -> tuple[str, ...]:
@@ -53,11 +60,6 @@ def _add_job_options(p: argparse.ArgumentParser) -> None:
     options but the cell axes), named and typed as in the tree, with its help text from there.
     Every flag defaults to the base setting's value (``--reduced`` or the full protocol); an
     optional choice also takes ``off`` (no value: e.g. ``--search off``)."""
-    import typing
-
-    from vicjax import config as C
-    from vicjax import experiments as E
-
     hints = {}
     for cls in C.SECTIONS.values():
         hints.update(typing.get_type_hints(cls))
@@ -122,10 +124,6 @@ def parse(argv=None) -> argparse.Namespace:
 
 
 def settings_from(args) -> "object":
-    import dataclasses
-    import json
-
-    from vicjax import experiments as E
 
     if args.settings_json is not None:
         return E.settings_from_dict(json.loads(args.settings_json.read_text()))
@@ -142,8 +140,6 @@ def settings_from(args) -> "object":
 
 
 def results_md(args) -> None:
-    from vicjax import experiments as E
-
     sections = []
     for src in args.sources:
         title, _, path = src.rpartition("=")
@@ -168,9 +164,6 @@ def main(argv=None) -> dict | None:
     if args.results_md is not None:
         results_md(args)
         return None
-    import json
-
-    from vicjax import experiments as E
 
     vicjax.enable_compilation_cache()  # MJX train steps take minutes to compile on a CPU
     try:
@@ -230,11 +223,6 @@ def run_parallel(settings, cells, args, previous, say) -> tuple[dict, list[str]]
     allocate device memory as they need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false`` unless
     set), so several fit on one card.
     """
-    import json
-    import os
-    import subprocess
-
-    from vicjax import experiments as E
 
     settings_d = E.settings_to_dict(settings)
     done = {c.get("group", E.cell_id(c)) for c in (previous or {}).get("cells", [])} if (

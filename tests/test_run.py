@@ -19,6 +19,7 @@ import pytest
 from scipy import stats as scipy_stats
 
 from vicjax import plots, rundir, run as R, stats
+from vicjax.config import config_diff
 
 
 # --------------------------------------------------------------------------- a small state
@@ -122,13 +123,12 @@ def test_run_dir_new_refuse_force_resume(tmp_path):
     assert rundir.RunDir(d).read_config()["iterations"] == 9
     assert (d / "metrics.jsonl").exists()  # resume keeps the run's files
 
-    # a setting added after the run was saved: absent counts as the value it was trained with
-    rundir.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "old way"}, resume=True, added={"new": "old way"})
-    with pytest.raises(rundir.RunError, match="new: 'old way' -> 'other way'"):
-        rundir.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "other way"}, resume=True, added={"new": "old way"})
-    assert rundir.config_diff({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 2}) == []
-    assert rundir.config_diff({"a": {"b": 1, "c": 3}}, {"a": {"b": 1, "c": 2}}, added={"a.c": 3}) == ["a.c: 3 -> 2"]
-    assert rundir.config_diff({"a": {"b": 1}}, {"a": {"b": 1}}, added={"a.c": 2}) == []  # neither has it
+    # a setting the saved run lacks (a run of another version): refused, naming it
+    with pytest.raises(rundir.RunError, match="new: '<absent>' -> 'old way'"):
+        rundir.prepare_run_dir(d, {**CONFIG, "iterations": 9, "new": "old way"}, resume=True)
+    assert config_diff({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}) == ["a.c: '<absent>' -> 2"]
+    assert config_diff({"a": {"b": 1, "c": 3}}, {"a": {"b": 1, "c": 2}}) == ["a.c: 3 -> 2"]
+    assert config_diff({"a": {"b": 1}, "n": 1}, {"a": {"b": 1}, "n": 2}, ignore=("n",)) == []
 
     # --force removes the run's files but never files it does not know
     (d / "notes.txt").write_text("mine")

@@ -37,8 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import vicjax
-from vicjax import jobs, plots, rundir, run as R, sharding, stats
-from vicjax.config import JobConfig
+from vicjax import jobs, plots, render, rundir, run as R, sharding, stats  # none imports MuJoCo (render.select_gl_backend)
+from vicjax.config import JobConfig, to_jsonable
 
 @dataclasses.dataclass
 class TrainArgs:
@@ -361,7 +361,6 @@ def eval_main(argv: list[str] | None = None) -> None:
     if args.base_offset < 0:
         _fail("vicjax-eval", ValueError(f"--base-offset must be >= 0 metres (use --direction), got {args.base_offset}"))
     if args.video:
-        from vicjax import render
 
         try:
             render.select_gl_backend()  # before anything imports mujoco
@@ -398,7 +397,7 @@ def eval_main(argv: list[str] | None = None) -> None:
                        args.base_offset, args.direction or 0.0, args.seed, run.path / f"rollout-{which}.mp4", 480, 360,
                        args.tell_controller)
         print(f"video: {path}", file=sys.stderr)
-    print(json.dumps(rundir.to_jsonable(result), sort_keys=True))
+    print(json.dumps(to_jsonable(result), sort_keys=True))
 
 
 # --------------------------------------------------------------------------- vicjax-render
@@ -406,7 +405,6 @@ def eval_main(argv: list[str] | None = None) -> None:
 
 def _render(job, state, which, base_offset, direction, seed, output, width, height, tell_controller=False) -> Path:
 
-    from vicjax import render
 
     policy_fn, params = job.policy(state, which)
     offset = base_offset * np.array([math.cos(direction), math.sin(direction), 0.0])
@@ -418,7 +416,6 @@ def _render(job, state, which, base_offset, direction, seed, output, width, heig
 def render_main(argv: list[str] | None = None) -> None:
     """Entry point of ``vicjax-render``."""
     args = tyro.cli(RenderArgs, args=argv, prog="vicjax-render")
-    from vicjax import render
 
     try:
         backend = render.select_gl_backend()  # before anything imports mujoco

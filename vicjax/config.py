@@ -7,7 +7,9 @@ Everything else derives from this tree:
 - ``vicjax-train`` is ``tyro`` reading the tree (``vicjax.cli.TrainArgs``); the flags are
   the field names (``--task``, ``--action-weight``, ...), unprefixed.
 - ``vicjax.jobs.build_job(config)`` resolves it into an environment and a train step; the
-  run's ``config.json`` records ``config.flat()`` plus the resolved settings.
+  run's ``config.json`` records ``config.flat()`` plus the resolved settings (``to_jsonable``),
+  and ``config_diff`` between a saved record and this vicjax's refuses a run made by another
+  version.
 - ``vicjax.experiments.Settings`` takes its job options from the tree (every field but the
   grid axes task / method / policy / conditions).
 - ``benchmarks/experiments.py`` adds one flag per option, with its help text from here
@@ -33,7 +35,12 @@ import functools
 import inspect
 import math
 import textwrap
-from typing import Literal, Optional, Tuple
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any, Literal, Optional, Tuple
+
+import jax
+import numpy as np
 
 from vicjax.cost import ACTION_REFS, COST_POINTS
 
@@ -232,6 +239,70 @@ def option_help(name: str) -> str:
     return _field_docs(SECTIONS[OPTIONS[name]])[name]
 
 
+# ------------------------------------------------------------------------------ records
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert ``obj`` (dataclasses, NamedTuples, numpy/jax scalars and arrays) to plain JSON types.
+
+    Non-finite floats become ``None`` (strict JSON has no NaN/inf).
+    """
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
+        return {k: to_jsonable(v) for k, v in zip(obj._fields, obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, (str, bool)) or obj is None:
+        return obj
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, (np.ndarray, jax.Array)):
+        arr = np.asarray(obj)
+        if arr.dtype == np.bool_:
+            return arr.tolist()
+        if arr.ndim == 0:
+            return to_jsonable(arr.item())
+        return [to_jsonable(v) for v in arr]
+    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
+
+
+def _flatten(d: Mapping, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_diff(saved: Mapping, current: Mapping, ignore: Iterable[str] = ()) -> list[str]:
+    """The settings that differ between two configuration records, as ``"key: saved -> current"``.
+
+    Nested mappings are compared leaf by leaf (keys joined with ``.``; a key only one side
+    has counts as ``<absent>`` on the other); top-level keys in ``ignore`` (and everything
+    below them) are skipped.
+    """
+    ignore = set(ignore)
+    saved = {k: v for k, v in _flatten(saved).items() if k.split(".")[0] not in ignore}
+    current = {k: v for k, v in _flatten(current).items() if k.split(".")[0] not in ignore}
+    keys = sorted(set(saved) | set(current))
+    missing = object()
+    return [
+        f"{k}: {saved.get(k, '<absent>')!r} -> {current.get(k, '<absent>')!r}"
+        for k in keys
+        if saved.get(k, missing) != current.get(k, missing)
+    ]
+
+
 # ------------------------------------------------------------------------------ validation
 
 
@@ -373,5 +444,5 @@ def validate(config: JobConfig) -> None:
 
 
 __all__ = ["ACTION_REFS", "AlgorithmConfig", "COST_POINTS", "EnvConfig", "JobConfig", "METHODS", "METHOD_CONTROL",
-           "MJX_TASKS", "OPTIONS", "POLICIES", "SEARCHES", "TASKS", "TrainConfig", "flag", "from_flat", "job_config",
-           "option_help", "resolve_action_limit", "validate", "wrench_limit"]
+           "MJX_TASKS", "OPTIONS", "POLICIES", "SEARCHES", "TASKS", "TrainConfig", "config_diff", "flag", "from_flat",
+           "job_config", "option_help", "resolve_action_limit", "to_jsonable", "validate", "wrench_limit"]

@@ -62,7 +62,8 @@ from vicjax import config as C
 from vicjax import jobs, sharding
 from vicjax.cost import CostConfig
 from vicjax.jobs import moved_condition
-from vicjax.rundir import to_jsonable, write_json_atomic
+from vicjax.config import to_jsonable
+from vicjax.rundir import write_json_atomic
 from vicjax.run import train_loop
 from vicjax.stats import RUNAWAY_FACTOR, proportion_ci, runaway_iterations
 
@@ -312,7 +313,7 @@ def machine() -> dict:
     ``xla_flags`` is the process's ``XLA_FLAGS`` (with vicjax's additions, ``vicjax._xla``): on
     a GPU it says whether the run had deterministic kernels (``--xla_gpu_deterministic_ops``).
     """
-    import mujoco
+    import mujoco  # here: only its version is recorded, and importing it is slow
 
     d = jax.devices()[0]
     return {"platform": d.platform, "device_kind": getattr(d, "device_kind", d.platform),

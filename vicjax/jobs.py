@@ -46,13 +46,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from vicjax import config as C
-from vicjax.config import METHOD_CONTROL, JobConfig, resolve_action_limit
+from vicjax.config import METHOD_CONTROL, JobConfig, config_diff, resolve_action_limit, to_jsonable
 from vicjax.cost import CostConfig
 from vicjax.mdgps import (GoalRelative, MDGPSConfig, goal_relative_fn, goal_state, lg_policy_fn, make_lg_policy,
                           make_train, network_policy_fn, retarget)
 from vicjax.envs import LinearPointMass
 from vicjax.policy import PolicyConfig
-from vicjax.rundir import config_diff, to_jsonable
 
 CONDITION_RADIUS = 0.02  # m: extra training conditions move the base plate this far, evenly around a circle
 LINEAR_T = 20

@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from vicjax import sharding
-from vicjax.rundir import Checkpointer, MetricsLog, RunDir, to_jsonable
+from vicjax.config import to_jsonable
+from vicjax.rundir import Checkpointer, MetricsLog, RunDir
 
 def iteration_key(seed_key: jax.Array, iteration: int) -> jax.Array:
     """The PRNG key of ``iteration``: ``fold_in(seed_key, iteration)`` (same on resume)."""

@@ -33,6 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import vicjax
+from vicjax.config import config_diff, to_jsonable
+
 RUN_FORMAT = 1
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -51,39 +54,7 @@ class CheckpointError(RunError):
     """A checkpoint is missing, corrupt or incompatible with the current configuration."""
 
 
-# --------------------------------------------------------------------------- JSON helpers
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Convert ``obj`` (dataclasses, NamedTuples, numpy/jax scalars and arrays) to plain JSON types.
-
-    Non-finite floats become ``None`` (strict JSON has no NaN/inf).
-    """
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
-        return {k: to_jsonable(v) for k, v in zip(obj._fields, obj)}
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, (str, bool)) or obj is None:
-        return obj
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, (np.ndarray, jax.Array)):
-        arr = np.asarray(obj)
-        if arr.dtype == np.bool_:
-            return arr.tolist()
-        if arr.ndim == 0:
-            return to_jsonable(arr.item())
-        return [to_jsonable(v) for v in arr]
-    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
+# --------------------------------------------------------------------------- JSON
 
 
 def _fsync_dir(path: Path) -> None:
@@ -186,41 +157,6 @@ def _remove_artifacts(path: Path) -> None:
                 p.unlink()
 
 
-def _flatten(d: Mapping, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, Mapping) and v:
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def config_diff(saved: Mapping, current: Mapping, ignore: Iterable[str] = (),
-                added: Mapping[str, Any] | None = None) -> list[str]:
-    """The settings that differ between two configurations, as ``"key: saved -> current"``.
-
-    Nested mappings are compared leaf by leaf (keys joined with ``.``); top-level keys in
-    ``ignore`` (and everything below them) are skipped. ``added`` maps flattened keys of
-    settings introduced after ``saved`` may have been written to the value that reproduces
-    the earlier behaviour: such a key absent from ``saved`` but present in ``current`` counts
-    as that value (so a run saved before the setting existed still loads and resumes, unless
-    the current value differs; configurations without the setting are unaffected).
-    """
-    ignore = set(ignore)
-    added = dict(added or {})
-    saved = {k: v for k, v in _flatten(saved).items() if k.split(".")[0] not in ignore}
-    current = {k: v for k, v in _flatten(current).items() if k.split(".")[0] not in ignore}
-    saved.update({k: v for k, v in added.items() if k not in saved and k in current})
-    keys = sorted(set(saved) | set(current))
-    missing = object()
-    return [
-        f"{k}: {saved.get(k, '<absent>')!r} -> {current.get(k, '<absent>')!r}"
-        for k in keys
-        if saved.get(k, missing) != current.get(k, missing)
-    ]
-
-
 def prepare_run_dir(
     path: str | os.PathLike,
     config: Mapping,
@@ -228,7 +164,6 @@ def prepare_run_dir(
     resume: bool = False,
     force: bool = False,
     resume_may_change: Iterable[str] = (),
-    added: Mapping[str, Any] | None = None,
 ) -> RunDir:
     """Open ``path`` for a new run, or for resuming the run it holds, and save the configuration.
 
@@ -240,8 +175,6 @@ def prepare_run_dir(
       force: start afresh, deleting the previous run's files in ``path`` (only files a run
         writes; anything else is left alone).
       resume_may_change: configuration keys that may differ on resume.
-      added: settings introduced after a saved configuration may have been written, with
-        the values that reproduce the earlier behaviour (``config_diff``).
 
     Returns:
       The ``RunDir``.
@@ -258,7 +191,7 @@ def prepare_run_dir(
         raise RunError(f"{run.path} exists and is not a directory; choose another --out")
     if resume:
         saved = run.read_config()
-        diff = config_diff(saved, config, ignore=resume_may_change, added=added)
+        diff = config_diff(saved, config, ignore=resume_may_change)
         if diff:
             raise RunError(
                 f"cannot resume {run.path}: its configuration ({run.config_path}) differs from this one in "
@@ -289,8 +222,6 @@ def _write_config(run: RunDir, config: Mapping) -> None:
     """``config.json``: the configuration, and what the numbers depend on besides it: the vicjax and
     JAX versions, the device and the process's ``XLA_FLAGS`` (e.g. whether GPU kernels were
     deterministic, ``vicjax._xla``). Only ``config`` is compared on ``--resume``."""
-    import vicjax
-
     dev = jax.devices()[0]
     write_json_atomic(
         run.config_path,
@@ -523,5 +454,4 @@ class Checkpointer:
 
 
 __all__ = ["CONFIG_FILE", "CHECKPOINT_DIR", "CheckpointError", "Checkpointer", "METRICS_FILE", "MetricsLog", "PLOTS_DIR",
-           "RUN_FORMAT", "RunDir", "RunError", "config_diff", "prepare_run_dir", "to_jsonable", "tree_digest",
-           "write_json_atomic"]
+           "RUN_FORMAT", "RunDir", "RunError", "prepare_run_dir", "tree_digest", "write_json_atomic"]
