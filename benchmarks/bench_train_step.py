@@ -1,6 +1,6 @@
 """Wall time of one MDGPS train step (``vicjax.mdgps.make_train``), split into its stages.
 
-    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--no-stages] [--solver-fixed-trips [scan|unrolled]] [--out FILE.json]
+    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--no-stages] [--out FILE.json]
 
 For each environment: the compile time of the whole train step (first call: trace, lower,
 compile, run once) and its steady-state wall time (median of ``--reps`` calls after
@@ -111,18 +111,12 @@ def bench_env(name, env, cfg, reps, stages=True):
     return row
 
 
-_FIXED = {None: False, "scan": True, "unrolled": "unrolled"}
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes (T=20, 300 SGD steps)")
     ap.add_argument("--env", choices=["peg", "linear", "both"], default="both")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--no-stages", action="store_true", help="time the whole step only (skip the per-stage split)")
-    ap.add_argument("--solver-fixed-trips", nargs="?", const="scan", choices=["scan", "unrolled"],
-                    help="peg: MJX's Newton solver with a fixed trip count, as a scan (the default) or "
-                         "unrolled (MJXEnv.solver_fixed_trips)")
     ap.add_argument("--out", help="write results (and device, jax version) to this JSON file")
     args = ap.parse_args()
     T = 20 if args.quick else 100
@@ -133,9 +127,7 @@ def main():
         rows.append(bench_env("linear", LinearPointMass(T=T), cfg, args.reps, not args.no_stages))
     if args.env in ("peg", "both"):
         from vicjax.sim import make_env
-        rows.append(bench_env("peg", make_env("peg", T=T, solver_fixed_trips=_FIXED[args.solver_fixed_trips]), cfg, args.reps,
-                              not args.no_stages))
-        rows[-1]["solver_fixed_trips"] = args.solver_fixed_trips or "off"
+        rows.append(bench_env("peg", make_env("peg", T=T), cfg, args.reps, not args.no_stages))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}")
     cols = ["env", "T", "dX", "dU", "compile_s", "step_s", "rollout_s", "cost_s", "dynamics_s", "linearise_s", "cstep_s", "sstep_s"]
