@@ -527,3 +527,37 @@ def test_cost_breakdown_tool_on_a_run(reference_run, tmp_path, capsys):
     assert 0 < n <= state.buffer.u.shape[1]
     np.testing.assert_allclose(g["buffer_abs_u_max"], np.abs(np.asarray(state.buffer.u[0, :n])).max((0, 1)), rtol=1e-6)
     assert g["network_std"] is None  # an lg run has no network
+
+
+def test_config_tree_is_the_command_line():
+    """Every option of ``vicjax.config.JobConfig`` is a ``vicjax-train`` flag of the same name with
+    the tree's help text; ``JobConfig.replace`` / ``job_config`` / ``from_flat`` take the flat
+    names and validate, naming the flag."""
+    import tyro
+
+    args = tyro.cli(cli.TrainArgs, args=["--task", "linear", "--seeds", "2", "--action-ref", "init", "--out", "x"])
+    assert args.job == C.job_config(task="linear", seeds=2, action_ref="init") and str(args.out) == "x"
+    assert tyro.cli(cli.TrainArgs, args=[]).job == C.JobConfig()
+    for name in C.OPTIONS:
+        assert C.option_help(name)
+    cfg = C.job_config(task="linear", policy="lg", iterations=2)
+    assert C.from_flat(json.loads(json.dumps(C.to_jsonable(cfg.flat())))) == cfg
+    assert cfg.replace(seeds=3).train.seeds == 3 and cfg.train.seeds == 1
+    with pytest.raises(ValueError, match="unknown job option.*colour"):
+        cfg.replace(colour="red")
+    with pytest.raises(ValueError, match="lacks the option.*seeds.*another vicjax version"):
+        C.from_flat({k: v for k, v in cfg.flat().items() if k != "seeds"})
+    for bad, match in ((dict(conditions=0), "--conditions must be >= 1"), (dict(iterations=-1), "--iterations must be >= 0"),
+                       (dict(seeds=1.5), "--seeds must be an integer"), (dict(devices=0), "--devices must be >= 1"),
+                       (dict(task="pegg"), "--task must be one of")):
+        with pytest.raises(ValueError, match=match):
+            C.job_config(**bad)
+
+
+def test_help_lists_every_option_of_the_tree(capsys):
+    with pytest.raises(SystemExit):
+        cli.train_main(["--help"])
+    text = capsys.readouterr().out
+    for name in C.OPTIONS:
+        assert C.flag(name) in text, name
+    assert "--job" not in text  # the tree's flags are unprefixed

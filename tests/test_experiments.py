@@ -15,6 +15,7 @@ import json
 import math
 import os
 import statistics
+from pathlib import Path
 from types import SimpleNamespace
 from typing import NamedTuple
 
@@ -26,6 +27,8 @@ import numpy as np
 import pytest
 
 from vicjax import experiments as E
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 # ------------------------------------------------------------------ bookkeeping (no JAX programs)
@@ -614,3 +617,30 @@ def test_results_markdown_lists_runaway_iterations_per_seed():
     rows = [line for line in md.splitlines() if "| -/4/3 |" in line]
     assert len(rows) == 3 and rows[0].startswith("| opspace | gear |"), md
     assert E._fmt_runaways({"history": [[{"cost": 0.4, "success": 1.0}] * 5]}) == "-" and E._fmt_runaways({}) == "-"
+
+
+def test_experiments_script_takes_the_job_options_of_the_config_tree():
+    """``benchmarks/experiments.py`` has one flag per job option of ``vicjax.config`` (its help
+    text from the tree) and turns them into ``Settings``; ``off`` clears an optional choice."""
+    import importlib.util
+
+    from vicjax import config as C
+
+    spec = importlib.util.spec_from_file_location("experiments_script", ROOT / "benchmarks" / "experiments.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    st = script.settings_from(script.parse(["--reduced", "--seeds", "3", "--search", "off", "--action-limit", "20", "2",
+                                            "--reject-outliers", "10", "--goal-relative", "--trials", "4"]))
+    assert (st.seeds, st.search, st.action_limit, st.reject_outliers, st.goal_relative, st.trials) == (
+        3, None, (20.0, 2.0), 10.0, True, 4)
+    assert (st.action_weight, st.iterations) == (E.REDUCED.action_weight, E.REDUCED.iterations)  # the base's
+    assert script.settings_from(script.parse([])) == E.FULL
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    script._add_job_options(parser)
+    flags = {a.dest: a for a in parser._actions if a.dest != "help"}
+    assert sorted(flags) == sorted(E.job_options(E.FULL)) == sorted(set(C.OPTIONS) - set(E.CELL_AXES))
+    assert all(flags[k].help == C.option_help(k) for k in flags)
+    with pytest.raises(SystemExit):
+        script.parse(["--search", "spiral"])

@@ -67,8 +67,8 @@ from vicjax.rundir import write_json_atomic
 from vicjax.run import train_loop
 from vicjax.stats import RUNAWAY_FACTOR, proportion_ci, runaway_iterations
 
-TABLE1_METHODS = ("kinematic", "torque", "torque-ft", "opspace", "opspace-ft")
-TABLE1_TASKS = ("peg", "gear", "square", "mesh")
+TABLE1_METHODS = C.METHODS  # the paper's Table I rows
+TABLE1_TASKS = C.MJX_TASKS  # its tasks 1-4
 TABLE2_POLICIES = ("lg", "nn", "nn-ft-first")
 METHOD_LABELS = {
     "kinematic": "kinematics only (baseline 1)",

@@ -735,7 +735,7 @@ def make_train(config: MDGPSConfig, env, conditions=None):
 
     Args:
       config: ``MDGPSConfig``.
-      env: an environment implementing the contract (``env-contract.md``): ``T, dX,
+      env: an environment of the contract ``vicjax.types.Env``: ``T, dX,
         dU, rollout, default_condition, x0_mean, target_x, point_index`` (optional:
         ``init_controller(cond)``; ``target_x_for(cond)``, the goal state of each
         condition, else ``target_x`` for all).

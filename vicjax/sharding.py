@@ -208,7 +208,7 @@ def shard_rollout(env, policy_fn: Callable, num_samples: int, mesh: Mesh, noise_
     """``env.rollout`` with its sample axis split over ``mesh`` (jit-compiled).
 
     Args:
-      env: an environment of the contract (``env-contract.md``).
+      env: an environment of the contract ``vicjax.types.Env``.
       policy_fn: ``(params, x_t [dX], ft_t [6], t, eps_t [dU]) -> u_t [dU]``.
       num_samples: ``N``, a multiple of the mesh size.
       mesh: from ``make_mesh``.
