@@ -364,7 +364,6 @@ class _Convergence:
         self.done = np.zeros(S, bool)
         self.best_state = None  # the initial state until an iteration improves on it
         self.t = time.perf_counter()
-        self.first_step_s = None
 
     def __call__(self, i: int, previous, new, metrics):
         st, S = self.settings, self.settings.seeds
@@ -394,7 +393,6 @@ class _Convergence:
             self.done[s] = c is not None
         now = time.perf_counter()
         dt, self.t = now - self.t, now
-        self.first_step_s = dt if self.first_step_s is None else self.first_step_s
         if self.progress:
             self.progress(f"    iteration {i + 1}: cost {np.array2string(cost, precision=4)}, sample success "
                           f"{np.array2string(succ, precision=2)}, {dt:.1f} s" + (" (incl. compile)" if i == 0 else "")
@@ -433,7 +431,7 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
     jax.block_until_ready(state)
     return {"state": state, "history": conv.history, "first_success": conv.first, "converged": conv.conv,
             "iterations_run": [len(h) for h in conv.history], "selected": conv.selected,
-            "train_s": time.perf_counter() - t0, "first_step_s": conv.first_step_s}
+            "train_s": time.perf_counter() - t0, "first_step_s": result.rows[0]["wall_s"] if result.rows else None}
 
 
 # ------------------------------------------------------------------------------ evaluation
