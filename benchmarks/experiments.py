@@ -1,6 +1,6 @@
 """Reproduce the paper's Table I and Table II in simulation (``vicjax.experiments``).
 
-Full setting (the lead's GPU run; resumable: cells already in ``OUT/results.json`` with the
+Full setting (the paper's protocol, best on a GPU; resumable: cells already in ``OUT/results.json`` with the
 same settings are kept, so the same command continues a run cut off by a time limit)::
 
     python benchmarks/experiments.py --out $OUT/experiments
@@ -14,6 +14,11 @@ host's cores; the latency-bound rollouts of several processes interleave on the 
 One cell only (keys ``table:task:method:policy:conditions``)::
 
     python benchmarks/experiments.py --out runs/one --cells table1:gear:opspace:lg:1
+
+Every option of ``vicjax-train`` but the cell axes (``--task``, ``--method``, ``--policy``,
+``--conditions``) is a flag here too, for every cell (``vicjax.experiments.Settings``)::
+
+    python benchmarks/experiments.py --out runs/t1-aw4 --action-weight 1e-4 --search twist --seeds 2
 
 Reduced CPU/CI-sized setting (task peg, kinematics only vs ours with the published peg cell's
 settings: 2 seeds x 16 trials, 2 iterations, action weight 1e-4, --search twist; ~5 min on a 2-core CPU)::
