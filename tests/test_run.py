@@ -256,6 +256,26 @@ def test_train_loop_vmapped_seeds(tmp_path):
     np.testing.assert_allclose(row["per_seed"]["cost_mean"][1], single.rows[-1]["cost_mean"], rtol=1e-5)
 
 
+def test_train_loop_in_memory_with_after_step(tmp_path):
+    """``run=None`` keeps nothing on disk and computes what a run directory's loop does;
+    ``after_step`` chooses the state kept and stops the loop."""
+    full = R.train_loop(rundir.prepare_run_dir(tmp_path / "a", CONFIG), toy_init, toy_step, seed=3, iterations=3)
+    mem = R.train_loop(None, toy_init, toy_step, seed=3, iterations=3)
+    assert _equal_trees(mem.state, full.state) and _strip(mem.rows) == _strip(full.rows)
+    seen = []
+
+    def after_step(i, previous, state, metrics):
+        seen.append((i, float(metrics["cost_mean"])))
+        return (previous, True) if i == 1 else (state, False)  # keep the state before iteration 1, stop
+
+    short = R.train_loop(None, toy_init, toy_step, seed=3, iterations=3, after_step=after_step)
+    once = R.train_loop(None, toy_init, toy_step, seed=3, iterations=1)
+    assert [r["iteration"] for r in short.rows] == [0, 1] and [i for i, _ in seen] == [0, 1]
+    assert _equal_trees(short.state, once.state)
+    with pytest.raises(ValueError, match="resume needs a run directory"):
+        R.train_loop(None, toy_init, toy_step, seed=3, iterations=1, resume=True)
+
+
 # --------------------------------------------------------------------------- plots
 
 
