@@ -81,21 +81,17 @@ class EnvConfig:
     """Initial conditions (base-plate positions) trained at once; 1 is the paper's setting, more generalise
     better."""
     search: Optional[Literal["twist"]] = None
-    """Beyond the paper: twist = the task's scripted press-and-search strategy (a descending impedance, the
-    lateral spiral of peg/gear, the yaw sweep of square/mesh, released at the measured depth) runs in the
-    operational-space controller, and what is learned is a residual wrench added to it. opspace methods on
-    MJX tasks only. Default: off."""
+    """Beyond the paper: twist = the task's scripted press-and-search strategy (a spiral for peg/gear, a
+    yaw sweep for square/mesh) runs in the operational-space controller and a residual wrench is learned
+    on top. opspace methods on MJX tasks only. Default: off."""
     action_limit: Optional[Tuple[float, ...]] = None
-    """Bounds on what the learned controller commands, clipped before the controller sees it (and recorded
-    clipped, so the dynamics fit sees what was applied): with --method opspace / opspace-ft a wrench limit, 2
-    numbers (force N, moment N m; e.g. --action-limit 20 2) or 6; with torque / torque-ft 1 number (N m, every
-    joint) or 7. With --search it bounds the learned residual. Contains the runaway samples of a C-step that
-    raised the feedback gains too far. Default: off (the joints' torque limits only)."""
+    """Clip what the learned controller commands (and record it clipped): with opspace methods a wrench
+    limit, 2 numbers (force N, moment N m; e.g. --action-limit 20 2) or 6; with torque methods 1 number
+    (N m) or 7. With --search it bounds the residual. Default: off (the joints' torque limits only)."""
     solver_iterations: Optional[int] = None
-    """The physics' Newton solver cap, iterations per 2 ms step, for every rollout (training and the saved
-    run's evaluations): 8 keeps a first contact of many coincident box-box points (the gear's bore on its
-    shaft) from kicking the part off, which a float32 step stopped at 6 can do, rarely. MJX tasks only.
-    Default: the scene's own, 6."""
+    """The physics' Newton iterations per 2 ms step, for training and the run's evaluations: 8 keeps a
+    first contact of many box-box points (the gear on its shaft) from kicking the part off. MJX tasks
+    only. Default: the scene's own, 6."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,28 +105,21 @@ class AlgorithmConfig:
     rollouts: int = 4
     """Rollouts per iteration and initial condition (the paper: 4)."""
     action_weight: Optional[float] = None
-    """The cost's action penalty w_u of 1/2 w_u |u|^2 (the action is a wrench in N and N m, or joint
-    torques). Default: vicjax.cost.CostConfig's, 1e-3."""
+    """The cost's action penalty w_u of 1/2 w_u |u|^2 (u: a wrench in N and N m, or joint torques).
+    Default: vicjax.cost.CostConfig's, 1e-3."""
     action_ref: Optional[Literal["zero", "init"]] = None
-    """What the action penalty is measured from: zero (the reference GPS code's |u|^2) or init (the initial
-    controller's constant action: the task's contact preload, so holding it is free). Default:
-    vicjax.cost.CostConfig's, zero."""
+    """What the action penalty is measured from: zero (the reference's |u|^2) or init (the initial
+    controller's constant action, the contact preload). Default: zero."""
     cost_points: Optional[Literal["plane", "axis"]] = None
-    """What the cost's point terms measure: plane (the paper's three tool points, which fix the turn about
-    the tool axis) or axis (the tool-centre point and a point along the tool axis: blind to that turn, for
-    square and mesh, whose work piece stands at an unknown angle). Default: vicjax.cost.CostConfig's, plane."""
+    """What the cost's point terms measure: plane (the paper's three tool points) or axis (two points on
+    the tool axis, blind to the turn about it: for square/mesh at an unknown angle). Default: plane."""
     reject_outliers: Optional[float] = None
-    """Leave runaway samples out of what each training iteration learns from: a sample costing more than
-    this multiple of the median of its iteration's samples (or not finite) is kept out of the cost
-    expansion, the dynamics fit, the transition buffer of its prior, the policy linearisation and the
-    S-step; it still counts in the reported cost and success, and each iteration's line says how many were
-    left out (e.g. --reject-outliers 10; vicjax.mdgps.MDGPSConfig.outlier_factor). Default: off (the
-    reference learns from every sample)."""
+    """Leave a training sample costing more than this multiple of its iteration's median (e.g. 10) out
+    of what the iteration learns from (it still counts in the reported cost and success;
+    vicjax.mdgps.MDGPSConfig.outlier_factor). Default: off (the reference learns from every sample)."""
     goal_relative: bool = False
-    """The learned controllers act on the state relative to their condition's goal (joint angles minus the
-    goal's, tool points minus their targets, as the paper's GPS framework measures the points): the network
-    is trained on it, and told of a moved goal (vicjax-eval --tell-controller) both controllers follow it.
-    Same network with one training condition; not with --method kinematic. Default: off (absolute state)."""
+    """The learned controllers act on the state relative to their condition's goal, so told of a moved
+    goal (vicjax-eval --tell-controller) they follow it. Not with --method kinematic. Default: off."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,9 +133,8 @@ class TrainConfig:
     seeds: int = 1
     """Train this many seeds (seed, seed+1, ...) in parallel with jax.vmap in one run."""
     devices: Optional[int] = None
-    """Devices to split the batch over (jax.sharding): the seeds if --seeds > 1, else the conditions.
-    Default: as many of jax.devices() as divide that batch (1 device: no sharding); a given count must
-    divide it."""
+    """Devices to split the seeds (or, with one seed, the conditions) over. Default: as many of
+    jax.devices() as divide that batch."""
 
 
 @dataclasses.dataclass(frozen=True)
