@@ -200,9 +200,9 @@ def test_train_step_over_sharded_conditions_equal(check):
     assert check["train_lg_local_K_shape"][0] == 1
     _assert_close(check["train_lg_metrics"], 1e-4, "train metrics (two iterations)")
     # the state goes through up to 100 EM iterations of the GMM prior and the eta search, which amplify
-    # the float32 rounding of differently fused (sharded vs unsharded) programs. Seen on jaxlib 0.10.2 CPU:
-    # 4.4e-4 on K (flax 0.12 / mujoco 4.0 era), 1.6e-3 on K and 3.5e-3 on the GMM's Cholesky factors
-    # (2026-12-17, flax 0.12.8, numpy 2.4). A sharding bug (a wrong axis, a missing reduction) is O(1).
+    # the float32 rounding of differently fused (sharded vs unsharded) programs: on jaxlib 0.10.2 CPU
+    # (flax 0.12.8, numpy 2.4) up to 1.6e-3 on K and 3.5e-3 on the GMM's Cholesky factors. A sharding bug
+    # (a wrong axis, a missing reduction) is O(1).
     state = check["train_lg_state"]
     gmm = {k: v for k, v in state.items() if k.startswith(".dyn_prior.gmm")}
     assert gmm, sorted(state)
