@@ -1,6 +1,6 @@
 """Wall time of one MDGPS train step (``vicjax.mdgps.make_train``), split into its stages.
 
-    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--no-stages] [--solver-fixed-trips [scan|unrolled]] [--out FILE.json]
+    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--no-stages] [--out FILE.json]
 
 For each environment: the compile time of the whole train step (first call: trace, lower,
 compile, run once) and its steady-state wall time (median of ``--reps`` calls after
@@ -91,18 +91,18 @@ def bench_env(name, env, cfg, reps, stages=True):
     t_dyn, dyn = _time(jax.jit(fit), st.buffer, st.dyn_prior, samples.x, samples.u, jax.random.key(4), reps=reps)
     if cfg.uses_network:
         net = make_net(cfg.policy, env.dU)
-        lin = jax.jit(jax.vmap(lambda p, x, f: linearise_policy(net, p, x, f, cfg.policy_prior_strength, cfg.policy_prior),
+        lin = jax.jit(jax.vmap(lambda p, x, f: linearise_policy(net, p, x, f, cfg.constants.policy_prior_strength, cfg.constants.policy_prior),
                                in_axes=(None, 0, 0)))
         t_lin, ref = _time(lin, st.policy, samples.x, samples.ft, reps=reps)
     else:
         t_lin, ref = 0.0, st.local
-    kl_step = cfg.base_kl_step * st.step_mult * T
+    kl_step = cfg.constants.base_kl_step * st.step_mult * T
     cs = jax.jit(jax.vmap(lambda d, c, r, p, s, e: c_step(d, c, r, p, s, e, cfg.cstep_max_rounds)))
     t_c, (local, _, info, _) = _time(cs, dyn, qcost, ref, st.local, kl_step, st.eta, reps=reps)
     if cfg.uses_network:
         import optax
-        opt = optax.adam(cfg.learning_rate)
-        ss = jax.jit(lambda p, o, d, k: s_step(net, opt, p, o, d, k, cfg.sgd_steps, cfg.batch_size, cfg.policy.weight_decay))
+        opt = optax.adam(cfg.constants.learning_rate)
+        ss = jax.jit(lambda p, o, d, k: s_step(net, opt, p, o, d, k, cfg.sgd_steps, cfg.constants.batch_size, cfg.policy.weight_decay))
         t_s, _ = _time(ss, st.policy, st.opt_state, s_step_data(local, samples), jax.random.key(5), reps=reps)
     else:
         t_s = 0.0
@@ -111,18 +111,12 @@ def bench_env(name, env, cfg, reps, stages=True):
     return row
 
 
-_FIXED = {None: False, "scan": True, "unrolled": "unrolled"}
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes (T=20, 300 SGD steps)")
     ap.add_argument("--env", choices=["peg", "linear", "both"], default="both")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--no-stages", action="store_true", help="time the whole step only (skip the per-stage split)")
-    ap.add_argument("--solver-fixed-trips", nargs="?", const="scan", choices=["scan", "unrolled"],
-                    help="peg: MJX's Newton solver with a fixed trip count, as a scan (the default) or "
-                         "unrolled (MJXEnv.solver_fixed_trips)")
     ap.add_argument("--out", help="write results (and device, jax version) to this JSON file")
     args = ap.parse_args()
     T = 20 if args.quick else 100
@@ -133,9 +127,7 @@ def main():
         rows.append(bench_env("linear", LinearPointMass(T=T), cfg, args.reps, not args.no_stages))
     if args.env in ("peg", "both"):
         from vicjax.sim import make_env
-        rows.append(bench_env("peg", make_env("peg", T=T, solver_fixed_trips=_FIXED[args.solver_fixed_trips]), cfg, args.reps,
-                              not args.no_stages))
-        rows[-1]["solver_fixed_trips"] = args.solver_fixed_trips or "off"
+        rows.append(bench_env("peg", make_env("peg", T=T), cfg, args.reps, not args.no_stages))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}")
     cols = ["env", "T", "dX", "dU", "compile_s", "step_s", "rollout_s", "cost_s", "dynamics_s", "linearise_s", "cstep_s", "sstep_s"]

@@ -10,15 +10,15 @@ the part ended (depth, lateral offset, tilt)::
     python benchmarks/cost_breakdown.py runs/g5 --steps 5 7 --conditions 0 3 --out g5_costs.json
 
 Checkpoint ``k`` holds the state after ``k`` iterations, so its local controllers are the
-ones that drew iteration ``k``'s samples. This is how the session-8 collapse of the
-five-condition ``gear`` run was traced to the action penalty (``benchmarks/RESULTS.md``).
+ones that drew iteration ``k``'s samples: e.g. a collapse of a five-condition ``gear`` run
+traced to the action penalty.
 
 With ``--controllers`` nothing is rolled out: each checkpoint's local controllers are
 summarised instead (the C-step's eta and step multiplier; the feedback gains' Frobenius
 norm ``|K_t|`` and the exploration std ``sqrt(diag cov_t)``, median and max over ``t``; the
 network head's std; the largest ``|u|`` per action in the dynamics buffer, i.e. in the
-rollouts drawn so far). This is how the session-10 runaway samples of the default job at
-``--action-weight 1e-4`` were traced to the C-step that raised the gains tenfold before them::
+rollouts drawn so far): e.g. runaway samples of the default job at ``--action-weight 1e-4``
+traced to the C-step that raised the gains tenfold before them::
 
     python benchmarks/cost_breakdown.py runs/aw4 --controllers --out aw4_gains.json
 """
@@ -133,10 +133,10 @@ def main(argv=None) -> list[dict]:
     import jax
     import numpy as np
 
-    from vicjax import jobs, run as R
+    from vicjax import jobs, rundir
 
     try:
-        run = R.RunDir(args.run)
+        run = rundir.RunDir(args.run)
         config = run.read_config()
         if config.get("seeds", 1) > 1:
             raise ValueError(f"{args.run} trained {config['seeds']} seeds at once; this tool reads one-seed runs")
@@ -147,14 +147,14 @@ def main(argv=None) -> list[dict]:
         bad = [m for m in args.conditions if not 0 <= m < M]
         if bad:
             raise ValueError(f"--conditions {bad}: the run trained conditions 0..{M - 1}")
-        ckpt = R.Checkpointer(run.checkpoint_path, keep=10**6)
+        ckpt = rundir.Checkpointer(run.checkpoint_path, keep=10**6)
         on_disk = ckpt.steps()
         steps = args.steps or on_disk
         missing = [s for s in steps if s not in on_disk]
         if missing:
             raise ValueError(f"no checkpoint {missing} in {run.checkpoint_path} (on disk: {on_disk}; "
                              "vicjax-train --keep N keeps the last N)")
-    except (ValueError, R.RunError) as e:
+    except (ValueError, rundir.RunError) as e:
         sys.exit(f"cost_breakdown.py: error: {e}")
     template = jax.eval_shape(job.init, jax.random.key(0))
     rows = []

@@ -29,7 +29,7 @@ vicjax.enable_compilation_cache()
 
 from vicjax import sharding as vs  # noqa: E402
 from vicjax.envs import LinearPointMass  # noqa: E402
-from vicjax.mdgps import MDGPSConfig, init_local_controller, lg_policy_fn, make_train  # noqa: E402
+from vicjax.mdgps import MDGPSConfig, MDGPSConstants, init_local_controller, lg_policy_fn, make_train  # noqa: E402
 from vicjax.policy import PolicyConfig  # noqa: E402
 
 
@@ -172,19 +172,19 @@ def main(parts: set[str]) -> dict:
             res["mesh_for_batch_error"] = str(e)
         import tempfile
 
-        from vicjax import run as R
+        from vicjax import run as R, rundir
 
         with tempfile.TemporaryDirectory() as tmp:
             out = {}
             for seeds in (None, 4):
                 for name, m in (("plain", None), ("sharded", mesh)):
-                    rd = R.prepare_run_dir(f"{tmp}/{name}-{seeds}", {"toy": 1, "seeds": seeds})
+                    rd = rundir.prepare_run_dir(f"{tmp}/{name}-{seeds}", {"toy": 1, "seeds": seeds})
                     out[name, seeds] = R.train_loop(rd, init, step, seed=3, iterations=2, seeds=seeds, mesh=m)
                 # resume a sharded run from its checkpoint for one more iteration
-                rd = R.prepare_run_dir(f"{tmp}/sharded-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
+                rd = rundir.prepare_run_dir(f"{tmp}/sharded-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
                                        resume_may_change=("iterations",))
                 resumed = R.train_loop(rd, init, step, seed=3, iterations=3, seeds=seeds, resume=True, mesh=mesh)
-                rd = R.prepare_run_dir(f"{tmp}/plain-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
+                rd = rundir.prepare_run_dir(f"{tmp}/plain-{seeds}", {"toy": 1, "seeds": seeds}, resume=True,
                                        resume_may_change=("iterations",))
                 plain3 = R.train_loop(rd, init, step, seed=3, iterations=3, seeds=seeds, resume=True)
                 tag = "1" if seeds is None else "seeds"
@@ -217,7 +217,7 @@ def main(parts: set[str]) -> dict:
 
     if "train_nn" in parts:
         # 5. train steps, MDGPS with a network (S-step over all conditions' samples), M = 4 sharded
-        cfg = MDGPSConfig(sgd_steps=30, batch_size=10, policy=PolicyConfig(hidden=(16, 16)), **SMALL)
+        cfg = MDGPSConfig(sgd_steps=30, constants=MDGPSConstants(batch_size=10), policy=PolicyConfig(hidden=(16, 16)), **SMALL)
         init, step = make_train(cfg, env, conds)
         res["train_nn_metrics"], res["train_nn_state"], q = _train_pair(init, step, mesh)
         res["train_nn_local_K_shape"] = local_shape(q.local.K)

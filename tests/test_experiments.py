@@ -15,6 +15,7 @@ import json
 import math
 import os
 import statistics
+from pathlib import Path
 from types import SimpleNamespace
 from typing import NamedTuple
 
@@ -26,6 +27,8 @@ import numpy as np
 import pytest
 
 from vicjax import experiments as E
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 # ------------------------------------------------------------------ bookkeeping (no JAX programs)
@@ -103,16 +106,16 @@ def test_planned_grid_of_full_and_reduced_settings():
         "twist", 1e-4, 2, 2, 16)
     assert [E.cell_search(E.REDUCED, c[2]) for c in red] == [None, "twist"]
     # the scripted search exists for the MJX tasks only: refused when a setting is made, not cells later
-    with pytest.raises(ValueError, match="operational-space cells of linear have none.*--search off"):
+    with pytest.raises(ValueError, match="cell table1:linear:opspace:lg:1: --search twist adds the scripted wrench"):
         dataclasses.replace(E.REDUCED, tasks=("peg", "linear"))
-    with pytest.raises(ValueError, match="cells of linear have none"):
+    with pytest.raises(ValueError, match="cell table2:linear:opspace:.*--search twist adds"):
         dataclasses.replace(E.FULL, tasks=(), methods=(), table2_task="linear", search="twist")
     assert dataclasses.replace(E.REDUCED, tasks=("linear",), methods=("kinematic",)).search == "twist"  # no ours cell
     with pytest.raises(ValueError, match="unknown task"):
         dataclasses.replace(E.FULL, tasks=("pegg",))
     with pytest.raises(ValueError, match="unknown method"):
         dataclasses.replace(E.FULL, methods=("ours",))
-    with pytest.raises(ValueError, match="seeds >= 1"):
+    with pytest.raises(ValueError, match="--seeds must be >= 1"):
         dataclasses.replace(E.FULL, seeds=0)
 
 
@@ -141,7 +144,7 @@ def test_action_weight_setting_and_older_results_files():
     assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
     assert not E.same_settings({"colour": 1}, E.FULL) and not E.same_settings(None, E.FULL)
     for bad in (-1.0, float("nan"), "1e-4", True):
-        with pytest.raises(ValueError, match="action_weight must be a finite number"):
+        with pytest.raises(ValueError, match="--action-weight must be a finite number"):
             dataclasses.replace(E.FULL, action_weight=bad)
     st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("opspace",), beyond=False, table2=False)
     part = _fake_results(st, ["table1:peg:opspace:lg:1"], "1")
@@ -162,7 +165,7 @@ def test_action_ref_setting():
     old = E.settings_to_dict(E.FULL)
     del old["action_ref"]  # a results file written before the field existed
     assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
-    with pytest.raises(ValueError, match="action_ref must be one of zero, init"):
+    with pytest.raises(ValueError, match="--action-ref must be one of zero, init"):
         dataclasses.replace(E.FULL, action_ref="preload")
     st = dataclasses.replace(E.FULL, tasks=("peg",), methods=("opspace",), beyond=False, table2=False, action_ref="init")
     md = E.results_markdown({**E.merge_results(st, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
@@ -171,18 +174,18 @@ def test_action_ref_setting():
 
 
 def test_cost_points_and_search_settings():
-    from vicjax import jobs
+    from vicjax import config as C
     from vicjax.sim.env import SEARCHES
 
-    assert jobs.SEARCHES == tuple(SEARCHES)  # the lazily-imported copy agrees with the environment's
+    assert C.SEARCHES == tuple(SEARCHES)  # the configuration's choices agree with the environment's registry
     s = dataclasses.replace(E.FULL, cost_points="axis", search="twist")
     assert E.settings_from_dict(E.settings_to_dict(s)) == s
     old = E.settings_to_dict(E.FULL)
     del old["cost_points"], old["search"]  # a results file written before the fields existed
     assert E.same_settings(old, E.FULL) and not E.same_settings(old, s)
-    with pytest.raises(ValueError, match="cost_points must be one of plane, axis"):
+    with pytest.raises(ValueError, match="--cost-points must be one of plane, axis"):
         dataclasses.replace(E.FULL, cost_points="yaw")
-    with pytest.raises(ValueError, match="search must be one of twist"):
+    with pytest.raises(ValueError, match="--search must be one of twist"):
         dataclasses.replace(E.FULL, search="spiral")
     # the search is ours only: the baselines have no operational-space wrench to add it to
     assert [E.cell_search(s, m) for m in ("kinematic", "torque", "torque-ft", "opspace", "opspace-ft")] == [
@@ -201,7 +204,7 @@ def test_cost_points_and_search_settings():
                                                                     "host_cpus": 2, "jax": "x"}})
     assert "ours' commanded wrench limited to 20 N / 2 N m" in md
     for bad in ((20.0,), (20.0, -1.0)):
-        with pytest.raises(ValueError, match="action_limit"):
+        with pytest.raises(ValueError, match="--action-limit"):
             dataclasses.replace(E.FULL, action_limit=bad)
     # goal-relative controllers: recorded, read back, said in the settings line, refused unless a bool
     g = dataclasses.replace(st, goal_relative=True)
@@ -211,7 +214,7 @@ def test_cost_points_and_search_settings():
     md = E.results_markdown({**E.merge_results(g, []), "machine": {"device_kind": "cpu", "platform": "cpu", "devices": 1,
                                                                   "host_cpus": 2, "jax": "x"}})
     assert "relative to the goal (goal-relative)" in md
-    with pytest.raises(ValueError, match="goal_relative must be True or False"):
+    with pytest.raises(ValueError, match="--goal-relative must be True or False"):
         dataclasses.replace(E.FULL, goal_relative=1)
     # the physics' Newton cap: every cell, recorded, read back, said in the settings line, validated
     n8 = dataclasses.replace(st, solver_iterations=8)
@@ -223,7 +226,7 @@ def test_cost_points_and_search_settings():
     assert "Newton solver capped" not in E.results_markdown({**E.merge_results(st, []), "machine": {
         "device_kind": "cpu", "platform": "cpu", "devices": 1, "host_cpus": 2, "jax": "x"}})
     for bad in (0, -3, 2.5, True, 101):
-        with pytest.raises(ValueError, match="solver_iterations must be an integer from 1 to 100"):
+        with pytest.raises(ValueError, match="--solver-iterations must be an integer from 1 to 100"):
             dataclasses.replace(E.FULL, solver_iterations=bad)
     # runaway-sample rejection: recorded, read back, said in the settings line, validated
     r10 = dataclasses.replace(st, reject_outliers=10.0)
@@ -233,7 +236,7 @@ def test_cost_points_and_search_settings():
                                                                     "host_cpus": 2, "jax": "x"}})
     assert "training samples costing over 10x their iteration's median left out" in md
     for bad in (1.0, -2, "x", float("inf")):
-        with pytest.raises(ValueError, match="reject_outliers must be"):
+        with pytest.raises(ValueError, match="--reject-outliers must be"):
             dataclasses.replace(E.FULL, reject_outliers=bad)
 
 
@@ -419,8 +422,7 @@ def test_select_best_keeps_the_state_that_was_rolled_out_at_the_best_iteration()
     from vicjax import jobs
 
     settings = dataclasses.replace(LINEAR, methods=("opspace",), iterations=3, rel_cost_tol=0.0, select="best")
-    job = jobs.build_job(task="linear", method="opspace", policy="lg", iterations=3, rollouts=settings.rollouts,
-                         seed=0, seeds=2, action_weight=settings.action_weight)
+    job = jobs.build_job(E.cell_config(settings, "linear", "opspace", "lg"))
     best = E.train_seeds(job, settings)
     last = E.train_seeds(job, dataclasses.replace(settings, select="last"))
     assert best["history"] == last["history"] and last["selected"] == [None, None]
@@ -549,7 +551,7 @@ def _summary_results(settings, cells, seed=0):
 
 
 def test_results_summary_takes_the_newest_cell_pools_seeds_and_skips_variants():
-    from vicjax.run import proportion_ci
+    from vicjax.stats import proportion_ci
 
     new = _summary_results(E.FULL, [("table1", "peg", "opspace", "lg", {0.0: (9, 10)}),
                                     ("beyond", "gear", "opspace", "nn", {0.0: (3, 4), 0.1: (1, 4)})], seed=0)
@@ -613,7 +615,7 @@ def test_results_markdown_leaves_out_tables_a_run_did_not_plan():
 
 def test_results_markdown_lists_runaway_iterations_per_seed():
     """The per-cell tables' runaways column: the 1-based iterations that
-    ``vicjax.run.runaway_iterations`` flags in each seed's training history."""
+    ``vicjax.stats.runaway_iterations`` flags in each seed's training history."""
     res = _summary_results(E.FULL, [("table1", "gear", "opspace", "lg", {0.0: (9, 10)}),
                                     ("table2", "gear", "opspace", "nn", {0.0: (5, 5)}),
                                     ("beyond", "gear", "opspace", "nn", {0.0: (3, 4)})])
@@ -625,3 +627,30 @@ def test_results_markdown_lists_runaway_iterations_per_seed():
     rows = [line for line in md.splitlines() if "| -/4/3 |" in line]
     assert len(rows) == 3 and rows[0].startswith("| opspace | gear |"), md
     assert E._fmt_runaways({"history": [[{"cost": 0.4, "success": 1.0}] * 5]}) == "-" and E._fmt_runaways({}) == "-"
+
+
+def test_experiments_script_takes_the_job_options_of_the_config_tree():
+    """``benchmarks/experiments.py`` has one flag per job option of ``vicjax.config`` (its help
+    text from the tree) and turns them into ``Settings``; ``off`` clears an optional choice."""
+    import importlib.util
+
+    from vicjax import config as C
+
+    spec = importlib.util.spec_from_file_location("experiments_script", ROOT / "benchmarks" / "experiments.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    st = script.settings_from(script.parse(["--reduced", "--seeds", "3", "--search", "off", "--action-limit", "20", "2",
+                                            "--reject-outliers", "10", "--goal-relative", "--trials", "4"]))
+    assert (st.seeds, st.search, st.action_limit, st.reject_outliers, st.goal_relative, st.trials) == (
+        3, None, (20.0, 2.0), 10.0, True, 4)
+    assert (st.action_weight, st.iterations) == (E.REDUCED.action_weight, E.REDUCED.iterations)  # the base's
+    assert script.settings_from(script.parse([])) == E.FULL
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    script._add_job_options(parser)
+    flags = {a.dest: a for a in parser._actions if a.dest != "help"}
+    assert sorted(flags) == sorted(E.job_options(E.FULL)) == sorted(set(C.OPTIONS) - set(E.CELL_AXES))
+    assert all(flags[k].help == C.option_help(k) for k in flags)
+    with pytest.raises(SystemExit):
+        script.parse(["--search", "spiral"])
