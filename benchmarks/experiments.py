@@ -119,11 +119,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--settings-json", type=Path, default=None, help=argparse.SUPPRESS)  # a worker's settings
     p.add_argument("--results-md", type=Path, default=None, help="(re)generate this RESULTS.md and exit")
     p.add_argument("--from", dest="sources", nargs="*", default=[], metavar="TITLE=RESULTS.json",
-                   help="sections of --results-md, newest first; a TITLE starting with '+' repeats the previous "
+                   help="sections of --results-md in document order (the first that measures a cell gives the summary's figure); a TITLE starting with '+' repeats the previous "
                         "section's protocol with other seeds (pooled with it in the summary), one starting with '-' "
                         "is a variant or ablation (left out of the summary)")
-    p.add_argument("--discussion", type=Path, default=Path(__file__).with_name("results_discussion.md"),
-                   help="discussion text of --results-md")
     _add_job_options(p)
     return p.parse_args(argv)
 
@@ -155,9 +153,8 @@ def results_md(args) -> None:
         p = Path(path)
         sections.append((title[1:] if role else title, E.load_results(p) if p.exists() else None,
                          "" if p.exists() else f"({p} not found)", role))
-    discussion = args.discussion.read_text() if args.discussion.exists() else "(no discussion file)"
     try:
-        doc = E.results_document(sections, discussion)
+        doc = E.results_document(sections)
     except ValueError as e:
         raise SystemExit(f"experiments.py --results-md: {e}")
     args.results_md.write_text(doc)

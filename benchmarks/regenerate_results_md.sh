@@ -8,7 +8,6 @@
 set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" \
-  --discussion <(printf '%s\n' "The conclusions drawn from these tables, each with the command that shows it, are in \`benchmarks/FINDINGS.md\`.") \
   --from \
   "Table I, ours on peg: the scripted spiral search under a learned residual (--search twist), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_opspace_search_full_h200.json" \
   "Table I, ours on square: the scripted yaw search under a learned residual (--search twist), cost points axis, action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_square_opspace_search_full_h200.json" \

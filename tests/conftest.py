@@ -34,7 +34,6 @@ LONGEST_FIRST = (
     "tests/test_ilqg.py",  # 94 s
     "notebooks/04_generalisation.ipynb",  # 86 s
     "notebooks/01_quickstart.ipynb",  # 56 s
-    "tests/test_newton.py",  # 49 s
     "tests/test_dynamics.py",  # 46 s
 )
 

@@ -412,8 +412,9 @@ def test_runner_bookkeeping(linear_results, tmp_path):
     assert back["cells"][1]["eval"]["0"]["successes"] == ours["eval"]["0"]["successes"]
     md = (tmp_path / "results.md").read_text()
     assert "`linear` (test system)" in md and "paper 5/5" in md and "not run" in md
-    doc = E.results_document([("reduced", back, "note"), ("full GPU", None, "")], "observed X")
-    assert "## §1 reduced" in doc and "## §2 full GPU" in doc and "observed X" in doc and "## Summary" in doc
+    doc = E.results_document([("reduced", back, "note"), ("full GPU", None, "")])
+    assert "## §1 reduced" in doc and "## §2 full GPU" in doc and "note" in doc and "## Summary" in doc
+    assert "benchmarks/FINDINGS.md" in doc
 
 
 def test_select_best_keeps_the_state_that_was_rolled_out_at_the_best_iteration():
@@ -550,7 +551,7 @@ def _summary_results(settings, cells, seed=0):
             "devices": 1, "host_cpus": 2, "jax": "x"}, "cells": out}
 
 
-def test_results_summary_takes_the_newest_cell_pools_seeds_and_skips_variants():
+def test_results_summary_takes_the_first_section_of_a_cell_pools_seeds_and_skips_variants():
     from vicjax.stats import proportion_ci
 
     new = _summary_results(E.FULL, [("table1", "peg", "opspace", "lg", {0.0: (9, 10)}),
@@ -565,7 +566,7 @@ def test_results_summary_takes_the_newest_cell_pools_seeds_and_skips_variants():
     md = E.results_summary(sections)
     rows = {ln.split(" | ")[0].strip("| "): ln for ln in md.splitlines() if ln.startswith("| ")}
     ours = rows[E.METHOD_LABELS["opspace"]].split(" | ")
-    assert ours[1].startswith("90% ") and ours[1].endswith("(9/10) §1; paper 5/5")  # the newest, not §5's 2/10
+    assert ours[1].startswith("90% ") and ours[1].endswith("(9/10) §1; paper 5/5")  # the first section's, not §5's 2/10
     assert "(7/10) §5" in ours[2] and "(1/10)" not in md  # the variant is left out, the older section fills in
     assert "not measured; paper 2/5" in ours[3]
     lo, hi = proportion_ci(3, 8)
@@ -573,7 +574,7 @@ def test_results_summary_takes_the_newest_cell_pools_seeds_and_skips_variants():
     t2 = [ln for ln in md.splitlines() if ln.startswith(f"| {E.POLICY_LABELS['nn']} | not told")][0]
     assert "(5/5) §5" in t2 and "(3/5) §5; paper 9/10" in t2
     assert "left out" in md and "(§3)" in md
-    doc = E.results_document(sections, "text")
+    doc = E.results_document(sections)
     assert doc.index("## Summary") < doc.index("## §1 new") < doc.index("## §3 a variant") < doc.index("## §5 old")
     # a pooled section must repeat the previous one's protocol with another seed
     with pytest.raises(ValueError, match="settings differ in action_weight"):

@@ -91,7 +91,7 @@ def test_small_setting_numbers_are_labelled(stem):
     assert small != ("full setting:" in text), "outputs must be labelled as exactly one of small / full setting"
     if small:
         # every table is labelled: the small run's own, or a committed measured run (notebook 03 shows
-        # benchmarks/results/table1_*_cpu_*.json under "MEASURED RUN <file>")
+        # benchmarks/results/table1_*.json under "MEASURED RUN <file>")
         tables = [t for t in outputs if "| " in t and "paper" in t]
         assert any("SMALL SETTING" in t for t in tables), "no labelled small-setting table"
         assert all("SMALL SETTING" in t or "MEASURED RUN" in t for t in tables), "a table without its label"

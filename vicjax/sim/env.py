@@ -347,7 +347,7 @@ class MJXEnv:
     @property
     def action_std(self) -> tuple | None:
         """Initial exploration noise per action ``[dU]`` (std), the scale of
-        :func:`vicjax.mdgps.init_local_controller` when ``MDGPSConfig.init_action_std`` is None.
+        :func:`vicjax.mdgps.init_local_controller` when ``MDGPSConstants.init_action_std`` is None.
 
         ``opspace``: 0.3 N and 0.03 N m (the reference's unit variance, 1 N / 1 N m of wrench
         noise, moves the tip 20-30 mm on the compliant loop); ``torque``: 0.3 N m per joint
