@@ -561,3 +561,15 @@ def test_help_lists_every_option_of_the_tree(capsys):
     for name in C.OPTIONS:
         assert C.flag(name) in text, name
     assert "--job" not in text  # the tree's flags are unprefixed
+
+
+def test_help_texts_read_as_prose():
+    """An indented field docstring's continuation lines join into one paragraph in --help."""
+    from tyro import _strings
+
+    import vicjax.cli  # noqa: F401  (installs the dedenting)
+
+    doc = "Controller the local policies act through: kinematic = the\n    goal; torque-ft = the state augmented by\n    force/torque."
+    assert _strings.remove_single_line_breaks(doc) == (
+        "Controller the local policies act through: kinematic = the goal; torque-ft = the state augmented by "
+        "force/torque.")

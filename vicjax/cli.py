@@ -32,6 +32,31 @@ from typing import Annotated, Literal, Optional
 
 import tyro
 
+
+def _prose_help() -> None:
+    """Read the options' help texts as wrapped prose.
+
+    tyro keeps a field docstring's line break wherever the next source line starts with a
+    non-letter, and the continuation lines of an indented docstring start with spaces; the
+    help texts here are paragraphs, so they are dedented (``inspect.cleandoc``) first.
+    """
+    import inspect
+
+    from tyro import _strings
+
+    keep = getattr(_strings, "remove_single_line_breaks", None)
+    if keep is None or getattr(keep, "dedents", False):
+        return
+
+    def remove_single_line_breaks(helptext: str) -> str:
+        return keep(inspect.cleandoc(helptext))
+
+    remove_single_line_breaks.dedents = True
+    _strings.remove_single_line_breaks = remove_single_line_breaks
+
+
+_prose_help()
+
 import jax
 import jax.numpy as jnp
 import numpy as np

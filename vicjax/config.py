@@ -86,8 +86,8 @@ class EnvConfig:
     on top. opspace methods on MJX tasks only. Default: off."""
     action_limit: Optional[Tuple[float, ...]] = None
     """Clip what the learned controller commands (and record it clipped): with opspace methods a wrench
-    limit, 2 numbers (force N, moment N m; e.g. --action-limit 20 2) or 6; with torque methods 1 number
-    (N m) or 7. With --search it bounds the residual. Default: off (the joints' torque limits only)."""
+    limit, 2 numbers (force N, moment N m; e.g. --action-limit 20 2) or 6; with torque methods 1
+    number (N m) or 7. With --search it bounds the residual. Default: off (the joints' torque limits only)."""
     solver_iterations: Optional[int] = None
     """The physics' Newton iterations per 2 ms step, for training and the run's evaluations: 8 keeps a
     first contact of many box-box points (the gear on its shaft) from kicking the part off. MJX tasks
