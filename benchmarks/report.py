@@ -125,9 +125,36 @@ def gpu_determinism(lines: list[dict]) -> str:
                     f"{ln['step_metrics']['differing']} of {ln['step_metrics']['leaves']}"] for ln in lines])
 
 
+def mjx_backends(d: dict) -> str:
+    """MJX's JAX and Warp backends stepping the same batch of in-contact states (``bench_mjx_backends.py``):
+    per-step latency, throughput and compile time, and how far Warp's final state is from JAX's."""
+    jax_cells = {(c["task"], c["batch"]): c for c in d["cells"] if c["impl"] == "jax"}
+    rows = []
+    for c in d["cells"]:
+        if c["impl"] != "warp":
+            continue
+        j = jax_cells.get((c["task"], c["batch"]))
+        vs = c.get("vs_jax") or {}
+        rows.append([c["task"], c["batch"], c.get("graph_mode") or "-",
+                     "-" if j is None else f"{j['step_ms']:.3f}", "-" if j is None else f"{j['steps_per_s']:,.0f}",
+                     f"{c['step_ms']:.3f}", f"{c['steps_per_s']:,.0f}",
+                     "-" if j is None else f"{j['step_ms'] / c['step_ms']:.1f}x",
+                     "-" if j is None else f"{j['compile_s']:.0f} / {c['compile_s']:.0f}",
+                     f"{vs['arm_qpos_maxabs']:.1e}" if "arm_qpos_maxabs" in vs else "-",
+                     "yes" if c.get("bitwise_repeat") else "no",
+                     "overflow" if c.get("warp_overflow") else "ok"])
+    return _table(["task", "batch", "Warp graph mode", "JAX ms/step", "JAX steps/s", "Warp ms/step", "Warp steps/s",
+                   "Warp speed-up", "compile JAX / Warp (s)", "arm qpos vs JAX (rad)", "Warp bit-reproducible",
+                   "Warp buffers"], rows)
+
+
+def _machine_name(m: dict) -> str:
+    return m.get("device_kind") or m.get("device") or (m.get("gpu") or "?").split(",")[0]
+
+
 KINDS = {"ilqg_": ilqg, "cpu_limits_": cpu_limits, "dynamics_": dynamics, "rollout_": rollout, "tasks_": tasks,
          "mjx_profile_": mjx_profile, "train_step_": train_step, "while_latency_": while_latency,
-         "gpu_determinism_": gpu_determinism}
+         "gpu_determinism_": gpu_determinism, "mjx_backends_": mjx_backends}
 
 
 def machine(d) -> str:
@@ -135,8 +162,10 @@ def machine(d) -> str:
     if isinstance(d, list):
         d = d[0]
     m = d.get("meta", d)
-    dev = m.get("device_kind") or m.get("device", "?")
-    extra = ", ".join(f"{k} {m[k]}" for k in ("jax", "mujoco") if m.get(k))
+    if isinstance(m.get("machine"), dict):  # bench_mjx_backends.py: {"gpu", "versions", ...}
+        m = {**m["machine"], **m["machine"].get("versions", {})}
+    dev = _machine_name(m)
+    extra = ", ".join(f"{k} {m[k]}" for k in ("jax", "mujoco", "mujoco-warp") if m.get(k))
     return f"{dev}" + (f" ({extra})" if extra else "")
 
 
