@@ -35,13 +35,27 @@ Warp's CUDA-graph mode (``mjx.put_model(..., graph_mode=...)``, the members of
 ``warp.JaxCallableGraphMode``): a Warp cell for each of ``--graph-modes`` (default ``WARP``, MJX's
 default on a GPU).
 
-Needs ``warp-lang`` (``pip install warp-lang``) and a CUDA GPU for ``--impls warp``; without them the
+**Rollouts** (``--rollouts``): instead of the raw step, vicjax's own rollout
+(``MJXEnv.rollout_info``) under ``make_env(task, search="twist", impl=...)`` for ``impl`` in
+``--impls``: the task's scripted press-and-search strategy with a zero residual policy at its
+mean action (``noise_scale=0``), ``T`` control steps of ``n_substeps`` physics steps, the default
+condition and the task's trial randomisation, ``B`` trials for each of ``--rollout-batches`` from
+the same key (so both backends get the same trials), ``--rollout-T`` control steps. Per cell: ``rollout_s`` (the best of
+``--repeats`` timed calls of the jitted rollout of ``B`` trials), ``compile_s`` (as above), each
+trial's insertion success and final tip depth, and against the JAX backend: how many trials
+agree on success, the largest final ``qpos`` and depth differences. A ``nested`` cell per task
+runs the rollout under an enclosing ``jax.vmap`` over 2 keys of 2 trials (as the train step
+vmaps over conditions) and compares it the same way.
+
+Needs ``warp-lang`` (``pip install "vicjax[warp]"``) and a CUDA GPU for ``--impls warp``; without them the
 Warp cells are reported as skipped with the reason and the JAX backend is measured alone. The JAX
 backend traces under ``jax.default_matmul_precision("highest")`` (as vicjax's environment does:
 TF32 is too coarse for the scenes' clearances) unless ``--matmul-precision default``.
 
     python benchmarks/bench_mjx_backends.py --out benchmarks/results/mjx_backends_h100.json   # GPU
     python benchmarks/bench_mjx_backends.py --impls jax --tasks peg --batches 4 --steps 5      # CPU smoke
+    python benchmarks/bench_mjx_backends.py --rollouts --tasks peg,gear \
+        --out benchmarks/results/mjx_backends_rollouts_h100.json                             # GPU, rollouts
 """
 
 from __future__ import annotations
@@ -253,6 +267,120 @@ def _bitwise(a, b) -> bool:
     return all(np.asarray(x).tobytes() == np.asarray(y).tobytes() for x, y in zip(a, b))
 
 
+# ------------------------------------------------------------------------- rollouts ---
+def _zero_residual(params, x, ft, t, eps):
+    return jnp.zeros(6, jnp.float32)
+
+
+def rollout_cells(args, result: dict, save) -> None:
+    """The ``--rollouts`` benchmark (module docstring), appending to ``result["rollouts"]``."""
+    from vicjax.sim.env import resolve_impl
+
+    impls = [i for i in args.impls if i == "jax" or result["warp_available"]]
+    envs = {(t, i): make_env(t, search="twist", impl=resolve_impl(i), T=args.rollout_T) for t in args.tasks for i in impls}
+    key = jax.random.key(args.seed)
+    cells = [(t, i, b) for t in args.tasks for b in args.rollout_batches for i in impls]
+    cells += [(t, i, "nested") for t in args.tasks for i in impls]
+
+    def program(env, b):
+        cond = env.default_condition()
+        if b == "nested":
+            f = lambda k: jax.vmap(lambda kk: env.rollout_info(_zero_residual, None, kk, 2, cond, 0.0))(  # noqa: E731
+                jax.random.split(k, 2))
+        else:
+            f = lambda k: env.rollout_info(_zero_residual, None, k, b, cond, 0.0)  # noqa: E731
+        t0 = time.perf_counter()
+        low = jax.jit(f).lower(key)
+        return low, time.perf_counter() - t0
+
+    built, errors = {}, {}
+    with cf.ThreadPoolExecutor(max_workers=max(1, args.workers or os.cpu_count() or 1)) as pool:
+        futs = {}
+        for c in cells:
+            t, i, b = c
+            if i != "jax":
+                continue
+            try:
+                low, lower_s = program(envs[(t, i)], b)
+            except Exception as e:  # noqa: BLE001
+                errors[c] = f"build: {type(e).__name__}: {e}"[:4000]
+                continue
+
+            def comp(low=low, lower_s=lower_s):
+                t0 = time.perf_counter()
+                return low.compile(), lower_s, time.perf_counter() - t0
+
+            futs[c] = pool.submit(comp)
+        for c in cells:
+            t, i, b = c
+            if i == "jax":
+                continue
+            try:
+                low, lower_s = program(envs[(t, i)], b)
+                t0 = time.perf_counter()
+                exe = low.compile()
+                xla_s = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                jax.block_until_ready(exe(key))
+                built[c] = (exe, lower_s, xla_s, time.perf_counter() - t0)
+                print(f"rollout warp {t} B={b}: lower {lower_s:.1f} s, XLA {xla_s:.1f} s, first call "
+                      f"{built[c][3]:.1f} s", flush=True)
+            except Exception as e:  # noqa: BLE001
+                errors[c] = f"{type(e).__name__}: {e}"[:4000]
+                print(f"FAILED rollout warp {t} B={b}: {errors[c][:600]}", flush=True)
+                traceback.print_exc()
+        for c, f in futs.items():
+            try:
+                exe, lower_s, xla_s = f.result()
+                built[c] = (exe, lower_s, xla_s, None)
+            except Exception as e:  # noqa: BLE001
+                errors[c] = f"compile: {type(e).__name__}: {e}"[:4000]
+
+    outs = {}
+    for c in cells:
+        t, i, b = c
+        row = dict(task=t, impl=i, batch=b if b != "nested" else "nested 2x2", T=envs[(t, i)].T,
+                   n_substeps=envs[(t, i)].n_substeps)
+        if c in errors:
+            row["error"] = errors[c]
+            result["rollouts"].append(row)
+            save()
+            continue
+        exe, lower_s, xla_s, first_call = built[c]
+        try:
+            times, first, last = time_cell(exe, (key,), args.repeats)
+        except Exception as e:  # noqa: BLE001
+            row["error"] = f"run: {type(e).__name__}: {e}"[:4000]
+            result["rollouts"].append(row)
+            save()
+            continue
+        best = min(times)
+        samples, info = last
+        succ = np.asarray(samples.success).reshape(-1)
+        depth = -1e3 * np.asarray(info.tip_local[..., -1, 2], np.float64).reshape(-1)
+        qpos = np.asarray(info.final_qpos, np.float64).reshape(len(succ), -1)
+        row.update(lower_s=lower_s, xla_compile_s=xla_s, first_call_s=first_call,
+                   compile_s=lower_s + xla_s + (max(first_call - best, 0.0) if first_call else 0.0),
+                   times_s=times, rollout_s=best, trials=len(succ),
+                   physics_steps_per_s=len(succ) * envs[(t, i)].T * envs[(t, i)].n_substeps / best,
+                   success=succ.astype(int).tolist(), success_rate=float(succ.mean()),
+                   final_depth_mm=depth.tolist(), finite=bool(np.isfinite(qpos).all()),
+                   min_dist_mm=float(1e3 * np.asarray(info.min_dist).min()),
+                   bitwise_repeat=_bitwise((first[1].final_qpos,), (last[1].final_qpos,)))
+        outs[c] = (succ, depth, qpos)
+        jc = (t, "jax", b)
+        if i != "jax" and jc in outs:
+            sj, dj, qj = outs[jc]
+            row["vs_jax"] = dict(success_agree=int((succ == sj).sum()), of=len(succ),
+                                 final_depth_mm_maxabs=float(np.abs(depth - dj).max()),
+                                 final_qpos_maxabs=float(np.abs(qpos - qj).max()))
+        result["rollouts"].append(row)
+        save()
+        print(f"rollout {t:6s} {i:5s} B={row['batch']}: {best:.3f} s/rollout  compile {row['compile_s']:.1f} s  "
+              f"success {row['success_rate']:.2f}  bitwise {row['bitwise_repeat']}"
+              + (f"  vs jax {row['vs_jax']}" if "vs_jax" in row else ""), flush=True)
+
+
 # ----------------------------------------------------------------------------- main ---
 def _csv(s: str, typ=str):
     return tuple(typ(x) for x in s.split(",") if x)
@@ -281,6 +409,12 @@ def main(argv=None):
     ap.add_argument("--matmul-precision", default="highest", choices=("highest", "high", "default"),
                     help="jax.default_matmul_precision while tracing (default: %(default)s)")
     ap.add_argument("--workers", type=int, default=None, help="threads compiling the JAX programs (default: CPU count)")
+    ap.add_argument("--rollouts", action="store_true",
+                    help="measure vicjax's rollouts under both backends instead of the raw step (module docstring)")
+    ap.add_argument("--rollout-batches", type=lambda s: _csv(s, int), default="4,64",
+                    help="trials per rollout with --rollouts (default: %(default)s)")
+    ap.add_argument("--rollout-T", type=int, default=100,
+                    help="control steps per rollout with --rollouts (default: %(default)s, the paper's)")
     ap.add_argument("--out", type=Path, default=None, help="write the results JSON here (also after every cell)")
     args = ap.parse_args(argv)
     bad = sorted(set(args.impls) - set(IMPLS))
@@ -305,6 +439,14 @@ def main(argv=None):
         if args.out:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(json.dumps(result, indent=1, default=float) + "\n")
+
+    if args.rollouts:
+        result = dict(benchmark="bench_mjx_backends --rollouts", machine=mach, repeats=args.repeats, seed=args.seed,
+                      search="twist", policy="zero residual, noise_scale=0", warp_available=warp_ok,
+                      warp_unavailable_reason=warp_reason, rollouts=[])
+        rollout_cells(args, result, save)
+        save()
+        return result
 
     starts = {}
     for t in args.tasks:

@@ -45,6 +45,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
@@ -66,6 +67,18 @@ GRAVITY = np.array([0.0, 0.0, -9.81])
 # Tool orientation at the goal, in the goal frame: tool z = -goal z (pointing into the
 # goal), tool x = goal y, tool y = goal x (the Sawyer's neutral wrist orientation).
 TOOL_IN_GOAL = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+#: The physics backends of :attr:`MJXEnv.impl` (``"auto"`` resolves to one of the others).
+IMPLS = ("auto", "jax", "warp")
+#: MJX's Warp backend sizes its contact buffer for all the trials of a rollout together
+#: (``naconmax``) and its constraint rows per trial (``njmax``). The shipped scenes in contact
+#: reach 3-9 contacts and 31-80 constraint rows per trial (``python
+#: benchmarks/bench_mjx_backends.py``: ``warp_nacon``, ``warp_nefc_max``); these budgets leave
+#: several times that. A contact or row past them is dropped by Warp.
+WARP_NCONMAX_PER_TRIAL = 64
+WARP_NJMAX = 256
+_WARP_INSTALL = ('pip install "vicjax[warp]" (NVIDIA Warp, warp-lang; MJX carries its own copy of MuJoCo Warp) '
+                 'with a CUDA build of JAX (pip install "vicjax[warp,cuda12]")')
 
 
 class Condition(NamedTuple):
@@ -160,6 +173,57 @@ def register_search(name: str, strategy: SearchStrategy) -> SearchStrategy:
         raise TypeError(f"register_search needs a SearchStrategy, got {type(strategy).__name__}")
     SEARCHES[name] = strategy
     return strategy
+
+
+# --------------------------------------------------------------------------------------
+# Physics backend: MJX's JAX backend or its Warp backend.
+# --------------------------------------------------------------------------------------
+def warp_status() -> tuple[bool, str | None]:
+    """``(usable, reason if not)`` for MJX's Warp backend here: ``warp-lang`` and MJX's Warp
+    module import, and JAX has a CUDA device."""
+    from mujoco.mjx import warp as mjxw
+
+    if not mjxw.WARP_INSTALLED:
+        return False, "warp-lang is not installed"
+    if mjxw.mujoco_warp is None:
+        return False, "mujoco.mjx could not load its Warp backend (the mujoco-warp package)"
+    if "cuda" not in {d.platform for d in jax.devices()}:
+        return False, f"JAX has no NVIDIA (CUDA) device (devices: {', '.join(str(d) for d in jax.devices())})"
+    return True, None
+
+
+def gpu_determinism_requested() -> bool:
+    """Whether ``VICJAX_GPU_DETERMINISTIC`` is set to a true value (``1``, ``true``, ``yes``, ``on``).
+
+    vicjax's XLA kernels on GPUs are deterministic unless ``VICJAX_GPU_DETERMINISTIC=0``
+    (:mod:`vicjax._xla`); setting the variable explicitly also makes ``impl="auto"`` choose the
+    JAX backend, whose rollouts are bit-reproducible, over Warp's, whose are not.
+    """
+    return os.environ.get("VICJAX_GPU_DETERMINISTIC", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def resolve_impl(impl: str) -> str:
+    """The physics backend ``"jax"`` or ``"warp"`` that ``impl`` (one of :data:`IMPLS`) means here.
+
+    ``"auto"``: ``"warp"`` when :func:`warp_status` says it is usable and
+    :func:`gpu_determinism_requested` is False, else ``"jax"`` (always on the CPU, where Warp's
+    CPU backend is much slower than the JAX backend). ``"jax"``: always. ``"warp"``: checked.
+
+    Raises:
+      ValueError: ``impl`` is not one of :data:`IMPLS`.
+      RuntimeError: ``impl="warp"`` where Warp is not usable (the message says what to install).
+    """
+    if impl not in IMPLS:
+        raise ValueError(f"impl must be one of {', '.join(map(repr, IMPLS))}, got {impl!r}")
+    if impl == "jax":
+        return "jax"
+    ok, why = warp_status()
+    if impl == "warp":
+        if not ok:
+            raise RuntimeError(f"impl='warp' needs MJX's Warp backend on an NVIDIA GPU, but {why}. Install it with "
+                               f"{_WARP_INSTALL}, or use impl='jax' (or 'auto')")
+        return "warp"
+    return "warp" if ok and not gpu_determinism_requested() else "jax"
 
 
 # --------------------------------------------------------------------------------------
@@ -296,6 +360,15 @@ class MJXEnv:
         :meth:`make_condition`). A learner then sees the strategy as part of the plant: it
         supplies the depth-triggered switching that the local linear-Gaussian controllers
         cannot represent.
+      impl: the physics backend of the rollouts, ``"jax"`` (MJX's JAX backend: every device,
+        bit-reproducible) or ``"warp"`` (MJX's Warp backend: NVIDIA GPUs, several times faster
+        in contact, not bit-reproducible run to run); ``"auto"`` (the default) is resolved at
+        construction by :func:`resolve_impl`, so the field holds the backend that runs. Only
+        the rollouts' physics (:meth:`rollout`, :meth:`rollout_info`) uses Warp; the
+        kinematics of :meth:`x0_mean`, :meth:`point_jacobians_at` and
+        :meth:`init_controller` always run on the JAX backend. Under Warp,
+        :attr:`RolloutInfo.min_dist` covers the contacts within their margin (the
+        constraint rows), 1 m when there are none.
     """
 
     task: Task
@@ -308,8 +381,10 @@ class MJXEnv:
     gains: Any = None
     action_limit: tuple | None = None
     search: str | None = None
+    impl: str = "auto"
 
     def __post_init__(self):
+        object.__setattr__(self, "impl", resolve_impl(self.impl))
         if self.control not in ctl.CONTROLLERS:
             raise ValueError(f"unknown controller {self.control!r}; known: {', '.join(ctl.CONTROLLERS)}")
         n = self.dt_control / float(self.task.mj_model.opt.timestep)
@@ -481,14 +556,28 @@ class MJXEnv:
         return jnp.concatenate([raw[:3] + R.T @ mg, raw[3:] + R.T @ jnp.cross(lever, mg)])
 
     # ---- simulation ----
-    def _initial_data(self, model: mjx.Model, q0: jax.Array, work_q: jax.Array | None = None) -> mjx.Data:
-        d = mjx.make_data(model)
+    def _initial_data(self, model: mjx.Model, q0: jax.Array, work_q: jax.Array | None = None,
+                      data: mjx.Data | None = None) -> mjx.Data:
+        d = mjx.make_data(model) if data is None else data
         qpos = d.qpos.at[jnp.array(self.task.qpos_adr)].set(q0.astype(d.qpos.dtype))
         if work_q is not None and self.task.work_qpos_adr:
             qpos = qpos.at[jnp.array(self.task.work_qpos_adr)].add(work_q.astype(d.qpos.dtype))
         # Position-dependent quantities only (what observe() and the controllers read);
         # mjx.step runs the full forward pass itself.
         return mjx.com_pos(model, mjx.kinematics(model, d.replace(qpos=qpos)))
+
+    @functools.cached_property
+    def _physics_model(self) -> mjx.Model:
+        """The rollouts' MJX model: the task's (JAX backend), or its Warp copy."""
+        if self.impl == "jax":
+            return self.task.model
+        return mjx.put_model(self.task.mj_model, impl="warp")
+
+    @functools.lru_cache(maxsize=8)
+    def _warp_data(self, trials: int) -> mjx.Data:
+        """Warp's empty data for ``trials`` trials stepped together (the contact buffer is shared)."""
+        return mjx.make_data(self.task.mj_model, impl="warp", naconmax=trials * WARP_NCONMAX_PER_TRIAL,
+                             njmax=WARP_NJMAX)
 
     def default_variation(self) -> Variation:
         """The task spec's randomisation scales (F/T noise at the paper's level)."""
@@ -513,7 +602,7 @@ class MJXEnv:
     def _trial_model(self, key: jax.Array, cond: Condition, s: Variation) -> tuple[mjx.Model, jax.Array]:
         """Per-trial model (goal error, grasp offset) and initial joint angles (the work
         hinges' angles: :meth:`work_angles` of the same key)."""
-        m = self.task.model
+        m = self._physics_model
         kg, kp, kr, kq = jax.random.split(key, 4)
         goal_err = jnp.concatenate([s.goal_offset_std * jax.random.normal(kg, (2,)), jnp.zeros(1)])
         body_pos = m.body_pos.at[self.task.work_body].add(cond.plate_offset + goal_err)
@@ -540,10 +629,12 @@ class MJXEnv:
         lateral = jnp.linalg.norm(tip_local[..., :2], axis=-1)
         return (depth >= s.success_depth) & (lateral <= s.success_lateral) & (tilt_deg <= s.success_tilt_deg)
 
-    def _single(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale, var: Variation):
+    def _single(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale, var: Variation,
+                trials: int = 1):
         k_model, k_sense, k_eps = jax.random.split(key, 3)
         model, q0 = self._trial_model(k_model, cond, var)
-        d = self._initial_data(model, q0, self.work_angles(k_model, var))
+        warp = self.impl == "warp"
+        d = self._initial_data(model, q0, self.work_angles(k_model, var), self._warp_data(trials) if warp else None)
         alpha = self.dt_control / (self.ft_filter_tau + self.dt_control)
         std = jnp.asarray(self.ft_noise_std, jnp.float32) * var.ft_noise
         sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std
@@ -565,20 +656,19 @@ class MJXEnv:
                 d, ft_sum, mind = c
                 tau = ctl.command(control, d, u_cmd, cond.q_star, arm, gains)
                 d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
-                dist = d._impl.contact.dist
-                if dist.size:
-                    mind = jnp.minimum(mind, jnp.min(dist))
+                mind = jnp.minimum(mind, _min_contact_dist(d))
                 return (d, ft_sum + self.ft_reading(model, d), mind), None
 
-            init = _batched_like((d, jnp.zeros(6, d.qpos.dtype), jnp.asarray(1.0, d.qpos.dtype)), u_cmd)
+            init = (_batched_data(d, u_cmd),) + _batched_like((jnp.zeros(6, d.qpos.dtype), jnp.asarray(1.0, d.qpos.dtype)), u_cmd)
             (d, ft_sum, mind), _ = jax.lax.scan(substep, init, None, length=self.n_substeps)
             d = mjx.com_pos(model, mjx.kinematics(model, d))
             meas = ft_sum / self.n_substeps + noise_t
             ft_next = ft + alpha * (meas - ft)
             return (d, ft_next), (x, u, ft, tip, tilt, mind)
 
+        init = (_batched_data(d, q0, params, eps_all), _batched_like(jnp.zeros(6), q0, params, eps_all))
         (d, _), (xs, us, fts, tips, tilts, minds) = jax.lax.scan(
-            control_step, _batched_like((d, jnp.zeros(6)), q0, params, eps_all), (jnp.arange(self.T, dtype=jnp.int32), sense_noise, eps_all))
+            control_step, init, (jnp.arange(self.T, dtype=jnp.int32), sense_noise, eps_all))
         tip_f, tilt_f = self._tip_in_goal(d)
         samples = Samples(x=xs, u=us, ft=fts, success=self.success(tip_f, tilt_f))
         info = RolloutInfo(
@@ -626,7 +716,10 @@ class MJXEnv:
         var = self.default_variation() if variation is None else variation
         keys = jax.random.split(key, num_samples)
         ns = jnp.asarray(noise_scale, jnp.float32)
-        return jax.vmap(lambda k: self._single(policy_fn, params, k, cond, ns, var))(keys)
+        # Warp steps every trial of the program together: under an enclosing jax.vmap (over
+        # conditions, say) its contact buffer holds all of them.
+        trials = num_samples * (_enclosing_vmap_size(params, key, cond, ns, var) if self.impl == "warp" else 1)
+        return jax.vmap(lambda k: self._single(policy_fn, params, k, cond, ns, var, trials))(keys)
 
     def rollout(self, policy_fn: PolicyFn, params, key: jax.Array, num_samples: int, cond: Condition,
                 noise_scale=1.0) -> Samples:
@@ -669,6 +762,60 @@ def _batched_like(tree, *refs):
     return jax.tree.map(lambda a: jax.lax.select(jnp.broadcast_to(same, jnp.shape(a)), a, a), tree)
 
 
+def _batched_data(d: mjx.Data, *refs) -> mjx.Data:
+    """:func:`_batched_like` for MJX data: under the Warp backend the fields that all trials
+    share (the contact buffer, its counts and sizes: ``mujoco.mjx.warp.types.DATA_NON_VMAP``)
+    stay unbatched, as Warp's batching rule needs them."""
+    if d.impl.value != "warp":
+        return _batched_like(d, *refs)
+    from mujoco.mjx._src.types import tree_path_to_attr_str
+    from mujoco.mjx.warp.types import DATA_NON_VMAP
+
+    paths, treedef = jax.tree_util.tree_flatten_with_path(d)
+    shared = [tree_path_to_attr_str(p) in DATA_NON_VMAP for p, _ in paths]
+    leaves = [leaf for _, leaf in paths]
+    own = _batched_like([leaf for leaf, s in zip(leaves, shared) if not s], *refs)
+    it = iter(own)
+    return jax.tree_util.tree_unflatten(treedef, [leaf if s else next(it) for leaf, s in zip(leaves, shared)])
+
+
+def _min_contact_dist(d: mjx.Data) -> jax.Array:
+    """Most negative contact distance (m) of one trial's data after a step; 1 when there is none.
+
+    JAX backend: over MJX's fixed list of candidate contacts (``d._impl.contact.dist``). Warp
+    backend: its contact list is shared by all trials, so the trial's own contacts are read
+    from its constraint rows instead (``efc_pos`` is the contact's distance on contact rows),
+    which cover the contacts within their margin.
+    """
+    one = jnp.asarray(1.0, d.qpos.dtype)
+    if d.impl.value != "warp":
+        dist = d._impl.contact.dist
+        return jnp.min(dist).astype(one.dtype) if dist.size else one
+    im = d._impl
+    typ = im.efc__type
+    contact = ((typ == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS))
+               | (typ == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL))
+               | (typ == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC)))
+    live = jnp.arange(typ.shape[-1]) < im.nefc
+    return jnp.min(jnp.where(contact & live, im.efc__pos.astype(one.dtype), one), initial=one)
+
+
+def _enclosing_vmap_size(*trees) -> int:
+    """The number of programs that the ``jax.vmap`` transformations around this call run at
+    once (1 outside any): the product of the sizes of the distinct vmaps that batch a leaf of
+    ``trees``."""
+    from jax._src.interpreters import batching
+
+    sizes = {}
+    for leaf in jax.tree.leaves(trees):
+        t = leaf
+        while isinstance(t, batching.BatchTracer):
+            if t.batch_dim is not batching.not_mapped:
+                sizes[id(t._trace)] = int(t._trace.axis_data.size)
+            t = t.val
+    return math.prod(sizes.values())
+
+
 def _axis_angle_quat(rv: jax.Array) -> jax.Array:
     angle = jnp.linalg.norm(rv)
     axis = rv / jnp.maximum(angle, 1e-12)
@@ -686,20 +833,39 @@ def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
     ])
 
 
-def make_env(task: str | Task = "peg", control: str = "opspace", state: str = "plain", **kwargs) -> MJXEnv:
+def make_env(task: str | Task = "peg", control: str = "opspace", state: str = "plain", impl: str = "auto",
+             **kwargs) -> MJXEnv:
     """Build an :class:`MJXEnv` by names.
 
     Args:
       task: a task name (loaded with :func:`vicjax.sim.load_task`) or a loaded Task.
       control: ``"opspace"`` | ``"torque"`` | ``"joint_pd"``.
       state: ``"plain"`` (dX 32) | ``"augmented"`` (dX 38).
+      impl: the rollouts' physics backend (:attr:`MJXEnv.impl`, resolved by :func:`resolve_impl`):
+
+        - ``"auto"`` (default): MJX's Warp backend on an NVIDIA GPU where ``mujoco-warp`` and
+          ``warp-lang`` are installed, else MJX's JAX backend (always on the CPU). With
+          ``VICJAX_GPU_DETERMINISTIC=1`` set explicitly it picks the JAX backend.
+        - ``"jax"``: MJX's JAX backend, the deterministic reference: the same seed on the same
+          machine gives bit-identical rollouts (on GPUs with vicjax's deterministic XLA
+          kernels, the default; see :mod:`vicjax._xla`).
+        - ``"warp"``: MJX's Warp backend (in contact about 3-4x faster than the JAX backend at
+          4 trials and 5-9x at 1,000-8,000 on one H100:
+          ``python benchmarks/bench_mjx_backends.py``); its kernels accumulate in parallel, so
+          two runs of the same seed agree to float tolerance, not bit for bit, and
+          the first call builds its kernels (a minute or two). Needs
+          ``pip install "vicjax[warp]"`` (NVIDIA Warp, ``warp-lang``: MJX carries its own copy
+          of MuJoCo Warp, ``mujoco.mjx.third_party.mujoco_warp``) and a CUDA build of JAX
+          (``pip install "vicjax[warp,cuda12]"``); without them it raises a ``RuntimeError``
+          saying so.
       **kwargs: further :class:`MJXEnv` fields (T, dt_control, gains, ...).
     """
     if state not in ("plain", "augmented"):
         raise ValueError(f"state must be 'plain' or 'augmented', got {state!r}")
+    resolve_impl(impl)  # a bad impl is refused before the task loads
     if isinstance(task, str):
         task = load_task(task)
-    return MJXEnv(task=task, control=control, augmented=(state == "augmented"), **kwargs)
+    return MJXEnv(task=task, control=control, augmented=(state == "augmented"), impl=impl, **kwargs)
 
 
 def with_options(env: MJXEnv, **changes) -> MJXEnv:
