@@ -40,7 +40,9 @@ default on a GPU).
 ``--impls``: the task's scripted press-and-search strategy with a zero residual policy at its
 mean action (``noise_scale=0``), ``T`` control steps of ``n_substeps`` physics steps, the default
 condition and the task's trial randomisation, ``B`` trials for each of ``--rollout-batches`` from
-the same key (so both backends get the same trials), ``--rollout-T`` control steps. Per cell: ``rollout_s`` (the best of
+the same key (so both backends get the same trials), ``--rollout-T`` control steps. The JAX
+backend's programs are lowered and compiled ahead of time (in a thread pool, as above); the Warp
+backend's are called through ``jax.jit`` (``compile_s``: the first call minus a timed call). Per cell: ``rollout_s`` (the best of
 ``--repeats`` timed calls of the jitted rollout of ``B`` trials), ``compile_s`` (as above), each
 trial's insertion success and final tip depth, and against the JAX backend: how many trials
 agree on success, the largest final ``qpos`` and depth differences. A ``nested`` cell per task
@@ -282,13 +284,15 @@ def rollout_cells(args, result: dict, save) -> None:
     cells = [(t, i, b) for t in args.tasks for b in args.rollout_batches for i in impls]
     cells += [(t, i, "nested") for t in args.tasks for i in impls]
 
-    def program(env, b):
+    def program(env, b, lower=True):
         cond = env.default_condition()
         if b == "nested":
             f = lambda k: jax.vmap(lambda kk: env.rollout_info(_zero_residual, None, kk, 2, cond, 0.0))(  # noqa: E731
                 jax.random.split(k, 2))
         else:
             f = lambda k: env.rollout_info(_zero_residual, None, k, b, cond, 0.0)  # noqa: E731
+        if not lower:
+            return f
         t0 = time.perf_counter()
         low = jax.jit(f).lower(key)
         return low, time.perf_counter() - t0
@@ -315,16 +319,12 @@ def rollout_cells(args, result: dict, save) -> None:
             t, i, b = c
             if i == "jax":
                 continue
-            try:
-                low, lower_s = program(envs[(t, i)], b)
-                t0 = time.perf_counter()
-                exe = low.compile()
-                xla_s = time.perf_counter() - t0
+            try:  # called as users call it (jit), the first call tracing, compiling and building kernels
+                exe = jax.jit(program(envs[(t, i)], b, lower=False))
                 t0 = time.perf_counter()
                 jax.block_until_ready(exe(key))
-                built[c] = (exe, lower_s, xla_s, time.perf_counter() - t0)
-                print(f"rollout warp {t} B={b}: lower {lower_s:.1f} s, XLA {xla_s:.1f} s, first call "
-                      f"{built[c][3]:.1f} s", flush=True)
+                built[c] = (exe, 0.0, 0.0, time.perf_counter() - t0)
+                print(f"rollout warp {t} B={b}: first call {built[c][3]:.1f} s", flush=True)
             except Exception as e:  # noqa: BLE001
                 errors[c] = f"{type(e).__name__}: {e}"[:4000]
                 print(f"FAILED rollout warp {t} B={b}: {errors[c][:600]}", flush=True)

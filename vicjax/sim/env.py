@@ -187,7 +187,11 @@ def warp_status() -> tuple[bool, str | None]:
         return False, "warp-lang is not installed"
     if mjxw.mujoco_warp is None:
         return False, "mujoco.mjx could not load its Warp backend (the mujoco-warp package)"
-    if "cuda" not in {d.platform for d in jax.devices()}:
+    try:
+        cuda = jax.devices("cuda")
+    except RuntimeError:
+        cuda = []
+    if not cuda:
         return False, f"JAX has no NVIDIA (CUDA) device (devices: {', '.join(str(d) for d in jax.devices())})"
     return True, None
 
@@ -574,10 +578,22 @@ class MJXEnv:
         return mjx.put_model(self.task.mj_model, impl="warp")
 
     @functools.lru_cache(maxsize=8)
+    def _warp_data_host(self, trials: int):
+        """Warp's empty data for ``trials`` trials stepped together (the contact buffer is shared),
+        as host arrays (``None`` for an all-zero leaf) and the tree structure."""
+        d = mjx.make_data(self.task.mj_model, impl="warp", naconmax=trials * WARP_NCONMAX_PER_TRIAL,
+                          njmax=WARP_NJMAX)
+        leaves, treedef = jax.tree.flatten(d)
+        host = [np.asarray(a) for a in leaves]
+        return [(a.shape, a.dtype, a if a.any() else None) for a in host], treedef
+
     def _warp_data(self, trials: int) -> mjx.Data:
-        """Warp's empty data for ``trials`` trials stepped together (the contact buffer is shared)."""
-        return mjx.make_data(self.task.mj_model, impl="warp", naconmax=trials * WARP_NCONMAX_PER_TRIAL,
-                             njmax=WARP_NJMAX)
+        """:meth:`_warp_data_host` as traced values: zeros are made in the program, not captured
+        as device constants (a program then takes the same arguments whether lowered ahead of
+        time or called)."""
+        spec, treedef = self._warp_data_host(trials)
+        return jax.tree.unflatten(treedef, [jnp.zeros(shape, dtype) if a is None else jnp.asarray(a)
+                                            for shape, dtype, a in spec])
 
     def default_variation(self) -> Variation:
         """The task spec's randomisation scales (F/T noise at the paper's level)."""
@@ -810,8 +826,8 @@ def _enclosing_vmap_size(*trees) -> int:
     for leaf in jax.tree.leaves(trees):
         t = leaf
         while isinstance(t, batching.BatchTracer):
-            if t.batch_dim is not batching.not_mapped:
-                sizes[id(t._trace)] = int(t._trace.axis_data.size)
+            if isinstance(t.batch_dim, int):  # an int axis of t.val; None (not mapped) otherwise
+                sizes[id(getattr(t, "_trace", t))] = int(t.val.shape[t.batch_dim])
             t = t.val
     return math.prod(sizes.values())
 

@@ -1,0 +1,69 @@
+"""The physics backend of the environment (``make_env(..., impl=...)``): validation, the choice
+``"auto"`` makes, the error of ``"warp"`` without MJX's Warp backend, and the count of trials
+that Warp's shared contact buffer must hold under enclosing ``jax.vmap`` transformations.
+
+The Warp backend itself needs an NVIDIA GPU with ``warp-lang``; its rollouts are compared with
+the JAX backend's by ``python benchmarks/bench_mjx_backends.py --rollouts``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from vicjax.sim import env as env_mod
+from vicjax.sim.env import IMPLS, MJXEnv, make_env, resolve_impl, warp_status
+
+
+@pytest.mark.parametrize("bad", ["cuda", "JAX", None, ""])
+def test_unknown_impl_is_refused_with_the_choices(bad):
+    with pytest.raises(ValueError, match="impl must be one of 'auto', 'jax', 'warp'"):
+        make_env("peg", impl=bad)
+    with pytest.raises(ValueError, match="impl must be one of"):
+        resolve_impl(bad)
+
+
+def test_auto_is_jax_on_the_cpu_and_the_env_records_it():
+    assert jax.default_backend() == "cpu"
+    env = make_env("peg", T=1)
+    assert env.impl == "jax"
+    assert make_env("peg", T=1, impl="jax").impl == "jax"
+    assert "impl" in {f.name for f in dataclasses.fields(MJXEnv)}
+    assert IMPLS == ("auto", "jax", "warp")
+
+
+def test_warp_without_its_backend_says_what_to_install():
+    ok, why = warp_status()
+    assert not ok and why  # the CPU has no CUDA device, whatever is installed
+    with pytest.raises(RuntimeError, match=r"impl='warp' needs MJX's Warp backend.*pip install \"vicjax\[warp\]\""):
+        make_env("peg", T=1, impl="warp")
+
+
+def test_auto_prefers_warp_unless_determinism_is_asked_for(monkeypatch):
+    monkeypatch.setattr(env_mod, "warp_status", lambda: (True, None))
+    monkeypatch.delenv("VICJAX_GPU_DETERMINISTIC", raising=False)
+    assert resolve_impl("auto") == "warp"
+    assert resolve_impl("jax") == "jax"
+    for value, impl in (("1", "jax"), ("true", "jax"), ("0", "warp"), ("off", "warp")):
+        monkeypatch.setenv("VICJAX_GPU_DETERMINISTIC", value)
+        assert resolve_impl("auto") == impl, value
+    monkeypatch.setattr(env_mod, "warp_status", lambda: (False, "warp-lang is not installed"))
+    monkeypatch.delenv("VICJAX_GPU_DETERMINISTIC", raising=False)
+    assert resolve_impl("auto") == "jax"
+
+
+def test_enclosing_vmap_size_counts_every_batching_vmap():
+    size = env_mod._enclosing_vmap_size
+    x = jnp.zeros((3, 2))
+    assert size(x) == 1
+    assert jax.vmap(lambda a: jnp.asarray(size(a)))(x).tolist() == [3, 3, 3]
+    # two levels, the leaves batched at one or both; an unbatched leaf adds nothing
+    out = jax.vmap(lambda a, k: jax.vmap(lambda b: jnp.asarray(size(b, k, 1.0)))(a), in_axes=(0, 0))(
+        jnp.zeros((4, 3)), jax.random.split(jax.random.key(0), 4))
+    assert out.shape == (4, 3) and (out == 12).all()
+    out = jax.vmap(lambda a: jax.vmap(lambda b: jnp.asarray(size(b)), in_axes=1)(a), in_axes=None, axis_size=5)(
+        jnp.zeros((2, 7)))
+    assert (out == 7).all()
