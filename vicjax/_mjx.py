@@ -1,8 +1,9 @@
 """Import MJX once, without its note about the optional Warp backend.
 
 MJX >= 4.1 prints ``Failed to import warp: ...`` and ``Failed to import mujoco_warp: ...``
-to stdout on import when NVIDIA Warp is not installed. vicjax uses MJX's JAX backend
-only, so those two lines say nothing to a vicjax user; they are dropped here, and any
+to stdout on import when NVIDIA Warp is not installed. Warp is optional for vicjax (the
+``warp`` extra; ``vicjax.sim.make_env(..., impl="warp")`` says what is missing when it is
+asked for), so those two lines say nothing to a vicjax user; they are dropped here, and any
 other output of the import is passed through unchanged. Modules of vicjax import
 ``mjx`` from here (``from vicjax._mjx import mjx``).
 """

@@ -16,6 +16,7 @@ Importing :mod:`vicjax.sim` (or any of its modules) registers every task and sea
 from vicjax.sim.tasks import TASKS, Task, TaskSpec, load_task, mjcf_dir, mjcf_path, register_task
 from vicjax.sim import gearset as _gearset  # noqa: E402,F401  (registers gear, square, mesh)
 from vicjax.sim.env import (  # noqa: E402
+    IMPLS,
     SEARCHES,
     Condition,
     MJXEnv,
@@ -24,8 +25,9 @@ from vicjax.sim.env import (  # noqa: E402
     Variation,
     make_env,
     register_search,
+    resolve_impl,
 )
 from vicjax.sim import scripted as _scripted  # noqa: E402,F401  (registers the search "twist")
 
-__all__ = ["SEARCHES", "TASKS", "Condition", "MJXEnv", "RolloutInfo", "SearchStrategy", "Task", "TaskSpec",
-           "Variation", "load_task", "make_env", "mjcf_dir", "mjcf_path", "register_search", "register_task"]
+__all__ = ["IMPLS", "SEARCHES", "TASKS", "Condition", "MJXEnv", "RolloutInfo", "SearchStrategy", "Task", "TaskSpec",
+           "Variation", "load_task", "make_env", "mjcf_dir", "mjcf_path", "register_search", "register_task", "resolve_impl"]

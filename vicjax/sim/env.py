@@ -867,7 +867,10 @@ def make_env(task: str | Task = "peg", control: str = "opspace", state: str = "p
           kernels, the default; see :mod:`vicjax._xla`).
         - ``"warp"``: MJX's Warp backend (in contact about 3-4x faster than the JAX backend at
           4 trials and 5-9x at 1,000-8,000 on one H100:
-          ``python benchmarks/bench_mjx_backends.py``); its kernels accumulate in parallel, so
+          ``python benchmarks/bench_mjx_backends.py``; a rollout of 4 ``peg`` / ``gear`` trials
+          with ``search="twist"`` took 0.85 / 0.82 s against 2.88 / 4.00 s there, with the
+          insertion outcome the same in 3 of the 4 trials each:
+          ``benchmarks/bench_mjx_backends.py --rollouts``); its kernels accumulate in parallel, so
           two runs of the same seed agree to float tolerance, not bit for bit, and
           the first call builds its kernels (a minute or two). Needs
           ``pip install "vicjax[warp]"`` (NVIDIA Warp, ``warp-lang``: MJX carries its own copy
