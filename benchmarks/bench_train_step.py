@@ -1,6 +1,6 @@
 """Wall time of one MDGPS train step (``vicjax.mdgps.make_train``), split into its stages.
 
-    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--no-stages] [--out FILE.json]
+    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--impls jax,warp] [--no-stages] [--out FILE.json]
 
 For each environment: the compile time of the whole train step (first call: trace, lower,
 compile, run once) and its steady-state wall time (median of ``--reps`` calls after
@@ -9,7 +9,9 @@ inputs of a real iteration: rollouts (``env.rollout`` of the local controllers),
 expansion, dynamics (buffer, GMM prior refit, per-step fit), policy linearisation, C-step
 (eta search, vmapped over conditions) and S-step (``sgd_steps`` Adam steps). The stages
 run separately add up to about the whole step (XLA fuses across stage boundaries in the
-step). Device-agnostic: runs on ``jax.devices()[0]``. ``--quick``: T = 20 and 300 SGD
+step). Device-agnostic: runs on ``jax.devices()[0]``. ``--impls``: the ``peg`` rows' physics
+backends (``make_env(..., impl=...)``; default ``auto``, the backend a user gets here), one
+row each, measured one after the other in the same process. ``--quick``: T = 20 and 300 SGD
 steps (a smoke test); full size is the paper's (T = 100, 4 rollouts, 3000 SGD steps).
 ``--no-stages`` times the whole step only (the stages' own compiles double the run's time:
 on an H100 the full ``peg`` run takes more than 270 s). Each figure is printed (to stderr, flushed)
@@ -56,6 +58,8 @@ STAGES = ("rollout_s", "cost_s", "dynamics_s", "linearise_s", "cstep_s", "sstep_
 def bench_env(name, env, cfg, reps, stages=True):
     """Compile time, median step time and (``stages``) per-stage times of one train step, in seconds."""
     init, step = make_train(cfg, env)
+    impl = getattr(env, "impl", None)
+    name_env, name = name, (name if impl is None else f"{name} {impl}")
     state = init(jax.random.key(0))
     t0 = time.perf_counter()
     state1, m = jax.block_until_ready(step(state, jax.random.key(1)))
@@ -63,7 +67,7 @@ def bench_env(name, env, cfg, reps, stages=True):
     _say(name, "compile (first call)", compile_s)
     step_s, _ = _time(step, state1, jax.random.key(2), reps=reps)
     _say(name, f"step (median of {reps})", step_s)
-    row = {"env": name, "T": env.T, "dX": env.dX, "dU": env.dU, "num_samples": cfg.num_samples,
+    row = {"env": name_env, "impl": impl, "T": env.T, "dX": env.dX, "dU": env.dU, "num_samples": cfg.num_samples,
            "conditions": state1.eta.shape[0], "sgd_steps": cfg.sgd_steps, "algorithm": cfg.algorithm,
            "compile_s": compile_s, "step_s": step_s, **{k: None for k in STAGES}, "cstep_passes": None}
     if not stages:
@@ -117,8 +121,13 @@ def main():
     ap.add_argument("--env", choices=["peg", "linear", "both"], default="both")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--no-stages", action="store_true", help="time the whole step only (skip the per-stage split)")
+    ap.add_argument("--impls", default="auto",
+                    help="comma-separated physics backends of the peg rows: auto, jax, warp (default: %(default)s)")
     ap.add_argument("--out", help="write results (and device, jax version) to this JSON file")
     args = ap.parse_args()
+    from vicjax.sim.env import resolve_impl
+
+    impls = [resolve_impl(i) for i in args.impls.split(",") if i]  # refuses an unknown or unusable backend up front
     T = 20 if args.quick else 100
     cfg = MDGPSConfig(sgd_steps=300 if args.quick else 3000)
     rows = []
@@ -127,14 +136,16 @@ def main():
         rows.append(bench_env("linear", LinearPointMass(T=T), cfg, args.reps, not args.no_stages))
     if args.env in ("peg", "both"):
         from vicjax.sim import make_env
-        rows.append(bench_env("peg", make_env("peg", T=T), cfg, args.reps, not args.no_stages))
+        for impl in impls:
+            rows.append(bench_env("peg", make_env("peg", T=T, impl=impl), cfg, args.reps, not args.no_stages))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}")
-    cols = ["env", "T", "dX", "dU", "compile_s", "step_s", "rollout_s", "cost_s", "dynamics_s", "linearise_s", "cstep_s", "sstep_s"]
+    cols = ["env", "impl", "T", "dX", "dU", "compile_s", "step_s", "rollout_s", "cost_s", "dynamics_s", "linearise_s", "cstep_s", "sstep_s"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:
-        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else "-" if r[c] is None else str(r[c]) for c in cols) + " |")
+        print("| " + " | ".join(f"{r.get(c):.3f}" if isinstance(r.get(c), float) else "-" if r.get(c) is None else str(r[c])
+                                for c in cols) + " |")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__,
