@@ -102,9 +102,12 @@ def mjx_profile(d: dict) -> str:
 
 
 def train_step(d: dict) -> str:
-    """One MDGPS train step (s) after its compile."""
-    return _table(["env", "samples", "conditions", "step (s)", "of it rollouts (s)", "compile (s)"],
-                  [[r["env"], r["num_samples"], r["conditions"], f"{r['step_s']:.2f}",
+    """One MDGPS train step (s) after its compile (and its physics backend, where recorded)."""
+    impl = any(r.get("impl") for r in d["results"])
+    return _table(["env"] + (["physics"] if impl else []) + ["samples", "conditions", "step (s)", "of it rollouts (s)",
+                                                            "compile (s)"],
+                  [[r["env"]] + ([r.get("impl") or "jax"] if impl else []) +
+                   [r["num_samples"], r["conditions"], f"{r['step_s']:.2f}",
                     "-" if r.get("rollout_s") is None else f"{r['rollout_s']:.2f}", f"{r['compile_s']:.0f}"]
                    for r in d["results"]])
 
@@ -128,6 +131,8 @@ def gpu_determinism(lines: list[dict]) -> str:
 def mjx_backends(d: dict) -> str:
     """MJX's JAX and Warp backends stepping the same batch of in-contact states (``bench_mjx_backends.py``):
     per-step latency, throughput and compile time, and how far Warp's final state is from JAX's."""
+    if "rollouts" in d:
+        return mjx_backend_rollouts(d)
     jax_cells = {(c["task"], c["batch"]): c for c in d["cells"] if c["impl"] == "jax"}
     rows = []
     for c in d["cells"]:
@@ -146,6 +151,26 @@ def mjx_backends(d: dict) -> str:
     return _table(["task", "batch", "Warp graph mode", "JAX ms/step", "JAX steps/s", "Warp ms/step", "Warp steps/s",
                    "Warp speed-up", "compile JAX / Warp (s)", "arm qpos vs JAX (rad)", "Warp bit-reproducible",
                    "Warp buffers"], rows)
+
+
+def mjx_backend_rollouts(d: dict) -> str:
+    """vicjax's rollouts under both physics backends (``bench_mjx_backends.py --rollouts``): the time of
+    one rollout of B trials after its compile, and whether Warp's trials end as the JAX backend's."""
+    jax_cells = {(c["task"], c["batch"]): c for c in d["rollouts"] if c["impl"] == "jax"}
+    rows = []
+    for c in d["rollouts"]:
+        j = jax_cells.get((c["task"], c["batch"]))
+        if c["impl"] != "warp" or j is None:
+            continue
+        vs = c["vs_jax"]
+        rows.append([c["task"], c["batch"], c["T"] * c["n_substeps"], f"{j['rollout_s']:.2f}", f"{c['rollout_s']:.2f}",
+                     f"{j['rollout_s'] / c['rollout_s']:.1f}x", f"{j['compile_s']:.0f} / {c['compile_s']:.0f}",
+                     f"{sum(j['success'])} / {sum(c['success'])} of {c['trials']}",
+                     f"{vs['success_agree']} of {vs['of']}", f"{vs['final_depth_mm_maxabs']:.2f}",
+                     "yes" if c.get("bitwise_repeat") else "no"])
+    return _table(["task", "trials", "physics steps", "JAX rollout (s)", "Warp rollout (s)", "Warp speed-up",
+                   "compile JAX / Warp (s)", "inserted JAX / Warp", "same outcome", "final depth vs JAX (mm)",
+                   "Warp bit-reproducible"], rows)
 
 
 def _machine_name(m: dict) -> str:

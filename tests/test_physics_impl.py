@@ -67,3 +67,27 @@ def test_enclosing_vmap_size_counts_every_batching_vmap():
     out = jax.vmap(lambda a: jax.vmap(lambda b: jnp.asarray(size(b)), in_axes=1)(a), in_axes=None, axis_size=5)(
         jnp.zeros((2, 7)))
     assert (out == 7).all()
+
+
+def test_warp_rollouts_follow_the_jax_backend(monkeypatch):
+    """MJX's Warp backend (here on Warp's CPU device, where ``warp-lang`` is installed) steps the same
+    trials as the JAX backend, also under an enclosing ``jax.vmap`` (2 keys x 2 trials share one
+    contact buffer): the first 3 control steps (75 physics steps, free motion) agree to 1e-4 in every
+    state entry and to float tolerance in the commands."""
+    pytest.importorskip("warp", reason="needs the warp extra (pip install \"vicjax[warp]\")")
+    monkeypatch.setattr(env_mod, "warp_status", lambda: (True, None))
+    zero = lambda p, x, ft, t, eps: jnp.zeros(6)  # noqa: E731
+    out = {}
+    for impl in ("jax", "warp"):
+        env = make_env("peg", T=3, impl=impl)
+        assert env.impl == impl
+        cond = env.default_condition()
+        f = jax.jit(lambda k: jax.vmap(lambda kk: env.rollout_info(zero, None, kk, 2, cond, 0.0))(jax.random.split(k, 2)))
+        out[impl] = jax.device_get(f(jax.random.key(3)))
+    (sj, ij), (sw, iw) = out["jax"], out["warp"]
+    assert sw.x.shape == sj.x.shape == (2, 2, 3, 32)
+    assert jnp.isfinite(sw.x).all()
+    assert abs(sw.x - sj.x).max() < 1e-4
+    assert abs(sw.u - sj.u).max() < 1e-3
+    assert (sw.success == sj.success).all()
+    assert abs(iw.final_qpos - ij.final_qpos).max() < 1e-4

@@ -389,6 +389,9 @@ class MJXEnv:
 
     def __post_init__(self):
         object.__setattr__(self, "impl", resolve_impl(self.impl))
+        if self.impl == "warp":
+            with jax.ensure_compile_time_eval():  # Warp's model holds host constants: build it outside any trace
+                self._physics_model  # noqa: B018
         if self.control not in ctl.CONTROLLERS:
             raise ValueError(f"unknown controller {self.control!r}; known: {', '.join(ctl.CONTROLLERS)}")
         n = self.dt_control / float(self.task.mj_model.opt.timestep)
@@ -575,16 +578,24 @@ class MJXEnv:
         """The rollouts' MJX model: the task's (JAX backend), or its Warp copy."""
         if self.impl == "jax":
             return self.task.model
-        return mjx.put_model(self.task.mj_model, impl="warp")
+        from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+        m = mjx.put_model(self.task.mj_model, impl="warp")
+        # The solver's iteration caps are the scene's settings (the JAX backend stops at them
+        # too, silently); Warp would print a line each time a step reaches one. Overflows of
+        # the contact and constraint buffers are still reported.
+        quiet = int(m.opt._impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+        return m.replace(opt=m.opt.replace(_impl=m.opt._impl.replace(warn_overflow=quiet)))
 
     @functools.lru_cache(maxsize=8)
     def _warp_data_host(self, trials: int):
         """Warp's empty data for ``trials`` trials stepped together (the contact buffer is shared),
         as host arrays (``None`` for an all-zero leaf) and the tree structure."""
-        d = mjx.make_data(self.task.mj_model, impl="warp", naconmax=trials * WARP_NCONMAX_PER_TRIAL,
-                          njmax=WARP_NJMAX)
-        leaves, treedef = jax.tree.flatten(d)
-        host = [np.asarray(a) for a in leaves]
+        with jax.ensure_compile_time_eval():  # host values, also when first asked for inside a trace
+            d = mjx.make_data(self.task.mj_model, impl="warp", naconmax=trials * WARP_NCONMAX_PER_TRIAL,
+                              njmax=WARP_NJMAX)
+            leaves, treedef = jax.tree.flatten(d)
+            host = [np.asarray(a) for a in leaves]
         return [(a.shape, a.dtype, a if a.any() else None) for a in host], treedef
 
     def _warp_data(self, trials: int) -> mjx.Data:
