@@ -881,7 +881,8 @@ def make_env(task: str | Task = "peg", control: str = "opspace", state: str = "p
           ``python benchmarks/bench_mjx_backends.py``; a rollout of 4 ``peg`` / ``gear`` trials
           with ``search="twist"`` took 0.85 / 0.82 s against 2.88 / 4.00 s there, with the
           insertion outcome the same in 3 of the 4 trials each:
-          ``benchmarks/bench_mjx_backends.py --rollouts``); its kernels accumulate in parallel, so
+          ``benchmarks/bench_mjx_backends.py --rollouts``; one ``peg`` MDGPS train step took
+          1.14 s against 3.9-4.4 s: ``benchmarks/bench_train_step.py --impls warp,jax``); its kernels accumulate in parallel, so
           two runs of the same seed agree to float tolerance, not bit for bit, and
           the first call builds its kernels (a minute or two). Needs
           ``pip install "vicjax[warp]"`` (NVIDIA Warp, ``warp-lang``: MJX carries its own copy
