@@ -173,13 +173,24 @@ def mjx_backend_rollouts(d: dict) -> str:
                    "Warp bit-reproducible"], rows)
 
 
+def native_rollout(d: dict) -> str:
+    """vicjax's rollouts against the same rollouts in native MuJoCo + NumPy (``bench_native_rollout.py``)."""
+    return _table(["task", "trials x control x physics steps", "vicjax (s)", "native MuJoCo + NumPy (s)",
+                   "mj_step alone (s)", "vicjax time / native time", "vicjax compile (s)", "state difference before contact",
+                   "final depth vicjax / native (mm)"],
+                  [[r["task"], f"{r['trials']} x {r['T']} x {r['n_substeps']}", f"{r['vicjax_s']:.3f}", f"{r['native_s']:.3f}",
+                    f"{r['native_physics_s']:.3f}", f"{r['vicjax_s'] / r['native_s']:.1f}x", f"{r['compile_s']:.0f}",
+                    f"{r['x_maxabs_before_contact']:.1e}",
+                    f"{r['vicjax_final_depth_mm']:.1f} / {r['native_final_depth_mm']:.1f}"] for r in d["results"]])
+
+
 def _machine_name(m: dict) -> str:
     return m.get("device_kind") or m.get("device") or (m.get("gpu") or "?").split(",")[0]
 
 
 KINDS = {"ilqg_": ilqg, "cpu_limits_": cpu_limits, "dynamics_": dynamics, "rollout_": rollout, "tasks_": tasks,
          "mjx_profile_": mjx_profile, "train_step_": train_step, "while_latency_": while_latency,
-         "gpu_determinism_": gpu_determinism, "mjx_backends_": mjx_backends}
+         "gpu_determinism_": gpu_determinism, "mjx_backends_": mjx_backends, "native_rollout_": native_rollout}
 
 
 def machine(d) -> str:
