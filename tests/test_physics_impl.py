@@ -1,26 +1,30 @@
-"""The physics backend of the environment (``make_env(..., impl=...)``): validation, the choice
-``"auto"`` makes, the error of ``"warp"`` without MJX's Warp backend, and the count of trials
-that Warp's shared contact buffer must hold under enclosing ``jax.vmap`` transformations.
+"""The physics backend of the environment (``make_env(..., impl=...)``, ``--physics``): validation,
+the choice ``"auto"`` makes, the error of ``"warp"`` without MJX's Warp backend, the count of trials
+that Warp's shared contact buffer must hold under enclosing ``jax.vmap`` transformations, and the
+native and Warp backends' rollouts against the JAX backend's in free motion.
 
-The Warp backend itself needs an NVIDIA GPU with ``warp-lang``; its rollouts are compared with
-the JAX backend's by ``python benchmarks/bench_mjx_backends.py --rollouts``.
+On an NVIDIA GPU the Warp backend is compared with the JAX backend in contact by
+``python benchmarks/bench_mjx_backends.py --rollouts``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
+from vicjax import config as C
 from vicjax.sim import env as env_mod
 from vicjax.sim.env import IMPLS, MJXEnv, make_env, resolve_impl, warp_status
 
 
 @pytest.mark.parametrize("bad", ["cuda", "JAX", None, ""])
 def test_unknown_impl_is_refused_with_the_choices(bad):
-    with pytest.raises(ValueError, match="impl must be one of 'auto', 'jax', 'warp'"):
+    with pytest.raises(ValueError, match="impl must be one of 'auto', 'jax', 'warp', 'native'"):
         make_env("peg", impl=bad)
     with pytest.raises(ValueError, match="impl must be one of"):
         resolve_impl(bad)
@@ -32,7 +36,7 @@ def test_auto_is_jax_on_the_cpu_and_the_env_records_it():
     assert env.impl == "jax"
     assert make_env("peg", T=1, impl="jax").impl == "jax"
     assert "impl" in {f.name for f in dataclasses.fields(MJXEnv)}
-    assert IMPLS == ("auto", "jax", "warp")
+    assert IMPLS == ("auto", "jax", "warp", "native")
 
 
 def test_warp_without_its_backend_says_what_to_install():
@@ -69,25 +73,59 @@ def test_enclosing_vmap_size_counts_every_batching_vmap():
     assert (out == 7).all()
 
 
+@functools.lru_cache(maxsize=None)
+def _nested_rollout(impl: str):
+    """``(samples, info)`` of 2 keys x 2 trials of ``peg`` (3 control steps, 75 physics steps, free
+    motion) under an enclosing ``jax.vmap``, at the mean action of a zero policy."""
+    zero = lambda p, x, ft, t, eps: jnp.zeros(6)  # noqa: E731
+    env = make_env("peg", T=3, impl=impl)
+    assert env.impl == impl
+    cond = env.default_condition()
+    f = jax.jit(lambda k: jax.vmap(lambda kk: env.rollout_info(zero, None, kk, 2, cond, 0.0))(jax.random.split(k, 2)))
+    return jax.device_get(f(jax.random.key(3))), jax.device_get(f(jax.random.key(3)))
+
+
+def _assert_follows_jax(impl: str):
+    (sj, ij), _ = _nested_rollout("jax")
+    (so, io), (so2, _) = _nested_rollout(impl)
+    assert so.x.shape == sj.x.shape == (2, 2, 3, 32)
+    assert np.isfinite(so.x).all()
+    assert abs(so.x - sj.x).max() < 1e-4
+    assert abs(so.u - sj.u).max() < 1e-3
+    assert (so.success == sj.success).all()
+    assert abs(io.final_qpos - ij.final_qpos).max() < 1e-4
+    assert abs(io.tip_local - ij.tip_local).max() < 1e-5  # m
+    return so, so2
+
+
+def test_native_rollouts_follow_the_jax_backend_and_repeat_bit_for_bit():
+    """MuJoCo's C engine (``impl="native"``, one host callback per control step for all 4 trials of
+    the nested batch) steps the same trials as MJX's JAX backend: in free motion the state agrees
+    to 1e-4 in every entry; the same key gives the same bits."""
+    so, so2 = _assert_follows_jax("native")
+    assert so.x.tobytes() == so2.x.tobytes()
+
+
+def test_physics_choices_agree_and_the_linear_system_has_none():
+    assert C.PHYSICS == IMPLS
+    assert C.job_config(task="peg", physics="native").env.physics == "native"
+    with pytest.raises(ValueError, match="--physics must be one of auto, jax, warp, native"):
+        C.job_config(physics="mjx")
+    with pytest.raises(ValueError, match="the linear test system has no physics"):
+        C.job_config(task="linear", physics="native")
+
+
 def test_warp_rollouts_follow_the_jax_backend(monkeypatch):
     """MJX's Warp backend (here on Warp's CPU device, where ``warp-lang`` is installed) steps the same
     trials as the JAX backend, also under an enclosing ``jax.vmap`` (2 keys x 2 trials share one
-    contact buffer): the first 3 control steps (75 physics steps, free motion) agree to 1e-4 in every
-    state entry and to float tolerance in the commands."""
+    contact buffer): in free motion the state agrees to 1e-4 in every entry."""
     pytest.importorskip("warp", reason="needs the warp extra (pip install \"vicjax[warp]\")")
     monkeypatch.setattr(env_mod, "warp_status", lambda: (True, None))
-    zero = lambda p, x, ft, t, eps: jnp.zeros(6)  # noqa: E731
-    out = {}
-    for impl in ("jax", "warp"):
-        env = make_env("peg", T=3, impl=impl)
-        assert env.impl == impl
-        cond = env.default_condition()
-        f = jax.jit(lambda k: jax.vmap(lambda kk: env.rollout_info(zero, None, kk, 2, cond, 0.0))(jax.random.split(k, 2)))
-        out[impl] = jax.device_get(f(jax.random.key(3)))
-    (sj, ij), (sw, iw) = out["jax"], out["warp"]
-    assert sw.x.shape == sj.x.shape == (2, 2, 3, 32)
-    assert jnp.isfinite(sw.x).all()
-    assert abs(sw.x - sj.x).max() < 1e-4
-    assert abs(sw.u - sj.u).max() < 1e-3
-    assert (sw.success == sj.success).all()
-    assert abs(iw.final_qpos - ij.final_qpos).max() < 1e-4
+    _assert_follows_jax("warp")
+
+
+def test_native_constants_are_the_environments():
+    from vicjax.sim import native
+
+    assert native.POINT_OFFSET == env_mod.POINT_OFFSET
+    assert (native.GRAVITY == env_mod.GRAVITY).all()

@@ -63,6 +63,9 @@ SEARCHES = ("twist",)
 Task = Literal["peg", "gear", "square", "mesh", "linear"]
 Method = Literal["kinematic", "torque", "torque-ft", "opspace", "opspace-ft"]
 Policy = Literal["lg", "nn", "nn-ft-first"]
+Physics = Literal["auto", "jax", "warp", "native"]
+PHYSICS = ("auto", "jax", "warp", "native")
+"""The ``--physics`` choices (``vicjax.sim.env.IMPLS``; a test checks they agree)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +95,12 @@ class EnvConfig:
     """The physics' Newton iterations per 2 ms step, for training and the run's evaluations: 8 keeps a
     first contact of many box-box points (the gear on its shaft) from kicking the part off. MJX tasks
     only. Default: the scene's own, 6."""
+    physics: Physics = "auto"
+    """The rollouts' physics engine (MJX tasks): jax = MJX's JAX backend (bit-reproducible; the tables'
+    physics); warp = MJX's Warp backend (NVIDIA GPUs, the warp extra; several times faster, not
+    bit-reproducible); native = MuJoCo's own C engine called back from the jitted rollout (CPU: about 5x
+    faster rollouts and a 10x faster first compile; MuJoCo's contact model, not MJX's); auto = warp where
+    it is usable, else jax."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -415,6 +424,10 @@ def validate(config: JobConfig) -> None:
         if task == "linear":
             raise ValueError("--solver-iterations sets the MuJoCo physics' Newton cap; the linear test system has no "
                              "physics: use it with an MJX task")
+    _check_choice(env.physics, PHYSICS, "physics")
+    if task == "linear" and env.physics != "auto":
+        raise ValueError(f"--physics {env.physics} picks the MuJoCo physics engine; the linear test system has no "
+                         "physics: use it with an MJX task")
     resolve_action_limit(env.action_limit, task, method)
     if task == "linear" and method not in ("opspace", "kinematic"):
         raise ValueError("the linear test system has one action space (a force): use --method opspace or kinematic")

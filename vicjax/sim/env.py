@@ -21,8 +21,10 @@ through the rollout. In static contact, with the position loop and joint frictio
 contributing nothing, ``f[:3] = R_sensor^T F_tip``.
 
 Timing: the policy acts at ``1 / dt_control`` (20 Hz); each control step is
-``n_substeps`` MJX physics steps (``dt_control / timestep``: 25 x 2 ms), the controller's
-torque law evaluated at every substep with the held action.
+``n_substeps`` physics steps (``dt_control / timestep``: 25 x 2 ms), the controller's
+torque law evaluated at every substep with the held action. The physics engine is
+:attr:`MJXEnv.impl`: MJX's JAX backend (the reference), its Warp backend, or MuJoCo's native
+C engine called back from the rollout (:mod:`vicjax.sim.native`).
 
 Trial variation (all from the rollout key, per sample): initial joint offsets
 ``N(0, q0_std)``; grasp offset of the part in the gripper ``N(0, grasp_pos_std)`` (x, y,
@@ -69,7 +71,7 @@ GRAVITY = np.array([0.0, 0.0, -9.81])
 TOOL_IN_GOAL = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 #: The physics backends of :attr:`MJXEnv.impl` (``"auto"`` resolves to one of the others).
-IMPLS = ("auto", "jax", "warp")
+IMPLS = ("auto", "jax", "warp", "native")
 #: MJX's Warp backend sizes its contact buffer for all the trials of a rollout together
 #: (``naconmax``) and its constraint rows per trial (``njmax``). The shipped scenes in contact
 #: reach 3-9 contacts and 31-80 constraint rows per trial (``python
@@ -211,7 +213,8 @@ def resolve_impl(impl: str) -> str:
 
     ``"auto"``: ``"warp"`` when :func:`warp_status` says it is usable and
     :func:`gpu_determinism_requested` is False, else ``"jax"`` (always on the CPU, where Warp's
-    CPU backend is much slower than the JAX backend). ``"jax"``: always. ``"warp"``: checked.
+    CPU backend is much slower than the JAX backend). ``"jax"``, ``"native"``: always.
+    ``"warp"``: checked.
 
     Raises:
       ValueError: ``impl`` is not one of :data:`IMPLS`.
@@ -219,8 +222,8 @@ def resolve_impl(impl: str) -> str:
     """
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {', '.join(map(repr, IMPLS))}, got {impl!r}")
-    if impl == "jax":
-        return "jax"
+    if impl in ("jax", "native"):
+        return impl
     ok, why = warp_status()
     if impl == "warp":
         if not ok:
@@ -366,7 +369,8 @@ class MJXEnv:
         cannot represent.
       impl: the physics backend of the rollouts, ``"jax"`` (MJX's JAX backend: every device,
         bit-reproducible) or ``"warp"`` (MJX's Warp backend: NVIDIA GPUs, several times faster
-        in contact, not bit-reproducible run to run); ``"auto"`` (the default) is resolved at
+        in contact, not bit-reproducible run to run), ``"native"`` (MuJoCo's C engine through
+        a host callback, :mod:`vicjax.sim.native`); ``"auto"`` (the default) is resolved at
         construction by :func:`resolve_impl`, so the field holds the backend that runs. Only
         the rollouts' physics (:meth:`rollout`, :meth:`rollout_info`) uses Warp; the
         kinematics of :meth:`x0_mean`, :meth:`point_jacobians_at` and
@@ -576,7 +580,7 @@ class MJXEnv:
     @functools.cached_property
     def _physics_model(self) -> mjx.Model:
         """The rollouts' MJX model: the task's (JAX backend), or its Warp copy."""
-        if self.impl == "jax":
+        if self.impl != "warp":
             return self.task.model
         from mujoco.mjx.third_party.mujoco_warp import OverflowType
 
@@ -656,8 +660,54 @@ class MJXEnv:
         lateral = jnp.linalg.norm(tip_local[..., :2], axis=-1)
         return (depth >= s.success_depth) & (lateral <= s.success_lateral) & (tilt_deg <= s.success_tilt_deg)
 
+    @functools.cached_property
+    def _native(self):
+        from vicjax.sim.native import NativePhysics
+
+        return NativePhysics(self)
+
+    def _single_native(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale, var: Variation):
+        """:meth:`_single` with each control step's physics in native MuJoCo (:mod:`vicjax.sim.native`)."""
+        k_model, k_sense, k_eps = jax.random.split(key, 3)
+        model, q0 = self._trial_model(k_model, cond, var)
+        t = self.task
+        pose = jnp.concatenate([model.body_pos[t.work_body], model.body_pos[t.held_body], model.body_quat[t.held_body]])
+        qpos = jnp.asarray(t.mj_model.qpos0, jnp.float32).at[jnp.array(t.qpos_adr)].set(q0.astype(jnp.float32))
+        if t.work_qpos_adr:
+            qpos = qpos.at[jnp.array(t.work_qpos_adr)].add(self.work_angles(k_model, var))
+        nat = self._native
+        state = jnp.concatenate([qpos, jnp.zeros(nat.state_size - t.mj_model.nq, jnp.float32)])
+        alpha = self.dt_control / (self.ft_filter_tau + self.dt_control)
+        std = jnp.asarray(self.ft_noise_std, jnp.float32) * var.ft_noise
+        sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std
+        eps_all = jax.random.normal(k_eps, (self.T, self.dU)) * noise_scale
+        search_fn = self._search_fn()
+        q_star = jnp.asarray(cond.q_star, jnp.float32)
+
+        def control_step(carry, inp):
+            state, ft, x_base, tip, tilt = carry
+            t_, noise_t, eps_t = inp
+            x = jnp.concatenate([x_base, ft]) if self.augmented else x_base
+            u = policy_fn(params, x, ft, t_, eps_t)
+            u = ctl.limit_action(u, self.action_limit)
+            u_cmd = u if search_fn is None else u + search_fn(cond.search, x, ft, t_, jnp.zeros_like(eps_t))
+            state, ft_mean, mind, x_next, tip_next, tilt_next = nat.step(pose, state, u_cmd.astype(jnp.float32), q_star)
+            ft_next = ft + alpha * (ft_mean + noise_t - ft)
+            return (state, ft_next, x_next, tip_next, tilt_next), (x, u, ft, tip, tilt, mind)
+
+        x0, tip0, tilt0 = nat.observe(pose, state)
+        init = (state, jnp.zeros(6, jnp.float32), x0, tip0, tilt0)
+        (state, _, _, tip_f, tilt_f), (xs, us, fts, tips, tilts, minds) = jax.lax.scan(
+            control_step, init, (jnp.arange(self.T, dtype=jnp.int32), sense_noise, eps_all))
+        samples = Samples(x=xs, u=us, ft=fts, success=self.success(tip_f, tilt_f))
+        info = RolloutInfo(tip_local=jnp.concatenate([tips, tip_f[None]]), tilt_deg=jnp.concatenate([tilts, tilt_f[None]]),
+                           min_dist=minds, final_qpos=state[:t.mj_model.nq])
+        return samples, info
+
     def _single(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale, var: Variation,
                 trials: int = 1):
+        if self.impl == "native":
+            return self._single_native(policy_fn, params, key, cond, noise_scale, var)
         k_model, k_sense, k_eps = jax.random.split(key, 3)
         model, q0 = self._trial_model(k_model, cond, var)
         warp = self.impl == "warp"
@@ -889,6 +939,14 @@ def make_env(task: str | Task = "peg", control: str = "opspace", state: str = "p
           of MuJoCo Warp, ``mujoco.mjx.third_party.mujoco_warp``) and a CUDA build of JAX
           (``pip install "vicjax[warp,cuda12]"``); without them it raises a ``RuntimeError``
           saying so.
+        - ``"native"``: MuJoCo's own C engine (float64) stepping each control step of every
+          trial from one host callback of the jitted rollout (:mod:`vicjax.sim.native`); the
+          policy, search, sensing and everything after the rollout stay in JAX. On the 2-core
+          CPU a rollout of 4 ``peg`` trials takes about a fifth of the JAX backend's time and
+          its first compile a tenth (``python benchmarks/bench_train_step.py --impls
+          native,jax``). Deterministic; in free motion it follows the JAX backend to float32
+          rounding, in contact MuJoCo's collision and solver differ from MJX's, so outcomes
+          can differ trial by trial. Never chosen by ``"auto"``: the stored tables use MJX.
       **kwargs: further :class:`MJXEnv` fields (T, dt_control, gains, ...).
     """
     if state not in ("plain", "augmented"):
