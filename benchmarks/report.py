@@ -103,7 +103,7 @@ def mjx_profile(d: dict) -> str:
 
 def train_step(d: dict) -> str:
     """One MDGPS train step (s) after its compile (and its physics backend, where recorded)."""
-    impl = any(r.get("impl") for r in d["results"])
+    impl = any(r.get("impl") for r in d["results"]) or d.get("platform") == "gpu"
     return _table(["env"] + (["physics"] if impl else []) + ["samples", "conditions", "step (s)", "of it rollouts (s)",
                                                             "compile (s)"],
                   [[r["env"]] + ([r.get("impl") or "jax"] if impl else []) +
@@ -215,14 +215,34 @@ def report(path: Path) -> str:
     return f"#### `{path.name}`: {machine(data)}\n\n{KINDS[kind](data)}\n"
 
 
-BLOCK = re.compile(r"(<!-- report (\S+) -->\n).*?(<!-- end report -->)", re.S)
+def report_many(paths: list[Path]) -> str:
+    """One table for several results files of one kind whose tables have the same columns, a row per
+    file's row with the file and its machine in front; ``ValueError`` otherwise."""
+    if len(paths) == 1:
+        return report(paths[0])
+    head, rows = None, []
+    for path in paths:
+        _, body = report(path).split("\n\n", 1)
+        lines = body.strip().splitlines()
+        if len(lines) < 3 or any(not ln.startswith("|") for ln in lines) or (head is not None and lines[:2] != head):
+            raise ValueError(f"{path.name}: its table does not have the columns of {paths[0].name}'s; report it alone")
+        head = lines[:2]
+        data = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()] if path.suffix == ".jsonl" \
+            else json.loads(path.read_text())
+        rows += [f"| `{path.name}` | {machine(data)} {ln}" for ln in lines[2:]]
+    return "\n".join([f"| file | machine {head[0]}", f"|---|---{head[1]}", *rows]) + "\n"
+
+
+BLOCK = re.compile(r"(<!-- report ([^>]+?) -->\n).*?(<!-- end report -->)", re.S)
 
 
 def update(doc: Path) -> int:
-    """Rewrite the report blocks of ``doc`` in place; returns how many there were."""
+    """Rewrite the report blocks of ``doc`` in place (a block names one results file, or several of one
+    kind for one table); returns how many there were."""
     text = doc.read_text()
     n = len(BLOCK.findall(text))
-    doc.write_text(BLOCK.sub(lambda m: m.group(1) + report(RESULTS / m.group(2)) + "\n" + m.group(3), text))
+    doc.write_text(BLOCK.sub(lambda m: m.group(1) + report_many([RESULTS / f for f in m.group(2).split()]) + "\n"
+                             + m.group(3), text))
     return n
 
 
