@@ -92,6 +92,7 @@ def _assert_follows_jax(impl: str):
     assert np.isfinite(so.x).all()
     assert abs(so.x - sj.x).max() < 1e-4
     assert abs(so.u - sj.u).max() < 1e-3
+    assert abs(so.ft - sj.ft).max() < 1e-3  # N, N m: the filtered F/T reading
     assert (so.success == sj.success).all()
     assert abs(io.final_qpos - ij.final_qpos).max() < 1e-4
     assert abs(io.tip_local - ij.tip_local).max() < 1e-5  # m

@@ -63,6 +63,9 @@ class NativePhysics:
         elif env.control == "joint_pd":
             self.kp, self.kd = np.asarray(g.kp, float), np.asarray(g.kd, float)
         self.mg = self.m.body_subtreemass[task.ft_body] * GRAVITY
+        g1, g2, g3 = self.mg
+        self._mg_cross = np.array([[0.0, -g3, g2], [g3, 0.0, -g1], [-g2, g1, 0.0]])  # l @ this = l x mg
+        self._eye6, self._eye7 = np.eye(6), np.eye(7)
         self.nq, self.nv, self.na = self.m.nq, self.m.nv, self.m.na
         # One MjData and one lock: XLA may call back from several threads, and the trials' body
         # poses are written into the shared model copy. (A thread-local MjData would be freed on
@@ -172,8 +175,9 @@ class NativePhysics:
                     lever[i] = d.subtree_com[t.ft_body] - d.site_xpos[t.ft_site]
                     if d.ncon:
                         mind[i] = min(mind[i], d.contact.dist[:d.ncon].min())
-                ft_sum[:, :3] += raw[:, :3] + np.einsum("nji,j->ni", R, self.mg)
-                ft_sum[:, 3:] += raw[:, 3:] + np.einsum("nji,nj->ni", R, np.cross(lever, self.mg))
+                # R^T mg and R^T (lever x mg) of every trial, as row vectors times R
+                ft_sum[:, :3] += raw[:, :3] + (self.mg @ R)
+                ft_sum[:, 3:] += raw[:, 3:] + (((lever @ self._mg_cross)[:, None, :]) @ R)[:, 0]
             states, obs = [], []
             for m, d in pool:
                 states.append(self._get_state(d))
@@ -192,15 +196,16 @@ class NativePhysics:
             tau = -self.kp * (q - u) - self.kd * qd
         else:
             dq = q - q_star
+            rowT = lambda v: (v[:, None, :] @ J)[:, 0]  # noqa: E731  (J^T v of every trial)
             if self.task_kp is not None:
-                stiff = np.einsum("nji,nj->ni", J, self.task_kp * np.einsum("nji,ni->nj", J, dq))
+                stiff = rowT(self.task_kp * (J @ dq[:, :, None])[..., 0])
             else:
                 stiff = self.kp * dq
-            tau = self.s1 * (-stiff - self.kd * qd) + self.s2 * np.einsum("nji,nj->ni", J, u)
+            tau = self.s1 * (-stiff - self.kd * qd) + self.s2 * rowT(u)
             if self.kn.any():
-                JJt = J @ J.transpose(0, 2, 1) + self.damping * np.eye(6)
-                proj = np.eye(7) - J.transpose(0, 2, 1) @ np.linalg.solve(JJt, J)
-                tau = tau + np.einsum("nij,nj->ni", proj, -self.kn * dq)
+                Jt = J.transpose(0, 2, 1)
+                proj = self._eye7 - Jt @ np.linalg.solve(J @ Jt + self.damping * self._eye6, J)
+                tau = tau + (proj @ (-self.kn * dq)[:, :, None])[..., 0]
         return np.clip(tau, -self.lim, self.lim)
 
     # ---- JAX side ----
