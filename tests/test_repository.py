@@ -202,5 +202,31 @@ def test_each_module_imports_alone():
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+def _tracked(*patterns: str) -> list[Path]:
+    out = subprocess.run(["git", "ls-files", *patterns], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    return [ROOT / line for line in out.splitlines() if line]
+
+
+def test_every_stored_result_is_cited_and_every_benchmark_file_renders():
+    """Each file (or run directory) in ``benchmarks/results/`` is named by a tracked document or
+    script outside it, and ``benchmarks/report.py`` renders each benchmark file it knows."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("report", ROOT / "benchmarks" / "report.py")
+    report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(report)
+    results = ROOT / "benchmarks" / "results"
+    stored = sorted({p.relative_to(results).parts[0] for p in _tracked("benchmarks/results")})
+    texts = "\n".join(p.read_text(errors="replace") for p in _tracked("*.md", "*.py", "*.sh", "*.ipynb")
+                      if results not in p.parents)
+    assert [name for name in stored if name not in texts] == []
+    rendered = 0
+    for name in stored:
+        if any(name.startswith(k) for k in report.KINDS):
+            assert report.report(results / name).startswith(f"#### `{name}`")
+            rendered += 1
+    assert rendered >= 20
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(pytest.main([__file__, "-v"]))
