@@ -99,7 +99,7 @@ class EnvConfig:
     """The rollouts' physics engine (MJX tasks): jax = MJX's JAX backend (bit-reproducible; the tables'
     physics); warp = MJX's Warp backend (NVIDIA GPUs, the warp extra; several times faster, not
     bit-reproducible); native = MuJoCo's own C engine called back from the jitted rollout (CPU: about 5x
-    faster rollouts and a 10x faster first compile; MuJoCo's contact model, not MJX's); auto = warp where
+    faster rollouts and a 3x faster compile; MuJoCo's contact model, not MJX's); auto = warp where
     it is usable, else jax."""
 
 

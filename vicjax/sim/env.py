@@ -943,7 +943,7 @@ def make_env(task: str | Task = "peg", control: str = "opspace", state: str = "p
           trial from one host callback of the jitted rollout (:mod:`vicjax.sim.native`); the
           policy, search, sensing and everything after the rollout stay in JAX. On the 2-core
           CPU a rollout of 4 ``peg`` trials takes about a fifth of the JAX backend's time and
-          its first compile a tenth (``python benchmarks/bench_train_step.py --impls
+          the train step compiles in a third (``python benchmarks/bench_train_step.py --impls
           native,jax``). Deterministic; in free motion it follows the JAX backend to float32
           rounding, in contact MuJoCo's collision and solver differ from MJX's, so outcomes
           can differ trial by trial. Never chosen by ``"auto"``: the stored tables use MJX.
