@@ -130,3 +130,24 @@ def test_native_constants_are_the_environments():
 
     assert native.POINT_OFFSET == env_mod.POINT_OFFSET
     assert (native.GRAVITY == env_mod.GRAVITY).all()
+
+
+def test_native_marks_a_diverged_trial_with_nan():
+    """A trial whose simulation blows up (here: joint velocities of 1e12 rad/s) comes back as NaN in
+    every output, not reset to its start by MuJoCo; a healthy trial beside it is unaffected, and a
+    trial that arrives non-finite stays NaN."""
+    env = make_env("peg", T=2, impl="native")
+    nat, t, cond = env._native, env.task, env.default_condition()
+    pose = np.concatenate([t.mj_model.body_pos[t.work_body], t.mj_model.body_pos[t.held_body],
+                           t.mj_model.body_quat[t.held_body]])
+    good = np.zeros(nat.state_size)
+    good[:t.mj_model.nq] = t.mj_model.qpos0
+    good[list(t.qpos_adr)] = np.asarray(cond.q0)
+    blown = good.copy()
+    blown[t.mj_model.nq + np.asarray(t.dof_adr)] = 1e12
+    S = np.stack([good, blown, np.full_like(good, np.nan)])
+    out = nat.host_step(np.stack([pose] * 3), S, np.zeros((3, 6)), np.stack([np.asarray(cond.q_star)] * 3))
+    for a in out:
+        a = np.asarray(a).reshape(3, -1)
+        assert np.isfinite(a[0]).all()
+        assert np.isnan(a[1]).all() and np.isnan(a[2]).all()

@@ -144,6 +144,11 @@ class NativePhysics:
         poses) and data; the torque law and the F/T reading are evaluated for all of them at
         once in NumPy. Returns ``(state', mean F/T reading [6], most negative contact distance
         (1 if none), x' [32], tip' [3], tilt')``.
+
+        A trial whose simulation diverges (MuJoCo's bad-state warnings: NaN, Inf or a huge value
+        in ``qpos``, ``qvel`` or ``qacc``, after which MuJoCo resets it to its start) or that arrives with a
+        non-finite state returns NaN in every output, as MJX's JAX backend propagates NaN, so the
+        train step's checks see it instead of a trial quietly back at its start.
         """
         pose, state = np.asarray(pose, np.float64), np.asarray(state, np.float64)
         u, q_star = np.asarray(u, np.float64), np.asarray(q_star, np.float64)
@@ -152,10 +157,16 @@ class NativePhysics:
         U, Q = u.reshape(-1, u.shape[-1]), q_star.reshape(-1, 7)
         n, t = S.shape[0], self.task
         jp, jr = self._jp, self._jr
+        bad = ~(np.isfinite(S).all(axis=1) & np.isfinite(P).all(axis=1) & np.isfinite(U).all(axis=1))
+        W = mujoco.mjtWarning
+        diverged = [int(W.mjWARN_BADQPOS), int(W.mjWARN_BADQVEL), int(W.mjWARN_BADQACC)]
         with self._lock:
             pool = self._pool(n)
             for i, (m, d) in enumerate(pool):
-                self._set_trial(d, P[i], S[i], m)
+                if not bad[i]:
+                    self._set_trial(d, P[i], S[i], m)
+                    for w in diverged:
+                        d.warning[w].number = 0
             ft_sum, mind = np.zeros((n, 6)), np.ones(n)
             J = np.zeros((n, 6, 7))
             q, qd = np.zeros((n, 7)), np.zeros((n, 7))
@@ -168,8 +179,13 @@ class NativePhysics:
                         J[i, :3], J[i, 3:] = jp[:, self.da], jr[:, self.da]
                 tau = self._command_batch(J, q, qd, U, Q)
                 for i, (m, d) in enumerate(pool):
+                    if bad[i]:
+                        continue
                     d.ctrl[:] = tau[i]
                     mujoco.mj_step(m, d)
+                    if any(d.warning[w].number for w in diverged):
+                        bad[i] = True
+                        continue
                     raw[i] = d.sensordata[t.ft_adr: t.ft_adr + 6]
                     R[i] = d.site_xmat[t.ft_site].reshape(3, 3)
                     lever[i] = d.subtree_com[t.ft_body] - d.site_xpos[t.ft_site]
@@ -179,11 +195,17 @@ class NativePhysics:
                 ft_sum[:, :3] += raw[:, :3] + (self.mg @ R)
                 ft_sum[:, 3:] += raw[:, 3:] + (((lever @ self._mg_cross)[:, None, :]) @ R)[:, 0]
             states, obs = [], []
-            for m, d in pool:
+            nan_obs = (np.full(32, np.nan), np.full(3, np.nan), np.nan)
+            for i, (m, d) in enumerate(pool):
+                if bad[i]:
+                    states.append(np.full(S.shape[-1], np.nan))
+                    obs.append(nan_obs)
+                    continue
                 states.append(self._get_state(d))
                 mujoco.mj_kinematics(m, d)
                 mujoco.mj_comPos(m, d)
                 obs.append(self._observe(d, jp, jr))
+            ft_sum[bad], mind[bad] = np.nan, np.nan
         f32 = lambda a, *s: np.asarray(a, np.float32).reshape(lead + s)  # noqa: E731
         return (f32(states, S.shape[-1]), f32(ft_sum / self.n_substeps, 6), f32(mind), f32([o[0] for o in obs], 32),
                 f32([o[1] for o in obs], 3), f32([o[2] for o in obs]))
