@@ -45,7 +45,7 @@ import numpy as np
 from vicjax import control as ctl
 from vicjax.mdgps import init_local_controller, lg_policy_fn
 from vicjax.sim import make_env
-from vicjax.sim.env import GRAVITY, POINT_OFFSET, Variation
+from vicjax.sim.env import GRAVITY, POINT_OFFSET
 from vicjax.types import LinearGaussianPolicy
 
 KP, KD = 200.0, 20.0  # the policy's task-space PD (N/m, N s/m)
@@ -60,11 +60,6 @@ def pd_policy(env, cond) -> LinearGaussianPolicy:
     K[:, :3, 23:26] -= KD * np.eye(3)
     k[:, :3] += KP * p0
     return lg._replace(K=jnp.asarray(K, jnp.float32), k=jnp.asarray(k, jnp.float32))
-
-
-def zero_variation() -> Variation:
-    z = jnp.asarray(0.0, jnp.float32)
-    return Variation(z, z, z, z, z, z)
 
 
 class NativeRollout:
@@ -163,7 +158,7 @@ def measure(task: str, trials: int, T: int, repeats: int) -> dict:
     env = make_env(task, T=T, impl="jax")
     cond = env.default_condition()
     policy = pd_policy(env, cond)
-    var = zero_variation()
+    var = env.nominal_variation()
     f = jax.jit(lambda k: env.rollout_info(lg_policy_fn, policy, k, trials, cond, 0.0, var))
     t0 = time.perf_counter()
     samples, info = jax.block_until_ready(f(jax.random.key(0)))

@@ -64,6 +64,9 @@ Task = Literal["peg", "gear", "square", "mesh", "linear"]
 Method = Literal["kinematic", "torque", "torque-ft", "opspace", "opspace-ft"]
 Policy = Literal["lg", "nn", "nn-ft-first"]
 Physics = Literal["auto", "jax", "warp", "native"]
+Protocol = Literal["unknown-angle", "paper"]
+PROTOCOLS = ("unknown-angle", "paper")
+"""The ``--protocol`` choices (``vicjax.sim.env.PROTOCOLS``; a test checks they agree)."""
 PHYSICS = ("auto", "jax", "warp", "native")
 """The ``--physics`` choices (``vicjax.sim.env.IMPLS``; a test checks they agree)."""
 
@@ -95,6 +98,11 @@ class EnvConfig:
     """The physics' Newton iterations per 2 ms step, for training and the run's evaluations: 8 keeps a
     first contact of many box-box points (the gear on its shaft) from kicking the part off. MJX tasks
     only. Default: the scene's own, 6."""
+    protocol: Protocol = "unknown-angle"
+    """The reset protocol (square, mesh): unknown-angle = the work piece starts at any orientation
+    (square's shaft, U(-45, 45) deg) or tooth phase (mesh's mating gear, U(-9, 9) deg); paper = what the
+    paper's resets leave: the shaft aligned with the lifted gear's bore and the mating gear in mesh, each
+    within 3 deg. The same for peg and gear."""
     physics: Physics = "auto"
     """The rollouts' physics engine (MJX tasks): jax = MJX's JAX backend (bit-reproducible; the tables'
     physics); warp = MJX's Warp backend (NVIDIA GPUs, the warp extra; several times faster, not
@@ -425,6 +433,10 @@ def validate(config: JobConfig) -> None:
             raise ValueError("--solver-iterations sets the MuJoCo physics' Newton cap; the linear test system has no "
                              "physics: use it with an MJX task")
     _check_choice(env.physics, PHYSICS, "physics")
+    _check_choice(env.protocol, PROTOCOLS, "protocol")
+    if task == "linear" and env.protocol != "unknown-angle":
+        raise ValueError(f"--protocol {env.protocol} sets the work piece's start angle; the linear test system has "
+                         "none: use it with an MJX task")
     if task == "linear" and env.physics != "auto":
         raise ValueError(f"--physics {env.physics} picks the MuJoCo physics engine; the linear test system has no "
                          "physics: use it with an MJX task")

@@ -110,6 +110,7 @@ def _make_env(env_cfg: C.EnvConfig):
     n = env_cfg.solver_iterations
     loaded = sim.load_task(task, solver_iterations=n) if n else task
     return sim.make_env(loaded, control=control, state=state, search=env_cfg.search, impl=env_cfg.physics,
+                        protocol=env_cfg.protocol,
                         action_limit=resolve_action_limit(env_cfg.action_limit, task, method))
 
 

@@ -17,6 +17,7 @@ from vicjax.sim.tasks import TASKS, Task, TaskSpec, load_task, mjcf_dir, mjcf_pa
 from vicjax.sim import gearset as _gearset  # noqa: E402,F401  (registers gear, square, mesh)
 from vicjax.sim.env import (  # noqa: E402
     IMPLS,
+    PROTOCOLS,
     SEARCHES,
     Condition,
     MJXEnv,
@@ -29,5 +30,5 @@ from vicjax.sim.env import (  # noqa: E402
 )
 from vicjax.sim import scripted as _scripted  # noqa: E402,F401  (registers the search "twist")
 
-__all__ = ["IMPLS", "SEARCHES", "TASKS", "Condition", "MJXEnv", "RolloutInfo", "SearchStrategy", "Task", "TaskSpec",
+__all__ = ["IMPLS", "PROTOCOLS", "SEARCHES", "TASKS", "Condition", "MJXEnv", "RolloutInfo", "SearchStrategy", "Task", "TaskSpec",
            "Variation", "load_task", "make_env", "mjcf_dir", "mjcf_path", "register_search", "register_task", "resolve_impl"]

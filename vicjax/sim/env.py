@@ -70,6 +70,10 @@ GRAVITY = np.array([0.0, 0.0, -9.81])
 # goal), tool x = goal y, tool y = goal x (the Sawyer's neutral wrist orientation).
 TOOL_IN_GOAL = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
+#: The reset protocols of :attr:`MJXEnv.protocol`: the work piece's start angle uniform over
+#: any orientation / tooth phase (``TaskSpec.work_angle_range_deg``), or the variation the
+#: paper's resets leave (``TaskSpec.paper_work_angle_deg``).
+PROTOCOLS = ("unknown-angle", "paper")
 #: The physics backends of :attr:`MJXEnv.impl` (``"auto"`` resolves to one of the others).
 IMPLS = ("auto", "jax", "warp", "native")
 #: MJX's Warp backend sizes its contact buffer for all the trials of a rollout together
@@ -115,8 +119,10 @@ class Variation(NamedTuple):
       q0_std: initial joint angle offset std (rad).
       ft_noise: multiplies the F/T noise std (1 = the paper's).
       work_angle_deg: half-width (deg) of the uniform random start angle of the work
-        piece's hinges around nominal (the task's ``work_angle_range_deg`` by default; 0 in
-        scenes without such hinges, and when omitted).
+        piece's hinges around ``work_angle_center_deg`` (the task's ``work_angle_range_deg``
+        by default, its ``paper_work_angle_deg`` under the paper protocol; 0 in scenes without
+        such hinges, and when omitted).
+      work_angle_center_deg: the centre (deg, off the scene's nominal angle) of that range.
     """
 
     goal_offset_std: jax.Array
@@ -125,6 +131,7 @@ class Variation(NamedTuple):
     q0_std: jax.Array
     ft_noise: jax.Array
     work_angle_deg: jax.Array = 0.0
+    work_angle_center_deg: jax.Array = 0.0
 
 
 class RolloutInfo(NamedTuple):
@@ -367,6 +374,11 @@ class MJXEnv:
         :meth:`make_condition`). A learner then sees the strategy as part of the plant: it
         supplies the depth-triggered switching that the local linear-Gaussian controllers
         cannot represent.
+      protocol: the reset protocol, which sets :meth:`default_variation`'s work-piece start
+        angles (:data:`PROTOCOLS`): ``"unknown-angle"`` (the default: ``square``'s shaft at any
+        orientation, ``mesh``'s mating gear at any tooth phase, ``TaskSpec.work_angle_range_deg``)
+        or ``"paper"`` (what a real reset leaves: within a few degrees of where the parts were
+        assembled, ``TaskSpec.paper_work_angle_deg``). The same for ``peg`` / ``gear``.
       impl: the physics backend of the rollouts, ``"jax"`` (MJX's JAX backend: every device,
         bit-reproducible) or ``"warp"`` (MJX's Warp backend: NVIDIA GPUs, several times faster
         in contact, not bit-reproducible run to run), ``"native"`` (MuJoCo's C engine through
@@ -389,10 +401,13 @@ class MJXEnv:
     gains: Any = None
     action_limit: tuple | None = None
     search: str | None = None
+    protocol: str = "unknown-angle"
     impl: str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "impl", resolve_impl(self.impl))
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(map(repr, PROTOCOLS))}, got {self.protocol!r}")
         if self.impl == "warp":
             with jax.ensure_compile_time_eval():  # Warp's model holds host constants: build it outside any trace
                 self._physics_model  # noqa: B018
@@ -614,21 +629,24 @@ class MJXEnv:
         """The task spec's randomisation scales (F/T noise at the paper's level)."""
         s = self.task.spec
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        centre, half = (s.paper_work_angle_deg if self.protocol == "paper" and s.paper_work_angle_deg
+                        else (0.0, s.work_angle_range_deg))
         return Variation(f(s.goal_offset_std), f(s.grasp_pos_std), f(s.grasp_rot_std_deg), f(s.q0_std), f(1.0),
-                         f(s.work_angle_range_deg))
+                         f(half), f(centre))
 
     def nominal_variation(self) -> Variation:
         """No randomisation at all (nominal start, exact goal, perfect grasp, no F/T noise,
         work-piece hinges at their nominal angles)."""
-        return Variation(*[jnp.zeros((), jnp.float32)] * 6)
+        return Variation(*[jnp.zeros((), jnp.float32)] * len(Variation._fields))
 
     def work_angles(self, key: jax.Array, s: Variation) -> jax.Array:
         """``[len(task.work_qpos_adr)]`` random start angles (rad, off nominal) of the work
-        piece's hinges for the trial ``key``: ``U(-1, 1) * work_angle_deg``. Drawn from
+        piece's hinges for the trial ``key``: ``work_angle_center_deg + U(-1, 1) * work_angle_deg``. Drawn from
         ``fold_in(key, 1)``, so the other draws of a trial do not depend on it."""
         n = len(self.task.work_qpos_adr)
         u = jax.random.uniform(jax.random.fold_in(key, 1), (n,), jnp.float32, -1.0, 1.0)
-        return jnp.deg2rad(jnp.asarray(s.work_angle_deg, jnp.float32)) * u
+        return jnp.deg2rad(jnp.asarray(s.work_angle_center_deg, jnp.float32)
+                           + jnp.asarray(s.work_angle_deg, jnp.float32) * u)
 
     def _trial_model(self, key: jax.Array, cond: Condition, s: Variation) -> tuple[mjx.Model, jax.Array]:
         """Per-trial model (goal error, grasp offset) and initial joint angles (the work

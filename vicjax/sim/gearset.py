@@ -77,6 +77,10 @@ SQUARE = dict(
     grip_length=0.018,
     mass=0.04,
 )
+PAPER_RESET_PLAY_DEG = 3.0
+"""Half width (deg) of the work piece's start angle under the paper's reset protocol: the angle
+a part that stayed where it was assembled keeps after the held part is lifted off and the set is
+reset by hand ("within a few degrees")."""
 MESH = dict(
     shaft_radius=0.005,  # 10 mm shaft of the held gear
     clearance=0.0002,  # diametral: 8-box bore apothem 5.1 mm
@@ -442,11 +446,17 @@ GEARSET_TASKS = {
     "square": register_task(TaskSpec(
         name="square", file="square.xml", start_height=0.02, goal_depth=SQUARE["shaft_height"],
         success_depth=SQUARE["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,
-        work_angle_range_deg=SQUARE["angle_range_deg"])),
+        work_angle_range_deg=SQUARE["angle_range_deg"],
+        # the paper's reset: the shaft stays aligned with the lifted gear's bore (its faces
+        # in line with the goal axes, -shaft_yaw_deg off the scene's nominal), within 3 deg
+        paper_work_angle_deg=(-SQUARE["shaft_yaw_deg"], PAPER_RESET_PLAY_DEG))),
     "mesh": register_task(TaskSpec(
         name="mesh", file="mesh.xml", start_height=0.02, goal_depth=MESH["shaft_height"],
         success_depth=MESH["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,
-        work_angle_range_deg=MESH["angle_range_deg"])),
+        work_angle_range_deg=MESH["angle_range_deg"],
+        # the paper's reset: the mounted gear stays where it meshed with the held gear at its
+        # nominal yaw (mate_phase pitches back), within 3 deg
+        paper_work_angle_deg=(-MESH["mate_phase"] * 360.0 / MESH["teeth"], PAPER_RESET_PLAY_DEG))),
 }
 
 

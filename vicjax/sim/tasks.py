@@ -52,6 +52,12 @@ class TaskSpec:
         ``mesh`` task's mating gear) start at their nominal angle plus ``U(-r, r)``
         degrees, per trial and per hinge: the shaft's faces / the mating gear's tooth phase
         are unknown to the policy (no effect on a scene without work-piece hinges).
+      paper_work_angle_deg: ``(centre, half width)`` (deg) of the work-piece hinges' start
+        angles under the paper's reset protocol (``MJXEnv(protocol="paper")``): the variation a
+        real reset leaves (``square``: lifting the gear off the free-turning shaft leaves the
+        shaft where it was aligned with the gear's bore; ``mesh``: the mounted gear stays where
+        it meshed with the held one; both within a few degrees of the reset's play); empty: the
+        same as ``work_angle_range_deg`` (no effect on a scene without work-piece hinges).
       rest_posture: joint angles the IK null-space pulls towards (Sawyer's neutral pose).
       loop_task_kp: the ``opspace`` controller's weak position loop as a task-space
         stiffness ``[6]`` (N/m for world x, y, z; N m/rad about them), i.e.
@@ -86,6 +92,7 @@ class TaskSpec:
     grasp_rot_std_deg: float = 0.2
     q0_std: float = 0.0005
     work_angle_range_deg: float = 0.0
+    paper_work_angle_deg: tuple = ()
     rest_posture: tuple = (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, 3.3161)
     loop_task_kp: tuple = ()
     loop_kn: float = 0.0
