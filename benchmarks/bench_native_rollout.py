@@ -14,7 +14,9 @@ controller (its preload wrench) plus a task-space PD on the tool-centre point to
 Measured, at the nominal condition with the trial randomisation off and the mean action (so both
 sides roll out the same trials):
 
-- ``vicjax_s``: ``MJXEnv.rollout`` of ``--trials`` trials, jitted, after its compile (``compile_s``);
+- ``vicjax_s``: ``MJXEnv.rollout`` of ``--trials`` trials, jitted, after its compile (``compile_s``),
+  on MJX's JAX backend; ``vicjax_native_s``: the same with ``impl="native"`` (MuJoCo's engine
+  called back from the jitted rollout, ``vicjax.sim.native``);
 - ``native_s``: the NumPy + ``mj_step`` loop for the same trials;
 - ``native_physics_s``: ``mj_step`` alone for the same number of steps from the same start (the
   floor of any implementation on MuJoCo's C engine, one thread);
@@ -169,6 +171,15 @@ def measure(task: str, trials: int, T: int, repeats: int) -> dict:
         jax.block_until_ready(f(jax.random.key(0)))
         vj.append(time.perf_counter() - t0)
 
+    env_n = make_env(task, T=T, impl="native")
+    fn = jax.jit(lambda k: env_n.rollout_info(lg_policy_fn, policy, k, trials, cond, 0.0, var))
+    jax.block_until_ready(fn(jax.random.key(0)))
+    vn = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(jax.random.key(0)))
+        vn.append(time.perf_counter() - t0)
+
     nat = NativeRollout(env, cond, policy)
     nt, npt = [], []
     for _ in range(repeats):
@@ -188,7 +199,7 @@ def measure(task: str, trials: int, T: int, repeats: int) -> dict:
     first_contact = int(np.argmax(md < 0)) if (md < 0).any() else T  # first control step with a penetrating contact
     steps = trials * T * env.n_substeps
     return dict(task=task, trials=trials, T=T, n_substeps=env.n_substeps, physics_steps=steps,
-                compile_s=compile_s, vicjax_s=min(vj), vicjax_times_s=vj,
+                compile_s=compile_s, vicjax_s=min(vj), vicjax_times_s=vj, vicjax_native_s=min(vn),
                 native_s=min(nt), native_times_s=nt, native_physics_s=min(npt),
                 vicjax_steps_per_s=steps / min(vj), native_steps_per_s=steps / min(nt),
                 native_physics_steps_per_s=steps / min(npt),
@@ -213,7 +224,8 @@ def main(argv=None) -> dict:
     res = dict(benchmark="bench_native_rollout", device=dev.device_kind, platform=dev.platform, jax=jax.__version__,
                mujoco=mujoco.__version__, python=platform.python_version(), cpu_count=os.cpu_count(), results=[row])
     print(f"{row['task']}: {row['trials']} trials x {row['T']} control steps x {row['n_substeps']} physics steps on "
-          f"{dev.device_kind}: vicjax {row['vicjax_s']:.3f} s (compile {row['compile_s']:.0f} s), native MuJoCo + NumPy "
+          f"{dev.device_kind}: vicjax {row['vicjax_s']:.3f} s (compile {row['compile_s']:.0f} s), with impl='native' "
+          f"{row['vicjax_native_s']:.3f} s, native MuJoCo + NumPy "
           f"{row['native_s']:.3f} s, mj_step alone {row['native_physics_s']:.3f} s; state difference "
           f"{row['x_maxabs_before_contact']:.1e} until the first contact (control step {row['first_contact_step']}), "
           f"{row['x_maxabs']:.1e} over all; final depth "

@@ -175,10 +175,12 @@ def mjx_backend_rollouts(d: dict) -> str:
 
 def native_rollout(d: dict) -> str:
     """vicjax's rollouts against the same rollouts in native MuJoCo + NumPy (``bench_native_rollout.py``)."""
-    return _table(["task", "trials x control x physics steps", "vicjax (s)", "native MuJoCo + NumPy (s)",
-                   "mj_step alone (s)", "vicjax time / native time", "vicjax compile (s)", "state difference before contact",
+    return _table(["task", "trials x control x physics steps", "vicjax, MJX (s)", "vicjax, impl='native' (s)",
+                   "native MuJoCo + NumPy (s)",
+                   "mj_step alone (s)", "vicjax MJX time / NumPy time", "vicjax MJX compile (s)", "state difference before contact",
                    "final depth vicjax / native (mm)"],
-                  [[r["task"], f"{r['trials']} x {r['T']} x {r['n_substeps']}", f"{r['vicjax_s']:.3f}", f"{r['native_s']:.3f}",
+                  [[r["task"], f"{r['trials']} x {r['T']} x {r['n_substeps']}", f"{r['vicjax_s']:.3f}",
+                    "-" if r.get("vicjax_native_s") is None else f"{r['vicjax_native_s']:.3f}", f"{r['native_s']:.3f}",
                     f"{r['native_physics_s']:.3f}", f"{r['vicjax_s'] / r['native_s']:.1f}x", f"{r['compile_s']:.0f}",
                     f"{r['x_maxabs_before_contact']:.1e}",
                     f"{r['vicjax_final_depth_mm']:.1f} / {r['native_final_depth_mm']:.1f}"] for r in d["results"]])
