@@ -3,10 +3,10 @@
     python benchmarks/bench_native_rollout.py [--task peg] [--trials 4] [--T 100] [--repeats 3] [--out FILE.json]
 
 The baseline is what a user of the GPS reference code would write with MuJoCo's Python bindings:
-the same operational-space weak-hybrid controller (``vicjax.control.weak_hybrid_torque``, with
-the task's gains), the same F/T reading and low-pass filter and the same state ``x`` (joint
-angles and velocities, the three tool points and their velocities), written in NumPy (float64)
-and stepped with ``mujoco.mj_step``, one trial after another on one thread. The policy is a
+the same operational-space weak-hybrid controller (with the task's gains), the same F/T reading
+and the same state ``x`` (joint angles and velocities, the three tool points and
+their velocities) in NumPy (float64, ``vicjax.sim.native``'s host code), stepped with
+``mujoco.mj_step`` and driven from Python one trial and one control step after another. The policy is a
 time-indexed linear-Gaussian controller as the train step's rollouts use: the task's initial
 controller (its preload wrench) plus a task-space PD on the tool-centre point towards its target
 (``kp`` 200 N/m, ``kd`` 20 N s/m), so the action depends on the state.
@@ -44,10 +44,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from vicjax import control as ctl
 from vicjax.mdgps import init_local_controller, lg_policy_fn
 from vicjax.sim import make_env
-from vicjax.sim.env import GRAVITY, POINT_OFFSET
+from vicjax.sim.native import NativePhysics
 from vicjax.types import LinearGaussianPolicy
 
 KP, KD = 200.0, 20.0  # the policy's task-space PD (N/m, N s/m)
@@ -65,95 +64,39 @@ def pd_policy(env, cond) -> LinearGaussianPolicy:
 
 
 class NativeRollout:
-    """The rollout of :class:`vicjax.sim.MJXEnv` written with MuJoCo's Python bindings (float64)."""
+    """The rollout of :class:`vicjax.sim.MJXEnv` stepped trial by trial on the host: the torque law,
+    F/T reading and state of :class:`vicjax.sim.native.NativePhysics` (NumPy, float64), driven
+    from Python one control step at a time with the policy evaluated in NumPy."""
 
     def __init__(self, env, cond, policy: LinearGaussianPolicy):
         task = env.task
         self.env, self.m = env, task.mj_model
-        assert self.m.nu == 7, "the arm's 7 actuators are the model's controls"
-        self.qa, self.da = np.asarray(task.qpos_adr), np.asarray(task.dof_adr)
-        self.tcp, self.body = task.tcp_site, int(self.m.site_bodyid[task.tcp_site])
-        self.q0, self.q_star = np.asarray(cond.q0, float), np.asarray(cond.q_star, float)
+        self.physics = NativePhysics(env)
+        self.pose = np.concatenate([task.mj_model.body_pos[task.work_body], task.mj_model.body_pos[task.held_body],
+                                    task.mj_model.body_quat[task.held_body]])[None]
+        state = np.zeros(self.physics.state_size)
+        state[:self.m.nq] = self.m.qpos0
+        state[list(task.qpos_adr)] = np.asarray(cond.q0, float)
+        self.state0 = state[None]
+        self.q_star = np.asarray(cond.q_star, float)[None]
         self.K, self.k = np.asarray(policy.K, float), np.asarray(policy.k, float)
-        g = env.gains
-        self.kp, self.kd = np.asarray(g.kp), np.asarray(g.kd)
-        self.s1, self.s2, self.kn = np.asarray(g.s1), np.asarray(g.s2), np.asarray(g.kn)
-        self.task_kp, self.damping = (np.asarray(g.task_kp) if g.task_kp else None), g.damping
-        self.lim = np.asarray(task.torque_limit)
-        self.ft_adr, self.ft_site, self.ft_body = task.ft_adr, task.ft_site, task.ft_body
-        self.mg = self.m.body_subtreemass[self.ft_body] * GRAVITY
-        self.alpha = env.dt_control / (env.ft_filter_tau + env.dt_control)
-        self.jp, self.jr = np.zeros((3, self.m.nv)), np.zeros((3, self.m.nv))
 
-    def start(self) -> mujoco.MjData:
-        d = mujoco.MjData(self.m)
-        d.qpos[self.qa] = self.q0
-        mujoco.mj_kinematics(self.m, d)
-        mujoco.mj_comPos(self.m, d)
-        return d
-
-    def _jac(self, d, point):
-        mujoco.mj_jac(self.m, d, self.jp, self.jr, point, self.body)
-        return self.jp[:, self.da], self.jr[:, self.da]
-
-    def observe(self, d) -> np.ndarray:
-        q, qd = d.qpos[self.qa], d.qvel[self.da]
-        p0, R = d.site_xpos[self.tcp].copy(), d.site_xmat[self.tcp].reshape(3, 3)
-        pts = [p0, p0 + POINT_OFFSET * R[:, 0], p0 + POINT_OFFSET * R[:, 1]]
-        vel = [self._jac(d, p)[0] @ qd for p in pts]
-        return np.concatenate([q, qd, *pts, *vel])
-
-    def command(self, d, u) -> np.ndarray:
-        q, qd = d.qpos[self.qa], d.qvel[self.da]
-        jp, jr = self._jac(d, d.site_xpos[self.tcp])
-        J = np.concatenate([jp, jr])
-        dq = q - self.q_star
-        stiff = J.T @ (self.task_kp * (J @ dq)) if self.task_kp is not None else self.kp * dq
-        tau = self.s1 * (-stiff - self.kd * qd) + self.s2 * (J.T @ u)
-        if self.kn.any():
-            proj = np.eye(7) - J.T @ np.linalg.solve(J @ J.T + self.damping * np.eye(6), J)
-            tau = tau + proj @ (-self.kn * dq)
-        return np.clip(tau, -self.lim, self.lim)
-
-    def ft_reading(self, d) -> np.ndarray:
-        raw = d.sensordata[self.ft_adr: self.ft_adr + 6]
-        R = d.site_xmat[self.ft_site].reshape(3, 3)
-        lever = d.subtree_com[self.ft_body] - d.site_xpos[self.ft_site]
-        return np.concatenate([raw[:3] + R.T @ self.mg, raw[3:] + R.T @ np.cross(lever, self.mg)])
-
-    def rollout(self) -> tuple[np.ndarray, mujoco.MjData]:
-        """``(x [T, dX], final data)`` of one trial at the mean action."""
-        env, d, ft = self.env, self.start(), np.zeros(6)
+    def rollout(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(x [T, dX], final tip in the goal frame [3], final tilt)`` of one trial at the mean action."""
+        env, state = self.env, self.state0
+        x, tip, tilt = self.physics.host_observe(self.pose, state)
         xs = []
         for t in range(env.T):
-            x = self.observe(d)
-            xs.append(x)
-            u = self.K[t] @ x + self.k[t]
-            ft_sum = np.zeros(6)
-            for _ in range(env.n_substeps):
-                d.ctrl[:] = self.command(d, u)
-                mujoco.mj_step(self.m, d)
-                ft_sum += self.ft_reading(d)
-            mujoco.mj_kinematics(self.m, d)
-            mujoco.mj_comPos(self.m, d)
-            ft = ft + self.alpha * (ft_sum / env.n_substeps - ft)
-        return np.stack(xs), d
+            xs.append(x[0])
+            u = self.K[t] @ x[0] + self.k[t]
+            state, _, _, x, tip, tilt = self.physics.host_step(self.pose, state, u[None], self.q_star)
+        return np.stack(xs), tip[0], float(tilt[0])
 
     def physics_only(self, steps: int) -> None:
-        d = self.start()
+        d = mujoco.MjData(self.m)
+        d.qpos[:] = self.state0[0, :self.m.nq]
         for _ in range(steps):
             mujoco.mj_step(self.m, d)
-
-
-def tip_and_success(env, d) -> tuple[float, bool]:
-    """Final tip depth below the goal entrance (mm) and the task's success test, of native data ``d``."""
-    task, spec = env.task, env.task.spec
-    gp, gR = d.site_xpos[task.goal_site], d.site_xmat[task.goal_site].reshape(3, 3)
-    tip = gR.T @ (d.site_xpos[task.part_tip_site] - gp)
-    cos = np.clip(-d.xmat[task.held_body].reshape(3, 3)[:, 2] @ gR[:, 2], -1.0, 1.0)
-    ok = (-tip[2] >= spec.success_depth) & (np.linalg.norm(tip[:2]) <= spec.success_lateral) \
-        & (np.degrees(np.arccos(cos)) <= spec.success_tilt_deg)
-    return float(-1e3 * tip[2]), bool(ok)
 
 
 def measure(task: str, trials: int, T: int, repeats: int) -> dict:
@@ -194,7 +137,8 @@ def measure(task: str, trials: int, T: int, repeats: int) -> dict:
     x_vj = np.asarray(samples.x[0], float)
     err = np.abs(x_vj - x_nat).max(axis=1)
     depth_vj = float(-1e3 * np.asarray(info.tip_local)[0, -1, 2])
-    depth_nat, success_nat = tip_and_success(env, out[0][1])
+    tip_nat, tilt_nat = out[0][1], out[0][2]
+    depth_nat, success_nat = float(-1e3 * tip_nat[2]), bool(env.success(tip_nat, tilt_nat))
     md = np.asarray(info.min_dist)[0]
     first_contact = int(np.argmax(md < 0)) if (md < 0).any() else T  # first control step with a penetrating contact
     steps = trials * T * env.n_substeps

@@ -23,6 +23,15 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path) -> Path:
+    """Lay out ``fig``, write it to ``path`` (PNG, 120 dpi), close it; returns the path."""
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_training(rows: Sequence[Mapping], path: str | os.PathLike) -> Path:
     """Cost (mean over the iteration's rollouts) and sample success rate per iteration, one PNG."""
     plt = _pyplot()
@@ -38,11 +47,7 @@ def plot_training(rows: Sequence[Mapping], path: str | os.PathLike) -> Path:
     a1.set_ylabel("success rate of rollouts")
     a1.set_xlabel("iteration")
     a1.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def policy_action_stats(policy_fn: Callable, params, x: jax.Array, ft: jax.Array, dU: int) -> tuple[jax.Array, jax.Array]:
@@ -104,11 +109,7 @@ def plot_policy_action(
     for ax in axes[-1]:
         ax.set_xlabel("time [s]")
     fig.suptitle(title or "policy action: mean and standard deviation")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_ftdata(ft, dt: float, path: str | os.PathLike, title: str | None = None) -> Path:
@@ -133,11 +134,7 @@ def plot_ftdata(ft, dt: float, path: str | os.PathLike, title: str | None = None
         a.legend(loc="upper right", ncol=3, fontsize=8)
         a.grid(alpha=0.3)
     fig.suptitle(title or "force/torque during insertion")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 __all__ = ["plot_ftdata", "plot_policy_action", "plot_training", "policy_action_stats"]

@@ -50,7 +50,7 @@ class NativePhysics:
     def __init__(self, env):
         task = env.task
         self.task, self.control, self.n_substeps = task, env.control, env.n_substeps
-        self.m = copy.deepcopy(task.mj_model)  # the trials' body poses are written into this copy
+        self.m = task.mj_model  # the template of the trials' copies (never written)
         self.qa, self.da = np.asarray(task.qpos_adr), np.asarray(task.dof_adr)
         self.tcp, self.tcp_body = task.tcp_site, int(self.m.site_bodyid[task.tcp_site])
         self.lim = np.asarray(task.torque_limit, float)
@@ -67,10 +67,9 @@ class NativePhysics:
         self._mg_cross = np.array([[0.0, -g3, g2], [g3, 0.0, -g1], [-g2, g1, 0.0]])  # l @ this = l x mg
         self._eye6, self._eye7 = np.eye(6), np.eye(7)
         self.nq, self.nv, self.na = self.m.nq, self.m.nv, self.m.na
-        # One MjData and one lock: XLA may call back from several threads, and the trials' body
-        # poses are written into the shared model copy. (A thread-local MjData would be freed on
-        # XLA's worker threads as they exit, outside Python's thread state.)
-        self._d = mujoco.MjData(self.m)
+        # One pool of (model copy, data) pairs and one lock: XLA may call back from several
+        # threads. (Thread-local data would be freed on XLA's worker threads as they exit,
+        # outside Python's thread state.)
         self._lock = threading.Lock()
         self._trial_pool: list = []
         self._jp, self._jr = np.zeros((3, self.nv)), np.zeros((3, self.nv))
@@ -92,8 +91,8 @@ class NativePhysics:
         cos = np.clip(-d.xmat[t.held_body].reshape(3, 3)[:, 2] @ gR[:, 2], -1.0, 1.0)
         return np.concatenate([q, qd, *pts, *vel]), tip, float(np.degrees(np.arccos(cos)))
 
-    def _set_trial(self, d, pose, state, m=None):
-        t, m = self.task, self.m if m is None else m
+    def _set_trial(self, m, d, pose, state):
+        t = self.task
         m.body_pos[t.work_body] = pose[:3]
         m.body_pos[t.held_body] = pose[3:6]
         m.body_quat[t.held_body] = pose[6:10]
@@ -120,11 +119,10 @@ class NativePhysics:
         lead = state.shape[:-1]
         P, S = pose.reshape(-1, pose.shape[-1]), state.reshape(-1, state.shape[-1])
         xs, tips, tilts = [], [], []
-        d, jp, jr = self._d, self._jp, self._jr
         with self._lock:
-            for i in range(S.shape[0]):
-                self._set_trial(d, P[i], S[i])
-                x, tip, tilt = self._observe(d, jp, jr)
+            for i, (m, d) in enumerate(self._pool(S.shape[0])):
+                self._set_trial(m, d, P[i], S[i])
+                x, tip, tilt = self._observe(d, self._jp, self._jr)
                 xs.append(x), tips.append(tip), tilts.append(tilt)
         f32 = lambda a, *s: np.asarray(a, np.float32).reshape(lead + s)  # noqa: E731
         return f32(xs, 32), f32(tips, 3), f32(tilts)
@@ -164,7 +162,7 @@ class NativePhysics:
             pool = self._pool(n)
             for i, (m, d) in enumerate(pool):
                 if not bad[i]:
-                    self._set_trial(d, P[i], S[i], m)
+                    self._set_trial(m, d, P[i], S[i])
                     for w in diverged:
                         d.warning[w].number = 0
             ft_sum, mind = np.zeros((n, 6)), np.ones(n)
