@@ -162,6 +162,8 @@ def variants(dtype, everything, quick, on_gpu, dU=6):
     ``--all`` adds homogeneous, more unroll factors and float64 scan.
     """
     base = [("fused", "fused", 1), ("parallel", "parallel", 1)]
+    if on_gpu and dtype == np.float32:
+        base.append(("kernel", "kernel", 1))
     if quick:
         return [("scan", "scan", 1)] + base
     if everything:
@@ -174,6 +176,17 @@ def variants(dtype, everything, quick, on_gpu, dU=6):
     out = [("scan", "scan", 1)] + base
     # on a GPU "auto" is one of the rows (JSON "auto_method"): no extra compile
     return out + ([("fused", "fused", 10)] if on_gpu else [("homogeneous", "homogeneous", 1), ("auto", "auto", None)])
+
+
+# Float32 peak without tensor cores, by device kind (vendor data sheets: H100 SXM5 and
+# H200 SXM, 132 SMs x 128 FP32 lanes x 2 flops x 1.98 GHz).
+FP32_PEAK_FLOPS = {"NVIDIA H100 80GB HBM3": 66.9e12, "NVIDIA H200": 66.9e12}
+
+
+def backward_flops(T, dX, dU):
+    """Flops of one backward pass as the formulas count them: ``Fm' (Vxx Fm)`` per step (``2 dX dX dY + 2 dY dX dY``)."""
+    dY = dX + dU
+    return T * 2 * (dX * dX * dY + dY * dX * dY)
 
 
 def backward_fn(method, unroll):
@@ -368,11 +381,15 @@ def batch_section(res, args, tree, dU, batches, on_gpu, min_time):
     print(f"## Backward pass, batch of B problems (vmap), dU={dU}, float32\n")
     print("(auto: " + ", ".join(f"B={B} -> {ilqg.default_backward_method(dU, batched=True, batch_size=B)[0]}"
                                 for B in batches) + ")\n")
-    print("| implementation | B | time (ms) | per problem (us) | compile (s) |")
-    print("|---|---|---|---|---|")
+    T, dX = tree[0].Fm.shape[0], tree[0].Fm.shape[1]
+    peak = FP32_PEAK_FLOPS.get(jax.devices()[0].device_kind)
+    print(f"(GFLOP/s: {backward_flops(T, dX, dU) / 1e6:.1f} MFLOP per problem, Fm' (Vxx Fm) per step; "
+          f"% of peak: of the card's float32 peak without tensor cores, {peak / 1e12 if peak else float('nan'):.1f} TFLOP/s)\n")
+    print("| implementation | B | time (ms) | per problem (us) | GFLOP/s | % of fp32 peak | compile (s) |")
+    print("|---|---|---|---|---|---|---|")
     if on_gpu and not args.all:  # scan / homogeneous batches come with --all
         # "auto" is the parallel row at B=1 and a fused row above (_ACCEL_AUTO)
-        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1)]
+        batch_variants = [("fused", "fused", 1), ("fused", "fused", 4), ("parallel", "parallel", 1), ("kernel", "kernel", 1)]
     else:
         batch_variants = [("scan", "scan", 1), ("fused", "fused", 1), ("parallel", "parallel", 1), ("auto", "auto", None)]
         if not on_gpu:  # one problem after another (lax.map) instead of vmap
@@ -397,7 +414,7 @@ def batch_section(res, args, tree, dU, batches, on_gpu, min_time):
                 fn = jax.vmap(backward_fn(method, unroll))
             f, t_c = try_compiled(fn, *tb, eta)
             if f is None:
-                print(f"| {name} | {B} | failed: {t_c} | | |")
+                print(f"| {name} | {B} | failed: {t_c} | | | | |")
                 res["batch"].append(dict(dU=dU, impl=name, B=B, error=t_c))
                 continue
             compile_s[name] = t_c
@@ -406,8 +423,12 @@ def batch_section(res, args, tree, dU, batches, on_gpu, min_time):
         slow = not on_gpu and B >= 512
         times = round_robin(thunks, min_time=0.0 if slow else min_time / 2, min_reps=1 if slow else 2)
         for name, t in times.items():
-            res["batch"].append(dict(dU=dU, impl=name, B=B, time_s=t, compile_s=compile_s[name]))
-            print(f"| {name} | {B} | {t * 1e3:.3f} | {t / B * 1e6:.1f} | {compile_s[name]:.2f} |")
+            gflops = backward_flops(T, dX, dU) * B / t / 1e9
+            frac = gflops * 1e9 / peak if peak else None
+            res["batch"].append(dict(dU=dU, impl=name, B=B, time_s=t, compile_s=compile_s[name], gflops=gflops,
+                                     fp32_peak_fraction=frac))
+            fs = "-" if frac is None else f"{100 * frac:.1f}"
+            print(f"| {name} | {B} | {t * 1e3:.3f} | {t / B * 1e6:.1f} | {gflops:.0f} | {fs} | {compile_s[name]:.2f} |")
             if "auto" not in name:
                 best_batch[B] = min(best_batch.get(B, (np.inf, "", "")), (t, name, methods[name]))
         del tb, thunks

@@ -42,9 +42,17 @@ def ilqg(d: dict) -> str:
             for r in d["single"] if r["dU"] in ref and (r["dtype"] == "float32" or r["impl"].startswith("NumPy"))]
     parts = ["backward pass, T = %d, dX = %d, one problem:" % (d["T"], d["dX"]), "",
              _table(["dU", "implementation", "dtype", "ms", "vs NumPy reference"], rows)]
-    if d.get("batch"):
+    rows = [r for r in d.get("batch", []) if "time_s" in r]
+    if rows and "gflops" in rows[0]:  # every implementation, with the arithmetic rate it reached
+        peak = any(r.get("fp32_peak_fraction") is not None for r in rows)
+        parts += ["", "batched (vmap), time per batch; GFLOP/s counted as `Fm' (Vxx Fm)` per step"
+                  + (" (% of the card's float32 peak without tensor cores):" if peak else ":"), "",
+                  _table(["dU", "B", "implementation", "ms", "GFLOP/s"] + (["% of peak"] if peak else []),
+                         [[r["dU"], r["B"], r["impl"], _ms(r["time_s"]), f"{r['gflops']:.0f}"]
+                          + ([f"{100 * r['fp32_peak_fraction']:.1f}"] if peak else []) for r in rows])]
+    elif rows:
         best = {}
-        for r in d["batch"]:  # the fastest implementation per (dU, B)
+        for r in rows:  # the fastest implementation per (dU, B)
             if (r["dU"], r["B"]) not in best or r["time_s"] < best[r["dU"], r["B"]]["time_s"]:
                 best[r["dU"], r["B"]] = r
         parts += ["", "batched (vmap), the fastest implementation per batch size, time per batch:", "",

@@ -72,7 +72,7 @@ def test_matches_reference_float64(x64, shape, method):
             check_against_reference(p, eta, omega, np.float64, 1e-9, method)
 
 
-@pytest.mark.parametrize("method", ["scan", "fused", "parallel"])
+@pytest.mark.parametrize("method", ["scan", "fused", "parallel", "kernel"])
 def test_matches_reference_float32(method):
     rng = np.random.default_rng(7)
     for shape in SHAPES:
@@ -149,21 +149,27 @@ def test_parallel_falls_back_on_explosive_dynamics_float32():
 
 
 def test_auto_accelerator_rules(monkeypatch):
-    """On accelerators: parallel for small batches, fused for large ones; a batch in which
-    one problem's Cuu is not PD runs the fused pass for all (one decision per batch)."""
-    assert ilqg.default_backward_method(6, "gpu") == ("parallel", 1)
-    assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=1) == ("parallel", 1)
-    assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=32) == ("fused", 4)
-    assert ilqg.default_backward_method(7, "gpu", batched=True, batch_size=64) == ("fused", 4)
-    assert ilqg.default_backward_method(6, "gpu", batched=True, batch_size=8192) == ("fused", 1)
-    assert ilqg.default_backward_method(8, "gpu", batched=True, batch_size=8192) == ("homogeneous", 1)
+    """On a GPU float32 problems run the one-kernel pass at every batch size; on other
+    accelerators (and GPU float64) parallel for small batches, fused for large ones; a
+    batch in which one problem's Cuu is not PD runs the fused pass for all (one decision
+    per batch)."""
+    f64 = np.float64
+    for B in (None, 1, 64, 8192):
+        assert ilqg.default_backward_method(6, "gpu", batched=B is not None, batch_size=B) == ("kernel", 1)
+    assert ilqg.default_backward_method(6, "gpu", dtype=f64) == ("parallel", 1)
+    assert ilqg.default_backward_method(6, "tpu") == ("parallel", 1)
+    assert ilqg.default_backward_method(6, "tpu", batched=True, batch_size=1) == ("parallel", 1)
+    assert ilqg.default_backward_method(6, "tpu", batched=True, batch_size=32) == ("fused", 4)
+    assert ilqg.default_backward_method(7, "gpu", batched=True, batch_size=64, dtype=f64) == ("fused", 4)
+    assert ilqg.default_backward_method(6, "tpu", batched=True, batch_size=8192) == ("fused", 1)
+    assert ilqg.default_backward_method(8, "tpu", batched=True, batch_size=8192) == ("homogeneous", 1)
     assert ilqg.default_backward_method(6, "cpu", batched=True, batch_size=8) == ("scan", 1)
     assert ilqg.default_backward_method(6, "cpu") == ("fused", 1)
     trees = [to_jax(R.random_problem(np.random.default_rng(s), 6, 4, 2), np.float32) for s in (3, 4)]
     trees.append(indefinite_cuu_problem(np.float32)[1])
     etas = jnp.full((2,), 1e-3, jnp.float32)
     expected = [ilqg.backward_pass(*tr, 1e-3, method="scan") for tr in trees]
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # trace the accelerator rule
+    monkeypatch.setattr(jax, "default_backend", lambda: "tpu")  # trace the accelerator rule
     # (a fresh jit, not backward_pass's cached one: the patched trace must not be reused)
     f = jax.jit(jax.vmap(lambda d, c, r, e: _riccati.backward(d, c, r, e, 0.0, "auto", None)))
     for sel in ([0, 1], [0, 2]):  # the same shapes: one compile
@@ -181,6 +187,71 @@ def test_auto_accelerator_rules(monkeypatch):
     assert pol.K.shape == (2, 2, 6, 2, 4) and bool(jnp.all(ok))
     for j, i in enumerate((0, 2)):
         assert rel_err(pol.K[j, 1], expected[i][0].K) <= 1e-3
+
+
+def _kernel_fn(in_axes_inner=None, in_axes_outer=None):
+    one = lambda d, c, r, e: _riccati.backward(d, c, r, e, 0.0, "kernel", None)  # noqa: E731
+    f = jax.vmap(one, in_axes=in_axes_inner) if in_axes_inner is not None else one
+    return jax.jit(jax.vmap(f, in_axes=in_axes_outer) if in_axes_outer is not None else f)
+
+
+def test_kernel_batches_match_reference():
+    """method="kernel" (interpreted here) under vmap and vmap of vmap, with the dynamics
+    shared by a problem's eta candidates in either nesting order, against the float64
+    reference; a non-PD Quu in one problem fails that problem only."""
+    rng = np.random.default_rng(11)
+    probs = [R.random_problem(rng, 5, 3, 2) for _ in range(3)]
+    trees = [to_jax(p, np.float32) for p in probs]
+    batched = jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+    tol = 1e-4
+
+    def check(pol, ok, i, eta):
+        r = reference_solution(probs[i], eta, 0.0)[0]
+        assert bool(ok)
+        for field in LinearGaussianPolicy._fields:
+            assert rel_err(getattr(pol, field), r[field]) <= tol, field
+
+    etas = np.array([0.5, 2.0, 0.05], np.float32)
+    pol, ok = _kernel_fn(in_axes_inner=0)(*batched, jnp.asarray(etas))
+    for i in range(3):
+        check(jax.tree.map(lambda x: x[i], pol), ok[i], i, float(etas[i]))
+    # problems x candidates: each problem's dynamics shared by its candidates
+    E = np.array([[0.5, 3.0], [1.0, 0.2], [2.0, 7.0]], np.float32)
+    pol, ok = _kernel_fn(in_axes_inner=(None, None, None, 0), in_axes_outer=0)(*batched, jnp.asarray(E))
+    assert pol.K.shape == (3, 2, 5, 2, 3)
+    for i in range(3):
+        for j in range(2):
+            check(jax.tree.map(lambda x: x[i, j], pol), ok[i, j], i, float(E[i, j]))
+    # candidates x problems: the candidates' etas shared by all problems
+    pol, ok = _kernel_fn(in_axes_inner=(0, 0, 0, None), in_axes_outer=(None, None, None, 0))(
+        *batched, jnp.asarray(E[0]))
+    assert pol.K.shape == (2, 3, 5, 2, 3)
+    for j in range(2):
+        for i in range(3):
+            check(jax.tree.map(lambda x: x[j, i], pol), ok[j, i], i, float(E[0, j]))
+    # a problem whose Quu is not PD at one step: that problem reports it, with the fused
+    # pass's placeholders (K = 0, cov = I at the failed step); the others are untouched
+    bad = R.random_problem(np.random.default_rng(5), 5, 3, 2)
+    bad["Cm"][2, 3:, 3:] = -np.eye(2)
+    mixed = jax.tree.map(lambda *xs: jnp.stack(xs), trees[0], to_jax(bad, np.float32))
+    pol, ok = _kernel_fn(in_axes_inner=0)(*mixed, jnp.full((2,), 1e-3, jnp.float32))
+    fused = jax.jit(jax.vmap(lambda d, c, r, e: _riccati.backward(d, c, r, e, 0.0, "fused", 1)))(
+        *mixed, jnp.full((2,), 1e-3, jnp.float32))
+    assert ok.tolist() == [True, False] and fused[1].tolist() == [True, False]
+    for field in LinearGaussianPolicy._fields:
+        np.testing.assert_allclose(getattr(pol, field), getattr(fused[0], field), rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(pol.K[1, 2], 0.0)
+    np.testing.assert_array_equal(pol.cov[1, 2], np.eye(2))
+
+
+def test_kernel_rejects_float64_and_differentiates_through_fused(x64):
+    p = R.random_problem(np.random.default_rng(2), 5, 3, 2)
+    with pytest.raises(ValueError, match="float32"):
+        ilqg.backward_pass(*to_jax(p, np.float64), 0.5, method="kernel")
+    tree = to_jax(p, np.float32)
+    g = [jax.grad(lambda e, m=m: ilqg.backward_pass(*tree, e, method=m)[0].k.sum())(jnp.float32(0.5))
+         for m in ("kernel", "fused")]
+    np.testing.assert_allclose(g[0], g[1], rtol=1e-6)
 
 
 def test_kl_cost_terms_is_negative_log_density(x64):

@@ -59,6 +59,7 @@ import jax.numpy as jnp
 from jax import custom_batching, lax
 from jax.scipy.linalg import cho_solve
 
+from vicjax import _riccati_pallas
 from vicjax.types import LinearGaussianPolicy, QuadraticCost
 
 _HI = lax.Precision.HIGHEST
@@ -151,20 +152,21 @@ def _step_solve_library(Quu, Qux, Qu):
     return K, k, cov, chol, ok & ok_c
 
 
-BACKWARD_METHODS = ("auto", "scan", "homogeneous", "fused", "parallel")
+BACKWARD_METHODS = ("auto", "scan", "homogeneous", "fused", "parallel", "kernel")
 _MAX_FUSED_DU = 7
 
 
-# method="auto" on accelerators, by batch size: (largest batch, method, unroll), first
-# match wins. Measured on one NVIDIA H100 (JAX 0.11.2, T = 100, dX = 32, dU = 6, float32;
-# the "auto table" line of `python benchmarks/bench_ilqg.py`): parallel-in-time at B = 1
-# (2.42 ms vs fused 2.54), fused with unroll 4 at B = 64 (3.57 ms vs parallel 5.14),
-# fused unroll 1 from B = 1024 (11.4 ms vs parallel 49; B = 8192: 65 ms vs unroll 4's 75).
+# method="auto" on accelerators other than a GPU with float32 problems (there: "kernel"),
+# by batch size: (largest batch, method, unroll), first match wins. Measured on one NVIDIA
+# H100 (JAX 0.11.2, T = 100, dX = 32, dU = 6, float32; `python benchmarks/bench_ilqg.py`):
+# parallel-in-time at B = 1 (2.12 ms vs fused 3.18 with unroll 4), fused with unroll 4 at
+# B = 64 (4.03 ms vs parallel 5.16), fused unroll 1 from B = 1024 (11.3 ms vs parallel 52;
+# B = 8192: 67 ms vs unroll 4's 75).
 _ACCEL_AUTO = ((1, "parallel", 1), (64, "fused", 4), (None, "fused", 1))
 
 
 def default_backward_method(
-    dU: int, backend: str | None = None, batched: bool = False, batch_size: int | None = None
+    dU: int, backend: str | None = None, batched: bool = False, batch_size: int | None = None, dtype=jnp.float32
 ) -> tuple[str, int]:
     """The backward-pass variant ``vicjax.ilqg.backward_pass`` uses for ``method="auto"``.
 
@@ -172,8 +174,9 @@ def default_backward_method(
     backend                 one problem                     under ``jax.vmap`` (B)
     ======================  ==============================  ==========================
     CPU                     ``"fused"``                     ``"scan"``
-    GPU / TPU               ``"parallel"``                  B = 1 ``"parallel"``;
-                                                            B <= 64 ``"fused"`` unroll 4;
+    GPU, float32            ``"kernel"``                    ``"kernel"``
+    other accelerators,     ``"parallel"``                  B = 1 ``"parallel"``;
+    GPU float64                                             B <= 64 ``"fused"`` unroll 4;
                                                             larger ``"fused"``
     ======================  ==============================  ==========================
 
@@ -184,18 +187,21 @@ def default_backward_method(
     per problem the batched variants are within the machine's noise of each other there
     (B = 64: 2.92 / 3.27 / 2.75 ms scan / homogeneous / fused), and the choice fixes the
     rounding of every vmapped C-step, which decides which eta within the 10% KL tolerance
-    an MDGPS run accepts, so the recorded CPU training results depend on it. On
-    accelerators small batches are latency-bound (the associative scan has ``O(log T)``
-    depth) and large ones throughput-bound (``_ACCEL_AUTO``, measured on an H100).
-    ``"parallel"`` falls back to ``"fused"`` by itself where some per-step ``Cuu`` or
-    ``Quu`` is not positive definite or its value functions fail the recursion's
-    identity (:func:`backward_parallel_raw`).
+    an MDGPS run accepts, so the recorded CPU training results depend on it. On a GPU
+    the one-kernel pass (:mod:`vicjax._riccati_pallas`) is the fastest float32 variant
+    at every batch size measured (1 to 8192, ``benchmarks/README.md``). Elsewhere small
+    batches are latency-bound (the associative scan has ``O(log T)`` depth) and large
+    ones throughput-bound (``_ACCEL_AUTO``, measured on an H100). ``"parallel"`` falls
+    back to ``"fused"`` by itself where some per-step ``Cuu`` or ``Quu`` is not positive
+    definite or its value functions fail the recursion's identity
+    (:func:`backward_parallel_raw`).
 
     Args:
       dU: action size.
       backend: ``jax.default_backend()`` when ``None``.
       batched: the pass runs under ``jax.vmap`` (many problems at once).
       batch_size: the batch size when batched (``None``: unknown, taken as large).
+      dtype: the problems' float dtype.
 
     Returns:
       ``(method, unroll)``.
@@ -205,6 +211,8 @@ def default_backward_method(
         if batched:
             return "scan", 1
         return ("homogeneous", 1) if dU > _MAX_FUSED_DU else ("fused", 1)
+    if _riccati_pallas.supported(dtype, backend):
+        return "kernel", 1
     size = 1 if not batched else batch_size
     for max_b, method, unroll in _ACCEL_AUTO:
         if max_b is None or (size is not None and size <= max_b):
@@ -227,7 +235,74 @@ def backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
         return _backward_homogeneous(dynamics, cost, ref_policy, eta, omega, unroll, solver)
     if method == "parallel":
         return _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed="parallel")
+    if method == "kernel":
+        return _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed="kernel")
     return _backward_sequential(dynamics, cost, ref_policy, eta, omega, unroll)
+
+
+# --------------------------------------------------------------------------------------
+# One kernel for the whole recursion of a batch (vicjax._riccati_pallas).
+# --------------------------------------------------------------------------------------
+
+
+def _kernel_args(dynamics, cost, ref_policy, eta, omega):
+    """The kernel's argument tuple ``(Fm, fv, Cm, cv, K_r, k_r, P_r, eta, omega)`` of one problem's pytrees."""
+    return (dynamics.Fm, dynamics.fv, cost.Cm, cost.cv, ref_policy.K, ref_policy.k, ref_policy.inv_cov, eta, omega)
+
+
+def _kernel_in_batched(in_batched):
+    """``in_batched`` of ``(dynamics, cost, ref_policy, eta, omega)`` in the kernel's argument order."""
+    d, c, r, e, o = in_batched
+    return (d.Fm, d.fv, c.Cm, c.cv, r.K, r.k, r.inv_cov, e, o)
+
+
+def _kernel_policy(args, index, batch):
+    """``(policy, ok)`` of ``batch`` problems from the kernel (leaves ``[batch, T, ...]``, ``ok [batch]``).
+
+    ``args`` and ``index`` as :func:`vicjax._riccati_pallas.backward_kernel`. A further
+    ``vmap`` merges its axis into the grid (a ``custom_vmap`` rule): an argument batched
+    there whose rows cover the inner batch exactly (``div * size == batch``) is reshaped,
+    any other is expanded to the inner batch first; unbatched arguments are never copied.
+    """
+
+    @custom_batching.custom_vmap
+    def run(*args):
+        *policy, ok = _riccati_pallas.backward_kernel(args, index, batch)
+        return LinearGaussianPolicy(*policy), jnp.all(ok, axis=-1)
+
+    @run.def_vmap
+    def run_batched(axis_size, in_batched, *args):
+        new_args, new_index = [], []
+        for x, b, (div, size) in zip(args, in_batched, index):
+            if not b:
+                new_args.append(x)
+                new_index.append((div, size))
+                continue
+            if div * size != batch:  # expand to one row per inner problem
+                x = x[:, (jnp.arange(batch) // div) % size]
+                div, size = 1, batch
+            new_args.append(x.reshape((axis_size * size,) + x.shape[2:]))
+            new_index.append((div, axis_size * size))
+        out = _kernel_policy(tuple(new_args), tuple(new_index), axis_size * batch)
+        out = jax.tree.map(lambda y: y.reshape((axis_size, batch) + y.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return run(*args)
+
+
+def _backward_kernel(dynamics, cost, ref_policy, eta, omega):
+    """One problem, ``method="kernel"`` (float32)."""
+    args = tuple(x[None] for x in _kernel_args(dynamics, cost, ref_policy, eta, omega))
+    out = _kernel_policy(args, ((1, 1),) * len(args), 1)
+    return jax.tree.map(lambda y: y[0], out)
+
+
+def _kernel_batched(axis_size, in_batched, args):
+    """A batch, ``method="kernel"``: unbatched arguments are read by every program, not copied."""
+    flags = _kernel_in_batched(in_batched)
+    kargs = tuple(x if b else x[None] for x, b in zip(_kernel_args(*args), flags))
+    index = tuple((1, axis_size) if b else (1, 1) for b in flags)
+    return _kernel_policy(kargs, index, axis_size)
 
 
 def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed=None):
@@ -235,18 +310,25 @@ def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed=None):
     :func:`default_backward_method` with ``batched=True`` (a ``custom_vmap`` rule, so a
     batch of problems takes the variant that is fastest batched on this backend).
     ``fixed="parallel"``: ``method="parallel"`` with the same batching rule (its
-    positive-definiteness fallback decided once per batch, not per problem)."""
+    positive-definiteness fallback decided once per batch, not per problem).
+    ``fixed="kernel"``: ``method="kernel"``, a batch being one kernel's grid. Derivatives
+    go through the one-problem variant (``"fused"`` in place of the kernel)."""
     dU = ref_policy.K.shape[-2]
     dt = float_dtype(cost.Cm)
+    if fixed == "kernel" and dt != jnp.float32:
+        raise ValueError(f"method='kernel' runs float32 problems; these are {jnp.dtype(dt).name}: "
+                         "pass float32 arrays or choose another method")
 
     def choose(**kw):
-        return (fixed, 1) if fixed is not None else default_backward_method(dU, **kw)
+        return (fixed, 1) if fixed is not None else default_backward_method(dU, dtype=dt, **kw)
 
-    def one(*a):
+    def one(*a, differentiable=False):
         method, auto_unroll = choose()
         u = auto_unroll if unroll is None else unroll
         if method == "parallel":
             return _backward_parallel(*a, u)
+        if method == "kernel":
+            return backward(*a, "fused", u) if differentiable else _backward_kernel(*a)
         return backward(*a, method, u)
 
     @custom_batching.custom_vmap
@@ -264,7 +346,7 @@ def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed=None):
 
     @run_differentiable.defjvp
     def _jvp(primals, tangents):
-        return jax.jvp(one, primals, tangents)
+        return jax.jvp(lambda *a: one(*a, differentiable=True), primals, tangents)
 
     return run_differentiable(dynamics, cost, ref_policy, jnp.asarray(eta, dt), jnp.asarray(omega, dt))
 
@@ -274,6 +356,9 @@ def _run_batched(axis_size, in_batched, args, dU, unroll, choose):
     backend = jax.default_backend()
     method, auto_unroll = choose(backend=backend, batched=True, batch_size=axis_size)
     u = auto_unroll if unroll is None else unroll
+    if method == "kernel":
+        out = _kernel_batched(axis_size, in_batched, args)
+        return out, jax.tree.map(lambda _: True, out)
     args = jax.tree.map(
         lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), args, tuple(in_batched)
     )

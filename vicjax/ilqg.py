@@ -56,8 +56,10 @@ Defaults (the reference's): ``omega = 0``, ``min_eta = 1e-8``, ``max_eta = 1e16`
 Backward-pass variants (``method=``, all equal to rounding): ``"scan"`` (the recursion
 as written), ``"homogeneous"`` and ``"fused"`` (the same recursion in homogeneous
 coordinates ``[x; 1; u]``, ``"fused"`` with unrolled Gauss-Jordan solves for
-``dU <= 7``), ``"parallel"`` (an associative scan over time, :mod:`vicjax._riccati`);
-``"auto"`` picks one by backend and batch size (:func:`default_backward_method`).
+``dU <= 7``), ``"parallel"`` (an associative scan over time, :mod:`vicjax._riccati`),
+``"kernel"`` (float32: the whole recursion of a batch in one GPU kernel, one program per
+problem, :mod:`vicjax._riccati_pallas`); ``"auto"`` picks one by backend, dtype and
+batch size (:func:`default_backward_method`).
 
 Shapes: ``T`` steps, ``dX`` state, ``dU`` action, ``dY = dX + dU``. Every function is
 pure, works under ``jax.jit`` and ``jax.vmap`` (a leading batch axis on every leaf: many
@@ -295,8 +297,8 @@ def backward_pass(
       ref_policy: reference controller ``p_ref`` (leaves ``[T, dU, ...]``).
       eta: scalar KL multiplier ``>= 0``.
       omega: scalar entropy weight ``>= 0`` (0 in the reference).
-      method: ``"auto"`` (default): :func:`default_backward_method` (by backend, and
-        under ``vmap`` by batch size). ``"scan"``: the formulas as written, library
+      method: ``"auto"`` (default): :func:`default_backward_method` (by backend and
+        dtype, and under ``vmap`` by batch size). ``"scan"``: the formulas as written, library
         Cholesky and solves per step. ``"homogeneous"``: the recursion in homogeneous
         coordinates ``[x; 1; u]`` (three dots and one solve per step, covariances after
         the scan), library Cholesky. ``"fused"``: homogeneous with ``Quu`` solved by
@@ -304,7 +306,10 @@ def backward_pass(
         ``dU`` runs ``"homogeneous"``). ``"parallel"``: parallel in time, the value
         functions by an associative scan of depth ``O(log T)`` (:mod:`vicjax._riccati`;
         where some per-step ``Cuu`` is not positive definite, or the scan's value
-        functions are inaccurate, it runs ``"fused"``). All agree to rounding.
+        functions are inaccurate, it runs ``"fused"``). ``"kernel"``: float32 only, the
+        whole recursion in one Pallas kernel, a batch under ``vmap`` being its grid
+        (compiled on a GPU, interpreted elsewhere: slow, for tests; derivatives go
+        through ``"fused"``). All agree to rounding.
       unroll: ``lax.scan`` unroll factor (``None``: the method's default).
 
     Returns:
@@ -553,8 +558,9 @@ def default_num_candidates(backend: str | None = None) -> int:
 
     On a GPU a batch of candidates costs about as much as one (latency-bound), so many
     are evaluated at once (32: usually 1-2 rounds; H100, T = 100, dX = 32, dU = 6, the
-    fused pass: a C-step of 4.8 ms warm / 9.0 ms cold against 16.6 / 19.2 ms for the
-    reference's bisection and 5.9 / 9.4 ms with one candidate per round); on a CPU the work is linear in the batch, so one per round (a
+    one-kernel pass: a C-step of 3.1 ms warm / 5.9 ms cold against 16.5 / 19.2 ms for the
+    reference's bisection and 8.4 / 13.7 ms with one candidate per round); on a CPU the
+    work is linear in the batch, so one per round (a
     safeguarded regula falsi: 3-5 passes where the reference bisection takes 6-7).
     ``python benchmarks/bench_ilqg.py --sections cstep`` measures both.
     """
@@ -584,7 +590,7 @@ def _search(dynamics, cost, ref_policy, kl_step, eta_init, omega, min_eta, max_e
     # the forward pass (for the KL) in the same form as the backward pass: parallel in
     # time where the backward pass is
     dU = ref_policy.K.shape[-2]
-    resolved = default_backward_method(dU, batched=M > 1, batch_size=M)[0] if method == "auto" else method
+    resolved = default_backward_method(dU, batched=M > 1, batch_size=M, dtype=dt)[0] if method == "auto" else method
     par_fwd = resolved == "parallel"
     one = lambda e: _evaluate(dynamics, cost, ref_policy, e, omega, method, unroll, par_fwd)  # noqa: E731
     if M == 1:  # no batch axis: keep the one-problem variant
