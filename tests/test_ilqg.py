@@ -248,6 +248,10 @@ def test_kernel_rejects_float64_and_differentiates_through_fused(x64):
     p = R.random_problem(np.random.default_rng(2), 5, 3, 2)
     with pytest.raises(ValueError, match="float32"):
         ilqg.backward_pass(*to_jax(p, np.float64), 0.5, method="kernel")
+    with pytest.raises(ValueError, match="dU = 8"):
+        ilqg.backward_pass(*to_jax(R.random_problem(np.random.default_rng(2), 3, 2, 8), np.float32), 0.5,
+                           method="kernel")
+    assert ilqg.default_backward_method(8, "gpu") == ("parallel", 1)
     tree = to_jax(p, np.float32)
     g = [jax.grad(lambda e, m=m: ilqg.backward_pass(*tree, e, method=m)[0].k.sum())(jnp.float32(0.5))
          for m in ("kernel", "fused")]

@@ -174,9 +174,9 @@ def default_backward_method(
     backend                 one problem                     under ``jax.vmap`` (B)
     ======================  ==============================  ==========================
     CPU                     ``"fused"``                     ``"scan"``
-    GPU, float32            ``"kernel"``                    ``"kernel"``
+    GPU, float32, dU <= 7   ``"kernel"``                    ``"kernel"``
     other accelerators,     ``"parallel"``                  B = 1 ``"parallel"``;
-    GPU float64                                             B <= 64 ``"fused"`` unroll 4;
+    other GPU problems                                      B <= 64 ``"fused"`` unroll 4;
                                                             larger ``"fused"``
     ======================  ==============================  ==========================
 
@@ -211,7 +211,7 @@ def default_backward_method(
         if batched:
             return "scan", 1
         return ("homogeneous", 1) if dU > _MAX_FUSED_DU else ("fused", 1)
-    if _riccati_pallas.supported(dtype, backend):
+    if _riccati_pallas.supported(dtype, dU, backend):
         return "kernel", 1
     size = 1 if not batched else batch_size
     for max_b, method, unroll in _ACCEL_AUTO:
@@ -315,9 +315,9 @@ def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed=None):
     go through the one-problem variant (``"fused"`` in place of the kernel)."""
     dU = ref_policy.K.shape[-2]
     dt = float_dtype(cost.Cm)
-    if fixed == "kernel" and dt != jnp.float32:
-        raise ValueError(f"method='kernel' runs float32 problems; these are {jnp.dtype(dt).name}: "
-                         "pass float32 arrays or choose another method")
+    if fixed == "kernel" and (dt != jnp.float32 or dU > _riccati_pallas.MAX_DU):
+        raise ValueError(f"method='kernel' runs float32 problems with dU <= {_riccati_pallas.MAX_DU}; these are "
+                         f"{jnp.dtype(dt).name} with dU = {dU}: choose another method (or float32 arrays)")
 
     def choose(**kw):
         return (fixed, 1) if fixed is not None else default_backward_method(dU, dtype=dt, **kw)

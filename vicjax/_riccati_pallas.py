@@ -19,14 +19,14 @@ it is 0))::
     Vxx = sym(Qxx + Qux' K),  Vx = Qx + Qux' k,
 
 the recursion of ``vicjax.ilqg.backward_pass``; a step whose ``Quu`` is not PD gets
-``K = k = 0`` and restarts from ``V = 0``, as the other variants. The same elimination
-carries an identity block to ``cov = Quu^-1``; ``dU`` column updates give its lower
-Cholesky factor; a step with a non-PD ``Quu`` or ``cov``, or a non-finite value (an
-absolute sum over the step's outputs that is not finite, so also values near float32's
-overflow), is stored as ``K = k = 0``, ``cov = chol = inv_cov = I`` with ``ok = False``.
-Tiles are powers of two (``n >= dX``, ``m >= dU``, both at least 16, Triton's smallest
-dot); padded action coordinates carry ``Cuu = I`` and padded entries never reach the
-outputs (masked stores).
+``K = k = 0`` and restarts from ``V = 0``, as the other variants. The elimination runs
+on one ``[m, m]`` tile ``[Quu | Qu | I]`` (``2 dU + 1 <= m = 16``, so ``dU <= 7``) beside
+``Qux``, which gives ``k`` and ``cov = Quu^-1`` with the gains; ``dU`` column updates give
+``cov``'s lower Cholesky factor; a step with a non-PD ``Quu`` or ``cov``, or a non-finite
+value (an absolute sum over the step's outputs that is not finite, so also values near
+float32's overflow), is stored as ``K = k = 0``, ``cov = chol = inv_cov = I`` with
+``ok = False``. Tiles are powers of two (``n >= dX`` and ``m``, at least 16, Triton's
+smallest dot); padded entries never reach the outputs (masked stores).
 
 Products are float32 FMAs (``Precision.HIGHEST``): on an H100 they ran faster here than
 three-pass TF32 tensor-core products (``TF32_TF32_F32_X3``) at every batch size, whose
@@ -51,9 +51,9 @@ from jax import lax
 #: Warps per program and software-pipelining stages of the compiled kernel, by batch size:
 #: ``(largest batch, num_warps, num_stages)``, first match wins. Measured on one NVIDIA
 #: H100 (T = 100, dX = 32, dU = 6, the kernel alone, ms): one problem 4 warps / 2 stages
-#: 1.29 (2 warps 1.48-1.55); B = 1024 2 / 2 3.82 (1 warp 23.7, 4 warps 5.6-5.9); B = 8192
-#: 2 / 3 23.8 (1 warp 171, 4 warps 35-36); stages move the batched figures by <= 4%.
-TUNING = ((1, 4, 2), (None, 2, 3))
+#: 1.24 (2 / 2: 1.25); B = 64 / 1024 / 8192 2 / 2 1.53 / 3.20 / 20.8 against 2 / 3
+#: 1.67 / 3.37 / 22.6 and 4 / 3 1.57 / 4.80 / 33.4 (1 warp: 7x slower at B = 8192).
+TUNING = ((1, 4, 2), (None, 2, 2))
 
 
 def _pow2(n: int, lo: int = 16) -> int:
@@ -92,7 +92,8 @@ def _kernel(T, dX, dU, index, Fm_ref, fv_ref, Cm_ref, cv_ref, Kr_ref, kr_ref, Pr
     rows_m = rm[:, None]
     cols_m = rm[None, :]
     eye = jnp.where(rows_m == cols_m, 1.0, 0.0).astype(f32)
-    pad_eye = jnp.where(rows_m >= dU, eye, 0.0)
+    e_shift = jnp.where((cols_m == rows_m + dU + 1) & (rows_m < dU), 1.0, 0.0).astype(f32)  # I in columns dU+1..
+    shift = jnp.where((rows_m == cols_m + dU + 1) & (cols_m < dU), 1.0, 0.0).astype(f32)  # columns dU+1.. -> 0..
 
     def ld(ref, idx, mask):
         return plgpu.load(ref.at[idx], mask=mask, other=0.0)
@@ -100,9 +101,6 @@ def _kernel(T, dX, dU, index, Fm_ref, fv_ref, Cm_ref, cv_ref, Kr_ref, kr_ref, Pr
     def dot(a, c):
         return lax.dot_general(a, c, (((1,), (0,)), ((), ())), precision=lax.Precision.HIGHEST,
                                preferred_element_type=f32)
-
-    def abs_sum(x):
-        return jnp.sum(jnp.sum(jnp.abs(x), axis=1), axis=0) if x.ndim == 2 else jnp.sum(jnp.abs(x))
 
     eta = eta_ref[i_eta]
     omega = omega_ref[i_om]
@@ -124,7 +122,7 @@ def _kernel(T, dX, dU, index, Fm_ref, fv_ref, Cm_ref, cv_ref, Kr_ref, kr_ref, Pr
         Pk = jnp.sum(Pr * kr[None, :], axis=1)  # [m]
         Cxx = (ld(Cm_ref, (i_Cm, t, pl.ds(0, n), pl.ds(0, n)), xx) + eta * dot(Kr.T, PK)) * inv_d
         Cux = (ld(Cm_ref, (i_Cm, t, pl.ds(u0, m), pl.ds(0, n)), ux) - eta * PK) * inv_d
-        Cuu = (ld(Cm_ref, (i_Cm, t, pl.ds(u0, m), pl.ds(u0, m)), uu) + eta * Pr) * inv_d + pad_eye
+        Cuu = (ld(Cm_ref, (i_Cm, t, pl.ds(u0, m), pl.ds(u0, m)), uu) + eta * Pr) * inv_d
         cx = (ld(cv_ref, (i_cv, t, pl.ds(0, n)), vx) + eta * jnp.sum(Kr * Pk[:, None], axis=0)) * inv_d
         cu = (ld(cv_ref, (i_cv, t, pl.ds(u0, m)), vu) - eta * Pk) * inv_d
         W = dot(V, A)  # [n, n]
@@ -137,32 +135,31 @@ def _kernel(T, dX, dU, index, Fm_ref, fv_ref, Cm_ref, cv_ref, Kr_ref, kr_ref, Pr
         vv = v + jnp.sum(V * f[None, :], axis=1)  # Vx + Vxx f
         Qx = cx + jnp.sum(A * vv[:, None], axis=0)  # A' vv
         Qu = cu + jnp.sum(Bm * vv[:, None], axis=0)  # B' vv
-        # Gauss-Jordan on [Quu | Qux | Qu | I] (padded rows and columns: identity, zeros)
-        M, R, r, E = Quu, Qux, Qu, eye
+        # Gauss-Jordan on [Quu | Qu | I] (one [m, m] tile: 2 dU + 1 <= m) and Qux
+        M = jnp.where(cols_m < dU, Quu, 0.0) + jnp.where(cols_m == dU, Qu[:, None], 0.0) + e_shift
+        R = Qux
         ok = jnp.ones((), jnp.bool_)
         for j in range(dU):
             sel = rows_m == j
             rowM = jnp.sum(jnp.where(sel, M, 0.0), axis=0)  # [m]
-            piv = jnp.sum(jnp.where(rm == j, rowM, 0.0))
+            col = jnp.sum(jnp.where(cols_m == j, M, 0.0), axis=1)  # [m]
+            piv = jnp.sum(jnp.where(rm == j, col, 0.0))
             good = piv > 0
             ok = ok & good
             inv = 1.0 / jnp.where(good, piv, 1.0)
             rowM = rowM * inv
             rowR = jnp.sum(jnp.where(sel, R, 0.0), axis=0) * inv  # [n]
-            rowE = jnp.sum(jnp.where(sel, E, 0.0), axis=0) * inv  # [m]
-            rr = jnp.sum(jnp.where(rm == j, r, 0.0)) * inv
-            col = jnp.sum(jnp.where(cols_m == j, M, 0.0), axis=1)  # [m]
             M = jnp.where(sel, rowM[None, :], M - col[:, None] * rowM[None, :])
             R = jnp.where(sel, rowR[None, :], R - col[:, None] * rowR[None, :])
-            E = jnp.where(sel, rowE[None, :], E - col[:, None] * rowE[None, :])
-            r = jnp.where(rm == j, rr, r - col * rr)
         K = jnp.where(ok, -R, 0.0)  # [m, n]
-        k = jnp.where(ok, -r, 0.0)  # [m]
+        k = jnp.where(ok, -jnp.sum(jnp.where(cols_m == dU, M, 0.0), axis=1), 0.0)  # [m]
         Vn = Qxx + dot(Qux.T, K)
         Vn = 0.5 * (Vn + Vn.T)
         vn = Qx + jnp.sum(Qux * k[:, None], axis=0)
-        # the controller's covariance Quu^-1 and its lower Cholesky factor (do not feed back)
-        cov = 0.5 * (E + E.T)
+        # the controller's covariance Quu^-1 (columns dU+1 .. 2 dU of M, moved to 0 .. dU-1 by
+        # an exact product) and its lower Cholesky factor (neither feeds back)
+        cov = dot(M, shift)
+        cov = 0.5 * (cov + cov.T)
         S, L = cov, jnp.zeros((m, m), f32)
         ok_c = jnp.ones((), jnp.bool_)
         for j in range(dU):
@@ -173,7 +170,8 @@ def _kernel(T, dX, dU, index, Fm_ref, fv_ref, Cm_ref, cv_ref, Kr_ref, kr_ref, Pr
             L = jnp.where(cols_m == j, c[:, None], L)
             S = S - c[:, None] * c[None, :]
         # a failed step, or one with a non-finite (or float32-overflowing) value: K = k = 0, N(0, I)
-        size = abs_sum(K) + abs_sum(k) + abs_sum(Quu) + abs_sum(cov) + abs_sum(L)
+        size = jnp.sum(jnp.sum(jnp.abs(K), axis=1) + jnp.sum(jnp.abs(Quu) + jnp.abs(cov) + jnp.abs(L), axis=1)
+                       + jnp.abs(k))
         good = ok & ok_c & (size < jnp.inf)
         plgpu.store(K_ref.at[b, t, pl.ds(0, m), pl.ds(0, n)], jnp.where(good, K, 0.0), mask=ux)
         plgpu.store(k_ref.at[b, t, pl.ds(0, m)], jnp.where(good, k, 0.0), mask=vu)
@@ -210,10 +208,14 @@ def _call(args, batch, index, num_warps, num_stages, interpret):
     )(Fm, fv, Cm, cv, Kr, kr, Pr, eta, omega)
 
 
-def supported(dtype, backend: str | None = None) -> bool:
-    """Whether the kernel runs problems of ``dtype`` on ``backend`` compiled: float32 on a GPU (any ``dX``, ``dU``)."""
+MAX_DU = 7  # the elimination keeps [Quu | Qu | I] in one 16-wide tile
+
+
+def supported(dtype, dU: int, backend: str | None = None) -> bool:
+    """Whether the kernel runs problems of ``dtype`` and action size ``dU`` on ``backend``
+    compiled: float32, ``dU <= 7`` (any ``dX``), on a GPU."""
     backend = jax.default_backend() if backend is None else backend
-    return backend == "gpu" and jnp.dtype(dtype) == jnp.float32
+    return backend == "gpu" and jnp.dtype(dtype) == jnp.float32 and dU <= MAX_DU
 
 
 def backward_kernel(args, index, batch, *, num_warps=None, num_stages=None, interpret=None):

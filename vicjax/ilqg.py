@@ -57,8 +57,8 @@ Backward-pass variants (``method=``, all equal to rounding): ``"scan"`` (the rec
 as written), ``"homogeneous"`` and ``"fused"`` (the same recursion in homogeneous
 coordinates ``[x; 1; u]``, ``"fused"`` with unrolled Gauss-Jordan solves for
 ``dU <= 7``), ``"parallel"`` (an associative scan over time, :mod:`vicjax._riccati`),
-``"kernel"`` (float32: the whole recursion of a batch in one GPU kernel, one program per
-problem, :mod:`vicjax._riccati_pallas`); ``"auto"`` picks one by backend, dtype and
+``"kernel"`` (float32, ``dU <= 7``: the whole recursion of a batch in one GPU kernel, one
+program per problem, :mod:`vicjax._riccati_pallas`); ``"auto"`` picks one by backend, dtype and
 batch size (:func:`default_backward_method`).
 
 Shapes: ``T`` steps, ``dX`` state, ``dU`` action, ``dY = dX + dU``. Every function is
@@ -306,10 +306,10 @@ def backward_pass(
         ``dU`` runs ``"homogeneous"``). ``"parallel"``: parallel in time, the value
         functions by an associative scan of depth ``O(log T)`` (:mod:`vicjax._riccati`;
         where some per-step ``Cuu`` is not positive definite, or the scan's value
-        functions are inaccurate, it runs ``"fused"``). ``"kernel"``: float32 only, the
-        whole recursion in one Pallas kernel, a batch under ``vmap`` being its grid
-        (compiled on a GPU, interpreted elsewhere: slow, for tests; derivatives go
-        through ``"fused"``). All agree to rounding.
+        functions are inaccurate, it runs ``"fused"``). ``"kernel"``: float32 and
+        ``dU <= 7`` only, the whole recursion in one Pallas kernel, a batch under
+        ``vmap`` being its grid (compiled on a GPU, interpreted elsewhere: slow, for
+        tests; derivatives go through ``"fused"``). All agree to rounding.
       unroll: ``lax.scan`` unroll factor (``None``: the method's default).
 
     Returns:
