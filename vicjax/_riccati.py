@@ -159,9 +159,9 @@ _MAX_FUSED_DU = 7
 # method="auto" on accelerators other than a GPU with float32 problems (there: "kernel"),
 # by batch size: (largest batch, method, unroll), first match wins. Measured on one NVIDIA
 # H100 (JAX 0.11.2, T = 100, dX = 32, dU = 6, float32; `python benchmarks/bench_ilqg.py`):
-# parallel-in-time at B = 1 (2.12 ms vs fused 3.18 with unroll 4), fused with unroll 4 at
-# B = 64 (4.03 ms vs parallel 5.16), fused unroll 1 from B = 1024 (11.3 ms vs parallel 52;
-# B = 8192: 67 ms vs unroll 4's 75).
+# parallel-in-time at B = 1 (2.29 ms vs fused 3.32 with unroll 4), fused with unroll 4 at
+# B = 64 (3.72 ms vs parallel 5.32), fused unroll 1 from B = 1024 (10.7 ms vs parallel 52;
+# B = 8192: 68 ms vs unroll 4's 75).
 _ACCEL_AUTO = ((1, "parallel", 1), (64, "fused", 4), (None, "fused", 1))
 
 

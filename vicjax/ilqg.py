@@ -558,8 +558,8 @@ def default_num_candidates(backend: str | None = None) -> int:
 
     On a GPU a batch of candidates costs about as much as one (latency-bound), so many
     are evaluated at once (32: usually 1-2 rounds; H100, T = 100, dX = 32, dU = 6, the
-    one-kernel pass: a C-step of 3.1 ms warm / 5.9 ms cold against 16.5 / 19.2 ms for the
-    reference's bisection and 8.4 / 13.7 ms with one candidate per round); on a CPU the
+    one-kernel pass: a C-step of 3.3 ms warm / 6.3 ms cold against 17.3 / 20.1 ms for the
+    reference's bisection and 8.9 / 14.2 ms with one candidate per round); on a CPU the
     work is linear in the batch, so one per round (a
     safeguarded regula falsi: 3-5 passes where the reference bisection takes 6-7).
     ``python benchmarks/bench_ilqg.py --sections cstep`` measures both.
