@@ -37,15 +37,21 @@ def _run(benchmark, f, *args):
     benchmark(lambda: jax.block_until_ready(f(*args)))
 
 
-@pytest.mark.parametrize("method", ["scan", "fused", "parallel"])
+_ON_GPU = jax.default_backend() == "gpu"
+METHODS = ["scan", "fused", "parallel"] + [
+    pytest.param("kernel", marks=pytest.mark.skipif(not _ON_GPU, reason="compiled on a GPU only (interpreted elsewhere)"))]
+
+
+@pytest.mark.parametrize("method", METHODS)
 def test_backward_pass_single(benchmark, problem, method):
     _, tree = problem
     f = jax.jit(lambda d, c, r, e: ilqg.backward_pass(d, c, r, e, method=method))
     _run(benchmark, f, *tree, jnp.float32(1.0))
 
 
-@pytest.mark.parametrize("batch", [64])
+@pytest.mark.parametrize("batch", [64, pytest.param(8192, marks=pytest.mark.skipif(not _ON_GPU, reason="GPU size"))])
 def test_backward_pass_batch(benchmark, problem, batch):
+    """``method="auto"`` under ``jax.vmap`` (on a GPU: the one-kernel pass)."""
     _, tree = problem
     tb = B.batch_of(tree, batch, jax.random.key(0))
     f = jax.jit(jax.vmap(lambda d, c, r, e: ilqg.backward_pass(d, c, r, e)))
