@@ -6,6 +6,8 @@ one ``metrics.jsonl`` line and one checkpoint per iteration into a ``vicjax.rund
 Each iteration's PRNG key is ``fold_in(key(seed), iteration)`` and the initial state's key
 ``fold_in(key(seed), 2^32 - 1)``, so a resumed run computes exactly what an uninterrupted
 one does, and seed ``s`` of a several-seed run equals a single run with seed ``s``.
+With several JAX processes (``vicjax.sharding.initialize_distributed``) every process runs
+the loop and only process 0 touches the run directory.
 """
 
 from __future__ import annotations
@@ -100,7 +102,10 @@ def train_loop(
       on_iteration: called with each new metrics row (for progress display).
       mesh: a ``jax.sharding.Mesh`` (``vicjax.sharding.mesh_for_batch``, ``--devices``) to
         split the seed axis (``seeds``) or else the condition axis of a ``TrainState`` over;
-        ``None``: one device.
+        ``None``: one device. With several JAX processes (``vicjax.sharding.initialize_distributed``)
+        every process calls ``train_loop`` with the same arguments, the mesh spans their
+        devices, and only process 0 reads and writes ``run`` (metrics, checkpoints; on
+        ``resume`` it sends the restored state to the others).
       after_step: ``after_step(i, previous, state, metrics) -> (state, stop)``, called after
         iteration ``i`` with the states before and after it and its host metrics (leading
         seed axis with ``seeds``): the returned state is the one kept (e.g. converged seeds
@@ -108,7 +113,11 @@ def train_loop(
         this iteration. ``None``: keep every new state, run all ``iterations``.
 
     Returns:
-      A ``LoopResult``.
+      A ``LoopResult``; with several processes its state is whole on each of them (gathered).
+
+    Raises:
+      vicjax.sharding.PeerError: on processes other than 0, when process 0 could not resume
+        (process 0 raises its own error, e.g. a ``CheckpointError``).
     """
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
@@ -123,31 +132,38 @@ def train_loop(
     if step_fn is None and iterations > 0:
         raise ValueError("step is None (nothing to learn) but iterations > 0")
     init_keys = _init_keys(seed_keys, seeds)
+    multi = jax.process_count() > 1
     if run is None:
         if resume:
             raise ValueError("resume needs a run directory (run=None keeps nothing to resume from)")
         log, ckpt = None, _NoCheckpoints()
-    else:
+    elif sharding.is_primary():
         log, ckpt = MetricsLog(run.metrics_path), Checkpointer(run.checkpoint_path, keep=keep)
+    else:  # several processes: process 0 alone writes the run directory
+        log, ckpt = None, _NoCheckpoints()
     try:
-        if resume and ckpt.latest_step() is not None:
-            template = jax.eval_shape(init_fn, init_keys)
-            state, meta = ckpt.restore(template)
-            done = int(meta["step"])
-            rows = log.truncate(done)
+        found = None
+        if resume:
+            found = sharding.primary_first(lambda: _restore_latest(ckpt, log, init_fn, init_keys),
+                                           "read the run's latest checkpoint")
+        latest = -1 if found is None else found[1]
+        if multi and resume:
+            latest = int(sharding.broadcast_from_primary(np.asarray(latest, np.int64)))
+        if latest >= 0:
+            state, done, rows = found if found is not None else (jax.eval_shape(init_fn, init_keys), latest, [])
+            if multi:
+                state = sharding.broadcast_from_primary(state)
         else:
-            if resume:
-                log.truncate(0)
             state = init_fn(init_keys)
             done, rows = 0, []
-            ckpt.save(0, state, {"iterations": 0})
+            ckpt.save(0, sharding.fully_addressable(state), {"iterations": 0})
         resumed_from = done
         for i in range(done, iterations):
             t0 = time.perf_counter()
             keys = (jax.vmap(iteration_key, in_axes=(0, None))(seed_keys, i) if seeds else iteration_key(seed_keys, i))
             previous = state
             state, metrics = step_fn(state, keys)
-            metrics = jax.device_get(jax.block_until_ready(metrics))
+            metrics = jax.device_get(sharding.fully_addressable(jax.block_until_ready(metrics)))
             metrics = {k: v for k, v in metrics.items() if k not in ("iteration", "wall_s")}
             stop = False
             if after_step is not None:
@@ -155,16 +171,27 @@ def train_loop(
             row = {"iteration": i, **reduce_metrics(metrics, seeds), "wall_s": time.perf_counter() - t0}
             if log is not None:
                 log.append(row)
-            ckpt.save(i + 1, state, {"iterations": i + 1})
+            ckpt.save(i + 1, sharding.fully_addressable(state), {"iterations": i + 1})
             row = json.loads(json.dumps(to_jsonable(row)))
             rows.append(row)
             if on_iteration is not None:
                 on_iteration(row)
             if stop:
                 break
-        return LoopResult(state=state, rows=rows, resumed_from=resumed_from)
+        return LoopResult(state=sharding.fully_addressable(state), rows=rows, resumed_from=resumed_from)
     finally:
         ckpt.close()
+
+
+def _restore_latest(ckpt, log: MetricsLog, init_fn: Callable, init_keys) -> tuple[Any, int, list[dict]] | None:
+    """``(state, completed iterations, their metrics rows)`` of the latest checkpoint, with
+    ``metrics.jsonl`` cut back to them; ``None`` (and an emptied ``metrics.jsonl``) when there is none."""
+    if ckpt.latest_step() is None:
+        log.truncate(0)
+        return None
+    state, meta = ckpt.restore(jax.eval_shape(init_fn, init_keys))
+    done = int(meta["step"])
+    return state, done, log.truncate(done)
 
 
 class _NoCheckpoints:

@@ -220,14 +220,14 @@ def prepare_run_dir(
 
 def _write_config(run: RunDir, config: Mapping) -> None:
     """``config.json``: the configuration, and what the numbers depend on besides it: the vicjax and
-    JAX versions, the device and the process's ``XLA_FLAGS`` (e.g. whether GPU kernels were
+    JAX versions, the device, the devices and JAX processes of the job, and this process's ``XLA_FLAGS`` (e.g. whether GPU kernels were
     deterministic, ``vicjax._xla``). Only ``config`` is compared on ``--resume``."""
     dev = jax.devices()[0]
     write_json_atomic(
         run.config_path,
         {"vicjax_run": RUN_FORMAT, "vicjax_version": vicjax.__version__, "jax_version": jax.__version__,
-         "device": getattr(dev, "device_kind", dev.platform), "xla_flags": os.environ.get("XLA_FLAGS", ""),
-         "config": config},
+         "device": getattr(dev, "device_kind", dev.platform), "devices": jax.device_count(),
+         "processes": jax.process_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "config": config},
     )
 
 
@@ -350,7 +350,10 @@ class Checkpointer:
 
     Saves are synchronous and atomic (orbax renames a finished temporary folder), the last
     ``keep`` are kept, and every checkpoint carries a JSON record with a SHA-256 digest of
-    the state, so a corrupt file is detected on restore, not trained on.
+    the state, so a corrupt file is detected on restore, not trained on. In a job of several
+    JAX processes a ``Checkpointer`` belongs to one process (process 0 in
+    ``vicjax.run.train_loop``), which saves whole host copies (``vicjax.sharding.fully_addressable``)
+    without waiting for the others.
 
     Args:
       path: the checkpoint folder (``DIR/checkpoints``).
@@ -365,8 +368,12 @@ class Checkpointer:
         self._ocp = ocp
         self.path = Path(path).absolute()
         self.keep = keep
+        multi = {}
+        if jax.process_count() > 1:  # several processes: this one checkpoints alone (no barrier with the others)
+            multi["multiprocessing_options"] = ocp.options.MultiprocessingOptions(
+                primary_host=jax.process_index(), active_processes={jax.process_index()})
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True
+            max_to_keep=keep, create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True, **multi
         )
         self._manager = ocp.CheckpointManager(self.path, options=options, item_names=("state", "meta"))
 
