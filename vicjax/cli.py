@@ -63,7 +63,7 @@ import numpy as np
 
 import vicjax
 from vicjax import jobs, plots, render, rundir, run as R, sharding, stats  # none imports MuJoCo (render.select_gl_backend)
-from vicjax.config import JobConfig, to_jsonable
+from vicjax.config import DistributedConfig, JobConfig, to_jsonable
 
 @dataclasses.dataclass
 class TrainArgs:
@@ -90,6 +90,8 @@ class TrainArgs:
     """Show a live progress bar (cost, success rate, KL per iteration)."""
     plots: bool = True
     """Write the plots (training curves, policy_action, ftdata) at the end."""
+    distributed: Annotated[DistributedConfig, tyro.conf.OmitArgPrefixes] = dataclasses.field(
+        default_factory=DistributedConfig)
 
 
 @dataclasses.dataclass
@@ -180,8 +182,49 @@ def train_main(argv: list[str] | None = None) -> None:
         args = tyro.cli(TrainArgs, args=argv, prog="vicjax-train")
     except ValueError as e:  # vicjax.config.validate: an invalid combination of options
         _fail("vicjax-train", e)
-    _enable_cache()
+    dist = args.distributed
+    try:
+        dist.validate()
+    except ValueError as e:
+        _fail("vicjax-train", e)
+    if dist.enabled:
+        # before any other JAX call; a process that cannot join within --join-timeout stops with JAX's error
+        sharding.initialize_distributed(dist.coordinator, dist.num_processes, dist.process_id,
+                                        heartbeat_timeout_s=dist.heartbeat_timeout,
+                                        initialization_timeout_s=dist.join_timeout,
+                                        shutdown_timeout_s=SHUTDOWN_TIMEOUT_S)
+        try:
+            _train(args)
+        except SystemExit:
+            raise  # an error every process met (bad options, a run directory process 0 refused): all stop together
+        except BaseException as e:
+            import traceback
 
+            traceback.print_exc()
+            if sharding.failed_on_every_process(e):
+                raise SystemExit(1) from None
+            # met by this process alone: stop at once, so that the others' heartbeat check ends them
+            # (--heartbeat-timeout) rather than JAX's exit waiting for them
+            print(f"vicjax-train: process {dist.process_id} of {dist.num_processes} stopped on the error above (one "
+                  "naming a collective or a lost connection means another process of the job died first: see its "
+                  f"output); the others stop within --heartbeat-timeout ({dist.heartbeat_timeout} s)",
+                  file=sys.stderr, flush=True)
+            sys.stdout.flush()
+            os._exit(1)
+    else:
+        _train(args)
+
+
+SHUTDOWN_TIMEOUT_S = 1800
+"""How long a process of a multi-process job that has finished waits at exit for the others (process 0
+writes the plots after training): a dead process ends the wait sooner (``--heartbeat-timeout``)."""
+
+
+def _train(args: TrainArgs) -> None:
+    """Train ``args``'s job: on one process, or as this process of a multi-process job (``jax.distributed``
+    initialised), where process 0 alone writes the run directory and prints the results."""
+    _enable_cache()
+    primary = sharding.is_primary()
     try:
         if args.keep < 1:
             raise ValueError(f"--keep must be >= 1, got {args.keep}")
@@ -189,18 +232,34 @@ def train_main(argv: list[str] | None = None) -> None:
         tr = args.job.train
         batch = tr.seeds if tr.seeds > 1 else args.job.env.conditions
         mesh = sharding.mesh_for_batch(tr.devices, batch) if job.step is not None else None
+        if job.step is None and jax.process_count() > 1:
+            raise ValueError(f"--method {args.job.env.method} learns nothing, so it has nothing to split over "
+                             "several processes: run it as one process (without --coordinator)")
         out = args.out or _default_out(args.job)
-        run = rundir.prepare_run_dir(out, job.config, resume=args.resume, force=args.force,
-                                     resume_may_change=("iterations", "devices"))
-    except (ValueError, rundir.RunError) as e:
+        run = sharding.primary_first(
+            lambda: rundir.prepare_run_dir(out, job.config, resume=args.resume, force=args.force,
+                                           resume_may_change=("iterations", "devices")),
+            "prepare the run directory")
+    except (ValueError, rundir.RunError, sharding.PeerError) as e:
         _fail("vicjax-train", e)
-
-    print(f"vicjax-train: {job.describe()} -> {run.path}", flush=True)
+    if not primary:  # a process of a multi-process job other than 0: it reads and writes no files
+        run = rundir.RunDir(Path(out))
+        print(f"vicjax-train: process {jax.process_index()} of {jax.process_count()}: {job.describe()} on "
+              f"{sharding.describe(mesh)}; process 0 writes the run directory", flush=True)
+    else:
+        where = f" on {sharding.describe(mesh)}" if jax.process_count() > 1 else ""
+        print(f"vicjax-train: {job.describe()}{where} -> {run.path}", flush=True)
     try:
         result = _train_with_progress(run, job, args, mesh)
-    except rundir.RunError as e:
+    except (rundir.RunError, sharding.PeerError) as e:
+        if not sharding.failed_on_every_process(e):
+            raise  # this process alone: train_main stops it at once
         _fail("vicjax-train", e)
     rows = result.rows
+    if not primary:
+        print(f"vicjax-train: process {jax.process_index()}: done, {result.resumed_from + len(rows)} iterations"
+              + (f" (resumed after {result.resumed_from})" if result.resumed_from else ""), flush=True)
+        return
     plots = _write_plots(run, job, result.state, rows) if args.plots else []
     last = rows[-1] if rows else {}
     print(
@@ -232,6 +291,9 @@ def _train_with_progress(run, job, args: TrainArgs, mesh=None):
         seen.append(row)
         return [_runaway_words(r, job.config["seed"]) for r in stats.runaway_seeds(seen)]
 
+    if not sharding.is_primary():  # process 0 reports
+        return R.train_loop(run, job.init, job.step, seed=job.config["seed"], iterations=iterations, seeds=seeds,
+                            resume=args.resume, keep=args.keep, mesh=mesh)
     if not args.progress:
         def report(row):
             print(

@@ -18,6 +18,10 @@ Everything else derives from this tree:
 Validation happens in one place, :func:`validate` (run by ``JobConfig.__post_init__``):
 a bad or unsupported combination raises ``ValueError`` naming the command-line flag.
 
+``DistributedConfig`` (``--coordinator``, ``--num-processes``, ...) is not part of the job:
+it says how many processes train it (``vicjax.sharding.initialize_distributed``), which
+changes no number, so it is neither saved with a run nor compared on ``--resume``.
+
 Example:
   >>> from vicjax.config import job_config
   >>> cfg = job_config(task="linear", policy="lg", iterations=2)
@@ -152,6 +156,48 @@ class TrainConfig:
     devices: Optional[int] = None
     """Devices to split the seeds (or, with one seed, the conditions) over. Default: as many of
     jax.devices() as divide that batch."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DistributedConfig:
+    """Several processes training one job together (one per host, through jax.distributed).
+
+    Not part of the job: a run of P processes gives the numbers of one process with as many
+    devices, so these options are not saved with the run and may differ on --resume."""
+
+    coordinator: Optional[str] = None
+    """HOST:PORT of the job's coordinator: the address of process 0's host and a free port on it, the same on
+    every process (e.g. 10.0.0.1:8476). With --num-processes and --process-id this process joins a job of
+    several processes that splits the seeds (or conditions) over all their devices; process 0 alone writes
+    the run directory. Default: one process."""
+    num_processes: Optional[int] = None
+    """Processes of the job (with --coordinator): start vicjax-train with the same options on each."""
+    process_id: Optional[int] = None
+    """This process's number in the job, 0 .. --num-processes - 1 (with --coordinator); process 0 runs the
+    coordinator and writes the run directory."""
+    heartbeat_timeout: int = 100
+    """Seconds: when a process of the job stops responding for this long (it died, was killed, lost the
+    network), the others stop with an error instead of waiting for it."""
+    join_timeout: int = 300
+    """Seconds each process waits at the start for all --num-processes processes to join."""
+
+    def validate(self) -> None:
+        """Check the options (``vicjax-train`` does before it starts JAX).
+
+        Raises:
+          ValueError: naming the flag: some but not all of --coordinator, --num-processes and
+            --process-id, a coordinator without a port, a process id out of range, a timeout < 1.
+        """
+        from vicjax.sharding import check_process_args
+
+        check_process_args(self.coordinator, self.num_processes, self.process_id)
+        for name in ("heartbeat_timeout", "join_timeout"):
+            _check_int(getattr(self, name), name, 1, " seconds")
+
+    @property
+    def enabled(self) -> bool:
+        """Whether this process joins a multi-process job (``--coordinator`` given)."""
+        return self.coordinator is not None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -456,6 +502,6 @@ def validate(config: JobConfig) -> None:
                              "--method kinematic learns nothing")
 
 
-__all__ = ["ACTION_REFS", "AlgorithmConfig", "COST_POINTS", "EnvConfig", "JobConfig", "METHODS", "METHOD_CONTROL",
+__all__ = ["ACTION_REFS", "AlgorithmConfig", "COST_POINTS", "DistributedConfig", "EnvConfig", "JobConfig", "METHODS", "METHOD_CONTROL",
            "MJX_TASKS", "OPTIONS", "POLICIES", "SEARCHES", "TASKS", "TrainConfig", "config_diff", "flag", "from_flat",
            "job_config", "option_help", "resolve_action_limit", "to_jsonable", "validate", "wrench_limit"]
