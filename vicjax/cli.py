@@ -229,6 +229,13 @@ def _train(args: TrainArgs) -> None:
         if args.keep < 1:
             raise ValueError(f"--keep must be >= 1, got {args.keep}")
         job = jobs.build_job(args.job)
+        # every process must run the same programs (and --resume's collectives), or they would wait on each other
+        odd = sharding.differing_processes(json.dumps(to_jsonable({"job": job.config, "resume": args.resume}),
+                                                      sort_keys=True))
+        if odd:
+            raise ValueError(f"process(es) {', '.join(map(str, odd))} of the job were started with other job options "
+                             "(or --resume) than process 0: start every process with the same options (--out, --force, "
+                             "--keep, --plots and --progress are process 0's)")
         tr = args.job.train
         batch = tr.seeds if tr.seeds > 1 else args.job.env.conditions
         mesh = sharding.mesh_for_batch(tr.devices, batch) if job.step is not None else None

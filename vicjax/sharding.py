@@ -403,6 +403,26 @@ def _broadcast_text(text: str | None) -> str | None:
     return bytes(broadcast_from_primary(data if is_primary() else np.zeros(n, np.uint8))).decode()
 
 
+def differing_processes(text: str) -> list[int]:
+    """The processes whose ``text`` differs from process 0's (a collective: every process calls it).
+
+    Args:
+      text: e.g. a process's job options as JSON.
+
+    Returns:
+      The process indices (ascending), the same list on every process; ``[]`` with one process.
+    """
+    if jax.process_count() == 1:
+        return []
+    import hashlib
+
+    from jax.experimental import multihost_utils
+
+    digest = np.frombuffer(hashlib.sha256(text.encode()).digest()[:8], np.int64)[0]
+    every = np.asarray(multihost_utils.process_allgather(np.asarray(digest)))
+    return [i for i in range(every.shape[0]) if every[i] != every[0]]
+
+
 def primary_first(fn: Callable[[], Any], what: str) -> Any:
     """Run ``fn()`` on process 0 alone and tell every process how it went (a collective).
 
@@ -639,6 +659,7 @@ __all__ = [
     "broadcast_from_primary",
     "check_process_args",
     "describe",
+    "differing_processes",
     "failed_on_every_process",
     "fully_addressable",
     "initialize_distributed",
