@@ -10,7 +10,8 @@ working directory, which must stay absent / empty.
 The multi-process run is killed (SIGKILL of process 1) after its first iterations: process 0
 must stop with an error within ``--heartbeat-timeout`` instead of waiting, and ``--resume``
 with two processes must then end with the reference's numbers. A process 0 that refuses the
-run directory stops process 1 with its message; a killed process 0 stops process 1.
+run directory stops process 1 with its message; processes started with different job options
+all stop; a process 1 killed before the first collective and a killed process 0 stop the other.
 
 Every subprocess has a deadline and is killed when a check fails. The device count of
 the CPU backend is fixed when JAX starts, hence the subprocesses.
@@ -107,12 +108,14 @@ def procs():
         p.close()
 
 
-def _start_pair(procs: list, tmp: Path, tag: str, extra: list[str], heartbeat: int = HEARTBEAT_S) -> list[Proc]:
-    """Processes 0 and 1 of one two-process job; process 1 gets its own --out and working directory."""
+def _start_pair(procs: list, tmp: Path, tag: str, extra: list[str], heartbeat: int = HEARTBEAT_S,
+                extra1: tuple[str, ...] = ()) -> list[Proc]:
+    """Processes 0 and 1 of one two-process job; process 1 gets its own --out and working directory
+    (and ``extra1`` on top of ``extra``)."""
     port = _free_port()
     pair = []
     for i in (0, 1):
-        args = [*JOB, *extra, "--out", str(tmp / ("run" if i == 0 else f"p1-{tag}-out")),
+        args = [*JOB, *extra, *(extra1 if i == 1 else ()), "--out", str(tmp / ("run" if i == 0 else f"p1-{tag}-out")),
                 "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
                 "--heartbeat-timeout", str(heartbeat), "--join-timeout", "120"]
         pair.append(Proc(f"{tag}-p{i}", args, 2, tmp / f"cwd-p{i}-{tag}", tmp))
@@ -192,6 +195,26 @@ def test_two_processes_equal_one_kill_resume_and_errors(tmp_path, procs):
     assert "process 0 failed to prepare the run directory" in p1.stderr() and "already holds a run" in p1.stderr(), \
         p1.tail()
     assert before == {p: p.stat().st_mtime_ns for p in run.rglob("*")}  # nothing touched
+
+    # processes started with different job options stop at once, all of them saying so
+    p0, p1 = _start_pair(procs, tmp_path, "mismatch", ["--force"], extra1=["--rollouts", "3"])
+    assert p0.wait(timeout=120) == 1 and p1.wait(timeout=120) == 1, p0.tail() + p1.tail()
+    for p in (p0, p1):
+        assert "process(es) 1 of the job were started with other job options" in p.stderr(), p.tail()
+    assert before == {p: p.stat().st_mtime_ns for p in run.rglob("*")}
+
+    # process 1 killed before the first collective (both compiling): process 0 stops all the same
+    p0, p1 = _start_pair(procs, tmp_path, "early", ["--force"])
+    _wait_for(lambda: "process 1 of 2" in p1.stdout(), "process 1 joining", 180, [p0, p1])
+    os.kill(p1.popen.pid, signal.SIGKILL)
+    killed = time.monotonic()
+    code = p0.wait(timeout=time.monotonic() - p0.started + HEARTBEAT_S + 60)
+    stopped_after = time.monotonic() - killed
+    err = p0.stderr()
+    assert code != 0 and stopped_after < HEARTBEAT_S + 60, p0.tail()
+    assert "stopped on the error above" in err or "stopped sending heartbeats" in err, p0.tail()
+    how = "heartbeat check" if "stopped sending heartbeats" in err else "failed collective"
+    print(f"process 0 stopped {stopped_after:.1f} s after process 1 was killed before the first collective ({how})")
 
     # a killed process 0 (the coordinator) stops process 1 too
     p0, p1 = _start_pair(procs, tmp_path, "coordinator", ["--force"])
