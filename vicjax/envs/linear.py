@@ -22,6 +22,7 @@ tests).
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -135,9 +136,52 @@ class LinearPointMass:
         f = jnp.concatenate([-self.ft_gain * x[0:3], jnp.zeros(3, x.dtype)])
         return f + self.ft_noise * noise
 
+    # ---- one trial, one control step at a time (shared by rollout and vicjax.sim.rl) ----
+    def _matrices(self, dtype):
+        A, B, _ = self.linear_model()
+        G = np.zeros((15, 3))
+        G[0:3] = G[6:9] = G[9:12] = G[12:15] = np.eye(3)  # the start offset of p moves the points with it
+        return jnp.asarray(A, dtype), jnp.asarray(B, dtype), jnp.asarray(G, dtype)
+
+    def trial_start(self, key: jax.Array, cond) -> "LinearTrial":
+        """The :class:`LinearTrial` of one trial before its first step (pure, vmappable), with
+        the randomness :meth:`rollout` draws for the trial of ``key`` (the start offset, the
+        process and sensor noise of all ``T`` steps; the action noise is the rollout's).
+
+        Args:
+          key: the trial's PRNG key (one of ``jax.random.split(rollout_key, N)``).
+          cond: ``p0 [3]``.
+        """
+        x0m = self.x0_mean(cond)
+        dtype = x0m.dtype
+        _, _, G = self._matrices(dtype)
+        k0, _, kw, kf = jax.random.split(key, 4)
+        x0 = x0m + self.x0_std * (G @ jax.random.normal(k0, (3,), dtype))
+        w = self.noise_std * jax.random.normal(kw, (self.T, self.dX), dtype)
+        fn = jax.random.normal(kf, (self.T, 6), dtype)
+        return LinearTrial(x=x0, ft=self._ft(x0, fn[0]), t=jnp.zeros((), jnp.int32), w=w, ft_noise=fn)
+
+    def trial_step(self, s: "LinearTrial", u: jax.Array) -> tuple["LinearTrial", jax.Array]:
+        """One control step: ``x' = A x + B u + w_t`` and the sensor read at ``x'``.
+
+        Returns:
+          ``(s', u [dU])``: the next trial state and the action as applied.
+        """
+        A, B, _ = self._matrices(s.x.dtype)
+        x = A @ s.x + B @ u + s.w[s.t]
+        t = s.t + 1
+        return s._replace(x=x, ft=self._ft(x, s.ft_noise[jnp.minimum(t, self.T - 1)]), t=t), u
+
+    def point_error(self, x: jax.Array) -> jax.Array:
+        """``[...]`` the largest offset of a tool-point coordinate from its target in ``x [..., dX]``;
+        a trial succeeds when it is below ``success_tol`` at its last state."""
+        target = jnp.asarray(self.target_x, x.dtype)[self.point_index]
+        return jnp.max(jnp.abs(x[..., self.point_index] - target), axis=-1)
+
     # ---- contract (vicjax.types.Env): rollout ----------------------------------------
     def rollout(self, policy_fn, params, key, num_samples: int, cond, noise_scale=1.0) -> Samples:
-        """Run ``num_samples`` rollouts of ``policy_fn`` from condition ``cond``.
+        """Run ``num_samples`` rollouts of ``policy_fn`` from condition ``cond``: a ``lax.scan``
+        of :meth:`trial_step` from :meth:`trial_start` per trial.
 
         Args:
           policy_fn: ``(params, x_t [dX], ft_t [6], t, eps_t [dU]) -> u_t [dU]``.
@@ -148,36 +192,44 @@ class LinearPointMass:
           noise_scale: multiplies the action noise ``eps``.
 
         Returns:
-          ``Samples(x [N,T,dX], u [N,T,dU], ft [N,T,6], success [N])``.
+          ``Samples(x [N,T,dX], u [N,T,dU], ft [N,T,6], success [N])``; success is judged on
+          the state at the start of the last step, ``x[:, -1]``.
         """
-        A, B, _ = self.linear_model()
-        x0m = self.x0_mean(cond)
-        dtype = x0m.dtype
-        A, B = jnp.asarray(A, dtype), jnp.asarray(B, dtype)
-        G = np.zeros((15, 3))
-        G[0:3] = G[6:9] = G[9:12] = G[12:15] = np.eye(3)
-        G = jnp.asarray(G, dtype)  # the start offset of p moves the points with it
+        dtype = self.x0_mean(cond).dtype
 
         def one(k):
-            k0, keps, kw, kf = jax.random.split(k, 4)
-            x0 = x0m + self.x0_std * (G @ jax.random.normal(k0, (3,), dtype))
-            eps = noise_scale * jax.random.normal(keps, (self.T, self.dU), dtype)
-            w = self.noise_std * jax.random.normal(kw, (self.T, self.dX), dtype)
-            fn = jax.random.normal(kf, (self.T, 6), dtype)
+            s = self.trial_start(k, cond)
+            eps = noise_scale * jax.random.normal(jax.random.split(k, 4)[1], (self.T, self.dU), dtype)
 
-            def step(x, inp):
-                t, e, wt, ft_n = inp
-                ft = self._ft(x, ft_n)
-                u = policy_fn(params, x, ft, t, e)
-                return A @ x + B @ u + wt, (x, u, ft)
+            def step(s, e):
+                u = policy_fn(params, s.x, s.ft, s.t, e)
+                s_next, u = self.trial_step(s, u)
+                return s_next, (s.x, u, s.ft)
 
-            xT, (xs, us, fts) = jax.lax.scan(step, x0, (jnp.arange(self.T, dtype=jnp.int32), eps, w, fn))
-            target = jnp.asarray(self.target_x, dtype)[self.point_index]
-            success = jnp.all(jnp.abs(xs[-1, self.point_index] - target) < self.success_tol)
-            return xs, us, fts, success
+            _, (xs, us, fts) = jax.lax.scan(step, s, eps)
+            return xs, us, fts, self.point_error(xs[-1]) < self.success_tol
 
         xs, us, fts, success = jax.vmap(one)(jax.random.split(key, num_samples))
         return Samples(x=xs, u=us, ft=fts, success=success)
 
 
-__all__ = ["LinearPointMass"]
+class LinearTrial(NamedTuple):
+    """One trial of :class:`LinearPointMass` between two steps (what its rollout's ``lax.scan``
+    carries, and the ``pipeline_state`` of :class:`vicjax.sim.rl.RLEnv`).
+
+    Attributes:
+      x: ``[dX]`` the state.
+      ft: ``[6]`` the sensor reading at ``x``.
+      t: ``[]`` int32, steps taken.
+      w: ``[T, dX]`` the process noise of each step.
+      ft_noise: ``[T, 6]`` the unit sensor noise of each step (scaled by ``ft_noise``).
+    """
+
+    x: jax.Array
+    ft: jax.Array
+    t: jax.Array
+    w: jax.Array
+    ft_noise: jax.Array
+
+
+__all__ = ["LinearPointMass", "LinearTrial"]

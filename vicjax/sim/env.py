@@ -153,6 +153,37 @@ class RolloutInfo(NamedTuple):
     final_qpos: jax.Array
 
 
+class TrialState(NamedTuple):
+    """One trial between two control steps (:meth:`MJXEnv.trial_start`, :meth:`MJXEnv.trial_step`):
+    what :meth:`MJXEnv.rollout`'s ``lax.scan`` carries, and the ``pipeline_state`` of
+    :class:`vicjax.sim.rl.RLEnv`.
+
+    Attributes:
+      data: the physics state: ``mjx.Data`` (``impl="jax"`` / ``"warp"``), or ``[S]`` the
+        integration state of :mod:`vicjax.sim.native` (``impl="native"``).
+      ft: ``[6]`` the filtered F/T reading.
+      x: ``[dX]`` the state the policy sees (plain or F/T-augmented).
+      tip: ``[3]`` the part's tip in the true goal frame (depth = ``-tip[2]``).
+      tilt: ``[]`` the part's tilt from the goal axis (deg).
+      t: ``[]`` int32, control steps taken.
+      body_pos: ``[nbody, 3]`` the trial's model body positions (goal error, grasp offset).
+      body_quat: ``[nbody, 4]`` the trial's model body orientations (grasp rotation).
+      cond: the trial's :class:`Condition`.
+      sense_noise: ``[T, 6]`` the F/T noise of each control step.
+    """
+
+    data: Any
+    ft: jax.Array
+    x: jax.Array
+    tip: jax.Array
+    tilt: jax.Array
+    t: jax.Array
+    body_pos: jax.Array
+    body_quat: jax.Array
+    cond: Condition
+    sense_noise: jax.Array
+
+
 @dataclass(frozen=True)
 class SearchStrategy:
     """A scripted strategy that :class:`MJXEnv` runs inside its controller (``MJXEnv.search``),
@@ -684,93 +715,122 @@ class MJXEnv:
 
         return NativePhysics(self)
 
-    def _single_native(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale, var: Variation):
-        """:meth:`_single` with each control step's physics in native MuJoCo (:mod:`vicjax.sim.native`)."""
-        k_model, k_sense, k_eps = jax.random.split(key, 3)
+    # ---- one trial, one control step at a time (shared by rollout and vicjax.sim.rl) ----
+    def trial_start(self, key: jax.Array, cond: Condition, var: Variation, trials: int = 1) -> TrialState:
+        """The :class:`TrialState` of one trial before its first control step (pure, vmappable).
+
+        All of the trial's randomisation comes from ``key`` exactly as in :meth:`rollout`: the
+        trial model and start angles from its first split, the F/T noise of all ``T`` steps from
+        its second (the third, the policy's ``eps``, is the rollout's).
+
+        Args:
+          key: the trial's PRNG key (one of ``jax.random.split(rollout_key, N)``).
+          cond: a :class:`Condition` (unbatched).
+          var: the randomisation scales (:meth:`default_variation`).
+          trials: under ``impl="warp"``, how many trials the program steps together.
+        """
+        k_model, k_sense, _ = jax.random.split(key, 3)
         model, q0 = self._trial_model(k_model, cond, var)
-        t = self.task
-        pose = jnp.concatenate([model.body_pos[t.work_body], model.body_pos[t.held_body], model.body_quat[t.held_body]])
-        qpos = jnp.asarray(t.mj_model.qpos0, jnp.float32).at[jnp.array(t.qpos_adr)].set(q0.astype(jnp.float32))
-        if t.work_qpos_adr:
-            qpos = qpos.at[jnp.array(t.work_qpos_adr)].add(self.work_angles(k_model, var))
-        nat = self._native
-        state = jnp.concatenate([qpos, jnp.zeros(nat.state_size - t.mj_model.nq, jnp.float32)])
-        alpha = self.dt_control / (self.ft_filter_tau + self.dt_control)
         std = jnp.asarray(self.ft_noise_std, jnp.float32) * var.ft_noise
         sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std
-        eps_all = jax.random.normal(k_eps, (self.T, self.dU)) * noise_scale
+        ft0 = jnp.zeros(6, jnp.float32)
+        t0 = jnp.zeros((), jnp.int32)
+        if self.impl == "native":
+            t = self.task
+            qpos = jnp.asarray(t.mj_model.qpos0, jnp.float32).at[jnp.array(t.qpos_adr)].set(q0.astype(jnp.float32))
+            if t.work_qpos_adr:
+                qpos = qpos.at[jnp.array(t.work_qpos_adr)].add(self.work_angles(k_model, var))
+            nat = self._native
+            state = jnp.concatenate([qpos, jnp.zeros(nat.state_size - t.mj_model.nq, jnp.float32)])
+            x0, tip0, tilt0 = nat.observe(self._native_pose(model.body_pos, model.body_quat), state)
+            x0 = jnp.concatenate([x0, ft0]) if self.augmented else x0
+            return TrialState(state, ft0, x0, tip0, tilt0, t0, model.body_pos, model.body_quat, cond, sense_noise)
+        warp = self.impl == "warp"
+        d = self._initial_data(model, q0, self.work_angles(k_model, var), self._warp_data(trials) if warp else None)
+        tip0, tilt0 = self._tip_in_goal(d)
+        return TrialState(d, ft0, self.observe(d, ft0), tip0, tilt0, t0, model.body_pos, model.body_quat, cond,
+                          sense_noise)
+
+    def _native_pose(self, body_pos: jax.Array, body_quat: jax.Array) -> jax.Array:
+        """``[10]`` what :mod:`vicjax.sim.native` needs of a trial's model: the work body's
+        position, the held body's position and orientation."""
+        t = self.task
+        return jnp.concatenate([body_pos[t.work_body], body_pos[t.held_body], body_quat[t.held_body]])
+
+    def trial_step(self, s: TrialState, u: jax.Array) -> tuple[TrialState, jax.Array, jax.Array]:
+        """One control step of one trial: the action through the controller and the physics.
+
+        The policy's action ``u [dU]`` is clipped to :attr:`action_limit`, the scripted
+        strategy's wrench (``search``) is added, the controller's torque law runs at each of the
+        ``n_substeps`` physics steps with it, and the filtered F/T reading, the state ``x`` and
+        the tip in the goal frame are updated (:attr:`impl`'s physics). :meth:`rollout` is a
+        ``lax.scan`` of this function; so is ``vicjax.sim.rl.RLEnv.step``.
+
+        Returns:
+          ``(s', u_applied [dU], min_dist [])``: the next state, the action as applied (after
+          the limit: what :class:`vicjax.types.Samples` records) and the most negative contact
+          distance over the substeps (m; positive when nothing touches).
+        """
+        cond = s.cond
+        u = ctl.limit_action(u, self.action_limit)
         search_fn = self._search_fn()
-        q_star = jnp.asarray(cond.q_star, jnp.float32)
+        # with ``search`` the controller gets the scripted wrench plus the residual u
+        u_cmd = u if search_fn is None else u + search_fn(cond.search, s.x, s.ft, s.t, jnp.zeros_like(u))
+        alpha = self.dt_control / (self.ft_filter_tau + self.dt_control)
+        noise_t = s.sense_noise[s.t]
+        if self.impl == "native":
+            pose = self._native_pose(s.body_pos, s.body_quat)
+            state, ft_mean, mind, x_next, tip_next, tilt_next = self._native.step(
+                pose, s.data, u_cmd.astype(jnp.float32), jnp.asarray(cond.q_star, jnp.float32))
+            ft_next = s.ft + alpha * (ft_mean + noise_t - s.ft)
+            x_next = jnp.concatenate([x_next, ft_next]) if self.augmented else x_next
+            return s._replace(data=state, ft=ft_next, x=x_next, tip=tip_next, tilt=tilt_next, t=s.t + 1), u, mind
+        model = self._physics_model.replace(body_pos=s.body_pos, body_quat=s.body_quat)
+        arm, control, gains = self.arm, self.control, self.gains
 
-        def control_step(carry, inp):
-            state, ft, x_base, tip, tilt = carry
-            t_, noise_t, eps_t = inp
-            x = jnp.concatenate([x_base, ft]) if self.augmented else x_base
-            u = policy_fn(params, x, ft, t_, eps_t)
-            u = ctl.limit_action(u, self.action_limit)
-            u_cmd = u if search_fn is None else u + search_fn(cond.search, x, ft, t_, jnp.zeros_like(eps_t))
-            state, ft_mean, mind, x_next, tip_next, tilt_next = nat.step(pose, state, u_cmd.astype(jnp.float32), q_star)
-            ft_next = ft + alpha * (ft_mean + noise_t - ft)
-            return (state, ft_next, x_next, tip_next, tilt_next), (x, u, ft, tip, tilt, mind)
+        def substep(c, _):
+            d, ft_sum, mind = c
+            tau = ctl.command(control, d, u_cmd, cond.q_star, arm, gains)
+            d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
+            mind = jnp.minimum(mind, _min_contact_dist(d))
+            return (d, ft_sum + self.ft_reading(model, d), mind), None
 
-        x0, tip0, tilt0 = nat.observe(pose, state)
-        init = (state, jnp.zeros(6, jnp.float32), x0, tip0, tilt0)
-        (state, _, _, tip_f, tilt_f), (xs, us, fts, tips, tilts, minds) = jax.lax.scan(
-            control_step, init, (jnp.arange(self.T, dtype=jnp.int32), sense_noise, eps_all))
-        samples = Samples(x=xs, u=us, ft=fts, success=self.success(tip_f, tilt_f))
-        info = RolloutInfo(tip_local=jnp.concatenate([tips, tip_f[None]]), tilt_deg=jnp.concatenate([tilts, tilt_f[None]]),
-                           min_dist=minds, final_qpos=state[:t.mj_model.nq])
-        return samples, info
+        d = s.data
+        init = (_batched_data(d, u_cmd),) + _batched_like((jnp.zeros(6, d.qpos.dtype), jnp.asarray(1.0, d.qpos.dtype)), u_cmd)
+        (d, ft_sum, mind), _ = jax.lax.scan(substep, init, None, length=self.n_substeps)
+        d = mjx.com_pos(model, mjx.kinematics(model, d))
+        meas = ft_sum / self.n_substeps + noise_t
+        ft_next = s.ft + alpha * (meas - s.ft)
+        tip_next, tilt_next = self._tip_in_goal(d)
+        return s._replace(data=d, ft=ft_next, x=self.observe(d, ft_next), tip=tip_next, tilt=tilt_next, t=s.t + 1), u, mind
 
     def _single(self, policy_fn: PolicyFn, params, key, cond: Condition, noise_scale, var: Variation,
                 trials: int = 1):
-        if self.impl == "native":
-            return self._single_native(policy_fn, params, key, cond, noise_scale, var)
-        k_model, k_sense, k_eps = jax.random.split(key, 3)
-        model, q0 = self._trial_model(k_model, cond, var)
-        warp = self.impl == "warp"
-        d = self._initial_data(model, q0, self.work_angles(k_model, var), self._warp_data(trials) if warp else None)
-        alpha = self.dt_control / (self.ft_filter_tau + self.dt_control)
-        std = jnp.asarray(self.ft_noise_std, jnp.float32) * var.ft_noise
-        sense_noise = jax.random.normal(k_sense, (self.T, 6)) * std
-        eps_all = jax.random.normal(k_eps, (self.T, self.dU)) * noise_scale
-        arm, control, gains = self.arm, self.control, self.gains
-        search_fn = self._search_fn()
+        s = self.trial_start(key, cond, var, trials)
+        eps_all = jax.random.normal(jax.random.split(key, 3)[2], (self.T, self.dU)) * noise_scale
+        # every carry batched from the start (_batched_like); the step count stays unbatched
+        data = s.data if self.impl == "native" else _batched_data(s.data, s.x, params, eps_all)
+        s = s._replace(data=data, **_batched_like(dict(ft=s.ft, x=s.x, tip=s.tip, tilt=s.tilt), s.x, params, eps_all))
 
-        def control_step(carry, inp):
-            d, ft = carry
-            t, noise_t, eps_t = inp
-            x = self.observe(d, ft)
-            tip, tilt = self._tip_in_goal(d)
-            u = policy_fn(params, x, ft, t, eps_t)
-            u = ctl.limit_action(u, self.action_limit)
-            # with ``search`` the controller gets the scripted wrench plus the residual u
-            u_cmd = u if search_fn is None else u + search_fn(cond.search, x, ft, t, jnp.zeros_like(eps_t))
+        # the scan carries what changes; the trial's constants stay outside it
+        n = TrialState._fields.index("body_pos")
+        const = s[n:]
 
-            def substep(c, _):
-                d, ft_sum, mind = c
-                tau = ctl.command(control, d, u_cmd, cond.q_star, arm, gains)
-                d = mjx.step(model, d.replace(ctrl=tau.astype(d.ctrl.dtype)))
-                mind = jnp.minimum(mind, _min_contact_dist(d))
-                return (d, ft_sum + self.ft_reading(model, d), mind), None
+        def control_step(carry, eps_t):
+            s = TrialState(*carry, *const)
+            u = policy_fn(params, s.x, s.ft, s.t, eps_t)
+            s_next, u, mind = self.trial_step(s, u)
+            return tuple(s_next[:n]), (s.x, u, s.ft, s.tip, s.tilt, mind)
 
-            init = (_batched_data(d, u_cmd),) + _batched_like((jnp.zeros(6, d.qpos.dtype), jnp.asarray(1.0, d.qpos.dtype)), u_cmd)
-            (d, ft_sum, mind), _ = jax.lax.scan(substep, init, None, length=self.n_substeps)
-            d = mjx.com_pos(model, mjx.kinematics(model, d))
-            meas = ft_sum / self.n_substeps + noise_t
-            ft_next = ft + alpha * (meas - ft)
-            return (d, ft_next), (x, u, ft, tip, tilt, mind)
-
-        init = (_batched_data(d, q0, params, eps_all), _batched_like(jnp.zeros(6), q0, params, eps_all))
-        (d, _), (xs, us, fts, tips, tilts, minds) = jax.lax.scan(
-            control_step, init, (jnp.arange(self.T, dtype=jnp.int32), sense_noise, eps_all))
-        tip_f, tilt_f = self._tip_in_goal(d)
-        samples = Samples(x=xs, u=us, ft=fts, success=self.success(tip_f, tilt_f))
+        carry, (xs, us, fts, tips, tilts, minds) = jax.lax.scan(control_step, tuple(s[:n]), eps_all)
+        s = TrialState(*carry, *const)
+        samples = Samples(x=xs, u=us, ft=fts, success=self.success(s.tip, s.tilt))
+        final_qpos = s.data[:self.task.mj_model.nq] if self.impl == "native" else s.data.qpos
         info = RolloutInfo(
-            tip_local=jnp.concatenate([tips, tip_f[None]]),
-            tilt_deg=jnp.concatenate([tilts, tilt_f[None]]),
+            tip_local=jnp.concatenate([tips, s.tip[None]]),
+            tilt_deg=jnp.concatenate([tilts, s.tilt[None]]),
             min_dist=minds,
-            final_qpos=d.qpos,
+            final_qpos=final_qpos,
         )
         return samples, info
 
