@@ -86,7 +86,7 @@ LAYERS = (
      "vicjax.ilqg", "vicjax.control"),
     # environments
     ("vicjax.envs", "vicjax.envs.linear", "vicjax.sim", "vicjax.sim.tasks", "vicjax.sim.build", "vicjax.sim.gearset",
-     "vicjax.sim.env", "vicjax.sim.scripted", "vicjax.sim.native"),
+     "vicjax.sim.env", "vicjax.sim.scripted", "vicjax.sim.native", "vicjax.sim.rl"),
     # the train step and the batch axes over devices
     ("vicjax.mdgps", "vicjax.sharding"),
     # jobs, runs and their files

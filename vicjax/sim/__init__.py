@@ -9,6 +9,8 @@ Modules, each importing only those above it:
   :class:`vicjax.types.Env`.
 - :mod:`vicjax.sim.scripted` hand-written strategies (press-and-search, kinematics-only
   way-points); registers the search ``"twist"`` of ``MJXEnv``.
+- :mod:`vicjax.sim.rl` every task (and the linear test system) as a reinforcement-learning
+  environment in brax's convention (:class:`RLEnv`, :func:`make_rl_env`).
 
 Importing :mod:`vicjax.sim` (or any of its modules) registers every task and search.
 """
@@ -23,12 +25,14 @@ from vicjax.sim.env import (  # noqa: E402
     MJXEnv,
     RolloutInfo,
     SearchStrategy,
+    TrialState,
     Variation,
     make_env,
     register_search,
     resolve_impl,
 )
 from vicjax.sim import scripted as _scripted  # noqa: E402,F401  (registers the search "twist")
+from vicjax.sim.rl import RLEnv, make_rl_env  # noqa: E402
 
-__all__ = ["IMPLS", "PROTOCOLS", "SEARCHES", "TASKS", "Condition", "MJXEnv", "RolloutInfo", "SearchStrategy", "Task", "TaskSpec",
-           "Variation", "load_task", "make_env", "mjcf_dir", "mjcf_path", "register_search", "register_task", "resolve_impl"]
+__all__ = ["IMPLS", "PROTOCOLS", "SEARCHES", "TASKS", "Condition", "MJXEnv", "RLEnv", "RolloutInfo", "SearchStrategy", "Task", "TaskSpec",
+           "TrialState", "Variation", "load_task", "make_env", "make_rl_env", "mjcf_dir", "mjcf_path", "register_search", "register_task", "resolve_impl"]
