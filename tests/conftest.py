@@ -27,7 +27,7 @@ LONGEST_FIRST = (
     "tests/test_experiments_peg.py",  # 294 s
     "tests/test_mdgps.py",  # 270 s
     "tests/test_sim.py",  # 189 s
-    "tests/test_rl.py",  # 260 s (one worker, 2-core CPU shared with other jobs)
+    "tests/test_rl.py",  # 150 s (one worker)
     "tests/test_gearset.py",  # 131 s
     "tests/test_cli.py",  # 116 s
     "tests/test_experiments.py",  # 111 s

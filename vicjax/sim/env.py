@@ -808,22 +808,25 @@ class MJXEnv:
                 trials: int = 1):
         s = self.trial_start(key, cond, var, trials)
         eps_all = jax.random.normal(jax.random.split(key, 3)[2], (self.T, self.dU)) * noise_scale
-        # every carry batched from the start (_batched_like); the step count stays unbatched
+        # every carry batched from the start (_batched_like)
         data = s.data if self.impl == "native" else _batched_data(s.data, s.x, params, eps_all)
         s = s._replace(data=data, **_batched_like(dict(ft=s.ft, x=s.x, tip=s.tip, tilt=s.tilt), s.x, params, eps_all))
 
-        # the scan carries what changes; the trial's constants stay outside it
-        n = TrialState._fields.index("body_pos")
-        const = s[n:]
+        # the scan carries what changes, every carry batched; the step count comes in as the
+        # scanned-over time index and the trial's constants stay outside the scan
+        n = TrialState._fields.index("t")
+        const = s[n + 1:]
 
-        def control_step(carry, eps_t):
-            s = TrialState(*carry, *const)
+        def control_step(carry, inp):
+            t, eps_t = inp
+            s = TrialState(*carry, t, *const)
             u = policy_fn(params, s.x, s.ft, s.t, eps_t)
             s_next, u, mind = self.trial_step(s, u)
             return tuple(s_next[:n]), (s.x, u, s.ft, s.tip, s.tilt, mind)
 
-        carry, (xs, us, fts, tips, tilts, minds) = jax.lax.scan(control_step, tuple(s[:n]), eps_all)
-        s = TrialState(*carry, *const)
+        ts = jnp.arange(self.T, dtype=jnp.int32)
+        carry, (xs, us, fts, tips, tilts, minds) = jax.lax.scan(control_step, tuple(s[:n]), (ts, eps_all))
+        s = TrialState(*carry, jnp.asarray(self.T, jnp.int32), *const)
         samples = Samples(x=xs, u=us, ft=fts, success=self.success(s.tip, s.tilt))
         final_qpos = s.data[:self.task.mj_model.nq] if self.impl == "native" else s.data.qpos
         info = RolloutInfo(
