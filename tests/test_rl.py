@@ -185,3 +185,12 @@ def test_ppo_trains_on_peg():
     # (test_peg_steps_give_the_rollouts_trajectories)
     env = make_rl_env("peg", T=2, impl="native")
     _check_trained(env, *_ppo(env, num_timesteps=4 * 2 * 2, num_evals=2))
+
+
+def test_module_example_runs():
+    import doctest
+
+    from vicjax.sim import rl
+
+    result = doctest.testmod(rl)
+    assert result.attempted >= 5 and result.failed == 0
