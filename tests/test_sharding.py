@@ -190,8 +190,13 @@ def test_mesh_for_batch_one_device():
 def test_seeds_vmapped_and_sharded_equal():
     res = _run_check("--parts=seeds")
     assert res["seeds_local_K_shape"][0] == 1  # S = 4 seeds over 4 devices
-    _assert_close(res["seeds_metrics"], 1e-6, "seed metrics")
-    _assert_close(res["seeds_state"], 1e-6, "seed state")
+    # eta and the predicted cost come out of the eta search, whose iterates carry the float32
+    # rounding of differently fused programs (one device running 4 seeds vmapped against 4
+    # devices with one seed each): 4.4e-6 relative seen on the metrics; the state also goes
+    # through the GMM prior's EM, 7.8e-5 on K and 3.1e-5 on the GMM's Cholesky factors seen
+    # (jaxlib 0.10.2 CPU). A sharding bug (a wrong axis, seeds mixed up) is O(1).
+    _assert_close(res["seeds_metrics"], 2e-5, "seed metrics")
+    _assert_close(res["seeds_state"], 5e-4, "seed state")
 
 
 @needs_lapack_pool
@@ -223,7 +228,11 @@ def test_mdgps_train_step_over_sharded_conditions_equal():
     _assert_close(res["train_nn_metrics"], 1e-2, "MDGPS train metrics (two iterations)")
     # the new local controllers of iteration 1 come out of an eta search whose accepted eta (any within the 10% KL
     # tolerance) moves with that rounding: 2.3e-2 relative on K seen; a wrong cross-device reduction is O(1)
-    _assert_close(res["train_nn_state"], 5e-2, "MDGPS train state (two iterations)")
+    state = dict(res["train_nn_state"])
+    # the GMM refit's EM iteration count (a diagnostic) stops where a convergence test on the
+    # log-likelihood flips, which that rounding can move by an iteration: counted, not compared
+    assert state.pop(".dyn_prior.em_iters") <= 1
+    _assert_close(state, 5e-2, "MDGPS train state (two iterations)")
 
 
 @pytest.mark.slow
