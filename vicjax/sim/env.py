@@ -716,7 +716,7 @@ class MJXEnv:
         return NativePhysics(self)
 
     # ---- one trial, one control step at a time (shared by rollout and vicjax.sim.rl) ----
-    def trial_start(self, key: jax.Array, cond: Condition, var: Variation, trials: int = 1) -> TrialState:
+    def trial_start(self, key: jax.Array, cond: Condition, var: Variation, trials: int | None = None) -> TrialState:
         """The :class:`TrialState` of one trial before its first control step (pure, vmappable).
 
         All of the trial's randomisation comes from ``key`` exactly as in :meth:`rollout`: the
@@ -727,7 +727,8 @@ class MJXEnv:
           key: the trial's PRNG key (one of ``jax.random.split(rollout_key, N)``).
           cond: a :class:`Condition` (unbatched).
           var: the randomisation scales (:meth:`default_variation`).
-          trials: under ``impl="warp"``, how many trials the program steps together.
+          trials: under ``impl="warp"``, how many trials the program steps together
+            (``None``: as many as the ``jax.vmap`` around ``key`` holds).
         """
         k_model, k_sense, _ = jax.random.split(key, 3)
         model, q0 = self._trial_model(k_model, cond, var)
@@ -746,6 +747,8 @@ class MJXEnv:
             x0 = jnp.concatenate([x0, ft0]) if self.augmented else x0
             return TrialState(state, ft0, x0, tip0, tilt0, t0, model.body_pos, model.body_quat, cond, sense_noise)
         warp = self.impl == "warp"
+        if warp and trials is None:
+            trials = _enclosing_vmap_size(key)
         d = self._initial_data(model, q0, self.work_angles(k_model, var), self._warp_data(trials) if warp else None)
         tip0, tilt0 = self._tip_in_goal(d)
         return TrialState(d, ft0, self.observe(d, ft0), tip0, tilt0, t0, model.body_pos, model.body_quat, cond,

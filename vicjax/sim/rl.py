@@ -69,7 +69,7 @@ import numpy as np
 from vicjax._linalg import full_precision
 from vicjax.cost import CostConfig, make_target_cost
 from vicjax.envs.linear import LinearPointMass
-from vicjax.sim.env import MJXEnv, Variation, _enclosing_vmap_size, make_env
+from vicjax.sim.env import MJXEnv, Variation, make_env
 from vicjax.sim.tasks import TASKS
 
 #: The tasks :func:`make_rl_env` knows besides the registered MJX ones (:data:`vicjax.sim.TASKS`).
@@ -204,8 +204,7 @@ class RLEnv:
             trial = self.env.trial_start(rng, cond)
         else:
             var = self.env.default_variation() if self.variation is None else self.variation
-            trials = _enclosing_vmap_size(rng) if self.env.impl == "warp" else 1
-            trial = self.env.trial_start(rng, cond, var, trials)
+            trial = self.env.trial_start(rng, cond, var)  # Warp: sized for the vmap around rng
         _, metrics = self._metrics(trial)
         zero = jnp.zeros((), jnp.float32)
         return State(trial, trial.x.astype(jnp.float32), zero, zero, {"success": zero, **metrics, "diverged": zero}, {})
