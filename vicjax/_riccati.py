@@ -246,14 +246,9 @@ def backward(dynamics, cost, ref_policy, eta, omega, method, unroll):
 
 
 def _kernel_args(dynamics, cost, ref_policy, eta, omega):
-    """The kernel's argument tuple ``(Fm, fv, Cm, cv, K_r, k_r, P_r, eta, omega)`` of one problem's pytrees."""
+    """The kernel's argument tuple ``(Fm, fv, Cm, cv, K_r, k_r, P_r, eta, omega)`` of one problem's
+    pytrees (or of a ``custom_vmap`` rule's ``in_batched`` flags, which have their structure)."""
     return (dynamics.Fm, dynamics.fv, cost.Cm, cost.cv, ref_policy.K, ref_policy.k, ref_policy.inv_cov, eta, omega)
-
-
-def _kernel_in_batched(in_batched):
-    """``in_batched`` of ``(dynamics, cost, ref_policy, eta, omega)`` in the kernel's argument order."""
-    d, c, r, e, o = in_batched
-    return (d.Fm, d.fv, c.Cm, c.cv, r.K, r.k, r.inv_cov, e, o)
 
 
 def _kernel_policy(args, index, batch):
@@ -290,19 +285,19 @@ def _kernel_policy(args, index, batch):
     return run(*args)
 
 
-def _backward_kernel(dynamics, cost, ref_policy, eta, omega):
-    """One problem, ``method="kernel"`` (float32)."""
-    args = tuple(x[None] for x in _kernel_args(dynamics, cost, ref_policy, eta, omega))
-    out = _kernel_policy(args, ((1, 1),) * len(args), 1)
-    return jax.tree.map(lambda y: y[0], out)
-
-
 def _kernel_batched(axis_size, in_batched, args):
     """A batch, ``method="kernel"``: unbatched arguments are read by every program, not copied."""
-    flags = _kernel_in_batched(in_batched)
+    flags = _kernel_args(*in_batched)
     kargs = tuple(x if b else x[None] for x, b in zip(_kernel_args(*args), flags))
     index = tuple((1, axis_size) if b else (1, 1) for b in flags)
     return _kernel_policy(kargs, index, axis_size)
+
+
+def _backward_kernel(dynamics, cost, ref_policy, eta, omega):
+    """One problem, ``method="kernel"`` (float32): a batch of one, nothing batched."""
+    args = (dynamics, cost, ref_policy, eta, omega)
+    out = _kernel_batched(1, jax.tree.map(lambda _: False, args), args)
+    return jax.tree.map(lambda y: y[0], out)
 
 
 def _backward_auto(dynamics, cost, ref_policy, eta, omega, unroll, fixed=None):
