@@ -142,6 +142,15 @@ def _wait_for(cond, what: str, timeout: float, watch: list[Proc]) -> None:
         time.sleep(0.05)
 
 
+def _kill(victim: Proc, survivor: Proc) -> tuple[int, float]:
+    """SIGKILL ``victim``; ``(survivor's exit status, seconds from the kill to its exit)``, waiting at most
+    ``HEARTBEAT_S + 60`` s after the kill (counted from the survivor's start, its deadline's base)."""
+    os.kill(victim.popen.pid, signal.SIGKILL)
+    killed = time.monotonic()
+    code = survivor.wait(timeout=time.monotonic() - survivor.started + HEARTBEAT_S + 60)
+    return code, time.monotonic() - killed
+
+
 def test_two_processes_equal_one_kill_resume_and_errors(tmp_path, procs):
     # the reference: one process, 4 host devices
     ref = Proc("reference", [*JOB, "--out", str(tmp_path / "ref")], 4, tmp_path / "cwd-ref", tmp_path)
@@ -156,10 +165,7 @@ def test_two_processes_equal_one_kill_resume_and_errors(tmp_path, procs):
     metrics = run / "metrics.jsonl"
     _wait_for(lambda: metrics.exists() and metrics.read_text().count("\n") >= 2, "two metrics lines", DEADLINE_S,
               [p0, p1])
-    os.kill(p1.popen.pid, signal.SIGKILL)
-    killed = time.monotonic()
-    code = p0.wait(timeout=time.monotonic() - p0.started + HEARTBEAT_S + 60)
-    stopped_after = time.monotonic() - killed
+    code, stopped_after = _kill(p1, p0)
     assert code != 0, p0.tail()
     assert stopped_after < HEARTBEAT_S + 60, (stopped_after, p0.tail())
     print(f"process 0 stopped {stopped_after:.1f} s after process 1 was killed")
@@ -206,10 +212,7 @@ def test_two_processes_equal_one_kill_resume_and_errors(tmp_path, procs):
     # process 1 killed before the first collective (both compiling): process 0 stops all the same
     p0, p1 = _start_pair(procs, tmp_path, "early", ["--force"])
     _wait_for(lambda: "process 1 of 2" in p1.stdout(), "process 1 joining", 180, [p0, p1])
-    os.kill(p1.popen.pid, signal.SIGKILL)
-    killed = time.monotonic()
-    code = p0.wait(timeout=time.monotonic() - p0.started + HEARTBEAT_S + 60)
-    stopped_after = time.monotonic() - killed
+    code, stopped_after = _kill(p1, p0)
     err = p0.stderr()
     assert code != 0 and stopped_after < HEARTBEAT_S + 60, p0.tail()
     assert "stopped on the error above" in err or "stopped sending heartbeats" in err, p0.tail()
@@ -219,10 +222,7 @@ def test_two_processes_equal_one_kill_resume_and_errors(tmp_path, procs):
     # a killed process 0 (the coordinator) stops process 1 too
     p0, p1 = _start_pair(procs, tmp_path, "coordinator", ["--force"])
     _wait_for(lambda: "process 1 of 2" in p1.stdout(), "process 1 joining", 180, [p0, p1])
-    os.kill(p0.popen.pid, signal.SIGKILL)
-    killed = time.monotonic()
-    code = p1.wait(timeout=time.monotonic() - p1.started + HEARTBEAT_S + 60)
-    stopped_after = time.monotonic() - killed
+    code, stopped_after = _kill(p0, p1)
     assert code != 0 and stopped_after < HEARTBEAT_S + 60, p1.tail()
     print(f"process 1 stopped {stopped_after:.1f} s after process 0 was killed")
 
