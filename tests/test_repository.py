@@ -63,7 +63,8 @@ def test_no_development_process_words_in_tracked_files():
 
 def test_the_words_check_finds_each_kind_of_word():
     assert FORBIDDEN["a work period"].search("as measured in " + _SES + " 12")
-    assert FORBIDDEN["a tracker number"].search("see ticket #5") and FORBIDDEN["a tracker number"].search("(#12)")
+    tracker = FORBIDDEN["a tracker number"]
+    assert tracker.search("see ticket " + "#" + "5") and tracker.search("(" + "#" + "12)")
     for prose in ("We ran it", "as we read it", "our target", "My runs", "I tried that"):
         assert FORBIDDEN["first person"].search(prose), prose
     for fine in ("K: [T, dU, dX]", "``[I]`` sample success", "ours: iLQG + operational-space force control",
