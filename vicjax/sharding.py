@@ -315,10 +315,7 @@ def put(tree, shardings):
     def one(x, sharding):
         if isinstance(x, jax.core.Tracer) or (isinstance(x, jax.Array) and not x.is_fully_addressable):
             return jax.device_put(x, sharding)
-        if _is_key(x):
-            data = from_host(np.asarray(jax.random.key_data(x)), sharding)
-            return jax.random.wrap_key_data(data, impl=x.dtype._impl)
-        return from_host(np.asarray(x), sharding)
+        return _on_key_data(x, lambda a: from_host(np.asarray(a), sharding))
 
     if isinstance(shardings, jax.sharding.Sharding):
         return jax.tree.map(lambda x: one(x, shardings), tree)
@@ -342,14 +339,23 @@ def _is_key(x) -> bool:
     return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _gather_leaf(x):
+def _on_key_data(x, fn):
+    """``fn(x)``; for a typed PRNG key, ``fn`` of its raw data, wrapped back into a key of the same impl."""
     if _is_key(x):
-        return jax.random.wrap_key_data(_gather_leaf(jax.random.key_data(x)), impl=x.dtype._impl)
+        return jax.random.wrap_key_data(fn(jax.random.key_data(x)), impl=x.dtype._impl)
+    return fn(x)
+
+
+def _gather_array(x):
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
         from jax.experimental import multihost_utils
 
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return x
+
+
+def _gather_leaf(x):
+    return _on_key_data(x, _gather_array)
 
 
 def fully_addressable(tree):
