@@ -125,9 +125,9 @@ def train_loop(
     if seeds is None:
         init_fn, step_fn = init, step
     else:
+        init_fn = jax.vmap(init)
         # one jitted program over the seeds: an eager vmap of the jitted step re-traces it when
         # other programs were traced in between (e.g. an evaluation in after_step)
-        init_fn = jax.jit(jax.vmap(init))
         step_fn = jax.jit(jax.vmap(step)) if step is not None else None
     if mesh is not None and step is not None:  # batch axes over the mesh's devices (vicjax.sharding)
         init_fn, step_fn = (sharding.shard_seeds if seeds else sharding.shard_train_step)(init, step, mesh)
