@@ -3,7 +3,7 @@
 Full setting (the paper's protocol, best on a GPU; resumable: cells already in ``OUT/results.json`` with the
 same settings are kept, so the same command continues a run cut off by a time limit)::
 
-    python benchmarks/experiments.py --out $OUT/experiments
+    python benchmarks/experiments.py --full --out $OUT/experiments
 
 On a many-core GPU host, run the cells in parallel processes (compiles overlap on the
 host's cores; the latency-bound rollouts of several processes interleave on the one GPU;
@@ -89,9 +89,13 @@ def _add_job_options(p: argparse.ArgumentParser) -> None:
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="experiments.py", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, default=None, help="output folder (results.json, results.md)")
-    p.add_argument("--reduced", action="store_true",
-                   help="the CI-sized setting: task peg, kinematic vs opspace, 2 seeds x 16 trials, 2 iterations, action weight "
-                        "1e-4, --search twist, no Table II")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--full", action="store_true",
+                      help="the full protocol (the default): every Table I cell, Table II and beyond the paper, 3 seeds x "
+                           "100 trials")
+    size.add_argument("--reduced", action="store_true",
+                      help="the CI-sized setting: task peg, kinematic vs opspace, 2 seeds x 16 trials, 2 iterations, "
+                           "action weight 1e-4, --search twist, no Table II")
     p.add_argument("--tasks", type=_tuple, default=None, help="comma-separated tasks (default: all four)")
     p.add_argument("--methods", type=_tuple, default=None, help="comma-separated Table I methods (default: all five)")
     p.add_argument("--table1-policy", default=None, help="controller of the Table I rows: lg (iLQG, the paper's) or nn")

@@ -645,7 +645,9 @@ def test_experiments_script_takes_the_job_options_of_the_config_tree():
     assert (st.seeds, st.search, st.action_limit, st.reject_outliers, st.goal_relative, st.trials) == (
         3, None, (20.0, 2.0), 10.0, True, 4)
     assert (st.action_weight, st.iterations) == (E.REDUCED.action_weight, E.REDUCED.iterations)  # the base's
-    assert script.settings_from(script.parse([])) == E.FULL
+    assert script.settings_from(script.parse([])) == script.settings_from(script.parse(["--full"])) == E.FULL
+    with pytest.raises(SystemExit):
+        script.parse(["--full", "--reduced"])
     import argparse
 
     parser = argparse.ArgumentParser()
