@@ -67,7 +67,7 @@ def reference_run(tmp_path_factory):
                           "--conditions", "--action-weight", "--action-ref", "--out", "--resume", "--force", "kinematic", "opspace-ft", "nn-ft-first",
                           "peg", "gear", "square", "mesh"]),
         (cli.eval_main, ["DIR", "--trials", "--base-offset", "--direction", "--tell-controller", "--policy",
-                         "--video", "success_rate", "controller is not told"]),
+                         "--protocol", "--video", "success_rate", "controller is not told"]),
         (cli.render_main, ["DIR", "--policy", "--output", "MUJOCO_GL"]),
     ],
 )
@@ -423,6 +423,47 @@ def test_eval_condition_is_the_experiments_moved_condition():
     jax.tree.map(np.testing.assert_array_equal, job.eval_condition(state, np.zeros(3)), nominal)
     with pytest.raises(ValueError, match="shape"):
         job.eval_condition(state, [0.01, 0.0])
+
+
+def test_eval_protocol_overrides_the_runs(reference_run, tmp_path, monkeypatch, capsys):
+    """vicjax-eval --protocol evaluates under the other reset protocol (the environment the trials
+    run in has it; the JSON and its file name say so); the run's own is the default; the linear
+    test system, which has none, refuses it. No rollout: the run is a square job's conditions and
+    ``evaluate`` is replaced by a recorder."""
+    import jax
+    import numpy as np
+
+    from vicjax import jobs, sim
+
+    env = sim.make_env("square", control="opspace", state="plain")  # protocol: unknown-angle, as trained
+    nominal = env.default_condition()
+    config = {"task": "square", "method": "kinematic", "policy": "lg", "seeds": 1, "protocol": env.protocol}
+    job = jobs.Job(config, env, None, None, None, [])
+    state = jobs.KinematicState(None, jax.tree.map(lambda a: np.asarray(a)[None], nominal), None)
+    run = rundir.RunDir(tmp_path / "square")
+    run.path.mkdir()
+    monkeypatch.setattr(cli, "_load", lambda prog, d: (run, job, state, 0))
+    seen = []
+
+    def record(job, state, **kw):
+        seen.append(job.env.protocol)
+        return stats.success_summary(np.ones(kw["trials"], bool))
+
+    monkeypatch.setattr(cli, "evaluate", record)
+    cli.eval_main([str(run.path), "--trials", "3", "--protocol", "paper"])
+    res = _last_json(capsys.readouterr().out)
+    assert seen == ["paper"] and env.protocol == "unknown-angle"  # the run's job is left as it was
+    assert (res["protocol"], res["trained_protocol"], res["successes"]) == ("paper", "unknown-angle", 3)
+    assert json.loads((run.path / "eval-lg-0cm-paper.json").read_text()) == res
+    cli.eval_main([str(run.path), "--trials", "3"])
+    assert seen[-1] == "unknown-angle" and _last_json(capsys.readouterr().out)["protocol"] == "unknown-angle"
+    assert (run.path / "eval-lg-0cm.json").exists()
+    monkeypatch.undo()
+    with pytest.raises(SystemExit) as e:
+        cli.eval_main([str(reference_run), "--protocol", "paper"])
+    assert e.value.code == 1 and "has no reset protocol" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.eval_main([str(reference_run), "--protocol", "random"])
 
 
 def test_kinematic_run_is_evaluable(tmp_path, capsys):

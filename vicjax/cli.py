@@ -63,7 +63,7 @@ import numpy as np
 
 import vicjax
 from vicjax import jobs, plots, render, rundir, run as R, sharding, stats  # none imports MuJoCo (render.select_gl_backend)
-from vicjax.config import DistributedConfig, JobConfig, to_jsonable
+from vicjax.config import DistributedConfig, JobConfig, Protocol, to_jsonable
 
 @dataclasses.dataclass
 class TrainArgs:
@@ -124,8 +124,13 @@ class EvalArgs:
     else lg."""
     seed: int = 1000
     """PRNG seed of the trials (independent of the training seed)."""
+    protocol: Optional[Protocol] = None
+    """Evaluate under this reset protocol instead of the run's (square, mesh; see vicjax-train --protocol):
+    e.g. a run trained with the work piece at any angle, tested where a real reset leaves it. Default: the
+    run's."""
     output: Optional[Path] = None
-    """Where to write the JSON (default DIR/eval-<policy>-<offset>cm.json)."""
+    """Where to write the JSON (default DIR/eval-<policy>-<offset>cm[-told][-<protocol>].json; the protocol
+    only where --protocol differs from the run's)."""
     video: bool = False
     """Also write an MP4 of the first trial (as vicjax-render does)."""
 
@@ -465,6 +470,13 @@ def eval_main(argv: list[str] | None = None) -> None:
     which = args.policy or job.default_policy()
     if which == "nn" and not job.has_network:
         _fail("vicjax-eval", ValueError(f"{run.path} trained no network (--policy {job.config['policy']}); use --policy lg"))
+    trained_protocol = getattr(job.env, "protocol", None)  # None: the linear test system has none
+    if args.protocol is not None and trained_protocol is None:
+        _fail("vicjax-eval", ValueError(f"--protocol: the {job.config['task']} task has no reset protocol; only the MJX "
+                                        "tasks (peg, gear, square, mesh) have one"))
+    if args.protocol is not None and args.protocol != job.env.protocol:
+        job = dataclasses.replace(job, env=dataclasses.replace(job.env, protocol=args.protocol))
+    protocol = getattr(job.env, "protocol", None)
     seeds = job.config["seeds"]
     per_seed = []
     for s in range(seeds):
@@ -479,12 +491,14 @@ def eval_main(argv: list[str] | None = None) -> None:
         "policy": which, "base_offset_m": args.base_offset, "direction_rad": args.direction,
         "controller_told": args.tell_controller,
         "run": str(run.path), "iterations_trained": step, "task": job.config["task"],
-        "method": job.config["method"], "eval_seed": args.seed,
+        "method": job.config["method"], "eval_seed": args.seed, "protocol": protocol,
+        "trained_protocol": trained_protocol,
     }
     if seeds > 1:
         result["per_seed"] = per_seed
     told = "-told" if args.tell_controller and args.base_offset > 0 else ""
-    output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm{told}.json"
+    other = f"-{protocol}" if protocol != trained_protocol else ""
+    output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm{told}{other}.json"
     rundir.write_json_atomic(output, result)
     if args.video:
         path = _render(job, state if seeds == 1 else jax.tree.map(lambda x: x[0], state), which,
