@@ -292,14 +292,15 @@ def main(argv=None) -> int:
                                                          "iterations / steps, small PPO / SAC batches")
     p.add_argument("--tasks", help="comma-separated tasks (default: peg,gear)")
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated methods of {', '.join(METHODS)}")
-    p.add_argument("--seeds", type=int, help="seeds per task and method (default: 3)")
+    p.add_argument("--seeds", type=int, help=f"seeds per task and method (default: {FULL['seeds']})")
     p.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0): seeds first-seed, "
                                                               "first-seed + 1, ...")
     p.add_argument("--T", type=int, help="control steps per trial (default: the task's, 100)")
-    p.add_argument("--trials", type=int, help="evaluation trials per curve point (default: 100)")
-    p.add_argument("--mdgps-iterations", type=int, help="MDGPS iterations (default: 20, twice the paper's budget)")
-    p.add_argument("--ppo-steps", type=int, help="PPO environment steps (default: 2e7)")
-    p.add_argument("--sac-steps", type=int, help="SAC environment steps (default: 5e6)")
+    p.add_argument("--trials", type=int, help=f"evaluation trials per curve point (default: {FULL['trials']})")
+    p.add_argument("--mdgps-iterations", type=int,
+                   help=f"MDGPS iterations (default: {FULL['mdgps_iterations']}, twice the paper's budget)")
+    p.add_argument("--ppo-steps", type=int, help=f"PPO environment steps (default: {FULL['ppo_steps']:.0e})")
+    p.add_argument("--sac-steps", type=int, help=f"SAC environment steps (default: {FULL['sac_steps']:.0e})")
     p.add_argument("--physics", default="jax", choices=C.PHYSICS, help="the physics of every method (default: jax, "
                                                                        "MJX's bit-reproducible backend)")
     p.add_argument("--action-scale", type=float, nargs=2, default=(10.0, 1.0), metavar=("FORCE", "MOMENT"),
