@@ -474,9 +474,9 @@ def eval_main(argv: list[str] | None = None) -> None:
     if args.protocol is not None and trained_protocol is None:
         _fail("vicjax-eval", ValueError(f"--protocol: the {job.config['task']} task has no reset protocol; only the MJX "
                                         "tasks (peg, gear, square, mesh) have one"))
-    if args.protocol is not None and args.protocol != job.env.protocol:
-        job = dataclasses.replace(job, env=dataclasses.replace(job.env, protocol=args.protocol))
-    protocol = getattr(job.env, "protocol", None)
+    protocol = args.protocol or trained_protocol
+    if protocol != trained_protocol:
+        job = dataclasses.replace(job, env=dataclasses.replace(job.env, protocol=protocol))
     seeds = job.config["seeds"]
     per_seed = []
     for s in range(seeds):
