@@ -21,7 +21,7 @@ seeds train together in one ``jax.vmap``-ed program (as ``vicjax-train --seeds``
 seconds are those of the batch of seeds; PPO and SAC train one seed at a time.
 
 Writes ``--out FILE.json`` (every curve: steps, seconds, success of each evaluation, per task,
-method and seed), the plot (``--plot``, default ``benchmarks/sample_efficiency.png``) and prints
+method and seed; rewritten after each evaluation, so a run stopped early keeps what it reached), the plot (``--plot``, default ``benchmarks/sample_efficiency.png``) and prints
 the Markdown table of environment steps and seconds to reach each ``--target`` success (default
 80% and 90%): the median over seeds, [min, max] over the seeds that reach it, and how many do;
 then the last and the best evaluation's success, pooled over seeds. ``--from`` merges runs made in
@@ -56,6 +56,7 @@ from vicjax.experiments import machine
 from vicjax.jobs import build_job
 from vicjax.mdgps import make_train, network_policy_fn
 from vicjax.run import train_loop
+from vicjax.rundir import write_json_atomic
 from vicjax.sim import make_rl_env
 from vicjax.sim.env import with_options
 from vicjax.sim.rl import brax_setup
@@ -137,11 +138,12 @@ def _rl_env(task: str, args):
     return make_rl_env(task, impl=args.physics, action_scale=(force,) * 3 + (moment,) * 3, **options)
 
 
-def run_brax(method: str, task: str, seed: int, args) -> list[dict]:
-    """One PPO or SAC run: a curve point at each of brax's evaluations."""
+def run_brax(method: str, task: str, seed: int, args, curve: list[dict], on_point=lambda: None) -> list[dict]:
+    """One PPO or SAC run: a point appended to ``curve`` at each of brax's evaluations, then
+    ``on_point()`` (the script writes its results there, so a run stopped by a time limit keeps
+    the evaluations it reached). Returns ``curve``."""
     brax_setup()
     env = _rl_env(task, args)
-    curve = []
 
     def progress(num_steps, metrics):
         if "eval/episode_success" not in metrics:
@@ -151,6 +153,7 @@ def run_brax(method: str, task: str, seed: int, args) -> list[dict]:
                           successes=int(round(rate * args.trials)), trials=int(args.trials)))
         print(f"  {method} {task} seed {seed}: {num_steps} steps, {curve[-1]['seconds']:.1f} s, success {rate:.2f}",
               flush=True)
+        on_point()
 
     common = dict(episode_length=env.episode_length, num_eval_envs=args.trials, deterministic_eval=True, seed=seed,
                   progress_fn=progress)
@@ -351,16 +354,17 @@ def main(argv=None) -> int:
                 _write(results, args.out)
                 continue
             for seed in seeds:
-                runs.append(run_brax(method, task, seed, args))
-                _write(results, args.out)
+                runs.append([])
+                run_brax(method, task, seed, args, runs[-1], on_point=lambda: _write(results, args.out))
     results["total_s"] = time.perf_counter() - t0
     return _finish(results, args)
 
 
 def _write(results: dict, out: Path | None) -> None:
+    """Write ``results`` to ``out`` (atomically, keys in their order: tasks and methods as run)."""
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(results, indent=1))
+        write_json_atomic(out, results, sort_keys=False)
 
 
 def _finish(results: dict, args) -> int:

@@ -154,6 +154,25 @@ def test_run_dir_refuses_unknown_content_and_nothing_to_resume(tmp_path):
 # --------------------------------------------------------------------------- metrics.jsonl
 
 
+def test_write_json_atomic_key_order_and_no_partial_file(tmp_path, monkeypatch):
+    path = tmp_path / "r.json"
+    obj = {"peg": {"b": 1, "a": 2}, "gear": [np.float32(0.5)]}
+    rundir.write_json_atomic(path, obj)
+    assert list(json.loads(path.read_text())) == ["gear", "peg"]  # sorted by default
+    rundir.write_json_atomic(path, obj, sort_keys=False)
+    back = json.loads(path.read_text())
+    assert list(back) == ["peg", "gear"] and list(back["peg"]) == ["b", "a"] and back["gear"] == [0.5]
+    # a write that fails before the rename (here: the disk refuses the fsync) leaves the previous file
+
+    def refuse(fd):
+        raise OSError("no space left on device")
+
+    monkeypatch.setattr(rundir.os, "fsync", refuse)
+    with pytest.raises(OSError):
+        rundir.write_json_atomic(path, {"x": 1})
+    assert json.loads(path.read_text()) == back
+
+
 def test_metrics_log_append_torn_line_truncate(tmp_path):
     log = rundir.MetricsLog(tmp_path / "m.jsonl")
     for i in range(3):

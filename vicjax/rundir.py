@@ -68,12 +68,14 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` atomically (temporary file, fsync, rename)."""
+def write_json_atomic(path: str | os.PathLike, obj: Any, *, sort_keys: bool = True) -> None:
+    """Write ``obj`` as JSON to ``path`` atomically (temporary file, fsync, rename): a kill during
+    the write leaves the previous file. Keys are sorted unless ``sort_keys=False`` (then they keep
+    the order of ``obj``'s dicts)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
-        json.dump(to_jsonable(obj), f, indent=2, sort_keys=True, allow_nan=False)
+        json.dump(to_jsonable(obj), f, indent=2, sort_keys=sort_keys, allow_nan=False)
         f.write("\n")
         f.flush()
         os.fsync(f.fileno())
