@@ -154,14 +154,13 @@ def test_default_gains_task_space_loop():
         ctl.default_gains("opspace", mass, task_kp=kc, kn=-1.0)
 
 
-def test_peg_and_gear_envs_use_the_task_space_loop():
+def test_every_task_uses_the_task_space_loop():
     from vicjax.sim import make_env
     from vicjax.sim.tasks import PEG_LOOP_TASK_KP
 
-    for task in ("peg", "gear"):  # gear has the peg's loop
+    for task in ("peg", "gear", "square", "mesh"):  # the gear set has the peg's loop
         g = make_env(task, T=1).gains
         assert g.task_kp == PEG_LOOP_TASK_KP and g.kn == (30.0,) * 7, task
-    assert make_env("square", T=1).gains.task_kp == ()  # square and mesh: the diagonal loop
 
 
 def test_initial_exploration_noise_is_the_environments():
@@ -216,10 +215,11 @@ def test_initial_controller_preload():
     np.testing.assert_allclose(np.asarray(u0), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
     assert np.abs(ref).max() > 0.1  # a real push, not a no-op
 
-    assert make_env("gear", T=1).task.spec.init_wrench == PRELOAD_WRENCH  # gear: the same preload
-    for e in (make_env("peg", control="joint_pd", T=1), make_env("square", T=1)):
-        K0, u0 = e.init_controller(e.default_condition())
-        assert np.all(np.asarray(K0) == 0) and np.all(np.asarray(u0) == 0)
+    for task in ("gear", "square", "mesh"):  # the gear set: the same preload
+        assert make_env(task, T=1).task.spec.init_wrench == PRELOAD_WRENCH, task
+    e = make_env("peg", control="joint_pd", T=1)  # kinematics only: no preload
+    K0, u0 = e.init_controller(e.default_condition())
+    assert np.all(np.asarray(K0) == 0) and np.all(np.asarray(u0) == 0)
 
     for bad in ((1.0, 2.0), (0, 0, float("nan"), 0, 0, 0)):
         with pytest.raises(ValueError, match="init_wrench"):

@@ -213,7 +213,7 @@ def test_jam_relief_lifts_on_a_blocked_twist():
     with the relief off or without the twist search, the F/T reading does not enter."""
     from vicjax.sim.env import POINT_OFFSET
 
-    env = make_env("mesh", T=10)
+    env = scripted.strategy_env(make_env("mesh", T=10))
     pol, on = scripted.task_strategy(env, jam_moment=1.0, jam_lift=2.5)
     _, off = scripted.task_strategy(env, jam_moment=0.0)
     _, no_twist = scripted.task_strategy(env, search=False, jam_moment=1.0, jam_lift=2.5)  # part of the search
@@ -257,7 +257,7 @@ N_RANDOMISED = {"square": 4, "mesh": 4}
 @pytest.fixture(scope="module", params=["gear"] + [pytest.param(n, marks=pytest.mark.slow) for n in ("square", "mesh")])
 def cases(request):
     name = request.param
-    env = make_env(name, control="opspace", state="plain", T=100)
+    env = scripted.strategy_env(make_env(name, control="opspace", state="plain", T=100))
     cond = env.default_condition()
     pol, strat = scripted.task_strategy(env, cond)
     _, miss = scripted.task_strategy(env, cond, **_MISS[name])

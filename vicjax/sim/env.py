@@ -337,6 +337,16 @@ def joint_inertia_diag(task: Task, q=None) -> np.ndarray:
     return np.diag(M)[list(task.dof_adr)]
 
 
+def task_gains(task: Task, control: str, search: bool = False):
+    """The controller gains of ``control`` on ``task`` (:func:`vicjax.control.default_gains`):
+    the spec's ``loop_task_kp`` / ``loop_kn``, or the diagonal joint loop where a scripted
+    strategy runs (``search``) on a task whose ``TaskSpec.search_joint_loop`` is set."""
+    spec = task.spec
+    joint_loop = search and spec.search_joint_loop
+    return ctl.default_gains(control, joint_inertia_diag(task), task_kp=() if joint_loop else spec.loop_task_kp,
+                             kn=0.0 if joint_loop else spec.loop_kn)
+
+
 def host_tcp_jacobian(task: Task, q) -> np.ndarray:
     """``J [6, 7]``: the tool-centre point's Jacobian ``[v; omega]`` (world) at arm angles ``q [7]`` (native MuJoCo, float64)."""
     m = task.mj_model
@@ -386,7 +396,8 @@ class MJXEnv:
       ft_filter_tau: time constant of the F/T low-pass filter (s).
       ft_noise_std: ``[6]`` F/T noise std.
       gains: controller gains (:class:`vicjax.control.WeakHybridGains` or
-        :class:`vicjax.control.JointPDGains`; ``None`` = defaults).
+        :class:`vicjax.control.JointPDGains`; ``None`` = defaults: the task spec's loop,
+        the diagonal joint loop with a ``search`` on a task whose ``search_joint_loop`` is set).
       action_limit: ``None`` (off, the default) or ``[dU]`` positive bounds: the policy's
         action is clipped to ``[-action_limit, action_limit]`` before the controller sees
         it, and the samples record the clipped action (what was applied, so the dynamics
@@ -463,9 +474,7 @@ class MJXEnv:
                                  f"{self.control!r}) or None, got {self.action_limit}")
             object.__setattr__(self, "action_limit", lim)
         if self.gains is None:
-            spec = self.task.spec
-            object.__setattr__(self, "gains", ctl.default_gains(self.control, joint_inertia_diag(self.task),
-                                                                task_kp=spec.loop_task_kp, kn=spec.loop_kn))
+            object.__setattr__(self, "gains", task_gains(self.task, self.control, search=self.search is not None))
 
     # ---- sizes and indices ----
     @property

@@ -449,14 +449,19 @@ GEARSET_TASKS = {
         work_angle_range_deg=SQUARE["angle_range_deg"],
         # the paper's reset: the shaft stays aligned with the lifted gear's bore (its faces
         # in line with the goal axes, -shaft_yaw_deg off the scene's nominal), within 3 deg
-        paper_work_angle_deg=(-SQUARE["shaft_yaw_deg"], PAPER_RESET_PLAY_DEG))),
+        paper_work_angle_deg=(-SQUARE["shaft_yaw_deg"], PAPER_RESET_PLAY_DEG),
+        # peg's loop and preload, as gear: on the diagonal loop the socket stops 1-2 mm short of
+        # seated (no training sample seated in 10 iterations under the paper protocol); the
+        # scripted yaw sweep keeps the diagonal loop it is tuned on
+        loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0, init_wrench=PRELOAD_WRENCH, search_joint_loop=True)),
     "mesh": register_task(TaskSpec(
         name="mesh", file="mesh.xml", start_height=0.02, goal_depth=MESH["shaft_height"],
         success_depth=MESH["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,
         work_angle_range_deg=MESH["angle_range_deg"],
         # the paper's reset: the mounted gear stays where it meshed with the held gear at its
         # nominal yaw (mate_phase pitches back), within 3 deg
-        paper_work_angle_deg=(-MESH["mate_phase"] * 360.0 / MESH["teeth"], PAPER_RESET_PLAY_DEG))),
+        paper_work_angle_deg=(-MESH["mate_phase"] * 360.0 / MESH["teeth"], PAPER_RESET_PLAY_DEG),
+        loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0, init_wrench=PRELOAD_WRENCH, search_joint_loop=True)),
 }
 
 

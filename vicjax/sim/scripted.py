@@ -27,6 +27,7 @@ position loop's wrench at the goal's entrance pose (:func:`position_loop_wrench`
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import NamedTuple
@@ -47,6 +48,7 @@ from vicjax.sim.env import (
     host_tcp_jacobian,
     ik,
     register_search,
+    task_gains,
 )
 from vicjax.sim.gearset import GEAR, MESH, SQUARE, mesh_yaw
 
@@ -647,6 +649,14 @@ def waypoint_baseline(env, cond=None, waypoints=None):
 # --------------------------------------------------------------------------------------
 # The search of MJXEnv(search="twist").
 # --------------------------------------------------------------------------------------
+def strategy_env(env: MJXEnv) -> MJXEnv:
+    """``env`` with the controller gains the task's scripted strategy is tuned on
+    (:func:`vicjax.sim.env.task_gains` with ``search``): for running :func:`task_strategy` as the
+    whole policy, as ``MJXEnv(search="twist")`` runs it under a residual. ``square`` / ``mesh``:
+    the diagonal joint loop; ``peg`` / ``gear``: ``env`` unchanged."""
+    return dataclasses.replace(env, gains=task_gains(env.task, env.control, search=True))
+
+
 def task_strategy_params(env: MJXEnv, cond: Condition) -> TwistParams:
     """:class:`TwistParams` of :func:`task_strategy` for ``cond`` (what :meth:`MJXEnv.make_condition`
     stores in :attr:`Condition.search` for ``search="twist"``)."""
@@ -661,6 +671,7 @@ TWIST = register_search("twist", SearchStrategy(policy=make_twist_policy, params
 __all__ = [
     "STRATEGY", "TWIST", "WAYPOINTS", "SpiralParams", "TwistParams", "WaypointParams", "kinematic_baseline",
     "loop_damping", "loop_model", "loop_wrench", "make_spiral_policy", "make_twist_policy", "make_waypoint_policy",
-    "position_loop_wrench", "spiral_search", "task_strategy", "task_strategy_params", "tool_pose", "twist_search",
+    "position_loop_wrench", "spiral_search", "strategy_env", "task_strategy", "task_strategy_params", "tool_pose",
+    "twist_search",
     "waypoint_baseline", "waypoint_targets",
 ]

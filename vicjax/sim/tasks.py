@@ -63,6 +63,10 @@ class TaskSpec:
         stiffness ``[6]`` (N/m for world x, y, z; N m/rad about them), i.e.
         :attr:`vicjax.control.WeakHybridGains.task_kp`; empty: the diagonal joint loop.
       loop_kn: the null-space stiffness (N m/rad, every joint) that goes with ``loop_task_kp``.
+      search_joint_loop: with a scripted strategy (``MJXEnv(search=...)``) the controller keeps the
+        diagonal joint loop instead of ``loop_task_kp`` / ``loop_kn``: the loop the task's strategy
+        is tuned on (``square`` / ``mesh``: their yaw sweeps seat none of the test cases on the
+        task-space loop).
       init_wrench: ``[6]`` constant tool wrench (world frame, N and N m, as the ``opspace``
         action) of the initial local controller (:meth:`vicjax.sim.MJXEnv.init_controller`;
         the ``torque`` baseline starts with the same wrench as joint torques); empty: zero,
@@ -96,6 +100,7 @@ class TaskSpec:
     rest_posture: tuple = (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, 3.3161)
     loop_task_kp: tuple = ()
     loop_kn: float = 0.0
+    search_joint_loop: bool = False
     init_wrench: tuple = ()
     solver_iterations: int = 0
 
