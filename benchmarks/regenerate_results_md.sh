@@ -9,14 +9,11 @@ set -euo pipefail
 r=benchmarks/results
 python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" \
   --from \
-  "Table I, ours on peg: the scripted spiral search under a learned residual (--search twist), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_opspace_search_full_h200.json" \
-  "Table I, ours on square: the scripted yaw search under a learned residual (--search twist), cost points axis, action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_square_opspace_search_full_h200.json" \
-  "Table I, ours on mesh: the scripted yaw search with its jam relief under a learned residual (--search twist), cost points axis, action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_mesh_opspace_search_full_h200.json" \
-  "Table I, ours with the F/T-augmented state on peg, --search twist, action weight 1e-4, 3 seeds x 100 trials, 2-core CPU=$r/table1_peg_opspace-ft_search_full_cpu.json" \
-  "Table I on square and mesh: iLQG on joint torques (plain and F/T-augmented state) and ours with the F/T-augmented state and --search twist, cost points axis, action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_square_mesh_baselines_opspace-ft_search_full_h200.json" \
-  "Table I, kinematics only on square and mesh, 3 seeds x 100 trials, one H200=$r/table1_square_mesh_kinematic_full_h200.json" \
-  "Table I on peg and gear: kinematics only, iLQG on joint torques (plain and F/T-augmented state), and ours with the F/T-augmented state on gear (no search), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_gear_baselines_opspace-ft_full_h200.json" \
   "Table I, ours on peg and gear without a search (the paper's learner), action weight 1e-4, 3 seeds x 100 trials, one H100=$r/table1_peg_gear_opspace_full_h100.json" \
+  "Table I, ours on square and mesh without a search (the paper's learner) under the paper's reset protocol (--protocol paper: the work piece within 3 deg of where it was assembled), action weight 1e-4, default cost points, 2 seeds x 50 trials, 2-core CPU=$r/table1_square_mesh_opspace_paper_protocol_cpu.json" \
+  "Table I, ours with the F/T-augmented state on peg without a search (the paper's learner), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_opspace-ft_full_h200.json" \
+  "Table I on peg and gear: kinematics only, iLQG on joint torques (plain and F/T-augmented state), and ours with the F/T-augmented state on gear (no search), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_gear_baselines_opspace-ft_full_h200.json" \
+  "Table I, kinematics only on square and mesh, 3 seeds x 100 trials, one H200=$r/table1_square_mesh_kinematic_full_h200.json" \
   "Table II, gear, controller told, goal-relative controllers (--goal-relative), action weight 1e-4, runaway training samples left out (--reject-outliers 10), 3 seeds x 100 trials per offset, one H100=$r/table2_gear_told_goalrel_reject10_full_h100.json" \
   "Table II, gear, controller told, controllers on the absolute state, action weight 1e-4, seeds 0-1 x 16 trials per offset, 2-core CPU=$r/table2_gear_told_seeds0-1_cpu.json" \
   "+The same, seeds 2-3, the network and its iLQG controller, 2-core CPU=$r/table2_gear_told_seeds2-3_cpu.json" \
@@ -24,13 +21,16 @@ python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" \
   "Beyond the paper, gear trained on 5 base positions at once, controller told, goal-relative controllers, action weight 1e-4, --reject-outliers 10, 3 seeds x 100 trials per offset, one H100=$r/beyond_gear_told_goalrel_reject10_full_h100.json" \
   "Beyond the paper, gear trained on 5 base positions at once, controller told, controllers on the absolute state, action weight 1e-4, seeds 0-1 x 10 trials per offset, 2-core CPU=$r/beyond_gear_told_seeds0-1_cpu.json" \
   "+The same, seeds 2-3, 2-core CPU=$r/beyond_gear_told_seeds2-3_cpu.json" \
-  "-Variant: the peg cell of the first section on the 2-core CPU (the same seeds and evaluation trials)=$r/table1_peg_opspace_search_full_cpu.json" \
+  "-Beyond the paper, ours on peg: the scripted spiral search under a learned residual (--search twist), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_opspace_search_full_h200.json" \
+  "-Beyond the paper, ours on square: the scripted yaw search under a learned residual (--search twist), unknown-angle protocol, cost points axis, action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_square_opspace_search_full_h200.json" \
+  "-Beyond the paper, ours on mesh: the scripted yaw search with its jam relief under a learned residual (--search twist), unknown-angle protocol, cost points axis, action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_mesh_opspace_search_full_h200.json" \
+  "-Beyond the paper, ours with the F/T-augmented state on peg, --search twist, action weight 1e-4, 3 seeds x 100 trials, 2-core CPU=$r/table1_peg_opspace-ft_search_full_cpu.json" \
+  "-Variant: on square and mesh, unknown-angle protocol: iLQG on joint torques (plain and F/T-augmented state) with no contact preload in the first controller (TaskSpec.init_wrench empty), and ours with the F/T-augmented state and --search twist, cost points axis, action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_square_mesh_baselines_opspace-ft_search_full_h200.json" \
+  "-Variant: ours on square and mesh without a search under the unknown-angle protocol (the work piece at any orientation / tooth phase), action weight 1e-4, default cost points, 2 seeds x 50 trials, 2-core CPU=$r/table1_square_mesh_opspace_unknown_angle_cpu.json" \
+  "-Variant: the peg cell of the spiral-search section above on the 2-core CPU (the same seeds and evaluation trials)=$r/table1_peg_opspace_search_full_cpu.json" \
   "-Variant: the peg spiral search alone, --search twist with 0 iterations (the residual stays zero), 3 seeds x 100 trials, one H200=$r/table1_peg_opspace_search_iteration0_full_h200.json" \
   "-Variant: the mesh yaw search with its jam relief alone, 0 iterations, cost points axis, 2 seeds x 50 trials, 2-core CPU=$r/table1_mesh_opspace_search_iteration0_cpu.json" \
   "-Variant: the scripted strategies alone, 0 iterations, cost points axis, 2 seeds x 50 trials, 2-core CPU (square's is the yaw search of the sections above; the peg and mesh strategies of this run lack the spiral and the jam relief)=$r/table1_opspace_search_iteration0_cpu.json" \
-  "-Variant: ours with the F/T-augmented state on peg without a search (the paper's learner), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_opspace-ft_full_h200.json" \
-  "-Variant: ours on square without a search, action weight 1e-4, default cost points, 2 seeds x 50 trials, 2-core CPU=$r/table1_square_opspace_cpu.json" \
-  "-Variant: ours on mesh without a search, action weight 1e-4, default cost points, 2 seeds x 50 trials, 2-core CPU=$r/table1_mesh_opspace_cpu.json" \
   "-Variant: ours on peg and gear without a search, action weight 1e-4, 2 seeds x 50 trials, 2-core CPU (MuJoCo 4.1)=$r/table1_peg_gear_opspace_aw1e-4_cpu.json" \
   "-Variant: the same with the default action weight 1e-3 (the same seeds and evaluation trials)=$r/table1_peg_gear_opspace_aw1e-3_cpu.json" \
   "-Variant: Table II told, goal-relative, without --reject-outliers, 3 seeds x 100 trials per offset, one H200 with XLA's default (not run-to-run reproducible) GPU kernels=$r/table2_gear_told_goalrel_full_h200.json" \
