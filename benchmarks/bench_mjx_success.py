@@ -73,10 +73,10 @@ def strategy(task, kind: str):
     """``(env, policy_fn, params)`` of the ``force`` or ``kinematic`` strategy for ``task``."""
     name = task.spec.name
     if kind == "force":
-        env = scripted.strategy_env(make_env(task, control="opspace", T=100))
+        env = scripted.strategy_env(make_env(task, control="opspace", T=100, protocol="unknown-angle"))
         pol, p = scripted.task_strategy(env)
     else:
-        env = make_env(task, control="joint_pd", T=100)
+        env = make_env(task, control="joint_pd", T=100, protocol="unknown-angle")
         pol, p = scripted.kinematic_baseline(env) if name == "peg" else scripted.waypoint_baseline(env)
     return env, pol, p
 
@@ -116,7 +116,7 @@ def run_variants(tasks, variants, n: int, seed: int):
         if name not in scripted.STRATEGY:
             raise SystemExit(f"--variants applies to the tasks with a search strategy {sorted(scripted.STRATEGY)}, "
                              f"not {name!r}")
-        env = scripted.strategy_env(make_env(load_task(name), control="opspace", T=100))
+        env = scripted.strategy_env(make_env(load_task(name), control="opspace", T=100, protocol="unknown-angle"))
         pol = scripted.make_twist_policy(env.dt_control)  # task_strategy's, as the "force" rows
         cond, var = env.default_condition(), env.default_variation()
         fn = jax.jit(lambda p, k, env=env, pol=pol, cond=cond, var=var: env.rollout_info(pol, p, k, n, cond, 0.0, var)[0].success)

@@ -435,7 +435,7 @@ def test_eval_protocol_overrides_the_runs(reference_run, tmp_path, monkeypatch, 
 
     from vicjax import jobs, sim
 
-    env = sim.make_env("square", control="opspace", state="plain")  # protocol: unknown-angle, as trained
+    env = sim.make_env("square", control="opspace", state="plain", protocol="unknown-angle")  # as trained
     nominal = env.default_condition()
     config = {"task": "square", "method": "kinematic", "policy": "lg", "seeds": 1, "protocol": env.protocol}
     job = jobs.Job(config, env, None, None, None, [])

@@ -159,6 +159,19 @@ def test_action_weight_setting_and_older_results_files():
     assert "action penalty measured from" not in md
 
 
+def test_protocol_setting_and_older_results_files():
+    """The runner's default is the paper protocol; a results file written before the protocol
+    setting existed ran under the unknown-angle one and is read so (it resumes and merges only
+    with ``--protocol unknown-angle``)."""
+    assert E.FULL.protocol == "paper"
+    unknown = dataclasses.replace(E.FULL, protocol="unknown-angle")
+    old = E.settings_to_dict(E.FULL)
+    del old["protocol"]
+    assert E.settings_from_dict(old).protocol == "unknown-angle"
+    assert E.same_settings(old, unknown) and not E.same_settings(old, E.FULL)
+    assert E.settings_from_dict(E.settings_to_dict(E.FULL)) == E.FULL  # a stored protocol is kept
+
+
 def test_action_ref_setting():
     s = dataclasses.replace(E.FULL, action_ref="init")
     assert E.settings_from_dict(E.settings_to_dict(s)) == s

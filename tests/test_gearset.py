@@ -257,7 +257,7 @@ N_RANDOMISED = {"square": 4, "mesh": 4}
 @pytest.fixture(scope="module", params=["gear"] + [pytest.param(n, marks=pytest.mark.slow) for n in ("square", "mesh")])
 def cases(request):
     name = request.param
-    env = scripted.strategy_env(make_env(name, control="opspace", state="plain", T=100))
+    env = scripted.strategy_env(make_env(name, control="opspace", state="plain", T=100, protocol="unknown-angle"))
     cond = env.default_condition()
     pol, strat = scripted.task_strategy(env, cond)
     _, miss = scripted.task_strategy(env, cond, **_MISS[name])
@@ -348,7 +348,7 @@ def test_work_angles_randomised():
     faces then stand shaft_yaw_deg + angle off the socket's nominal orientation)."""
     keys = jax.random.split(jax.random.key(3), 256)
     for name, period in (("square", 90.0), ("mesh", 360.0 / gearset.MESH["teeth"])):
-        env = make_env(name, T=1)
+        env = make_env(name, T=1, protocol="unknown-angle")
         r = env.task.spec.work_angle_range_deg
         assert r == pytest.approx(period / 2)  # any orientation modulo the part's symmetry
         assert len(env.task.work_qpos_adr) == 1 and env.task.work_qpos_adr[0] >= 7

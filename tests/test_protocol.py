@@ -50,5 +50,7 @@ def test_protocols_agree_and_are_validated():
     assert C.job_config(task="square", protocol="paper").env.protocol == "paper"
     with pytest.raises(ValueError, match="--protocol must be one of unknown-angle, paper"):
         C.job_config(protocol="random")
+    assert C.job_config(task="square").env.protocol == "paper"  # vicjax-train's default
+    assert C.job_config(task="linear").env.protocol == "paper"  # the default, which the linear system ignores
     with pytest.raises(ValueError, match="the linear test system has none"):
-        C.job_config(task="linear", protocol="paper")
+        C.job_config(task="linear", protocol="unknown-angle")

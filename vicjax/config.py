@@ -102,11 +102,11 @@ class EnvConfig:
     """The physics' Newton iterations per 2 ms step, for training and the run's evaluations: 8 keeps a
     first contact of many box-box points (the gear on its shaft) from kicking the part off. MJX tasks
     only. Default: the scene's own, 6."""
-    protocol: Protocol = "unknown-angle"
-    """The reset protocol (square, mesh): unknown-angle = the work piece starts at any orientation
-    (square's shaft, U(-45, 45) deg) or tooth phase (mesh's mating gear, U(-9, 9) deg); paper = what the
-    paper's resets leave: the shaft aligned with the lifted gear's bore and the mating gear in mesh, each
-    within 3 deg. The same for peg and gear."""
+    protocol: Protocol = "paper"
+    """The reset protocol (square, mesh): paper = what the paper's resets leave: the shaft aligned with
+    the lifted gear's bore and the mating gear in mesh, each within 3 deg; unknown-angle = the work piece
+    starts at any orientation (square's shaft, U(-45, 45) deg) or tooth phase (mesh's mating gear,
+    U(-9, 9) deg). The same for peg and gear."""
     physics: Physics = "auto"
     """The rollouts' physics engine (MJX tasks): jax = MJX's JAX backend (bit-reproducible; the tables'
     physics); warp = MJX's Warp backend (NVIDIA GPUs, the warp extra; several times faster, not
@@ -480,7 +480,7 @@ def validate(config: JobConfig) -> None:
                              "physics: use it with an MJX task")
     _check_choice(env.physics, PHYSICS, "physics")
     _check_choice(env.protocol, PROTOCOLS, "protocol")
-    if task == "linear" and env.protocol != "unknown-angle":
+    if task == "linear" and env.protocol != EnvConfig.protocol:
         raise ValueError(f"--protocol {env.protocol} sets the work piece's start angle; the linear test system has "
                          "none: use it with an MJX task")
     if task == "linear" and env.physics != "auto":

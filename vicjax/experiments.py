@@ -225,8 +225,14 @@ def settings_to_dict(settings: Settings) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(settings)))
 
 
+#: Settings fields a results file written before the field existed means, where that is not the
+#: field's default: before ``protocol`` every cell ran under the unknown-angle protocol.
+LEGACY_SETTINGS = {"protocol": "unknown-angle"}
+
+
 def settings_from_dict(d: dict) -> Settings:
-    """``Settings`` from ``dataclasses.asdict(settings)`` or its JSON (lists become tuples).
+    """``Settings`` from ``dataclasses.asdict(settings)`` or its JSON (lists become tuples); a
+    field the dict lacks takes :data:`LEGACY_SETTINGS`' value, else its default.
 
     Raises:
       ValueError: an unknown field, or a value ``Settings`` rejects.
@@ -235,6 +241,7 @@ def settings_from_dict(d: dict) -> Settings:
     unknown = sorted(set(d) - fields)
     if unknown:
         raise ValueError(f"unknown Settings fields: {', '.join(unknown)}")
+    d = {**{k: v for k, v in LEGACY_SETTINGS.items() if k not in d}, **d}
     return Settings(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
@@ -827,6 +834,8 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               + (f"; action penalty measured from {_ACTION_REF_WORDS.get(st['action_ref'], st['action_ref'])}"
                  f" (default {CostConfig().action_ref})" if st.get("action_ref") is not None else "")
               + (f"; cost points {st['cost_points']} (default {CostConfig().points})" if st.get("cost_points") is not None else "")
+              + (f"; square / mesh under the {st.get('protocol', LEGACY_SETTINGS['protocol'])} reset protocol"
+                 if {"square", "mesh"} & set(st.get("tasks", ())) else "")
               + ("; ours trained as a residual on the task's scripted press-and-search strategy (search "
                  f"{st['search']})" if st.get("search") is not None else "")
               + ("; learned controllers act on the state relative to the goal (goal-relative)" if st.get("goal_relative") else "")

@@ -417,10 +417,10 @@ class MJXEnv:
         supplies the depth-triggered switching that the local linear-Gaussian controllers
         cannot represent.
       protocol: the reset protocol, which sets :meth:`default_variation`'s work-piece start
-        angles (:data:`PROTOCOLS`): ``"unknown-angle"`` (the default: ``square``'s shaft at any
-        orientation, ``mesh``'s mating gear at any tooth phase, ``TaskSpec.work_angle_range_deg``)
-        or ``"paper"`` (what a real reset leaves: within a few degrees of where the parts were
-        assembled, ``TaskSpec.paper_work_angle_deg``). The same for ``peg`` / ``gear``.
+        angles (:data:`PROTOCOLS`): ``"paper"`` (the default: what a real reset leaves, within a
+        few degrees of where the parts were assembled, ``TaskSpec.paper_work_angle_deg``) or
+        ``"unknown-angle"`` (``square``'s shaft at any orientation, ``mesh``'s mating gear at any
+        tooth phase, ``TaskSpec.work_angle_range_deg``). The same for ``peg`` / ``gear``.
       impl: the physics backend of the rollouts, ``"jax"`` (MJX's JAX backend: every device,
         bit-reproducible) or ``"warp"`` (MJX's Warp backend: NVIDIA GPUs, several times faster
         in contact, not bit-reproducible run to run), ``"native"`` (MuJoCo's C engine through
@@ -443,7 +443,7 @@ class MJXEnv:
     gains: Any = None
     action_limit: tuple | None = None
     search: str | None = None
-    protocol: str = "unknown-angle"
+    protocol: str = "paper"
     impl: str = "auto"
 
     def __post_init__(self):
