@@ -11,6 +11,7 @@ python benchmarks/experiments.py --results-md "${1:-benchmarks/RESULTS.md}" \
   --from \
   "Table I, ours on peg and gear without a search (the paper's learner), action weight 1e-4, 3 seeds x 100 trials, one H100=$r/table1_peg_gear_opspace_full_h100.json" \
   "Table I, ours on square and mesh without a search (the paper's learner) under the paper's reset protocol (--protocol paper: the work piece within 3 deg of where it was assembled), action weight 1e-4, default cost points, 2 seeds x 50 trials, 2-core CPU=$r/table1_square_mesh_opspace_paper_protocol_cpu.json" \
+  "Table I, ours with the F/T-augmented state on square and mesh without a search (the paper's learner) under the paper's reset protocol, action weight 1e-4, default cost points, 2 seeds x 50 trials, 2-core CPU=$r/table1_square_mesh_opspace-ft_paper_protocol_cpu.json" \
   "Table I, ours with the F/T-augmented state on peg without a search (the paper's learner), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_opspace-ft_full_h200.json" \
   "Table I on peg and gear: kinematics only, iLQG on joint torques (plain and F/T-augmented state), and ours with the F/T-augmented state on gear (no search), action weight 1e-4, 3 seeds x 100 trials, one H200=$r/table1_peg_gear_baselines_opspace-ft_full_h200.json" \
   "Table I, kinematics only on square and mesh, 3 seeds x 100 trials, one H200=$r/table1_square_mesh_kinematic_full_h200.json" \
