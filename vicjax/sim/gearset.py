@@ -37,7 +37,7 @@ import numpy as np
 
 from vicjax.sim import build
 from vicjax.sim.build import PEG, HeldPart, fmt, ring_of_boxes, rpy_quat, scene_xml
-from vicjax.sim.tasks import PEG_LOOP_TASK_KP, PRELOAD_WRENCH, TaskSpec, register_task
+from vicjax.sim.tasks import PEG_CONTROLLER, TaskSpec, register_task
 
 _CONTACT = dict(friction=PEG["friction"], solref=PEG["solref"], solimp=PEG["solimp"])
 _PLATE_HALF = PEG["plate_size"]
@@ -442,7 +442,7 @@ GEARSET_TASKS = {
         # it); Table I's "ours" seats 3/100 trials without either, 60/100 with the preload alone,
         # 81/96 with both (a softer lateral loop lands off the shaft, a stiffer one wedges the
         # gear on it)
-        loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0, init_wrench=PRELOAD_WRENCH)),
+        **PEG_CONTROLLER)),
     "square": register_task(TaskSpec(
         name="square", file="square.xml", start_height=0.02, goal_depth=SQUARE["shaft_height"],
         success_depth=SQUARE["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,
@@ -453,7 +453,7 @@ GEARSET_TASKS = {
         # peg's loop and preload, as gear: on the diagonal loop the socket stops 1-2 mm short of
         # seated (no training sample seated in 10 iterations under the paper protocol); the
         # scripted yaw sweep keeps the diagonal loop it is tuned on
-        loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0, init_wrench=PRELOAD_WRENCH, search_joint_loop=True)),
+        **PEG_CONTROLLER, search_joint_loop=True)),
     "mesh": register_task(TaskSpec(
         name="mesh", file="mesh.xml", start_height=0.02, goal_depth=MESH["shaft_height"],
         success_depth=MESH["shaft_height"] - 0.001, success_lateral=0.0005, success_tilt_deg=2.0,
@@ -461,7 +461,7 @@ GEARSET_TASKS = {
         # the paper's reset: the mounted gear stays where it meshed with the held gear at its
         # nominal yaw (mate_phase pitches back), within 3 deg
         paper_work_angle_deg=(-MESH["mate_phase"] * 360.0 / MESH["teeth"], PAPER_RESET_PLAY_DEG),
-        loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0, init_wrench=PRELOAD_WRENCH, search_joint_loop=True)),
+        **PEG_CONTROLLER, search_joint_loop=True)),
 }
 
 

@@ -131,12 +131,13 @@ def register_task(spec: TaskSpec) -> TaskSpec:
 # it (316 N/m, the diagonal loop's) and in twist: it lands the peg within the edge break's
 # ~0.5 mm window and presses it in gently.
 PEG_LOOP_TASK_KP = (3000.0, 3000.0, 316.0, 400.0, 400.0, 10.8)
-# The contact preload of the first local controller (``TaskSpec.init_wrench``), 5 N down, for
-# peg and gear: a part that finds the bore late (trial errors beyond the lead-in's window) is
-# still pushed home.
+# The contact preload of the first local controller (``TaskSpec.init_wrench``), 5 N down: a part
+# that finds the bore late (trial errors beyond the lead-in's window) is still pushed home.
 PRELOAD_WRENCH = (0.0, 0.0, -5.0, 0.0, 0.0, 0.0)
-register_task(TaskSpec(name="peg", file="peg.xml", loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0,
-                       init_wrench=PRELOAD_WRENCH))
+#: The controller settings of every shipped task (``TaskSpec`` fields): peg's task-space loop with its
+#: null-space term, and the preload.
+PEG_CONTROLLER = dict(loop_task_kp=PEG_LOOP_TASK_KP, loop_kn=30.0, init_wrench=PRELOAD_WRENCH)
+register_task(TaskSpec(name="peg", file="peg.xml", **PEG_CONTROLLER))
 
 
 def mjcf_dir() -> Path:
