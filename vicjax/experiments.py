@@ -834,7 +834,7 @@ def results_markdown(results: dict, title: str | None = None) -> str:
               + (f"; action penalty measured from {_ACTION_REF_WORDS.get(st['action_ref'], st['action_ref'])}"
                  f" (default {CostConfig().action_ref})" if st.get("action_ref") is not None else "")
               + (f"; cost points {st['cost_points']} (default {CostConfig().points})" if st.get("cost_points") is not None else "")
-              + (f"; square / mesh under the {st.get('protocol', LEGACY_SETTINGS['protocol'])} reset protocol"
+              + (f"; square / mesh under the {settings_from_dict(st).protocol} reset protocol"
                  if {"square", "mesh"} & set(st.get("tasks", ())) else "")
               + ("; ours trained as a residual on the task's scripted press-and-search strategy (search "
                  f"{st['search']})" if st.get("search") is not None else "")
