@@ -21,10 +21,11 @@ seeds train together in one ``jax.vmap``-ed program (as ``vicjax-train --seeds``
 seconds are those of the batch of seeds; PPO and SAC train one seed at a time.
 
 Writes ``--out FILE.json`` (every curve: steps, seconds, success of each evaluation, per task,
-method and seed; rewritten after each evaluation, so a run stopped early keeps what it reached), the plot (``--plot``, default ``benchmarks/sample_efficiency.png``) and prints
-the Markdown table of environment steps and seconds to reach each ``--target`` success (default
-80% and 90%): the median over seeds, [min, max] over the seeds that reach it, and how many do;
-then the last and the best evaluation's success, pooled over seeds. ``--from`` merges runs made in
+method and seed; rewritten after each evaluation, so a run stopped early keeps what it reached),
+the plot (``--plot``, default ``benchmarks/sample_efficiency.png``) and prints the Markdown table
+of environment steps and seconds to reach each ``--target`` success (default 80% and 90%): the
+median over seeds, [min, max] over the seeds that reach it, and how many do; then the last and the
+best evaluation's success, pooled over seeds. ``--from`` merges runs made in
 parts (one per task, method or seed range: ``--first-seed``) and draws the table and plot.
 
 Full setting (one GPU with the Warp backend; needs brax: ``pip install -e ".[rl,warp]"``)::
