@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vicjax import config as C
-from vicjax.sim import PROTOCOLS, make_env
+from vicjax.sim import PROTOCOLS, MJXEnv, make_env
 from vicjax.sim.gearset import MESH, PAPER_RESET_PLAY_DEG, SQUARE
 
 
@@ -43,6 +43,7 @@ def test_mesh_paper_angle_puts_the_mating_gear_in_mesh():
 
 def test_protocols_agree_and_are_validated():
     assert C.PROTOCOLS == PROTOCOLS == ("unknown-angle", "paper")
+    assert C.EnvConfig.protocol == MJXEnv.protocol == "paper"  # vicjax-train's default is the library's
     peg = make_env("peg", T=1, protocol="paper")
     assert float(peg.default_variation().work_angle_deg) == 0.0 and peg.protocol == "paper"
     with pytest.raises(ValueError, match="protocol must be one of 'unknown-angle', 'paper'"):
