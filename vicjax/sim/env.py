@@ -703,6 +703,39 @@ class MJXEnv:
         q0 = cond.q0 + s.q0_std * jax.random.normal(kq, (7,))
         return m.replace(body_pos=body_pos, body_quat=body_quat), q0
 
+    @full_precision
+    def aim_error(self, key: jax.Array, cond: Condition, variation: Variation | None = None) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Where ``cond``'s target pose ``q*`` puts the part under the errors of trial ``key``.
+
+        The start error a controller aiming at ``q*`` has to absorb: the trial's goal and grasp
+        errors (drawn from ``key`` exactly as :meth:`rollout` draws them for that trial, i.e. one of
+        ``jax.random.split(rollout_key, N)``) seen at the target pose, nominal model otherwise.
+        Jittable and vmappable.
+
+        Returns:
+          ``(tip_local [3], yaw_deg [], work_angle_deg [nw])``: the part's tip in the true goal
+          frame at ``q*`` (``tip_local[:2]``: its offset from the goal axis, m); the part's turn
+          about the goal axis off the error-free grasp's (deg); the work-piece hinges' start
+          angles off their nominal (deg, :meth:`work_angles`; ``nw = 0`` without hinges).
+        """
+        var = self.default_variation() if variation is None else variation
+        k_model = jax.random.split(key, 3)[0]  # as trial_start splits the trial's key
+        m = self.task.model
+        trial, _ = self._trial_model(k_model, cond, var)
+        q = jnp.asarray(cond.q_star, jnp.float32)
+
+        def pose(body_pos, body_quat):
+            d = self._initial_data(m.replace(body_pos=body_pos, body_quat=body_quat), q)
+            tip, _ = self._tip_in_goal(d)
+            R = d.site_xmat[self.task.goal_site].T @ d.xmat[self.task.held_body]
+            return tip, jnp.arctan2(R[1, 0], R[0, 0])
+
+        tip, yaw = pose(trial.body_pos, trial.body_quat)
+        _, yaw_nominal = pose(m.body_pos.at[self.task.work_body].add(cond.plate_offset), m.body_quat)
+        a = yaw - yaw_nominal
+        dyaw = jnp.rad2deg(jnp.arctan2(jnp.sin(a), jnp.cos(a)))
+        return tip, dyaw, jnp.rad2deg(self.work_angles(k_model, var))
+
     def _tip_in_goal(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
         gp = data.site_xpos[self.task.goal_site]
         gR = data.site_xmat[self.task.goal_site]
