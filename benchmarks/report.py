@@ -194,13 +194,34 @@ def native_rollout(d: dict) -> str:
                     f"{r['vicjax_final_depth_mm']:.1f} / {r['native_final_depth_mm']:.1f}"] for r in d["results"]])
 
 
+def capture_window(d: dict) -> str:
+    """Success against each trial's start error (``capture_window.py``): the aim's lateral error, the
+    work piece's start angle, where the misses stopped."""
+    pct = lambda r: f"{100 * r['rate']:.0f} [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]"  # noqa: E731
+    s = d["success"]
+    rows = [["all trials", "", f"{s['successes']} / {s['trials']}", pct(s)]]
+    rows += [["aim off the goal axis (mm)", f"{r['lo']:.2f}-{r['hi']:.2f}" if r["hi"] != float("inf") else f"> {r['lo']:.2f}",
+              f"{r['successes']} / {r['trials']}", pct(r)] for r in d["by_aim_lateral_mm"]]
+    rows += [["work piece off the assembled angle (deg)", f"{r['lo']:+.0f} to {r['hi']:+.0f}",
+              f"{r['successes']} / {r['trials']}", pct(r)] for r in d.get("by_work_angle_deg", [])]
+    st, q = d["stopped"], d.get("partway_depth_mm_quantiles")
+    rows.append(["misses stopped", f"on the top face {st['top']}, partway {st['partway']}"
+                 + (f" (median depth {q[1]:.1f} mm)" if q else ""), "", ""])
+    if d.get("seated_window_deg"):
+        lo, hi = d["seated_window_deg"]
+        rows.append(["seated parts clear each other", f"work piece {lo:+.2f} to {hi:+.2f} deg", "", ""])
+    return f"{d['policy']}; protocol {d['protocol']}, {d['trials']} trials (eval seed {d['seed']})\n\n" + _table(
+        ["start error", "range", "seated / trials", "% [95% CI]"], rows)
+
+
 def _machine_name(m: dict) -> str:
     return m.get("device_kind") or m.get("device") or (m.get("gpu") or "?").split(",")[0]
 
 
 KINDS = {"ilqg_": ilqg, "cpu_limits_": cpu_limits, "dynamics_": dynamics, "rollout_": rollout, "tasks_": tasks,
          "mjx_profile_": mjx_profile, "train_step_": train_step, "while_latency_": while_latency,
-         "gpu_determinism_": gpu_determinism, "mjx_backends_": mjx_backends, "native_rollout_": native_rollout}
+         "gpu_determinism_": gpu_determinism, "mjx_backends_": mjx_backends, "native_rollout_": native_rollout,
+         "capture_window_": capture_window}
 
 
 def machine(d) -> str:

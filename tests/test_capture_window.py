@@ -1,0 +1,66 @@
+"""``benchmarks/capture_window.py``'s bookkeeping (binned success with Wilson intervals, the
+no-overlap window of a clearance scan) and its seated-clearance scan of the work-piece scenes
+(native MuJoCo, no rollouts: ``MJXEnv.aim_error`` is tested in ``test_protocol.py``)."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vicjax.sim import make_env
+from vicjax.sim.gearset import PAPER_RESET_PLAY_DEG
+from vicjax.stats import proportion_ci
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def cw():
+    spec = importlib.util.spec_from_file_location("capture_window", ROOT / "benchmarks" / "capture_window.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_binned_counts_each_value_once_with_wilson_intervals(cw):
+    values = np.array([0.0, 0.1, 0.25, 0.3, 0.8, 2.5])
+    success = np.array([1, 1, 0, 1, 0, 0], bool)
+    rows = cw.binned(values, success, (0.25, 0.5, 1.0, float("inf")))
+    assert [(r["lo"], r["hi"], r["successes"], r["trials"]) for r in rows] == [
+        (0.0, 0.25, 2, 3), (0.25, 0.5, 1, 1), (0.5, 1.0, 0, 1), (1.0, float("inf"), 0, 1)]
+    assert rows[0]["ci95"] == list(proportion_ci(2, 3)) and rows[0]["rate"] == 2 / 3
+    assert sum(r["trials"] for r in rows) == len(values)
+    # empty bins are left out; the first bin's lower edge is included only at `start`
+    rows = cw.binned(np.array([-3.0, 0.5]), np.array([True, False]), (-2.0, -1.0, 0.0, 1.0), start=-3.0)
+    assert [(r["lo"], r["hi"], r["trials"]) for r in rows] == [(-3.0, -2.0, 1), (0.0, 1.0, 1)]
+
+
+def test_window_interpolates_the_clear_range_around_the_clearest_angle(cw):
+    a = np.arange(-3.0, 3.01, 0.5)
+    rows = [dict(angle_deg=float(x), min_distance_mm=1.0 - abs(x)) for x in a]  # clear for |a| < 1
+    assert cw._window(rows) == [-1.0, 1.0]
+    shifted = [dict(angle_deg=float(x), min_distance_mm=0.7 - abs(x - 1.0)) for x in a]  # clear on (0.3, 1.7)
+    assert cw._window(shifted) == pytest.approx([0.3, 1.7], abs=1e-9)
+    # a second clear range away from the clearest one is not joined to it
+    two = [dict(angle_deg=float(x), min_distance_mm=(0.3 if x in (-2.0, 0.0) else -0.1) + (0.1 if x == 0 else 0))
+           for x in a]
+    lo, hi = cw._window(two)
+    assert -0.5 < lo < 0.0 < hi < 0.5
+    assert cw._window([dict(angle_deg=0.0, min_distance_mm=-0.1)]) is None
+
+
+def test_seated_clearance_of_the_gear_scenes(cw):
+    """Seated at ``q*``, ``mesh``'s box teeth clear each other only within a fraction of a degree of
+    the mesh angle (the paper protocol's centre), ``square``'s socket within 1.5 deg of its shaft's
+    faces: both far inside the reset's play, so the contact has to turn the free work piece."""
+    angles = np.arange(-2.0, 2.001, 0.1)
+    for task, (lo, hi) in (("mesh", (0.2, 0.5)), ("square", (1.2, 1.7))):
+        centre = make_env(task, T=1, protocol="paper").task.spec.paper_work_angle_deg[0]
+        rows = cw.seated_clearance(task, centre + angles)
+        for r in rows:
+            r["angle_deg"] -= centre
+        w = cw._window(rows)
+        assert w is not None and lo < -w[0] < hi and lo < w[1] < hi, (task, w)
+        assert max(abs(w[0]), abs(w[1])) < PAPER_RESET_PLAY_DEG
+    assert cw.seated_clearance("peg", angles) == []
