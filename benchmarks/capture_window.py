@@ -42,7 +42,7 @@ from pathlib import Path
 import vicjax  # noqa: F401  (XLA flags before jax starts)
 
 import jax
-import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from vicjax import jobs, rundir, run as R, stats
@@ -73,6 +73,7 @@ def load_policy(run_dir: Path, which: str):
         raise ValueError(f"{run_dir} trained no network; use --policy lg")
     policy_fn, params = job.policy(state, which)
     cond = job.eval_condition(state, np.zeros(3))
+    params = job.retarget(params, cond)  # a goal-relative controller bound to the goal (a no-op otherwise)
     what = (f"{config['task']}, {config['method']}: the {'iLQG controller' if which == 'lg' else 'network'} of a "
             f"vicjax-train run (--policy {config['policy']}, {step} iterations, seed {config['seed']})")
     return job.env, policy_fn, params, cond, what, config
@@ -122,11 +123,9 @@ def binned(values: np.ndarray, success: np.ndarray, edges, start: float = 0.0) -
 
 
 def seated_clearance(task_name: str, angles_deg: np.ndarray) -> list[dict]:
-    """The smallest distance (mm; negative: overlap) between the held part's geoms and the work
-    piece's (the hinge's body and its children) over the scene's contact pairs, with the part seated at ``q*`` and the hinge turned by
-    each of ``angles_deg`` off nominal (native MuJoCo; empty list for scenes without a hinge)."""
-    import mujoco
-
+    """The smallest distance (mm; negative: overlap) over the scene's contact pairs between the held
+    part and the work piece (the hinge's body and its children), with the part seated at ``q*`` and
+    the hinge turned by each of ``angles_deg`` off nominal (native MuJoCo; ``[]`` without a hinge)."""
     env = make_env(task_name, impl="jax")
     t = env.task
     if not t.work_qpos_adr:
@@ -178,7 +177,7 @@ def _window(rows: list[dict]) -> list[float] | None:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--task", default="mesh", help="task of the initial controller (ignored with --run)")
+    ap.add_argument("--task", default="mesh", choices=("peg", "gear", "square", "mesh"), help="task of the initial controller (ignored with --run)")
     ap.add_argument("--run", type=Path, help="a vicjax-train run directory (default: the initial controller)")
     ap.add_argument("--policy", choices=("lg", "nn"), default="lg", help="with --run: which controller (default lg)")
     ap.add_argument("--protocol", choices=PROTOCOLS, help="reset protocol (default: the run's; without --run paper)")
@@ -189,7 +188,10 @@ def main(argv=None) -> dict:
     if args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
     if args.run is not None:
-        env, policy_fn, params, cond, what, config = load_policy(args.run, args.policy)
+        try:
+            env, policy_fn, params, cond, what, config = load_policy(args.run, args.policy)
+        except (ValueError, rundir.RunError) as e:
+            ap.error(str(e))
         if args.protocol is not None and args.protocol != env.protocol:
             env = dataclasses.replace(env, protocol=args.protocol)
     else:
