@@ -48,7 +48,7 @@ import numpy as np
 from vicjax import jobs, rundir, run as R, stats
 from vicjax.config import PROTOCOLS, to_jsonable
 from vicjax.experiments import machine
-from vicjax.sim import make_env
+from vicjax.sim import load_task, make_env
 
 #: Upper edges (mm) of the ``aim_lateral_mm`` bins.
 LATERAL_EDGES_MM = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, float("inf"))
@@ -79,12 +79,15 @@ def load_policy(run_dir: Path, which: str):
     return job.env, policy_fn, params, cond, what, config
 
 
-def initial_policy(task: str, protocol: str):
-    """``(env, policy_fn, params, cond, description, None)`` of the task's initial local controller."""
-    env = make_env(task, impl="jax", protocol=protocol)
+def initial_policy(task: str, protocol: str, spec: dict | None = None):
+    """``(env, policy_fn, params, cond, description, None)`` of the task's initial local controller,
+    with ``spec``'s :class:`vicjax.sim.TaskSpec` fields overridden (e.g. the weak loop's ``loop_task_kp``)."""
+    spec = {k: tuple(v) if isinstance(v, list) else v for k, v in (spec or {}).items()}
+    env = make_env(load_task(task, **spec), impl="jax", protocol=protocol)
     cond = env.default_condition()
     _, u0 = env.init_controller(cond)
-    what = f"{task}: the initial local controller (the constant wrench {np.asarray(u0).round(3).tolist()})"
+    what = f"{task}: the initial local controller (the constant wrench {np.asarray(u0).round(3).tolist()})" + (
+        f", task spec {spec}" if spec else "")
     return env, (lambda p, x, ft, t, eps: p), u0, cond, what, None
 
 
@@ -181,12 +184,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--run", type=Path, help="a vicjax-train run directory (default: the initial controller)")
     ap.add_argument("--policy", choices=("lg", "nn"), default="lg", help="with --run: which controller (default lg)")
     ap.add_argument("--protocol", choices=PROTOCOLS, help="reset protocol (default: the run's; without --run paper)")
+    ap.add_argument("--spec", type=json.loads, default={},
+                    help="without --run: TaskSpec fields to override, as JSON, e.g. "
+                         "'{\"loop_task_kp\": [3000, 3000, 316, 100, 100, 10.8]}' (a softer tilt)")
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1000, help="PRNG seed of the trials")
     ap.add_argument("--out", type=Path, help="write the JSON here")
     args = ap.parse_args(argv)
     if args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
+    if args.spec and args.run is not None:
+        ap.error("--spec changes the initial controller's task; a --run keeps the task it was trained on")
     if args.run is not None:
         try:
             env, policy_fn, params, cond, what, config = load_policy(args.run, args.policy)
@@ -195,7 +203,10 @@ def main(argv=None) -> dict:
         if args.protocol is not None and args.protocol != env.protocol:
             env = dataclasses.replace(env, protocol=args.protocol)
     else:
-        env, policy_fn, params, cond, what, config = initial_policy(args.task, args.protocol or "paper")
+        try:
+            env, policy_fn, params, cond, what, config = initial_policy(args.task, args.protocol or "paper", args.spec)
+        except (TypeError, ValueError) as e:
+            ap.error(f"--spec: {e}")
     t0 = time.perf_counter()
     tr = trials(env, policy_fn, params, cond, args.trials, args.seed)
     wall = time.perf_counter() - t0
