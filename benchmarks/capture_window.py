@@ -21,10 +21,13 @@ has to find.
 
 The policy: ``--run DIR`` (a ``vicjax-train`` run directory; ``--policy lg``, the local controller
 of condition 0, or ``nn``; its first seed), or, without ``--run``, the task's initial local
-controller (the weak position loop and the contact preload alone: ``vicjax.sim.MJXEnv.init_controller``).
+controller (the weak position loop and the contact preload alone: ``vicjax.sim.MJXEnv.init_controller``),
+optionally with :class:`vicjax.sim.TaskSpec` fields overridden (``--spec``).
 
     python benchmarks/capture_window.py --task mesh --trials 200 --out capture_mesh_init.json
-    vicjax-train --task mesh --action-weight 1e-4 --out runs/mesh
+    python benchmarks/capture_window.py --task peg --trials 100 \
+        --spec '{"loop_task_kp": [3000, 3000, 316, 100, 100, 10.8]}'     # the same with a softer tilt
+    vicjax-train --task mesh --policy lg --action-weight 1e-4 --out runs/mesh
     python benchmarks/capture_window.py --run runs/mesh --policy lg --trials 200 --out capture_mesh.json
 
 The stored figures (``benchmarks/results/capture_window_*.json``) and their machine are in
