@@ -549,13 +549,11 @@ def test_results_md_command_reads_every_run_it_names(tmp_path):
         assert f"started {res['started']}" in doc
     summary = doc[doc.index("**Table I**"):doc.index("**Table II**")]
     assert summary.count("paper ") == len(E.TABLE1_METHODS) * len(E.TABLE1_TASKS)
-    # every cell is measured but the torque baselines on square / mesh, which have no stored run
-    # with the tasks' contact preload
+    # every cell is measured
     rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:] for line in summary.splitlines()
             if line.startswith("| ") and not line.startswith("| method")}
     gaps = {(m, t) for m, cells in rows.items() for t, c in zip(E.TABLE1_TASKS, cells) if "not measured" in c}
-    torque, torque_ft = (E.METHOD_LABELS[m] for m in ("torque", "torque-ft"))
-    assert gaps == {(m, t) for m in (torque, torque_ft) for t in ("square", "mesh")}, gaps
+    assert gaps == set(), gaps
 
 
 def _summary_results(settings, cells, seed=0):
