@@ -66,21 +66,21 @@ def test_aim_error_is_the_trials_goal_error_seen_at_the_target_pose():
     env = make_env("mesh", T=1, protocol="paper")
     cond = env.default_condition()
     keys = jax.random.split(jax.random.key(3), 6)
+    aim = jax.jit(jax.vmap(env.aim_error, in_axes=(0, None, None)))  # one compile: the variation is traced
     zero = env.nominal_variation()
-    tip, yaw, work = jax.vmap(lambda k: env.aim_error(k, cond, zero))(keys)
+    tip, yaw, work = aim(keys, cond, zero)
     np.testing.assert_allclose(np.asarray(tip), np.tile([0.0, 0.0, -env.task.spec.goal_depth], (6, 1)), atol=2e-5)
     np.testing.assert_allclose(np.asarray(yaw), 0.0, atol=1e-3)
     np.testing.assert_allclose(np.asarray(work), 0.0, atol=1e-6)
 
     std = 0.001
-    goal_only = zero._replace(goal_offset_std=jnp.float32(std))
-    tip_g, _, _ = jax.vmap(lambda k: env.aim_error(k, cond, goal_only))(keys)
+    tip_g, _, _ = aim(keys, cond, zero._replace(goal_offset_std=jnp.float32(std)))
     draws = np.stack([std * np.asarray(jax.random.normal(jax.random.split(jax.random.split(k, 3)[0], 4)[0], (2,)))
                       for k in keys])  # the goal's x, y error (the goal frame is level and unrotated in x, y)
     np.testing.assert_allclose(np.asarray(tip_g)[:, :2] - np.asarray(tip)[:, :2], -draws, atol=2e-6)
 
     var = env.default_variation()
-    _, yaw_d, work_d = jax.vmap(lambda k: env.aim_error(k, cond))(keys)
-    want = np.degrees(np.asarray(jax.vmap(lambda k: env.work_angles(jax.random.split(k, 3)[0], var))(keys)))
+    _, yaw_d, work_d = aim(keys, cond, var)
+    want = np.degrees(np.stack([np.asarray(env.work_angles(jax.random.split(k, 3)[0], var)) for k in keys]))
     np.testing.assert_allclose(np.asarray(work_d), want, atol=1e-4)
     assert 0.0 < np.abs(np.asarray(yaw_d)).max() < 5 * float(var.grasp_rot_std_deg)
