@@ -2,25 +2,18 @@
 no-overlap window of a clearance scan) and its seated-clearance scan of the work-piece scenes
 (native MuJoCo, no rollouts: ``MJXEnv.aim_error`` is tested in ``test_protocol.py``)."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from _scripts import load_benchmark
 from vicjax.sim import make_env
 from vicjax.sim.gearset import PAPER_RESET_PLAY_DEG
 from vicjax.stats import proportion_ci
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
 def cw():
-    spec = importlib.util.spec_from_file_location("capture_window", ROOT / "benchmarks" / "capture_window.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("capture_window")
 
 
 def test_binned_counts_each_value_once_with_wilson_intervals(cw):

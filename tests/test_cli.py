@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _scripts import load_benchmark
 from vicjax import cli
 from vicjax import config as C, rundir, stats
 
@@ -517,17 +518,13 @@ def test_render_writes_mp4_or_says_why(reference_run, tmp_path):
 def test_cost_breakdown_tool_on_a_run(reference_run, tmp_path, capsys):
     """benchmarks/cost_breakdown.py: the split adds up to the env's own trajectory cost, the
     action part is 1/2 w_u |u|^2 of the same rollouts, and bad requests say what exists."""
-    import importlib.util
-
     import jax
 
     from vicjax import jobs
     from vicjax.cost import make_step_cost, trajectory_costs
     from vicjax.mdgps import lg_policy_fn
 
-    spec = importlib.util.spec_from_file_location("cost_breakdown", ROOT / "benchmarks" / "cost_breakdown.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_benchmark("cost_breakdown")
     out = tmp_path / "costs.json"
     rows = tool.main([str(reference_run), "--steps", "6", "--samples", "3", "--noise", "0", "--seed", "5",
                       "--out", str(out)])

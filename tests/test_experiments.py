@@ -26,6 +26,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from _scripts import load_benchmark
 from vicjax import experiments as E
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -651,13 +652,9 @@ def test_results_markdown_lists_runaway_iterations_per_seed():
 def test_experiments_script_takes_the_job_options_of_the_config_tree():
     """``benchmarks/experiments.py`` has one flag per job option of ``vicjax.config`` (its help
     text from the tree) and turns them into ``Settings``; ``off`` clears an optional choice."""
-    import importlib.util
-
     from vicjax import config as C
 
-    spec = importlib.util.spec_from_file_location("experiments_script", ROOT / "benchmarks" / "experiments.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_benchmark("experiments", "experiments_script")
     st = script.settings_from(script.parse(["--reduced", "--seeds", "3", "--search", "off", "--action-limit", "20", "2",
                                             "--reject-outliers", "10", "--goal-relative", "--trials", "4"]))
     assert (st.seeds, st.search, st.action_limit, st.reject_outliers, st.goal_relative, st.trials) == (

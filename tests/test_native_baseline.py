@@ -8,19 +8,13 @@ the first control steps (before the peg touches the plate) agrees to 1e-4 in eve
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_native_rollout.py"
+from _scripts import load_benchmark
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_native_rollout", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_native_rollout")
 
 
 def test_native_rollout_follows_vicjax_in_free_motion():

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 
+from _scripts import load_benchmark
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "vicjax"
 
@@ -211,11 +213,7 @@ def _tracked(*patterns: str) -> list[Path]:
 def test_every_stored_result_is_cited_and_every_benchmark_file_renders():
     """Each file (or run directory) in ``benchmarks/results/`` is named by a tracked document or
     script outside it, and ``benchmarks/report.py`` renders each benchmark file it knows."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("report", ROOT / "benchmarks" / "report.py")
-    report = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(report)
+    report = load_benchmark("report")
     results = ROOT / "benchmarks" / "results"
     stored = sorted({p.relative_to(results).parts[0] for p in _tracked("benchmarks/results")})
     texts = "\n".join(p.read_text(errors="replace") for p in _tracked("*.md", "*.py", "*.sh", "*.ipynb")

@@ -2,23 +2,17 @@
 pooled final / best success, and ``--from`` merging runs made in parts (no training here: the
 script's runs are checked end to end by its ``--quick`` setting)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
+from _scripts import load_benchmark
 from vicjax.stats import proportion_ci
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("sample_efficiency", ROOT / "benchmarks" / "sample_efficiency.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("sample_efficiency")
 
 
 def _curve(points):
