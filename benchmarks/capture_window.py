@@ -48,7 +48,7 @@ import jax
 import mujoco
 import numpy as np
 
-from vicjax import jobs, rundir, run as R, stats
+from vicjax import cli, rundir, stats
 from vicjax.config import PROTOCOLS, to_jsonable
 from vicjax.experiments import machine
 from vicjax.sim import load_task, make_env
@@ -63,14 +63,11 @@ TOP_DEPTH = 0.001
 
 def load_policy(run_dir: Path, which: str):
     """``(env, policy_fn, params, cond, description, config)`` of a run's first seed."""
-    run = rundir.RunDir(Path(run_dir))
+    run, job, state, step = cli.load_run(run_dir)
     config = run.read_config()
-    job = jobs.job_from_config(config)
     if not hasattr(job.env, "aim_error"):
         raise ValueError(f"{run_dir}: task {config['task']!r} has no physics scene (the linear test system)")
-    seeds = config["seeds"]
-    state, step = R.restore_final(run, job.init, seed=config["seed"], seeds=seeds if seeds > 1 else None)
-    if seeds > 1:
+    if config["seeds"] > 1:
         state = jax.tree.map(lambda x: x[0], state)
     if which == "nn" and not job.has_network:
         raise ValueError(f"{run_dir} trained no network; use --policy lg")

@@ -401,17 +401,30 @@ def _write_plots(run, job, state, rows) -> list[Path]:
 # --------------------------------------------------------------------------- vicjax-eval
 
 
+def load_run(path: Path):
+    """``(run, job, state, step)`` of the ``vicjax-train`` run directory ``path``: its
+    :class:`vicjax.rundir.RunDir`, the job rebuilt from its ``config.json``, the state of its latest
+    checkpoint (with a leading seed axis where the run trained several seeds) and that checkpoint's
+    iteration.
+
+    Raises:
+      vicjax.rundir.RunError: ``path`` holds no run, or its checkpoint does not restore.
+      ValueError: the saved configuration is not one this vicjax builds.
+    """
+    run = rundir.RunDir(Path(path))
+    config = run.read_config()
+    job = jobs.job_from_config(config)
+    state, step = R.restore_final(run, job.init, seed=config["seed"], seeds=config["seeds"] if config["seeds"] > 1 else None)
+    return run, job, state, step
+
+
 def _load(prog: str, path: Path):
     _enable_cache()
 
     try:
-        run = rundir.RunDir(Path(path))
-        config = run.read_config()
-        job = jobs.job_from_config(config)
-        state, step = R.restore_final(run, job.init, seed=config["seed"], seeds=config["seeds"] if config["seeds"] > 1 else None)
+        return load_run(path)
     except (ValueError, rundir.RunError) as e:
         _fail(prog, e)
-    return run, job, state, step
 
 
 def evaluate(job, state, *, trials: int, base_offset: float, direction: float | None, policy: str, seed: int,
@@ -541,4 +554,4 @@ def render_main(argv: list[str] | None = None) -> None:
     print(f"vicjax-render: wrote {path} (MUJOCO_GL={backend})")
 
 
-__all__ = ["EvalArgs", "RenderArgs", "TrainArgs", "eval_main", "evaluate", "render_main", "train_main"]
+__all__ = ["EvalArgs", "RenderArgs", "TrainArgs", "eval_main", "evaluate", "load_run", "render_main", "train_main"]
