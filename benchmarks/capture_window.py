@@ -125,11 +125,11 @@ def binned(values: np.ndarray, success: np.ndarray, edges, start: float = 0.0) -
     return rows
 
 
-def seated_clearance(task_name: str, angles_deg: np.ndarray) -> list[dict]:
+def seated_clearance(env, angles_deg: np.ndarray) -> list[dict]:
     """The smallest distance (mm; negative: overlap) over the scene's contact pairs between the held
-    part and the work piece (the hinge's body and its children), with the part seated at ``q*`` and
-    the hinge turned by each of ``angles_deg`` off nominal (native MuJoCo; ``[]`` without a hinge)."""
-    env = make_env(task_name, impl="jax")
+    part and the work piece (the hinge's body and its children) of ``env``'s task (an ``MJXEnv``), with
+    the part seated at ``q*`` and the hinge turned by each of ``angles_deg`` off nominal (native
+    MuJoCo; ``[]`` without a hinge)."""
     t = env.task
     if not t.work_qpos_adr:
         return []
@@ -230,7 +230,7 @@ def main(argv=None) -> dict:
         edges = tuple(np.arange(-lim + ANGLE_BIN_DEG, lim + 1e-9, ANGLE_BIN_DEG))
         out["by_work_angle_deg"] = binned(a, succ, edges, start=-lim)
         centre = float(env.default_variation().work_angle_center_deg)
-        scan = seated_clearance(env.task.spec.name, centre + np.arange(-3.0, 3.001, 0.05))
+        scan = seated_clearance(env, centre + np.arange(-3.0, 3.001, 0.05))
         for r in scan:
             r["angle_deg"] = round(r["angle_deg"] - centre, 3)  # off the protocol's centre, as work_angle_deg
         out["seated_clearance"] = scan

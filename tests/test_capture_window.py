@@ -49,11 +49,12 @@ def test_seated_clearance_of_the_gear_scenes(cw):
     faces: both far inside the reset's play, so the contact has to turn the free work piece."""
     angles = np.arange(-2.0, 2.001, 0.1)
     for task, (lo, hi) in (("mesh", (0.2, 0.5)), ("square", (1.2, 1.7))):
-        centre = make_env(task, T=1, protocol="paper").task.spec.paper_work_angle_deg[0]
-        rows = cw.seated_clearance(task, centre + angles)
+        env = make_env(task, T=1, protocol="paper")
+        centre = env.task.spec.paper_work_angle_deg[0]
+        rows = cw.seated_clearance(env, centre + angles)
         for r in rows:
             r["angle_deg"] -= centre
         w = cw._window(rows)
         assert w is not None and lo < -w[0] < hi and lo < w[1] < hi, (task, w)
         assert max(abs(w[0]), abs(w[1])) < PAPER_RESET_PLAY_DEG
-    assert cw.seated_clearance("peg", angles) == []
+    assert cw.seated_clearance(make_env("peg", T=1), angles) == []
