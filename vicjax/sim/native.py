@@ -39,6 +39,14 @@ POINT_OFFSET = 0.05  # m, as vicjax.sim.env.POINT_OFFSET (a test checks they agr
 GRAVITY = np.array([0.0, 0.0, -9.81])
 
 
+def _index(adrs) -> slice | np.ndarray:
+    """``adrs`` as a slice where they are consecutive (a view, not a copy, when indexing), else an index array."""
+    a = np.asarray(adrs)
+    if a.size and np.array_equal(a, np.arange(a[0], a[0] + a.size)):
+        return slice(int(a[0]), int(a[0]) + a.size)
+    return a
+
+
 class NativePhysics:
     """The host side of ``impl="native"`` for one environment (its task, controller and gains).
 
@@ -51,7 +59,7 @@ class NativePhysics:
         task = env.task
         self.task, self.control, self.n_substeps = task, env.control, env.n_substeps
         self.m = task.mj_model  # the template of the trials' copies (never written)
-        self.qa, self.da = np.asarray(task.qpos_adr), np.asarray(task.dof_adr)
+        self.qa, self.da = _index(task.qpos_adr), _index(task.dof_adr)
         self.tcp, self.tcp_body = task.tcp_site, int(self.m.site_bodyid[task.tcp_site])
         self.lim = np.asarray(task.torque_limit, float)
         g = env.gains
@@ -65,13 +73,14 @@ class NativePhysics:
         self.mg = self.m.body_subtreemass[task.ft_body] * GRAVITY
         g1, g2, g3 = self.mg
         self._mg_cross = np.array([[0.0, -g3, g2], [g3, 0.0, -g1], [-g2, g1, 0.0]])  # l @ this = l x mg
-        self._eye6, self._eye7 = np.eye(6), np.eye(7)
+        self._eye6 = np.eye(6)
         self.nq, self.nv, self.na = self.m.nq, self.m.nv, self.m.na
         # One pool of (model copy, data) pairs and one lock: XLA may call back from several
         # threads. (Thread-local data would be freed on XLA's worker threads as they exit,
         # outside Python's thread state.)
         self._lock = threading.Lock()
         self._trial_pool: list = []
+        self._trial_views: list = []  # _views of each pool entry's data
         self._jp, self._jr = np.zeros((3, self.nv)), np.zeros((3, self.nv))
 
     # ---- host-side pieces ----
@@ -129,11 +138,20 @@ class NativePhysics:
 
     def _pool(self, n: int) -> list[tuple[mujoco.MjModel, mujoco.MjData]]:
         """``n`` (model copy, data) pairs, one per trial stepped together (grown on demand)."""
-        pool = self._trial_pool
-        while len(pool) < n:
+        while len(self._trial_pool) < n:
             m = copy.deepcopy(self.m)
-            pool.append((m, mujoco.MjData(m)))
-        return pool[:n]
+            d = mujoco.MjData(m)
+            self._trial_pool.append((m, d))
+            self._trial_views.append(self._views(d))
+        return self._trial_pool[:n]
+
+    def _views(self, d: mujoco.MjData) -> tuple:
+        """What a substep reads and writes of ``d``, as NumPy views into its buffers:
+        ``(q, qd, ctrl, tcp position, F/T reading, F/T site rotation [3, 3], F/T body's
+        subtree centre of mass, F/T site position)``."""
+        t = self.task
+        return (d.qpos[self.qa], d.qvel[self.da], d.ctrl, d.site_xpos[self.tcp], d.sensordata[t.ft_adr: t.ft_adr + 6],
+                d.site_xmat[t.ft_site].reshape(3, 3), d.subtree_com[t.ft_body], d.site_xpos[t.ft_site])
 
     def host_step(self, pose, state, u, q_star):
         """Host callback: one control step of every trial (batched over leading axes).
@@ -160,38 +178,40 @@ class NativePhysics:
         diverged = [int(W.mjWARN_BADQPOS), int(W.mjWARN_BADQVEL), int(W.mjWARN_BADQACC)]
         with self._lock:
             pool = self._pool(n)
+            views = self._trial_views[:n]
             for i, (m, d) in enumerate(pool):
                 if not bad[i]:
                     self._set_trial(m, d, P[i], S[i])
                     for w in diverged:
                         d.warning[w].number = 0
+            live = [(i, m, d, v) for i, ((m, d), v) in enumerate(zip(pool, views)) if not bad[i]]
             ft_sum, mind = np.zeros((n, 6)), np.ones(n)
             J = np.zeros((n, 6, 7))
             q, qd = np.zeros((n, 7)), np.zeros((n, 7))
             raw, R, lever = np.zeros((n, 6)), np.zeros((n, 3, 3)), np.zeros((n, 3))
+            opspace, da, tcp_body = self.control == "opspace", self.da, self.tcp_body
             for _ in range(self.n_substeps):
-                for i, (m, d) in enumerate(pool):
-                    q[i], qd[i] = d.qpos[self.qa], d.qvel[self.da]
-                    if self.control == "opspace":
-                        mujoco.mj_jac(m, d, jp, jr, d.site_xpos[self.tcp], self.tcp_body)
-                        J[i, :3], J[i, 3:] = jp[:, self.da], jr[:, self.da]
+                for i, m, d, v in live:
+                    q[i], qd[i] = v[0], v[1]
+                    if opspace:
+                        mujoco.mj_jac(m, d, jp, jr, v[3], tcp_body)
+                        J[i, :3], J[i, 3:] = jp[:, da], jr[:, da]
                 tau = self._command_batch(J, q, qd, U, Q)
-                for i, (m, d) in enumerate(pool):
-                    if bad[i]:
-                        continue
-                    d.ctrl[:] = tau[i]
+                for i, m, d, v in live:
+                    v[2][:] = tau[i]
                     mujoco.mj_step(m, d)
-                    if any(d.warning[w].number for w in diverged):
-                        bad[i] = True
-                        continue
-                    raw[i] = d.sensordata[t.ft_adr: t.ft_adr + 6]
-                    R[i] = d.site_xmat[t.ft_site].reshape(3, 3)
-                    lever[i] = d.subtree_com[t.ft_body] - d.site_xpos[t.ft_site]
+                    raw[i], R[i] = v[4], v[5]
+                    lever[i] = v[6] - v[7]
                     if d.ncon:
                         mind[i] = min(mind[i], d.contact.dist[:d.ncon].min())
                 # R^T mg and R^T (lever x mg) of every trial, as row vectors times R
                 ft_sum[:, :3] += raw[:, :3] + (self.mg @ R)
                 ft_sum[:, 3:] += raw[:, 3:] + (((lever @ self._mg_cross)[:, None, :]) @ R)[:, 0]
+            # MuJoCo counts each warning; a trial that diverged in any substep (and was reset to
+            # its start by MuJoCo) is marked here and returns NaN below.
+            for i, m, d, v in live:
+                if any(d.warning[w].number for w in diverged):
+                    bad[i] = True
             states, obs = [], []
             nan_obs = (np.full(32, np.nan), np.full(3, np.nan), np.nan)
             for i, (m, d) in enumerate(pool):
@@ -222,10 +242,10 @@ class NativePhysics:
             else:
                 stiff = self.kp * dq
             tau = self.s1 * (-stiff - self.kd * qd) + self.s2 * rowT(u)
-            if self.kn.any():
-                Jt = J.transpose(0, 2, 1)
-                proj = self._eye7 - Jt @ np.linalg.solve(J @ Jt + self.damping * self._eye6, J)
-                tau = tau + (proj @ (-self.kn * dq)[:, :, None])[..., 0]
+            if self.kn.any():  # (I - J^T (J J^T + lambda I)^-1 J)(-Kn dq), without forming the projector
+                b = self.kn * dq
+                z = np.linalg.solve(J @ J.transpose(0, 2, 1) + self.damping * self._eye6, J @ b[:, :, None])
+                tau = tau - b + rowT(z[..., 0])
         return np.clip(tau, -self.lim, self.lim)
 
     # ---- JAX side ----
