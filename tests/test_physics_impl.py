@@ -151,3 +151,30 @@ def test_native_marks_a_diverged_trial_with_nan():
         a = np.asarray(a).reshape(3, -1)
         assert np.isfinite(a[0]).all()
         assert np.isnan(a[1]).all() and np.isnan(a[2]).all()
+
+
+@pytest.mark.parametrize("task,control", [("square", "joint_pd"), ("mesh", "torque")])
+def test_native_follows_the_jax_backend_on_hinged_work_pieces_and_the_other_torque_laws(task, control):
+    """The native backend's other paths: a work piece on its own hinge (square's shaft, mesh's
+    mating gear, each started at its trial's angle) and the joint-PD and direct-torque laws. Two
+    trials turn the arm's base joint in free motion for 3 control steps (joint PD: targets 0.05 rad
+    past the start pose; torque: 1 N m): the state, the F/T reading and every entry of the final
+    ``qpos`` (the work piece's hinge included) agree with MJX's JAX backend to 1e-4."""
+    out = {}
+    turn = jnp.zeros(7).at[0].set(0.05 if control == "joint_pd" else 1.0)
+    policy = (lambda q0, x, ft, t, eps: q0 + turn) if control == "joint_pd" else (lambda q0, x, ft, t, eps: turn)
+    for impl in ("jax", "native"):
+        env = make_env(task, control=control, T=3, impl=impl)
+        cond = env.default_condition()
+        f = jax.jit(lambda k, env=env, cond=cond: env.rollout_info(policy, jnp.asarray(cond.q0), k, 2, cond, 0.0))
+        out[impl] = jax.device_get(f(jax.random.key(11)))
+    (sj, ij), (sn, i_n) = out["jax"], out["native"]
+    assert sn.x.shape == sj.x.shape and np.isfinite(sn.x).all()
+    assert (ij.min_dist > 0).all() and (i_n.min_dist > 0).all()  # free motion: nothing touches
+    assert abs(sj.x[:, -1, 7]).max() > 0.01  # the base joint turns (rad/s)
+    assert abs(sn.x - sj.x).max() < 1e-4
+    assert abs(sn.ft - sj.ft).max() < 1e-3
+    assert i_n.final_qpos.shape == ij.final_qpos.shape and ij.final_qpos.shape[-1] == env.task.mj_model.nq
+    assert abs(i_n.final_qpos - ij.final_qpos).max() < 1e-4
+    hinge = list(env.task.work_qpos_adr)
+    assert hinge and abs(ij.final_qpos[:, hinge]).max() > 0  # the trials' own start angles, kept by both
