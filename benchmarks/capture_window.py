@@ -29,6 +29,10 @@ optionally with :class:`vicjax.sim.TaskSpec` fields overridden (``--spec``).
         --spec '{"loop_task_kp": [3000, 3000, 316, 100, 100, 10.8]}'     # the same with a softer tilt
     vicjax-train --task mesh --policy lg --action-weight 1e-4 --out runs/mesh
     python benchmarks/capture_window.py --run runs/mesh --policy lg --trials 200 --out capture_mesh.json
+    python benchmarks/capture_window.py --teeth 2.4:22 2.0:21.5     # mesh's seated window for other box teeth
+
+``--teeth`` runs no trials: it scans the seated window of ``mesh`` with both gears' box teeth
+resized (:func:`tooth_windows`).
 
 The stored figures (``benchmarks/results/capture_window_*.json``) and their machine are in
 ``benchmarks/README.md``.
@@ -37,6 +41,7 @@ The stored figures (``benchmarks/results/capture_window_*.json``) and their mach
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import time
@@ -125,15 +130,16 @@ def binned(values: np.ndarray, success: np.ndarray, edges, start: float = 0.0) -
     return rows
 
 
-def seated_clearance(env, angles_deg: np.ndarray) -> list[dict]:
+def seated_clearance(env, angles_deg: np.ndarray, model: mujoco.MjModel | None = None) -> list[dict]:
     """The smallest distance (mm; negative: overlap) over the scene's contact pairs between the held
     part and the work piece (the hinge's body and its children) of ``env``'s task (an ``MJXEnv``), with
     the part seated at ``q*`` and the hinge turned by each of ``angles_deg`` off nominal (native
-    MuJoCo; ``[]`` without a hinge)."""
+    MuJoCo; ``[]`` without a hinge). ``model``: a copy of the task's model with other geom sizes
+    (:func:`tooth_windows`; default the task's own)."""
     t = env.task
     if not t.work_qpos_adr:
         return []
-    m = t.mj_model
+    m = t.mj_model if model is None else model
     d = mujoco.MjData(m)
     jnt = int(np.flatnonzero(m.jnt_qposadr == t.work_qpos_adr[0])[0])
     hinge_body = int(m.jnt_bodyid[jnt])
@@ -161,6 +167,46 @@ def seated_clearance(env, angles_deg: np.ndarray) -> list[dict]:
     return rows
 
 
+def tooth_windows(env, sizes_mm, angles_deg: np.ndarray) -> list[dict]:
+    """``mesh``'s seated window for other box teeth: for each ``(thickness, tip radius)`` in mm, both
+    gears' teeth made that thick (tangentially) and that long (the root radius kept), the
+    :func:`seated_clearance` scan over ``angles_deg`` (off the protocol's centre, the mesh angle) in a
+    copy of the model, and its :func:`_window`. The task's model is not changed.
+
+    Returns:
+      one dict per size: ``thickness_mm``, ``tip_mm``, ``window_deg`` (``None``: no clear angle),
+      ``best_clearance_mm``.
+
+    Raises:
+      ValueError: the task has no gear teeth (geoms ``tooth*`` / ``mtooth*``), or a size is not a
+        positive thickness with its tip beyond the root.
+    """
+    m0 = env.task.mj_model
+    names = [mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_GEOM, i) or "" for i in range(m0.ngeom)]
+    teeth = [i for i, n in enumerate(names) if n.startswith(("tooth", "mtooth")) and m0.geom_type[i] == mujoco.mjtGeom.mjGEOM_BOX]
+    if not teeth:
+        raise ValueError(f"task {env.task.spec.name!r} has no box gear teeth (geoms tooth* / mtooth*): use --task mesh")
+    radius = np.linalg.norm(m0.geom_pos[teeth, :2], axis=1)  # each tooth's centre from its gear's axis
+    root = radius - m0.geom_size[teeth, 0]                     # the box's radial half-length is size[0]
+    centre = float(env.default_variation().work_angle_center_deg)
+    rows = []
+    for thickness, tip in sizes_mm:
+        if not (thickness > 0 and tip * 1e-3 > root.max()):
+            raise ValueError(f"tooth size {thickness}:{tip} mm: the thickness must be > 0 and the tip radius beyond "
+                             f"the root ({1e3 * root.max():.2f} mm)")
+        m = copy.deepcopy(m0)
+        half = (tip * 1e-3 - root) / 2
+        m.geom_size[teeth, 0] = half
+        m.geom_size[teeth, 1] = thickness * 1e-3 / 2
+        m.geom_pos[teeth, :2] = m0.geom_pos[teeth, :2] * ((root + half) / radius)[:, None]
+        scan = seated_clearance(env, centre + np.asarray(angles_deg, float), m)
+        for r in scan:
+            r["angle_deg"] -= centre
+        rows.append(dict(thickness_mm=float(thickness), tip_mm=float(tip), window_deg=_window(scan),
+                         best_clearance_mm=round(max(r["min_distance_mm"] for r in scan), 3)))
+    return rows
+
+
 def _window(rows: list[dict]) -> list[float] | None:
     """``[lo, hi]`` (deg) of the contiguous no-overlap range around the scan's clearest angle, its
     edges interpolated linearly between scan points; ``None`` when every angle overlaps."""
@@ -178,6 +224,15 @@ def _window(rows: list[dict]) -> list[float] | None:
     return [round(edge(lo, lo - 1) if lo > 0 else float(a[0]), 3), round(edge(hi, hi + 1) if hi < len(c) - 1 else float(a[-1]), 3)]
 
 
+def _tooth_size(text: str) -> tuple[float, float]:
+    """``THICKNESS:TIP`` (mm) of ``--teeth``."""
+    try:
+        a, b = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a tooth size is THICKNESS:TIP in mm, e.g. 2.0:21.5; got {text!r}") from None
+    return a, b
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--task", default="mesh", choices=("peg", "gear", "square", "mesh"), help="task of the initial controller (ignored with --run)")
@@ -190,7 +245,25 @@ def main(argv=None) -> dict:
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1000, help="PRNG seed of the trials")
     ap.add_argument("--out", type=Path, help="write the JSON here")
+    ap.add_argument("--teeth", nargs="+", type=_tooth_size, metavar="THICKNESS:TIP",
+                    help="instead of trials: mesh's seated window for box teeth of these sizes in mm, e.g. 2.4:22 "
+                         "(the scene's own) 2.0:21.5 (tooth_windows)")
     args = ap.parse_args(argv)
+    if args.teeth:
+        if args.run is not None or args.spec:
+            ap.error("--teeth scans the scene's geometry alone: leave out --run and --spec")
+        env = make_env(args.task, T=1, protocol=args.protocol or "paper")
+        try:
+            rows = tooth_windows(env, args.teeth, np.arange(-4.0, 4.0001, 0.02))
+        except ValueError as e:
+            ap.error(str(e))
+        out = dict(task=args.task, protocol=env.protocol, teeth=rows, machine=machine())
+        print("tooth thickness:tip (mm)   seated window off the mesh angle (deg)   best clearance (mm)")
+        for r in rows:
+            print(f"  {r['thickness_mm']:.2f}:{r['tip_mm']:.2f}   {r['window_deg']}   {r['best_clearance_mm']:.3f}")
+        if args.out:
+            rundir.write_json_atomic(args.out, to_jsonable(out), sort_keys=False)
+        return out
     if args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
     if args.spec and args.run is not None:

@@ -58,3 +58,27 @@ def test_seated_clearance_of_the_gear_scenes(cw):
         assert w is not None and lo < -w[0] < hi and lo < w[1] < hi, (task, w)
         assert max(abs(w[0]), abs(w[1])) < PAPER_RESET_PLAY_DEG
     assert cw.seated_clearance(make_env("peg", T=1), angles) == []
+
+
+def test_tooth_windows_resize_mesh_teeth_in_a_copy(cw):
+    """``tooth_windows`` at the scene's own tooth size (2.4 mm thick, tips at 22 mm) gives the window of
+    the task's own model; thinner or shorter box teeth clear over a wider angle (2.0 mm with tips at
+    21.5 mm: about +-2.2 deg), and the task's model is left as it was."""
+    env = make_env("mesh", T=1, protocol="paper")
+    m = env.task.mj_model
+    size0, pos0 = m.geom_size.copy(), m.geom_pos.copy()
+    angles = np.arange(-3.0, 3.001, 0.05)
+    own, thin, short = cw.tooth_windows(env, [(2.4, 22.0), (2.0, 21.5), (2.4, 21.0)], angles)
+    centre = env.task.spec.paper_work_angle_deg[0]
+    rows = cw.seated_clearance(env, centre + angles)
+    for r in rows:
+        r["angle_deg"] -= centre
+    assert own["window_deg"] == pytest.approx(cw._window(rows), abs=1e-6)
+    assert own["best_clearance_mm"] == pytest.approx(max(r["min_distance_mm"] for r in rows), abs=1e-3)
+    assert 2.0 < thin["window_deg"][1] < 2.4 and 2.0 < -thin["window_deg"][0] < 2.4
+    assert own["window_deg"][1] < short["window_deg"][1] < thin["window_deg"][1]
+    assert (m.geom_size == size0).all() and (m.geom_pos == pos0).all()
+    with pytest.raises(ValueError, match="tip radius beyond the root"):
+        cw.tooth_windows(env, [(2.0, 17.0)], angles)
+    with pytest.raises(ValueError, match="no box gear teeth"):
+        cw.tooth_windows(make_env("square", T=1), [(2.0, 21.5)], angles)
