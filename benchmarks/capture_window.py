@@ -183,7 +183,8 @@ def tooth_windows(env, sizes_mm, angles_deg: np.ndarray) -> list[dict]:
     """
     m0 = env.task.mj_model
     names = [mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_GEOM, i) or "" for i in range(m0.ngeom)]
-    teeth = [i for i, n in enumerate(names) if n.startswith(("tooth", "mtooth")) and m0.geom_type[i] == mujoco.mjtGeom.mjGEOM_BOX]
+    teeth = [i for i, n in enumerate(names)
+             if n.startswith(("tooth", "mtooth")) and m0.geom_type[i] == mujoco.mjtGeom.mjGEOM_BOX]
     if not teeth:
         raise ValueError(f"task {env.task.spec.name!r} has no box gear teeth (geoms tooth* / mtooth*): use --task mesh")
     radius = np.linalg.norm(m0.geom_pos[teeth, :2], axis=1)  # each tooth's centre from its gear's axis
