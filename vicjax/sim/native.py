@@ -80,7 +80,6 @@ class NativePhysics:
         # outside Python's thread state.)
         self._lock = threading.Lock()
         self._trial_pool: list = []
-        self._trial_views: list = []  # _views of each pool entry's data
         self._jp, self._jr = np.zeros((3, self.nv)), np.zeros((3, self.nv))
 
     # ---- host-side pieces ----
@@ -129,20 +128,20 @@ class NativePhysics:
         P, S = pose.reshape(-1, pose.shape[-1]), state.reshape(-1, state.shape[-1])
         xs, tips, tilts = [], [], []
         with self._lock:
-            for i, (m, d) in enumerate(self._pool(S.shape[0])):
+            for i, (m, d, _) in enumerate(self._pool(S.shape[0])):
                 self._set_trial(m, d, P[i], S[i])
                 x, tip, tilt = self._observe(d, self._jp, self._jr)
                 xs.append(x), tips.append(tip), tilts.append(tilt)
         f32 = lambda a, *s: np.asarray(a, np.float32).reshape(lead + s)  # noqa: E731
         return f32(xs, 32), f32(tips, 3), f32(tilts)
 
-    def _pool(self, n: int) -> list[tuple[mujoco.MjModel, mujoco.MjData]]:
-        """``n`` (model copy, data) pairs, one per trial stepped together (grown on demand)."""
+    def _pool(self, n: int) -> list[tuple[mujoco.MjModel, mujoco.MjData, tuple]]:
+        """``n`` (model copy, data, :meth:`_views` of the data) triples, one per trial stepped
+        together (grown on demand)."""
         while len(self._trial_pool) < n:
             m = copy.deepcopy(self.m)
             d = mujoco.MjData(m)
-            self._trial_pool.append((m, d))
-            self._trial_views.append(self._views(d))
+            self._trial_pool.append((m, d, self._views(d)))
         return self._trial_pool[:n]
 
     def _views(self, d: mujoco.MjData) -> tuple:
@@ -171,20 +170,19 @@ class NativePhysics:
         lead = state.shape[:-1]
         P, S = pose.reshape(-1, pose.shape[-1]), state.reshape(-1, state.shape[-1])
         U, Q = u.reshape(-1, u.shape[-1]), q_star.reshape(-1, 7)
-        n, t = S.shape[0], self.task
+        n = S.shape[0]
         jp, jr = self._jp, self._jr
         bad = ~(np.isfinite(S).all(axis=1) & np.isfinite(P).all(axis=1) & np.isfinite(U).all(axis=1))
         W = mujoco.mjtWarning
         diverged = [int(W.mjWARN_BADQPOS), int(W.mjWARN_BADQVEL), int(W.mjWARN_BADQACC)]
         with self._lock:
             pool = self._pool(n)
-            views = self._trial_views[:n]
-            for i, (m, d) in enumerate(pool):
+            for i, (m, d, _) in enumerate(pool):
                 if not bad[i]:
                     self._set_trial(m, d, P[i], S[i])
                     for w in diverged:
                         d.warning[w].number = 0
-            live = [(i, m, d, v) for i, ((m, d), v) in enumerate(zip(pool, views)) if not bad[i]]
+            live = [(i, m, d, v) for i, (m, d, v) in enumerate(pool) if not bad[i]]
             ft_sum, mind = np.zeros((n, 6)), np.ones(n)
             J = np.zeros((n, 6, 7))
             q, qd = np.zeros((n, 7)), np.zeros((n, 7))
@@ -214,7 +212,7 @@ class NativePhysics:
                     bad[i] = True
             states, obs = [], []
             nan_obs = (np.full(32, np.nan), np.full(3, np.nan), np.nan)
-            for i, (m, d) in enumerate(pool):
+            for i, (m, d, _) in enumerate(pool):
                 if bad[i]:
                     states.append(np.full(S.shape[-1], np.nan))
                     obs.append(nan_obs)
