@@ -133,9 +133,11 @@ def binned(values: np.ndarray, success: np.ndarray, edges, start: float = 0.0) -
 def seated_clearance(env, angles_deg: np.ndarray, model: mujoco.MjModel | None = None) -> list[dict]:
     """The smallest distance (mm; negative: overlap) over the scene's contact pairs between the held
     part and the work piece (the hinge's body and its children) of ``env``'s task (an ``MJXEnv``), with
-    the part seated at ``q*`` and the hinge turned by each of ``angles_deg`` off nominal (native
-    MuJoCo; ``[]`` without a hinge). ``model``: a copy of the task's model with other geom sizes
-    (:func:`tooth_windows`; default the task's own)."""
+    the part seated at ``q*`` and the hinge turned by each of ``angles_deg`` off the reset protocol's
+    centre (``env.default_variation().work_angle_center_deg``: where the parts were assembled under
+    the paper protocol), each row's ``angle_deg`` that offset (native MuJoCo; ``[]`` without a
+    hinge). ``model``: a copy of the task's model with other geom sizes (:func:`tooth_windows`;
+    default the task's own)."""
     t = env.task
     if not t.work_qpos_adr:
         return []
@@ -156,11 +158,12 @@ def seated_clearance(env, angles_deg: np.ndarray, model: mujoco.MjModel | None =
              if (under(int(m.geom_bodyid[a]), t.held_body) and under(int(m.geom_bodyid[b]), hinge_body))
              or (under(int(m.geom_bodyid[b]), t.held_body) and under(int(m.geom_bodyid[a]), hinge_body))]
     q_star = np.asarray(env.default_condition().q_star, np.float64)
+    centre = float(env.default_variation().work_angle_center_deg)
     rows = []
     for a in angles_deg:
         d.qpos[:] = m.qpos0
         d.qpos[list(t.qpos_adr)] = q_star
-        d.qpos[t.work_qpos_adr[0]] += np.deg2rad(a)
+        d.qpos[t.work_qpos_adr[0]] += np.deg2rad(centre + a)
         mujoco.mj_forward(m, d)
         dist = min(mujoco.mj_geomDistance(m, d, g1, g2, 0.01, None) for g1, g2 in pairs)
         rows.append(dict(angle_deg=float(a), min_distance_mm=1e3 * dist))
@@ -189,7 +192,6 @@ def tooth_windows(env, sizes_mm, angles_deg: np.ndarray) -> list[dict]:
         raise ValueError(f"task {env.task.spec.name!r} has no box gear teeth (geoms tooth* / mtooth*): use --task mesh")
     radius = np.linalg.norm(m0.geom_pos[teeth, :2], axis=1)  # each tooth's centre from its gear's axis
     root = radius - m0.geom_size[teeth, 0]                     # the box's radial half-length is size[0]
-    centre = float(env.default_variation().work_angle_center_deg)
     rows = []
     for thickness, tip in sizes_mm:
         if not (thickness > 0 and tip * 1e-3 > root.max()):
@@ -200,9 +202,7 @@ def tooth_windows(env, sizes_mm, angles_deg: np.ndarray) -> list[dict]:
         m.geom_size[teeth, 0] = half
         m.geom_size[teeth, 1] = thickness * 1e-3 / 2
         m.geom_pos[teeth, :2] = m0.geom_pos[teeth, :2] * ((root + half) / radius)[:, None]
-        scan = seated_clearance(env, centre + np.asarray(angles_deg, float), m)
-        for r in scan:
-            r["angle_deg"] -= centre
+        scan = seated_clearance(env, angles_deg, m)
         rows.append(dict(thickness_mm=float(thickness), tip_mm=float(tip), window_deg=_window(scan),
                          best_clearance_mm=round(max(r["min_distance_mm"] for r in scan), 3)))
     return rows
@@ -303,10 +303,7 @@ def main(argv=None) -> dict:
         lim = float(np.ceil(np.abs(a).max() / ANGLE_BIN_DEG)) * ANGLE_BIN_DEG
         edges = tuple(np.arange(-lim + ANGLE_BIN_DEG, lim + 1e-9, ANGLE_BIN_DEG))
         out["by_work_angle_deg"] = binned(a, succ, edges, start=-lim)
-        centre = float(env.default_variation().work_angle_center_deg)
-        scan = seated_clearance(env, centre + np.arange(-3.0, 3.001, 0.05))
-        for r in scan:
-            r["angle_deg"] = round(r["angle_deg"] - centre, 3)  # off the protocol's centre, as work_angle_deg
+        scan = seated_clearance(env, np.round(np.arange(-3.0, 3.001, 0.05), 3))  # off the centre, as work_angle_deg
         out["seated_clearance"] = scan
         out["seated_window_deg"] = _window(scan)
     out["per_trial"] = {k2: np.asarray(v).tolist() for k2, v in tr.items() if v is not None}

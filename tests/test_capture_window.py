@@ -50,11 +50,7 @@ def test_seated_clearance_of_the_gear_scenes(cw):
     angles = np.arange(-2.0, 2.001, 0.1)
     for task, (lo, hi) in (("mesh", (0.2, 0.5)), ("square", (1.2, 1.7))):
         env = make_env(task, T=1, protocol="paper")
-        centre = env.task.spec.paper_work_angle_deg[0]
-        rows = cw.seated_clearance(env, centre + angles)
-        for r in rows:
-            r["angle_deg"] -= centre
-        w = cw._window(rows)
+        w = cw._window(cw.seated_clearance(env, angles))
         assert w is not None and lo < -w[0] < hi and lo < w[1] < hi, (task, w)
         assert max(abs(w[0]), abs(w[1])) < PAPER_RESET_PLAY_DEG
     assert cw.seated_clearance(make_env("peg", T=1), angles) == []
@@ -69,10 +65,7 @@ def test_tooth_windows_resize_mesh_teeth_in_a_copy(cw):
     size0, pos0 = m.geom_size.copy(), m.geom_pos.copy()
     angles = np.arange(-3.0, 3.001, 0.05)
     own, thin, short = cw.tooth_windows(env, [(2.4, 22.0), (2.0, 21.5), (2.4, 21.0)], angles)
-    centre = env.task.spec.paper_work_angle_deg[0]
-    rows = cw.seated_clearance(env, centre + angles)
-    for r in rows:
-        r["angle_deg"] -= centre
+    rows = cw.seated_clearance(env, angles)
     assert own["window_deg"] == pytest.approx(cw._window(rows), abs=1e-6)
     assert own["best_clearance_mm"] == pytest.approx(max(r["min_distance_mm"] for r in rows), abs=1e-3)
     assert 2.0 < thin["window_deg"][1] < 2.4 and 2.0 < -thin["window_deg"][0] < 2.4
