@@ -1,6 +1,6 @@
 """Wall time of one MDGPS train step (``vicjax.mdgps.make_train``), split into its stages.
 
-    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--impls jax,warp] [--no-stages] [--out FILE.json]
+    python benchmarks/bench_train_step.py [--quick] [--env peg|linear|both] [--impls auto,jax,warp,native] [--no-stages] [--out FILE.json]
 
 For each environment: the compile time of the whole train step (first call: trace, lower,
 compile, run once) and its steady-state wall time (median of ``--reps`` calls after
@@ -122,7 +122,7 @@ def main():
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--no-stages", action="store_true", help="time the whole step only (skip the per-stage split)")
     ap.add_argument("--impls", default="auto",
-                    help="comma-separated physics backends of the peg rows: auto, jax, warp (default: %(default)s)")
+                    help="comma-separated physics backends of the peg rows: auto, jax, warp, native (default: %(default)s)")
     ap.add_argument("--out", help="write results (and device, jax version) to this JSON file")
     args = ap.parse_args()
     from vicjax.sim.env import resolve_impl
