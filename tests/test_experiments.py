@@ -51,13 +51,25 @@ def test_convergence_rule():
 
 def test_best_iteration_rule():
     """The highest sample success, then the lowest cost, then the earliest; NaN is worst."""
-    assert E.best_iteration([0.5, 1.0, 1.0, 0.75], [0.9, 0.5, 0.4, 0.1]) == 2
-    assert E.best_iteration([1.0, 1.0], [0.4, 0.4]) == 0  # a tie: the earliest
-    assert E.best_iteration([0.25], [3.0]) == 0
-    assert E.best_iteration([1.0, 1.0, 0.0], [float("nan"), 0.7, 0.1]) == 1
-    assert E.best_iteration([float("nan"), 0.5], [0.1, 0.9]) == 1
+    from vicjax.stats import best_checkpoints, best_iteration
+
+    assert best_iteration([0.5, 1.0, 1.0, 0.75], [0.9, 0.5, 0.4, 0.1]) == 2
+    assert best_iteration([1.0, 1.0], [0.4, 0.4]) == 0  # a tie: the earliest
+    assert best_iteration([0.25], [3.0]) == 0
+    assert best_iteration([1.0, 1.0, 0.0], [float("nan"), 0.7, 0.1]) == 1
+    assert best_iteration([float("nan"), 0.5], [0.1, 0.9]) == 1
     with pytest.raises(ValueError, match="non-zero length"):
-        E.best_iteration([], [])
+        best_iteration([], [])
+    # metrics rows: one seed, then two (per_seed), then rows that lack the metrics
+    rows = [{"iteration": i, "success_rate": s, "cost_mean": c} for i, (s, c) in enumerate([(0.5, 2.0), (1.0, 0.9), (0.25, 9e3)])]
+    assert best_checkpoints(rows) == [1]
+    two = [{"iteration": i, "success_rate": 0.5, "cost_mean": 1.0, "per_seed": {"success_rate": s, "cost_mean": c}}
+           for i, (s, c) in enumerate([([1.0, 0.5], [0.4, 1.0]), ([1.0, 0.75], [0.3, 2.0]), ([0.0, 0.75], [5e3, 0.5])])]
+    assert best_checkpoints(two) == [1, 2]
+    assert best_checkpoints([]) == [] and best_checkpoints([{"iteration": 0, "cost_mean": 1.0}]) == []
+    assert best_checkpoints(two, start=2) == [2, 2] and best_checkpoints(rows[:1], start=1) == []
+    with pytest.raises(ValueError, match="start must be >= 0"):
+        best_checkpoints(rows, start=-1)
     with pytest.raises(ValueError, match="select must be one of last, best"):
         dataclasses.replace(E.REDUCED, select="median")
     # files written before the setting existed mean "last"
@@ -470,6 +482,13 @@ def test_select_best_keeps_an_earlier_state_when_later_iterations_are_worse():
     assert best["selected"] == [4, 4] and np.asarray(best["state"]["i"]).tolist() == [3, 3]
     last = E.train_seeds(job, dataclasses.replace(settings, select="last"))
     assert last["selected"] == [None, None] and np.asarray(last["state"]["i"]).tolist() == [5, 5]
+    # a job that trains a network: the first iteration (an untrained network) is never selected
+    first = jnp.asarray([1.0, 0.5, 0.75, 0.75, 0.5])
+    net = SimpleNamespace(init=job.init, has_network=True,
+                          step=lambda st, k: ({"i": st["i"] + 1}, {"cost_mean": cost[st["i"]], "success_rate": first[st["i"]]}))
+    picked = E.train_seeds(net, settings)
+    assert picked["selected"] == [3, 3] and np.asarray(picked["state"]["i"]).tolist() == [2, 2]
+    assert E.train_seeds(SimpleNamespace(init=job.init, step=net.step), settings)["selected"] == [1, 1]
 
 
 def test_runner_resumes_finished_cells(linear_results):

@@ -65,7 +65,7 @@ from vicjax.jobs import moved_condition
 from vicjax.config import to_jsonable
 from vicjax.rundir import write_json_atomic
 from vicjax.run import train_loop
-from vicjax.stats import RUNAWAY_FACTOR, proportion_ci, runaway_iterations
+from vicjax.stats import RUNAWAY_FACTOR, best_iteration, proportion_ci, runaway_iterations
 
 TABLE1_METHODS = C.METHODS  # the paper's Table I rows
 TABLE1_TASKS = C.MJX_TASKS  # its tasks 1-4
@@ -140,7 +140,7 @@ class Settings(_JobOptions):
       select: which of a seed's controllers is evaluated: ``"last"`` (default, the paper's:
         the controllers after the last iteration, or after convergence) or ``"best"``: the
         ones that were rolled out at the iteration with the highest sample success, the
-        lowest mean sample cost among those (:func:`best_iteration`; the earliest on a tie).
+        lowest mean sample cost among those (``vicjax.stats.best_iteration``; the earliest on a tie).
         Selection uses only the training samples; the evaluation trials are fresh.
 
     Raises:
@@ -332,23 +332,6 @@ def machine() -> dict:
 # ------------------------------------------------------------------------------ training
 
 
-def best_iteration(success: Sequence[float], cost: Sequence[float]) -> int:
-    """0-based index of a seed's best training iteration: the highest sample success rate,
-    among those the lowest mean sample cost, the earliest on a tie (``Settings.select``).
-
-    Args:
-      success: ``[I]`` sample success rate per iteration (``I >= 1``).
-      cost: ``[I]`` mean sample cost per iteration (NaN counts as worse than any number).
-    """
-    s = np.asarray(success, float).reshape(-1)
-    c = np.asarray(cost, float).reshape(-1)
-    if s.shape != c.shape or s.size == 0:
-        raise ValueError(f"success and cost need the same non-zero length, got {s.shape} and {c.shape}")
-    s = np.where(np.isfinite(s), s, -np.inf)
-    c = np.where(np.isfinite(c), c, np.inf)
-    return int(np.lexsort((np.arange(s.size), c, -s))[0])
-
-
 @jax.jit
 def _freeze(done, old, new):
     """Keep ``old`` where ``done [S]`` (converged seeds stop training)."""
@@ -363,9 +346,9 @@ class _Convergence:
     (a converged seed's state is frozen from then on, and the loop stops when every seed has
     converged) and, with ``select="best"``, each seed's best state so far."""
 
-    def __init__(self, settings: Settings, progress: Callable[[str], None] | None):
+    def __init__(self, settings: Settings, progress: Callable[[str], None] | None, start: int = 0):
         S = settings.seeds
-        self.settings, self.progress = settings, progress
+        self.settings, self.progress, self.start = settings, progress, start
         self.history = [[] for _ in range(S)]
         self.first, self.conv, self.selected = [None] * S, [None] * S, [None] * S
         self.done = np.zeros(S, bool)
@@ -383,9 +366,9 @@ class _Convergence:
             improved = np.zeros(S, bool)
             for s in range(S):
                 if not self.done[s]:
-                    h = self.history[s] + [{"cost": float(cost[s]), "success": float(succ[s])}]
-                    improved[s] = best_iteration([x["success"] for x in h], [x["cost"] for x in h]) == len(h) - 1
-                    self.selected[s] = len(h) if improved[s] else self.selected[s]
+                    h = (self.history[s] + [{"cost": float(cost[s]), "success": float(succ[s])}])[self.start:]
+                    improved[s] = bool(h) and best_iteration([x["success"] for x in h], [x["cost"] for x in h]) == len(h) - 1
+                    self.selected[s] = self.start + len(h) if improved[s] else self.selected[s]
             if improved.any():
                 self.best_state = _freeze(jnp.asarray(~improved), self.best_state, previous)
         state = _freeze(jnp.asarray(self.done), previous, new) if self.done.any() else new
@@ -420,8 +403,9 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
       "first_success": [S], "converged": [S], "iterations_run": [S], "selected": [S],
       "train_s", "first_step_s"}`` (``first_step_s`` includes compilation). With
       ``settings.select == "best"`` each seed's ``state`` is the one whose controllers were
-      rolled out at its :func:`best_iteration` (the state before that iteration's update) and
-      ``selected`` that iteration (1-based); with ``"last"``, the final state and ``None``.
+      rolled out at its ``vicjax.stats.best_iteration`` (the state before that iteration's update;
+      from the second iteration on where a network is trained, whose initial state holds it
+      untrained) and ``selected`` that iteration (1-based); with ``"last"``, the final state and ``None``.
     """
     # asynchronous XLA:CPU dispatch intermittently deadlocked a train step here (a global
     # setting; no effect on GPUs)
@@ -429,7 +413,8 @@ def train_seeds(job, settings: Settings, progress: Callable[[str], None] | None 
     S = settings.seeds
     mesh = sharding.mesh_for_batch(settings.devices, S) if job.step is not None else None
     t0 = time.perf_counter()
-    conv = _Convergence(settings, progress)
+    # a network is trained from iteration 0 on: checkpoint 0's (the initial state's) is untrained
+    conv = _Convergence(settings, progress, start=1 if getattr(job, "has_network", False) else 0)
     iterations = settings.iterations if job.step is not None else 0
     result = train_loop(None, job.init, job.step, seed=settings.seed, iterations=iterations, seeds=S, mesh=mesh,
                         after_step=conv)

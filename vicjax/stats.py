@@ -154,4 +154,57 @@ def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_h
     return out
 
 
-__all__ = ["RUNAWAY_FACTOR", "proportion_ci", "runaway_iterations", "runaway_seeds", "success_summary"]
+def best_iteration(success: Sequence[float], cost: Sequence[float]) -> int:
+    """0-based index of a seed's best training iteration: the highest sample success rate,
+    among those the lowest mean sample cost, the earliest on a tie.
+
+    Args:
+      success: ``[I]`` sample success rate per iteration (``I >= 1``).
+      cost: ``[I]`` mean sample cost per iteration (NaN counts as worse than any number).
+    """
+    s = np.asarray(success, float).reshape(-1)
+    c = np.asarray(cost, float).reshape(-1)
+    if s.shape != c.shape or s.size == 0:
+        raise ValueError(f"success and cost need the same non-zero length, got {s.shape} and {c.shape}")
+    s = np.where(np.isfinite(s), s, -np.inf)
+    c = np.where(np.isfinite(c), c, np.inf)
+    return int(np.lexsort((np.arange(s.size), c, -s))[0])
+
+
+def best_checkpoints(rows: Sequence[Mapping], start: int = 0) -> list[int]:
+    """Per seed, the checkpoint whose controllers did best in training (:func:`best_iteration`).
+
+    Iteration ``i`` rolls out the local controllers of checkpoint ``i`` (the state after ``i``
+    completed iterations), whose network was trained towards those controllers by the S-step
+    of iteration ``i - 1``; so a seed's best iteration is also the number of its checkpoint.
+
+    Args:
+      rows: metrics rows (``vicjax.run.reduce_metrics``) in iteration order from 0, each with
+        ``success_rate`` and ``cost_mean`` (scalars) or ``per_seed["success_rate"]`` and
+        ``per_seed["cost_mean"]`` (``[S]``, runs of several seeds).
+      start: the first eligible iteration: 1 for a network, which checkpoint 0 holds untrained.
+
+    Returns:
+      ``[S]`` checkpoint numbers (one for a single-seed run); empty when no row from ``start``
+      on exists, or a row lacks these metrics.
+    """
+    if start < 0:
+        raise ValueError(f"start must be >= 0, got {start}")
+
+    def series(row, name):
+        ps = row.get("per_seed") or {}
+        v = ps.get(name, row.get(name))
+        return None if v is None else np.atleast_1d(np.asarray(v, dtype=float))
+
+    succ = [series(r, "success_rate") for r in rows]
+    cost = [series(r, "cost_mean") for r in rows]
+    if not rows or any(v is None for v in succ + cost) or len({v.shape for v in succ + cost}) != 1:
+        return []
+    if len(rows) <= start:
+        return []
+    succ, cost = np.stack(succ)[start:], np.stack(cost)[start:]  # [I - start, S]
+    return [start + best_iteration(succ[:, s], cost[:, s]) for s in range(succ.shape[1])]
+
+
+__all__ = ["RUNAWAY_FACTOR", "best_checkpoints", "best_iteration", "proportion_ci", "runaway_iterations", "runaway_seeds",
+           "success_summary"]
