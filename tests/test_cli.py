@@ -48,13 +48,17 @@ def _strip(rows):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
 
 
+REFERENCE_STDOUT = {}
+
+
 @pytest.fixture(scope="module")
 def reference_run(tmp_path_factory):
-    """An uninterrupted run of JOB (subprocess)."""
+    """An uninterrupted run of JOB (subprocess); its standard output in ``REFERENCE_STDOUT[out]``."""
     out = tmp_path_factory.mktemp("cli") / "ref"
     p = _run("train_main", [*JOB, "--out", str(out)])
     assert p.returncode == 0, p.stderr[-3000:]
     assert p.stdout.strip().splitlines()[-1] == f"results in {out}"
+    REFERENCE_STDOUT[out] = p.stdout
     return out
 
 
@@ -386,6 +390,32 @@ def test_eval_prints_json_last(reference_run, capsys):
     assert e.value.code == 1 and "trained no network" in capsys.readouterr().err
 
 
+def test_eval_iteration_picks_a_kept_checkpoint(reference_run, capsys):
+    """--iteration best evaluates the controllers rolled out at the best training iteration,
+    which the run keeps besides the latest --keep (3); --iteration N a kept checkpoint N."""
+    rows = rundir.MetricsLog(reference_run / "metrics.jsonl").read()
+    (best,) = stats.best_checkpoints(rows)
+    kept = rundir.Checkpointer(reference_run / "checkpoints").steps()
+    assert kept == sorted({4, 5, 6, best})
+    assert f"best iteration  {best} (sample success {rows[best]['success_rate']:.2f})" in REFERENCE_STDOUT[reference_run]
+    cli.eval_main([str(reference_run), "--trials", "4", "--iteration", "best"])
+    res = _last_json(capsys.readouterr().out)
+    assert res["checkpoint"] == best and res["checkpoint_choice"] == "best" and res["iterations_trained"] == 6
+    assert json.loads((reference_run / "eval-lg-0cm-best.json").read_text()) == res
+    cli.eval_main([str(reference_run), "--trials", "4", "--iteration", str(best)])
+    same = _last_json(capsys.readouterr().out)
+    assert same["checkpoint"] == best and same["successes"] == res["successes"]
+    assert (reference_run / f"eval-lg-0cm-it{best}.json").is_file()
+    gone = min(set(range(7)) - set(kept))
+    with pytest.raises(SystemExit) as e:
+        cli.eval_main([str(reference_run), "--iteration", str(gone)])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and f"checkpoints/{gone} is not kept (kept: {kept})" in err
+    with pytest.raises(SystemExit) as e:
+        cli.eval_main([str(reference_run), "--iteration", "-1"])
+    assert e.value.code != 0 and "checkpoint number >= 0" in capsys.readouterr().err
+
+
 def test_eval_base_offset_does_not_tell_the_controller(reference_run, capsys):
     """vicjax-eval --base-offset builds its conditions with Job.eval_condition, the Table II semantics."""
     cli.eval_main([str(reference_run), "--trials", "4", "--base-offset", "0.02", "--direction", "0.5"])
@@ -443,7 +473,7 @@ def test_eval_protocol_overrides_the_runs(reference_run, tmp_path, monkeypatch, 
     state = jobs.KinematicState(None, jax.tree.map(lambda a: np.asarray(a)[None], nominal), None)
     run = rundir.RunDir(tmp_path / "square")
     run.path.mkdir()
-    monkeypatch.setattr(cli, "_load", lambda prog, d: (run, job, state, 0))
+    monkeypatch.setattr(cli, "_load", lambda prog, d, *how: (run, job, state, 0))
     seen = []
 
     def record(job, state, **kw):

@@ -275,6 +275,30 @@ def test_train_loop_vmapped_seeds(tmp_path):
     np.testing.assert_allclose(row["per_seed"]["cost_mean"][1], single.rows[-1]["cost_mean"], rtol=1e-5)
 
 
+def test_train_loop_keeps_each_seeds_best_checkpoint(tmp_path):
+    """Besides the latest ``keep`` checkpoints the loop keeps each seed's best iteration
+    (``vicjax.stats.best_checkpoints``), and ``restore_final`` assembles a state from one
+    checkpoint per seed."""
+    from vicjax import stats
+
+    run = rundir.prepare_run_dir(tmp_path / "b", CONFIG)
+    res = R.train_loop(run, toy_init, toy_step, seed=5, iterations=8, seeds=2, keep=2)
+    best = stats.best_checkpoints(res.rows)
+    assert len(best) == 2 and best[0] != best[1] and min(best) < 7  # this seed's draws: two different early bests
+    trained = stats.best_checkpoints(res.rows, start=1)  # the best network's checkpoint (checkpoint 0's is untrained)
+    assert rundir.Checkpointer(run.checkpoint_path).steps() == sorted({7, 8, *best, *trained})
+    state, steps = R.restore_final(run, toy_init, seed=5, seeds=2, step=best)
+    assert steps == best
+    for s, b in enumerate(best):
+        whole, step = R.restore_final(run, toy_init, seed=5, seeds=2, step=b)
+        assert step == b and _equal_trees(jax.tree.map(lambda x: x[s], state), jax.tree.map(lambda x: x[s], whole))
+    gone = min(set(range(9)) - {7, 8, *best, *trained})
+    with pytest.raises(rundir.CheckpointError, match=f"checkpoints/{gone} is not kept"):
+        R.restore_final(run, toy_init, seed=5, seeds=2, step=gone)
+    with pytest.raises(ValueError, match="one checkpoint per seed"):
+        R.restore_final(run, toy_init, seed=5, seeds=2, step=[7])
+
+
 def test_train_loop_in_memory_with_after_step(tmp_path):
     """``run=None`` keeps nothing on disk and computes what a run directory's loop does;
     ``after_step`` chooses the state kept and stops the loop."""

@@ -28,7 +28,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal, Optional, Union
 
 import tyro
 
@@ -85,7 +85,8 @@ class TrainArgs:
     force: bool = False
     """Overwrite the run in --out (only files a run writes are removed)."""
     keep: int = 3
-    """Checkpoints to keep (the latest ones)."""
+    """Checkpoints to keep: the latest ones, and besides them each seed's best iteration (vicjax-eval
+    --iteration best)."""
     progress: bool = True
     """Show a live progress bar (cost, success rate, KL per iteration)."""
     plots: bool = True
@@ -128,9 +129,15 @@ class EvalArgs:
     """Evaluate under this reset protocol instead of the run's (square, mesh; see vicjax-train --protocol):
     e.g. a run trained with the work piece at any angle, tested where a real reset leaves it. Default: the
     run's."""
+    iteration: Union[Literal["last", "best"], int] = "last"
+    """Which controllers to evaluate: last (after the last completed iteration), best (those rolled out at the
+    training iteration with the highest sample success, then the lowest sample cost, each seed's own, with the
+    network trained towards them; from iteration 1 on for the network; a run whose training ran away at its
+    end keeps them), or N (after N completed iterations; 0 is the initial controllers and an untrained
+    network), where that checkpoint is kept (see vicjax-train --keep)."""
     output: Optional[Path] = None
-    """Where to write the JSON (default DIR/eval-<policy>-<offset>cm[-told][-<protocol>].json; the protocol
-    only where --protocol differs from the run's)."""
+    """Where to write the JSON (default DIR/eval-<policy>-<offset>cm[-told][-<protocol>][-best|-itN].json; the
+    protocol only where --protocol differs from the run's, the iteration only where it is not the last)."""
     video: bool = False
     """Also write an MP4 of the first trial (as vicjax-render does)."""
 
@@ -284,9 +291,20 @@ def _train(args: TrainArgs) -> None:
     print(f"  checkpoints     {run.checkpoint_path}")
     for p in plots:
         print(f"  plot            {p}")
+    best = stats.best_checkpoints(rows, start=1 if job.default_policy() == "nn" else 0)
+    if best:
+        rates = [_per_seed(rows[b], "success_rate", i) for i, b in enumerate(best)]
+        print(f"  best iteration  {'/'.join(map(str, best))} (sample success "
+              f"{'/'.join(_fmt(r, '.2f') for r in rates)}): vicjax-eval {run.path} --iteration best")
     print(f"  evaluate with   vicjax-eval {run.path}")
     print(f"  render with     vicjax-render {run.path}")
     print(f"results in {run.path}")
+
+
+def _per_seed(row: dict, name: str, seed: int):
+    """Seed ``seed``'s value of metric ``name`` in a metrics row (``per_seed`` in runs of several seeds)."""
+    ps = row.get("per_seed") or {}
+    return float(ps[name][seed]) if name in ps else row.get(name)
 
 
 def _fmt(v, spec: str) -> str:
@@ -360,7 +378,8 @@ def _runaway_words(flag: dict, first_seed: int) -> str:
     """The warning line of one ``vicjax.stats.runaway_seeds`` entry."""
     return (f"warning: iteration {flag['iteration']}: seed {first_seed + flag['seed']}'s samples cost "
             f"{flag['cost']:.4g}, {flag['cost'] / flag['median']:.0f}x its median {flag['median']:.3g} so far: a "
-            "runaway iteration (the next one usually recovers; a run that ends on one keeps its controllers). "
+            "runaway iteration (the next one usually recovers; the run keeps the controllers of each seed's best "
+            "iteration, which vicjax-eval --iteration best evaluates). "
             "Causes and containments: --reject-outliers 10 (keeps it out of what the next controllers learn from), "
             "--solver-iterations 8 (a contact kick), --action-limit (benchmarks/FINDINGS.md, runaway samples)")
 
@@ -401,28 +420,49 @@ def _write_plots(run, job, state, rows) -> list[Path]:
 # --------------------------------------------------------------------------- vicjax-eval
 
 
-def load_run(path: Path):
+def load_run(path: Path, iteration: str | int = "last", policy: str | None = None):
     """``(run, job, state, step)`` of the ``vicjax-train`` run directory ``path``: its
-    :class:`vicjax.rundir.RunDir`, the job rebuilt from its ``config.json``, the state of its latest
+    :class:`vicjax.rundir.RunDir`, the job rebuilt from its ``config.json``, the state of a
     checkpoint (with a leading seed axis where the run trained several seeds) and that checkpoint's
-    iteration.
+    number (completed iterations; with ``"best"`` and several seeds, a list, one per seed).
+
+    Args:
+      path: the run directory.
+      iteration: ``"last"`` (the latest checkpoint), ``"best"`` (each seed's best training
+        iteration from ``metrics.jsonl``, ``vicjax.stats.best_checkpoints``; from iteration 1 on
+        for the network, which checkpoint 0 holds untrained) or a checkpoint number.
+      policy: the policy to be evaluated (``"nn"`` or ``"lg"``; ``None``: the job's default).
 
     Raises:
-      vicjax.rundir.RunError: ``path`` holds no run, or its checkpoint does not restore.
-      ValueError: the saved configuration is not one this vicjax builds.
+      vicjax.rundir.RunError: ``path`` holds no run, or the checkpoint is not kept or does not restore.
+      ValueError: the saved configuration is not one this vicjax builds, or ``iteration`` is none of these.
     """
     run = rundir.RunDir(Path(path))
     config = run.read_config()
     job = jobs.job_from_config(config)
-    state, step = R.restore_final(run, job.init, seed=config["seed"], seeds=config["seeds"] if config["seeds"] > 1 else None)
+    seeds = config["seeds"] if config["seeds"] > 1 else None
+    if iteration == "last":
+        step = None
+    elif iteration == "best":
+        rows = rundir.MetricsLog(run.metrics_path).read()
+        best = stats.best_checkpoints(rows, start=1 if (policy or job.default_policy()) == "nn" else 0)
+        if not best:
+            raise rundir.RunError(f"{run.metrics_path} records no training iteration (with success and cost) to pick "
+                                  "the best one from; evaluate --iteration last")
+        step = best if seeds else best[0]
+    elif isinstance(iteration, (int, np.integer)) and not isinstance(iteration, bool) and iteration >= 0:
+        step = int(iteration)
+    else:
+        raise ValueError(f"iteration must be 'last', 'best' or a checkpoint number >= 0, got {iteration!r}")
+    state, step = R.restore_final(run, job.init, seed=config["seed"], seeds=seeds, step=step)
     return run, job, state, step
 
 
-def _load(prog: str, path: Path):
+def _load(prog: str, path: Path, iteration: str | int = "last", policy: str | None = None):
     _enable_cache()
 
     try:
-        return load_run(path)
+        return load_run(path, iteration, policy)
     except (ValueError, rundir.RunError) as e:
         _fail(prog, e)
 
@@ -478,7 +518,7 @@ def eval_main(argv: list[str] | None = None) -> None:
             render.select_gl_backend()  # before anything imports mujoco
         except render.RenderError as e:
             _fail("vicjax-eval", e)
-    run, job, state, step = _load("vicjax-eval", args.dir)
+    run, job, state, step = _load("vicjax-eval", args.dir, args.iteration, args.policy)
 
     which = args.policy or job.default_policy()
     if which == "nn" and not job.has_network:
@@ -503,7 +543,8 @@ def eval_main(argv: list[str] | None = None) -> None:
         "success_rate": k / n, "successes": k, "trials": n, "ci95": [lo, hi], "ci_method": "wilson",
         "policy": which, "base_offset_m": args.base_offset, "direction_rad": args.direction,
         "controller_told": args.tell_controller,
-        "run": str(run.path), "iterations_trained": step, "task": job.config["task"],
+        "run": str(run.path), "iterations_trained": _latest_step(run, step), "checkpoint": step,
+        "checkpoint_choice": args.iteration, "task": job.config["task"],
         "method": job.config["method"], "eval_seed": args.seed, "protocol": protocol,
         "trained_protocol": trained_protocol,
     }
@@ -511,7 +552,8 @@ def eval_main(argv: list[str] | None = None) -> None:
         result["per_seed"] = per_seed
     told = "-told" if args.tell_controller and args.base_offset > 0 else ""
     other = f"-{protocol}" if protocol != trained_protocol else ""
-    output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm{told}{other}.json"
+    when = "" if args.iteration == "last" else f"-{args.iteration}" if args.iteration == "best" else f"-it{args.iteration}"
+    output = args.output or run.path / f"eval-{which}-{round(args.base_offset * 100, 3):g}cm{told}{other}{when}.json"
     rundir.write_json_atomic(output, result)
     if args.video:
         path = _render(job, state if seeds == 1 else jax.tree.map(lambda x: x[0], state), which,
@@ -519,6 +561,13 @@ def eval_main(argv: list[str] | None = None) -> None:
                        args.tell_controller)
         print(f"video: {path}", file=sys.stderr)
     print(json.dumps(to_jsonable(result), sort_keys=True))
+
+
+def _latest_step(run, default):
+    """The number of ``run``'s latest complete checkpoint (its completed iterations), else ``default``."""
+    path = Path(run.checkpoint_path)
+    steps = [int(p.name) for p in path.iterdir() if p.name.isdigit()] if path.is_dir() else []
+    return max(steps) if steps else default
 
 
 # --------------------------------------------------------------------------- vicjax-render

@@ -15,16 +15,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vicjax import sharding
+from vicjax import sharding, stats
 from vicjax.config import to_jsonable
-from vicjax.rundir import Checkpointer, MetricsLog, RunDir
+from vicjax.rundir import CheckpointError, Checkpointer, MetricsLog, RunDir
 
 def iteration_key(seed_key: jax.Array, iteration: int) -> jax.Array:
     """The PRNG key of ``iteration``: ``fold_in(seed_key, iteration)`` (same on resume)."""
@@ -98,7 +98,10 @@ def train_loop(
       seeds: train this many seeds at once with ``jax.vmap`` (seed ``seed + i`` each);
         ``None`` for one unbatched run.
       resume: restore the latest checkpoint and continue from it.
-      keep: checkpoints to keep.
+      keep: checkpoints to keep: the latest ``keep``, and those of each seed's best iteration
+        (``vicjax.stats.best_checkpoints``: the highest sample success, then the lowest cost;
+        from iteration 0 and from iteration 1, the first with a trained network), which
+        ``vicjax-eval --iteration best`` evaluates.
       on_iteration: called with each new metrics row (for progress display).
       mesh: a ``jax.sharding.Mesh`` (``vicjax.sharding.mesh_for_batch``, ``--devices``) to
         split the seed axis (``seeds``) or else the condition axis of a ``TrainState`` over;
@@ -173,9 +176,11 @@ def train_loop(
             row = {"iteration": i, **reduce_metrics(metrics, seeds), "wall_s": time.perf_counter() - t0}
             if log is not None:
                 log.append(row)
-            ckpt.save(i + 1, sharding.fully_addressable(state), {"iterations": i + 1})
             row = json.loads(json.dumps(to_jsonable(row)))
             rows.append(row)
+            # each seed's best controllers stay on disk, and its best trained network (from checkpoint 1 on)
+            ckpt.protect(stats.best_checkpoints(rows) + stats.best_checkpoints(rows, start=1))
+            ckpt.save(i + 1, sharding.fully_addressable(state), {"iterations": i + 1})
             if on_iteration is not None:
                 on_iteration(row)
             if stop:
@@ -202,6 +207,9 @@ class _NoCheckpoints:
     def latest_step(self) -> None:
         return None
 
+    def protect(self, steps) -> None:
+        del steps
+
     def save(self, step: int, state, meta=None) -> None:
         del step, state, meta
 
@@ -222,17 +230,49 @@ def _init_keys(seed_keys: jax.Array, seeds: int | None) -> jax.Array:
     return jax.vmap(fold)(seed_keys) if seeds else fold(seed_keys)
 
 
-def restore_final(run: RunDir, init: Callable[[jax.Array], Any], seed: int, seeds: int | None = None):
-    """The state of the latest checkpoint of ``run`` (structure from ``init``), and its step."""
+def restore_final(run: RunDir, init: Callable[[jax.Array], Any], seed: int, seeds: int | None = None,
+                  step: int | Sequence[int] | None = None):
+    """The state of a checkpoint of ``run`` (structure from ``init``), and its step.
+
+    Args:
+      run, init, seed, seeds: the run directory and the ``train_loop`` arguments it was trained with.
+      step: ``None`` for the latest checkpoint; a checkpoint number; or, with ``seeds``, one
+        number per seed (``[seeds]``), each seed's slice taken from its own checkpoint.
+
+    Returns:
+      ``(state, step)``: the state (leading seed axis with ``seeds``) and the checkpoint
+      number (a list of them for a per-seed ``step``).
+
+    Raises:
+      vicjax.rundir.CheckpointError: a checkpoint is missing (no longer kept), corrupt or of
+        another configuration.
+    """
     seed_keys = _seed_keys(seed, seeds)
     init_fn = jax.vmap(init) if seeds else init
     init_keys = _init_keys(seed_keys, seeds)
+    template = jax.eval_shape(init_fn, init_keys)
+    per_seed = step is not None and not isinstance(step, (int, np.integer))
+    if per_seed and (seeds is None or len(step) != seeds):
+        raise ValueError(f"step: one checkpoint per seed needs seeds={len(step)}, got seeds={seeds}")
+    wanted = sorted({int(s) for s in step}) if per_seed else [None if step is None else int(step)]
     ckpt = Checkpointer(run.checkpoint_path)
     try:
-        state, meta = ckpt.restore(jax.eval_shape(init_fn, init_keys))
+        kept = ckpt.steps()
+        for s in wanted:
+            if s is not None and s not in kept:
+                raise CheckpointError(
+                    f"checkpoint {ckpt.path / str(s)} is not kept (kept: {kept}); vicjax-train keeps the latest --keep "
+                    "checkpoints and each seed's best iteration")
+        restored = {s: ckpt.restore(template, s) for s in wanted}
     finally:
         ckpt.close()
-    return state, int(meta["step"])
+    if not per_seed:
+        state, meta = restored[wanted[0]]
+        return state, int(meta["step"])
+    steps = [int(s) for s in step]
+    state = jax.tree.map(lambda *xs: jnp.stack([xs[wanted.index(s)][i] for i, s in enumerate(steps)]),
+                         *[restored[s][0] for s in wanted])
+    return state, steps
 
 
 __all__ = ["LoopResult", "iteration_key", "reduce_metrics", "restore_final", "train_loop"]

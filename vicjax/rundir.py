@@ -4,7 +4,8 @@ A run directory ``DIR/`` holds::
 
     config.json        the resolved configuration ({"vicjax_run": 1, "config": {...}, ...})
     metrics.jsonl      one JSON object per completed iteration (iteration 0, 1, ...)
-    checkpoints/N/     orbax checkpoint of the state after N completed iterations (last k kept)
+    checkpoints/N/     orbax checkpoint of the state after N completed iterations (the last k kept, and
+                       each seed's best iteration: ``vicjax.run.train_loop``)
     plots/*.png        training curves and the paper's figures (``vicjax.plots``)
     eval*.json         results of ``vicjax-eval``
     *.mp4              videos of ``vicjax-render``
@@ -351,7 +352,8 @@ class Checkpointer:
     """Orbax checkpoints of an arbitrary pytree state, keyed by the number of completed iterations.
 
     Saves are synchronous and atomic (orbax renames a finished temporary folder), the last
-    ``keep`` are kept, and every checkpoint carries a JSON record with a SHA-256 digest of
+    ``keep`` are kept and so are the ones named by :meth:`protect` (``vicjax.run.train_loop``
+    protects each seed's best iteration), and every checkpoint carries a JSON record with a SHA-256 digest of
     the state, so a corrupt file is detected on restore, not trained on. In a job of several
     JAX processes a ``Checkpointer`` belongs to one process (process 0 in
     ``vicjax.run.train_loop``), which saves whole host copies (``vicjax.sharding.fully_addressable``)
@@ -370,12 +372,13 @@ class Checkpointer:
         self._ocp = ocp
         self.path = Path(path).absolute()
         self.keep = keep
+        self._protected: frozenset[int] = frozenset()
         multi = {}
         if jax.process_count() > 1:  # several processes: this one checkpoints alone (no barrier with the others)
             multi["multiprocessing_options"] = ocp.options.MultiprocessingOptions(
                 primary_host=jax.process_index(), active_processes={jax.process_index()})
-        options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True, **multi
+        options = ocp.CheckpointManagerOptions(  # every checkpoint is kept by orbax; save() prunes
+            max_to_keep=None, create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True, **multi
         )
         self._manager = ocp.CheckpointManager(self.path, options=options, item_names=("state", "meta"))
 
@@ -389,8 +392,14 @@ class Checkpointer:
         steps = self.steps()
         return steps[-1] if steps else None
 
+    def protect(self, steps) -> None:
+        """Keep checkpoints ``steps`` (an iterable of ints) besides the latest ``keep`` from the next
+        :meth:`save` on; this replaces the previously protected steps."""
+        self._protected = frozenset(int(s) for s in steps)
+
     def save(self, step: int, state, meta: Mapping | None = None) -> None:
-        """Save ``state`` as checkpoint ``step`` (blocks until it is on disk).
+        """Save ``state`` as checkpoint ``step`` (blocks until it is on disk), then delete the
+        checkpoints that are neither among the latest ``keep`` nor protected (:meth:`protect`).
 
         Raises:
           CheckpointError: checkpoint ``step`` exists already.
@@ -406,6 +415,10 @@ class Checkpointer:
             args=ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(to_jsonable(record))),
         )
         self._manager.wait_until_finished()
+        steps = self.steps()
+        for old in steps[:-self.keep]:
+            if old not in self._protected:
+                self._manager.delete(old)
 
     def restore(self, template, step: int | None = None):
         """Restore checkpoint ``step`` (default: the latest) into the structure of ``template``.
