@@ -538,7 +538,7 @@ def test_render_writes_mp4_or_says_why(reference_run, tmp_path):
     out = tmp_path / "roll.mp4"
     env = {k: v for k, v in SUBPROCESS_ENV.items() if k != "MUJOCO_GL"}
     p = subprocess.run([sys.executable, "-c", "from vicjax.cli import render_main; render_main()", str(reference_run),
-                        "--output", str(out), "--width", "160", "--height", "120"],
+                        "--output", str(out), "--width", "160", "--height", "120", "--iteration", "best"],
                        env=env, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     data = out.read_bytes()

@@ -162,6 +162,8 @@ class RenderArgs:
     """Re-solve IK for the moved plate, so the controller knows where it is (see vicjax-eval)."""
     seed: int = 1000
     """PRNG seed of the rollout's randomisation."""
+    iteration: Union[Literal["last", "best"], int] = "last"
+    """Which checkpoint's controllers to render: last, best or N (see vicjax-eval --iteration)."""
     output: Optional[Path] = None
     """MP4 to write (default DIR/rollout-<policy>.mp4)."""
     width: int = 480
@@ -591,7 +593,7 @@ def render_main(argv: list[str] | None = None) -> None:
         backend = render.select_gl_backend()  # before anything imports mujoco
     except render.RenderError as e:
         _fail("vicjax-render", e)
-    run, job, state, _ = _load("vicjax-render", args.dir)
+    run, job, state, _ = _load("vicjax-render", args.dir, args.iteration, args.policy)
     which = args.policy or job.default_policy()
     if job.config["seeds"] > 1:
         state = _first_seed(state, job.config["seeds"])
