@@ -295,18 +295,12 @@ def _train(args: TrainArgs) -> None:
         print(f"  plot            {p}")
     best = stats.best_checkpoints(rows, start=1 if job.default_policy() == "nn" else 0)
     if best:
-        rates = [_per_seed(rows[b], "success_rate", i) for i, b in enumerate(best)]
+        rates = [stats.row_metric(rows[b], "success_rate")[i] for i, b in enumerate(best)]
         print(f"  best iteration  {'/'.join(map(str, best))} (sample success "
               f"{'/'.join(_fmt(r, '.2f') for r in rates)}): vicjax-eval {run.path} --iteration best")
     print(f"  evaluate with   vicjax-eval {run.path}")
     print(f"  render with     vicjax-render {run.path}")
     print(f"results in {run.path}")
-
-
-def _per_seed(row: dict, name: str, seed: int):
-    """Seed ``seed``'s value of metric ``name`` in a metrics row (``per_seed`` in runs of several seeds)."""
-    ps = row.get("per_seed") or {}
-    return float(ps[name][seed]) if name in ps else row.get(name)
 
 
 def _fmt(v, spec: str) -> str:
@@ -368,9 +362,9 @@ def _rejected_words(row: dict) -> str:
     """``", 1 runaway sample left out"`` for an iteration whose ``rejected`` metric (summed over
     seeds) is positive (``--reject-outliers``), else ``""``."""
 
-    ps = row.get("per_seed") or {}
-    n = np.sum(np.asarray(ps["rejected"])) if "rejected" in ps else row.get("rejected")
-    if n is None or not np.isfinite(float(n)) or int(round(float(n))) <= 0:
+    v = stats.row_metric(row, "rejected")
+    n = None if v is None else float(np.sum(v))
+    if n is None or not np.isfinite(n) or int(round(n)) <= 0:
         return ""
     n = int(round(float(n)))
     return f", {n} runaway sample{'s' if n != 1 else ''} left out"
@@ -545,7 +539,7 @@ def eval_main(argv: list[str] | None = None) -> None:
         "success_rate": k / n, "successes": k, "trials": n, "ci95": [lo, hi], "ci_method": "wilson",
         "policy": which, "base_offset_m": args.base_offset, "direction_rad": args.direction,
         "controller_told": args.tell_controller,
-        "run": str(run.path), "iterations_trained": _latest_step(run, step), "checkpoint": step,
+        "run": str(run.path), "iterations_trained": step if args.iteration == "last" else _latest_step(run), "checkpoint": step,
         "checkpoint_choice": args.iteration, "task": job.config["task"],
         "method": job.config["method"], "eval_seed": args.seed, "protocol": protocol,
         "trained_protocol": trained_protocol,
@@ -565,11 +559,13 @@ def eval_main(argv: list[str] | None = None) -> None:
     print(json.dumps(to_jsonable(result), sort_keys=True))
 
 
-def _latest_step(run, default):
-    """The number of ``run``'s latest complete checkpoint (its completed iterations), else ``default``."""
-    path = Path(run.checkpoint_path)
-    steps = [int(p.name) for p in path.iterdir() if p.name.isdigit()] if path.is_dir() else []
-    return max(steps) if steps else default
+def _latest_step(run) -> int | None:
+    """The number of ``run``'s latest checkpoint (its completed iterations)."""
+    ckpt = rundir.Checkpointer(run.checkpoint_path)
+    try:
+        return ckpt.latest_step()
+    finally:
+        ckpt.close()
 
 
 # --------------------------------------------------------------------------- vicjax-render

@@ -24,7 +24,7 @@ import numpy as np
 
 from vicjax import sharding, stats
 from vicjax.config import to_jsonable
-from vicjax.rundir import CheckpointError, Checkpointer, MetricsLog, RunDir
+from vicjax.rundir import Checkpointer, MetricsLog, RunDir
 
 def iteration_key(seed_key: jax.Array, iteration: int) -> jax.Array:
     """The PRNG key of ``iteration``: ``fold_in(seed_key, iteration)`` (same on resume)."""
@@ -257,21 +257,15 @@ def restore_final(run: RunDir, init: Callable[[jax.Array], Any], seed: int, seed
     wanted = sorted({int(s) for s in step}) if per_seed else [None if step is None else int(step)]
     ckpt = Checkpointer(run.checkpoint_path)
     try:
-        kept = ckpt.steps()
-        for s in wanted:
-            if s is not None and s not in kept:
-                raise CheckpointError(
-                    f"checkpoint {ckpt.path / str(s)} is not kept (kept: {kept}); vicjax-train keeps the latest --keep "
-                    "checkpoints and each seed's best iteration")
-        restored = {s: ckpt.restore(template, s) for s in wanted}
+        restored = [ckpt.restore(template, s) for s in wanted]
     finally:
         ckpt.close()
     if not per_seed:
-        state, meta = restored[wanted[0]]
+        state, meta = restored[0]
         return state, int(meta["step"])
     steps = [int(s) for s in step]
-    state = jax.tree.map(lambda *xs: jnp.stack([xs[wanted.index(s)][i] for i, s in enumerate(steps)]),
-                         *[restored[s][0] for s in wanted])
+    which = [wanted.index(s) for s in steps]  # seed i's slice comes from restored[which[i]]
+    state = jax.tree.map(lambda *xs: jnp.stack([xs[k][i] for i, k in enumerate(which)]), *[r[0] for r in restored])
     return state, steps
 
 

@@ -432,17 +432,22 @@ class Checkpointer:
           ``(state, meta)``: the restored state and the checkpoint's JSON record.
 
         Raises:
-          CheckpointError: no checkpoint, or it is corrupt, or its structure, shapes or
-            dtypes differ from ``template`` (a checkpoint of another configuration or version).
+          CheckpointError: no checkpoint, ``step`` is not on disk, or it is corrupt, or its
+            structure, shapes or dtypes differ from ``template`` (a checkpoint of another
+            configuration or version).
         """
         ocp = self._ocp
-        step = self.latest_step() if step is None else step
+        kept = self.steps()
+        step = (kept[-1] if kept else None) if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.path}; start the run afresh with --force")
         where = self.path / str(step)
+        if step not in kept:
+            raise CheckpointError(f"checkpoint {where} is not kept (kept: {kept}); a run keeps its latest --keep "
+                                  "checkpoints and each seed's best iteration")
         fix = (
             f"delete {where} to resume from the checkpoint before it"
-            if len(self.steps()) > 1
+            if len(kept) > 1
             else "start afresh with --force"
         )
         try:

@@ -122,6 +122,14 @@ def runaway_iterations(cost: Sequence[float], factor: float = RUNAWAY_FACTOR, mi
     return [t for t in range(c.size) if _is_runaway(c, t, factor, min_history) is not None]
 
 
+def row_metric(row: Mapping, name: str) -> np.ndarray | None:
+    """Metric ``name`` of a metrics row (``vicjax.run.reduce_metrics``) per seed: ``[S]`` from
+    ``row["per_seed"]`` in runs of several seeds, else ``[1]`` from the row itself; ``None``
+    when the row lacks it."""
+    v = (row.get("per_seed") or {}).get(name, row.get(name))
+    return None if v is None else np.atleast_1d(np.asarray(v, dtype=float))
+
+
 def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_history: int = 2) -> list[dict]:
     """The seeds whose last iteration in ``rows`` is a runaway (:func:`runaway_iterations`).
 
@@ -135,12 +143,7 @@ def runaway_seeds(rows: Sequence[Mapping], factor: float = RUNAWAY_FACTOR, min_h
       "median"}`` per flagged seed; empty when none is, or a row lacks its costs.
     """
 
-    def costs(row):
-        ps = row.get("per_seed") or {}
-        v = ps.get("cost_mean", row.get("cost_mean"))
-        return None if v is None else np.atleast_1d(np.asarray(v, dtype=float))
-
-    series = [costs(r) for r in rows]
+    series = [row_metric(r, "cost_mean") for r in rows]
     if len(rows) <= min_history or any(c is None for c in series) or any(c.shape != series[-1].shape for c in series):
         return []
     series = np.stack(series)
@@ -191,13 +194,8 @@ def best_checkpoints(rows: Sequence[Mapping], start: int = 0) -> list[int]:
     if start < 0:
         raise ValueError(f"start must be >= 0, got {start}")
 
-    def series(row, name):
-        ps = row.get("per_seed") or {}
-        v = ps.get(name, row.get(name))
-        return None if v is None else np.atleast_1d(np.asarray(v, dtype=float))
-
-    succ = [series(r, "success_rate") for r in rows]
-    cost = [series(r, "cost_mean") for r in rows]
+    succ = [row_metric(r, "success_rate") for r in rows]
+    cost = [row_metric(r, "cost_mean") for r in rows]
     if not rows or any(v is None for v in succ + cost) or len({v.shape for v in succ + cost}) != 1:
         return []
     if len(rows) <= start:
@@ -206,5 +204,5 @@ def best_checkpoints(rows: Sequence[Mapping], start: int = 0) -> list[int]:
     return [start + best_iteration(succ[:, s], cost[:, s]) for s in range(succ.shape[1])]
 
 
-__all__ = ["RUNAWAY_FACTOR", "best_checkpoints", "best_iteration", "proportion_ci", "runaway_iterations", "runaway_seeds",
-           "success_summary"]
+__all__ = ["RUNAWAY_FACTOR", "best_checkpoints", "best_iteration", "proportion_ci", "row_metric", "runaway_iterations",
+           "runaway_seeds", "success_summary"]
